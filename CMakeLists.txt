@@ -1,0 +1,50 @@
+cmake_minimum_required(VERSION 3.22)
+project(robocse VERSION 0.1.0 LANGUAGES CXX)
+
+set(CMAKE_CXX_STANDARD 20)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_CXX_EXTENSIONS OFF)
+set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
+
+if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
+  set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)
+endif()
+
+option(ROBOCSE_WERROR "Treat compiler warnings as errors" OFF)
+option(ROBOCSE_SANITIZE "Build with AddressSanitizer and UndefinedBehaviorSanitizer" OFF)
+option(ROBOCSE_BUILD_TESTS "Build the test suite" ON)
+option(ROBOCSE_BUILD_BENCHMARKS "Build the benchmarks in tools/bench" ON)
+option(ROBOCSE_BUILD_FUZZERS "Build libFuzzer targets (needs clang)" OFF)
+
+set(CMAKE_RUNTIME_OUTPUT_DIRECTORY ${CMAKE_BINARY_DIR}/bin)
+
+find_package(Threads REQUIRED)
+find_package(Eigen3 3.3 REQUIRED NO_MODULE)
+find_package(RocksDB REQUIRED)
+find_package(cppzmq REQUIRED)
+find_package(msgpackc-cxx REQUIRED CONFIG NAMES msgpack)
+find_package(spdlog REQUIRED)
+find_package(CLI11 REQUIRED)
+find_package(nlohmann_json 3 REQUIRED)
+find_package(Catch2 2 REQUIRED)
+
+# Per-target warning and sanitizer settings, applied through one interface
+# target instead of global flag edits.
+add_library(robocse_build_flags INTERFACE)
+target_compile_options(robocse_build_flags INTERFACE -Wall -Wextra)
+if(ROBOCSE_WERROR)
+  target_compile_options(robocse_build_flags INTERFACE -Werror)
+endif()
+if(ROBOCSE_SANITIZE)
+  target_compile_options(robocse_build_flags INTERFACE
+    -fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=undefined)
+  target_link_options(robocse_build_flags INTERFACE -fsanitize=address,undefined)
+endif()
+
+add_subdirectory(src)
+add_subdirectory(tools)
+
+if(ROBOCSE_BUILD_TESTS)
+  enable_testing()
+  add_subdirectory(tests)
+endif()

@@ -1,0 +1,100 @@
+// Triples, vocabularies and the tab-separated triple files every tool reads.
+//
+// A Vocabulary maps names to dense ids 0..size()-1 in order of first Add();
+// ids never change once given. Names are validated by ValidateName().
+//
+// Thread-safety: a Vocabulary is not synchronised; concurrent const use is
+// safe, any Add() needs external locking.
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <functional>
+#include <optional>
+#include <string>
+#include <string_view>
+#include <unordered_map>
+#include <vector>
+
+#include "robocse/status.h"
+
+namespace robocse {
+
+using EntityId = uint32_t;
+using RelationId = uint32_t;
+using Seq = uint64_t;  // observation sequence number in the store, from 1
+
+struct Triple {
+  EntityId h = 0;
+  RelationId r = 0;
+  EntityId t = 0;
+  friend bool operator==(const Triple&, const Triple&) = default;
+  friend auto operator<=>(const Triple&, const Triple&) = default;
+};
+
+struct TripleHash {
+  size_t operator()(const Triple& x) const noexcept {
+    uint64_t k = (uint64_t{x.h} << 32) ^ (uint64_t{x.r} << 48) ^ x.t ^ (uint64_t{x.r} * 0x9E3779B97F4A7C15ull);
+    k ^= k >> 33;
+    k *= 0xff51afd7ed558ccdull;
+    k ^= k >> 33;
+    return static_cast<size_t>(k);
+  }
+};
+
+// The longest name accepted, in bytes of UTF-8.
+inline constexpr size_t kMaxNameBytes = 1024;
+
+// OK when `name` is non-empty, at most kMaxNameBytes bytes, valid UTF-8
+// (no overlong forms or surrogates), and holds no control character
+// (U+0000..U+001F, U+007F..U+009F). Otherwise InvalidArgument saying why.
+Status ValidateName(std::string_view name);
+
+class Vocabulary {
+ public:
+  // Returns the id of `name`, adding it if new.
+  // REQUIRES: ValidateName(name).ok()
+  uint32_t Add(std::string_view name);
+  // The id of `name`, or nullopt.
+  std::optional<uint32_t> Find(std::string_view name) const;
+  // REQUIRES: id < size(). The view lives as long as this Vocabulary.
+  const std::string& Name(uint32_t id) const { return names_[id]; }
+  size_t size() const { return names_.size(); }
+  const std::vector<std::string>& names() const { return names_; }
+
+  friend bool operator==(const Vocabulary& a, const Vocabulary& b) { return a.names_ == b.names_; }
+
+ private:
+  struct StringHash {
+    using is_transparent = void;
+    size_t operator()(std::string_view s) const noexcept { return std::hash<std::string_view>{}(s); }
+  };
+  std::vector<std::string> names_;
+  std::unordered_map<std::string, uint32_t, StringHash, std::equal_to<>> ids_;
+};
+
+// What ReadTripleFile does with a name not yet in a vocabulary.
+enum class UnknownNames {
+  kAdd,   // add it (training data)
+  kSkip,  // drop the line and count it in TripleFile::skipped (test data)
+  kFail,  // fail with UnknownEntity / UnknownRelation naming the line
+};
+
+struct TripleFile {
+  std::vector<Triple> triples;   // one per line: repeated lines are repeated observations
+  std::vector<std::string> envs; // the 4th column per triple when the file has one, else empty
+  size_t skipped = 0;            // lines dropped under UnknownNames::kSkip
+};
+
+// Reads `head<TAB>relation<TAB>tail[<TAB>env]` lines (blank lines and lines
+// starting with '#' are ignored; a trailing '\r' is dropped). When
+// `counts_column` is true the 4th column is a positive observation count
+// and the triple is repeated that many times instead.
+// Fails with IOError when the file cannot be read, InvalidArgument naming
+// the file and line for a malformed line or invalid name. On failure the
+// vocabularies may hold names added from earlier lines.
+Result<TripleFile> ReadTripleFile(const std::string& path, Vocabulary* entities,
+                                  Vocabulary* relations, UnknownNames unknown,
+                                  bool counts_column = false);
+
+}  // namespace robocse

@@ -1,0 +1,59 @@
+include(Catch)
+
+set(ROBOCSE_DATA_DIR "${PROJECT_SOURCE_DIR}/../shared/data" CACHE PATH
+    "Folder holding the shared datasets (umls, wn18rr, robocse-thor-icra2019, ...)")
+
+add_library(robocse_test_main STATIC test_main.cc)
+target_link_libraries(robocse_test_main PUBLIC Catch2::Catch2 PRIVATE robocse_build_flags)
+
+# robocse_tests(PART LIBS ...): tests/PART/*_test.cc into one binary,
+# robocse_PART_tests, whose cases ctest discovers one by one.
+function(robocse_tests part)
+  cmake_parse_arguments(ARG "" "" "LIBS" ${ARGN})
+  file(GLOB sources CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/${part}/*_test.cc)
+  if(NOT sources)
+    return()
+  endif()
+  set(target robocse_${part}_tests)
+  add_executable(${target} ${sources})
+  target_include_directories(${target} PRIVATE ${PROJECT_SOURCE_DIR}/src ${CMAKE_CURRENT_SOURCE_DIR})
+  target_link_libraries(${target} PRIVATE ${ARG_LIBS} robocse_test_main robocse_build_flags)
+  target_compile_definitions(${target} PRIVATE
+    ROBOCSE_DATA_DIR="${ROBOCSE_DATA_DIR}"
+    ROBOCSE_BIN_DIR="${CMAKE_RUNTIME_OUTPUT_DIRECTORY}"
+    ROBOCSE_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+  catch_discover_tests(${target} TEST_PREFIX "${part}/" PROPERTIES TIMEOUT 300)
+endfunction()
+
+robocse_tests(common LIBS robocse_common)
+if(TARGET robocse_model)
+  robocse_tests(model LIBS robocse_model)
+endif()
+if(TARGET robocse_snapshot)
+  robocse_tests(snapshot LIBS robocse_snapshot)
+endif()
+if(TARGET robocse_eval)
+  robocse_tests(eval LIBS robocse_eval)
+endif()
+if(TARGET robocse_train)
+  robocse_tests(train LIBS robocse_train)
+endif()
+if(TARGET robocse_store)
+  robocse_tests(store LIBS robocse_store)
+endif()
+if(TARGET robocse_protocol)
+  robocse_tests(protocol LIBS robocse_protocol)
+endif()
+if(TARGET robocse_server)
+  robocse_tests(server LIBS robocse_server)
+endif()
+if(TARGET robocse_client)
+  robocse_tests(client LIBS robocse_client)
+endif()
+# Tests that drive the built programs (robocse, robocsed) as a user would.
+robocse_tests(tools LIBS robocse_common)
+foreach(prog robocse robocsed)
+  if(TARGET robocse_tools_tests AND TARGET ${prog})
+    add_dependencies(robocse_tools_tests ${prog})
+  endif()
+endforeach()

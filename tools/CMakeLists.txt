@@ -1,0 +1,16 @@
+# The robocse command-line tool: tools/robocse/main.cc plus one cmd_*.cc per
+# group of subcommands; each registers itself (see tools/robocse/command.h).
+file(GLOB robocse_cli_sources CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/robocse/*.cc)
+add_executable(robocse ${robocse_cli_sources})
+target_include_directories(robocse PRIVATE ${PROJECT_SOURCE_DIR}/src ${CMAKE_CURRENT_SOURCE_DIR})
+target_link_libraries(robocse PRIVATE robocse_common CLI11::CLI11 nlohmann_json::nlohmann_json
+  spdlog::spdlog robocse_build_flags)
+foreach(part model snapshot store eval train protocol client)
+  if(TARGET robocse_${part})
+    target_link_libraries(robocse PRIVATE robocse_${part})
+  endif()
+endforeach()
+
+if(ROBOCSE_BUILD_BENCHMARKS AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/bench/CMakeLists.txt)
+  add_subdirectory(bench)
+endif()
