@@ -29,6 +29,7 @@ enum class StatusCode : int {
   kCorruption = 9,       // corruption: a damaged file or database record
   kIOError = 10,         // io_error: the disk refused a read or write
   kInternal = 11,        // internal: a bug; the request changed nothing
+  kUnavailable = 12,     // unavailable: no reply from the daemon (client side only)
 };
 
 class [[nodiscard]] Status {
@@ -49,6 +50,7 @@ class [[nodiscard]] Status {
   static Status Corruption(std::string m) { return {StatusCode::kCorruption, std::move(m)}; }
   static Status IOError(std::string m) { return {StatusCode::kIOError, std::move(m)}; }
   static Status Internal(std::string m) { return {StatusCode::kInternal, std::move(m)}; }
+  static Status Unavailable(std::string m) { return {StatusCode::kUnavailable, std::move(m)}; }
 
   bool ok() const { return code_ == StatusCode::kOk; }
   StatusCode code() const { return code_; }

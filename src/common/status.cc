@@ -5,10 +5,11 @@
 namespace robocse {
 namespace {
 
-constexpr std::array<std::string_view, 12> kWireCodes = {
+constexpr std::array<std::string_view, 13> kWireCodes = {
     "ok",           "bad_request", "unknown_op",   "unknown_entity",
     "unknown_relation", "unknown_version", "too_large", "not_ready",
     "unauthorized", "corruption",  "io_error",     "internal",
+    "unavailable",
 };
 
 }  // namespace

@@ -9,7 +9,7 @@ using robocse::StatusCode;
 
 TEST_CASE("every status code has its own wire code, and the mapping inverts") {
   std::set<std::string_view> seen;
-  for (int c = 0; c <= static_cast<int>(StatusCode::kInternal); ++c) {
+  for (int c = 0; c <= static_cast<int>(StatusCode::kUnavailable); ++c) {
     auto code = static_cast<StatusCode>(c);
     std::string_view wire = Status::WireCodeOf(code);
     CHECK(seen.insert(wire).second);
@@ -17,7 +17,7 @@ TEST_CASE("every status code has its own wire code, and the mapping inverts") {
     REQUIRE(back.has_value());
     CHECK(*back == code);
   }
-  CHECK(seen.size() == 12);
+  CHECK(seen.size() == 13);
   CHECK_FALSE(Status::FromWireCode("no_such_code").has_value());
 }
 
@@ -33,6 +33,7 @@ TEST_CASE("the protocol's error codes are the status codes' wire codes") {
   CHECK(Status::Corruption("x").WireCode() == "corruption");
   CHECK(Status::IOError("x").WireCode() == "io_error");
   CHECK(Status::Internal("x").WireCode() == "internal");
+  CHECK(Status::Unavailable("x").WireCode() == "unavailable");
 }
 
 TEST_CASE("WithContext prefixes the message and keeps the code") {

@@ -1,0 +1,169 @@
+"""A small Python client for robocsed (protocol v1: ZeroMQ + msgpack).
+
+One method per op of schemas/protocol.md. Every request has a timeout; a
+request that gets no reply is retried the Lazy Pirate way (close the socket,
+reconnect, send again) and, after the last retry, raises Unavailable. A
+batch of observations always carries a (source, batch_id) pair, so a retried
+`observe` is acknowledged again by the daemon, never stored twice.
+
+Needs Debian's python3-zmq and python3-msgpack: run with /usr/bin/python3.
+
+    from robocse_client import Client
+    with Client("tcp://127.0.0.1:5555") as c:
+        c.observe([("mug", "atLocation", "countertop")], env="house1_kitchen")
+        for r in c.query(h="mug", r="atLocation", k=3).results:
+            print(r.name, r.confidence)
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import socket
+import uuid
+from dataclasses import dataclass, field
+from typing import Any, Iterable, Optional, Sequence
+
+import msgpack
+import zmq
+
+DEFAULT_ENDPOINT = "tcp://127.0.0.1:5555"
+
+
+class RobocseError(Exception):
+    """The daemon answered with an error: `code` is a stable code of schemas/errors.md."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(f"{code}: {message}")
+        self.code = code
+        self.message = message
+
+
+class Unavailable(RobocseError):
+    """No reply within the timeout, after every retry."""
+
+    def __init__(self, message: str):
+        super().__init__("unavailable", message)
+
+
+@dataclass(frozen=True)
+class Completion:
+    name: str
+    score: float
+    confidence: float
+
+
+@dataclass(frozen=True)
+class QueryResult:
+    version: int
+    results: list[Completion]
+
+
+@dataclass(frozen=True)
+class ObserveResult:
+    accepted: int
+    seq: int
+    duplicate: bool = False
+
+
+@dataclass(frozen=True)
+class SnapshotInfo:
+    version: int
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+class Client:
+    """A connection to one daemon. Not thread-safe: use one Client per thread."""
+
+    def __init__(self, endpoint: str = DEFAULT_ENDPOINT, timeout: float = 2.5, retries: int = 3,
+                 source: Optional[str] = None, context: Optional[zmq.Context] = None):
+        self.endpoint = endpoint
+        self.timeout_ms = int(timeout * 1000)
+        self.retries = retries
+        self.source = source or f"{socket.gethostname()}-{os.getpid()}"
+        self._ctx = context or zmq.Context.instance()
+        self._ids = itertools.count(1)
+        self._batch_prefix = uuid.uuid4().hex[:12]
+        self._batches = itertools.count(1)
+        self._sock: Optional[zmq.Socket] = None
+
+    # -- plumbing -----------------------------------------------------------
+
+    def _connect(self) -> zmq.Socket:
+        s = self._ctx.socket(zmq.REQ)
+        s.setsockopt(zmq.LINGER, 0)
+        s.connect(self.endpoint)
+        return s
+
+    def close(self) -> None:
+        if self._sock is not None:
+            self._sock.close(linger=0)
+            self._sock = None
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def call(self, op: str, **fields: Any) -> dict[str, Any]:
+        """Sends one request and returns the reply map; raises RobocseError on an error reply."""
+        request = {"op": op, "id": next(self._ids)}
+        request.update({k: v for k, v in fields.items() if v is not None})
+        payload = msgpack.packb(request, use_bin_type=True)
+        attempts = self.retries + 1
+        for attempt in range(attempts):
+            if self._sock is None:
+                self._sock = self._connect()
+            self._sock.send(payload)
+            if self._sock.poll(self.timeout_ms, zmq.POLLIN):
+                reply = msgpack.unpackb(self._sock.recv(), raw=False)
+                if reply.get("id") not in (None, request["id"]):
+                    # A late reply to an earlier attempt cannot reach a fresh REQ socket; be strict.
+                    raise RobocseError("internal", f"reply id {reply.get('id')} != request id {request['id']}")
+                if not reply.get("ok", False):
+                    err = reply.get("error") or {}
+                    raise RobocseError(err.get("code", "internal"), err.get("message", "no message"))
+                return reply
+            # Lazy Pirate: the REQ socket is stuck waiting for a reply; drop it and start over.
+            self.close()
+        raise Unavailable(f"no reply from {self.endpoint} after {attempts} attempts "
+                          f"of {self.timeout_ms} ms each")
+
+    # -- ops ----------------------------------------------------------------
+
+    def ping(self) -> dict[str, Any]:
+        return self.call("ping")
+
+    def observe(self, triples: Iterable[Sequence[str]], env: Optional[str] = None,
+                time: Optional[int] = None, batch_id: Optional[str] = None) -> ObserveResult:
+        batch = [list(t) for t in triples]
+        batch_id = batch_id or f"{self._batch_prefix}-{next(self._batches)}"
+        r = self.call("observe", triples=batch, env=env, source=self.source, time=time, batch_id=batch_id)
+        return ObserveResult(int(r["accepted"]), int(r["seq"]), bool(r.get("duplicate", False)))
+
+    def query(self, h: Optional[str] = None, r: Optional[str] = None, t: Optional[str] = None,
+              k: int = 10, version: Optional[int] = None, exclude_known: bool = False) -> QueryResult:
+        reply = self.call("query", h=h, r=r, t=t, k=k, version=version, exclude_known=exclude_known)
+        return QueryResult(int(reply["version"]),
+                           [Completion(x["name"], float(x["score"]), float(x["confidence"]))
+                            for x in reply["results"]])
+
+    def score(self, triples: Iterable[Sequence[str]], version: Optional[int] = None) -> tuple[int, list[float]]:
+        reply = self.call("score", triples=[list(t) for t in triples], version=version)
+        return int(reply["version"]), [float(s) for s in reply["scores"]]
+
+    def snapshots(self) -> list[SnapshotInfo]:
+        reply = self.call("snapshots")
+        return [SnapshotInfo(int(s["version"]), dict(s)) for s in reply["snapshots"]]
+
+    def export(self, version: Optional[int] = None) -> tuple[int, bytes]:
+        reply = self.call("export", version=version)
+        return int(reply["version"]), bytes(reply["data"])
+
+    def restore(self, data: bytes) -> int:
+        return int(self.call("restore", data=data)["version"])
+
+    def stats(self) -> dict[str, Any]:
+        reply = self.call("stats")
+        return {k: v for k, v in reply.items() if k not in ("ok", "id")}
