@@ -32,6 +32,11 @@ find_package(Catch2 2 REQUIRED)
 # target instead of global flag edits.
 add_library(robocse_build_flags INTERFACE)
 target_compile_options(robocse_build_flags INTERFACE -Wall -Wextra)
+# GCC 12 reports -Wrestrict inside libstdc++ for `"literal" + std::string`
+# at -O2 and above, a false positive (GCC bug 105651, fixed in GCC 13).
+if(CMAKE_CXX_COMPILER_ID STREQUAL "GNU" AND CMAKE_CXX_COMPILER_VERSION VERSION_LESS 13)
+  target_compile_options(robocse_build_flags INTERFACE -Wno-restrict)
+endif()
 if(ROBOCSE_WERROR)
   target_compile_options(robocse_build_flags INTERFACE -Werror)
 endif()

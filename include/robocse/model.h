@@ -1,0 +1,214 @@
+// The ANALOGY model (Liu, Wu, Yang 2017) as used by RoboCSE: its parameters
+// and its math (score, gradients, scoring of every candidate of a query, top-k).
+//
+// Every entity e has a vector v_e in R^d. Every relation r is a normal matrix
+// W_r kept in block-diagonal form and stored as d numbers:
+//   - the first real_dims() coordinates are real diagonal entries;
+//   - the remaining d - real_dims() coordinates are pairs (a, b), each the 2x2
+//     block [[a, -b], [b, a]] on the coordinates (2i, 2i+1) of that part,
+//     i.e. the complex number a + ib.
+// The score is f(h, r, t) = v_h^T W_r v_t, O(d). DistMult (all real) and
+// ComplEx (all complex) are the two extremes and are exposed as kinds.
+//
+// Storage: two contiguous row-major float tables (entities x d, relations x
+// d), row i at offset i * d. Entity and relation vectors use the same layout
+// (real part first, then interleaved (re, im) pairs).
+//
+// Thread-safety: a Model is a value. Concurrent const use is safe. Writers
+// (training) must be coordinated by the caller; the trainer's Hogwild
+// workers write rows without locks by design (see robocse/train.h) and
+// never write a Model that a published Snapshot holds.
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <functional>
+#include <string>
+#include <string_view>
+#include <vector>
+
+#include "robocse/status.h"
+#include "robocse/triples.h"
+
+namespace robocse {
+
+// Frozen values: they are stored in snapshot files (schemas/snapshot.md).
+enum class ModelKind : uint8_t {
+  kAnalogy = 0,   // half real diagonal, half 2x2 (complex) blocks
+  kDistMult = 1,  // all real diagonal
+  kComplEx = 2,   // all 2x2 (complex) blocks
+};
+
+// "analogy", "distmult", "complex".
+std::string_view ModelKindName(ModelKind kind);
+// The inverse of ModelKindName; InvalidArgument for any other string.
+Result<ModelKind> ParseModelKind(std::string_view name);
+
+// The largest dimension accepted (bounds memory use of a decoded file).
+inline constexpr uint32_t kMaxModelDim = 8192;
+
+struct ModelOptions {
+  // Which block structure the relation matrices have.
+  // Default: kAnalogy (the RoboCSE model).
+  ModelKind kind = ModelKind::kAnalogy;
+
+  // Embedding dimension d. Must be in [2, kMaxModelDim] and even for
+  // kAnalogy and kComplEx (a complex coordinate takes two floats).
+  // Default: 200 (Liu et al. 2017; RoboCSE). Memory is (|E|+|R|) * d * 4 bytes.
+  uint32_t dim = 200;
+
+  // New parameters are drawn from N(0, init_scale^2).
+  // Default: 0.1. Smaller (1e-3) suits 1-vs-all training.
+  float init_scale = 0.1f;
+};
+
+// OK when `options` is usable, else InvalidArgument saying why.
+Status ValidateModelOptions(const ModelOptions& options);
+
+// A small deterministic generator (xoshiro256**, seeded by splitmix64), the
+// same on every platform and standard library, so a fixed seed reproduces a
+// run bit for bit. Not thread-safe: one per thread.
+class Rng {
+ public:
+  explicit Rng(uint64_t seed = 0) { Seed(seed); }
+  void Seed(uint64_t seed);
+  uint64_t Next();
+  // Uniform in [0, n). REQUIRES: n > 0.
+  uint32_t Uniform(uint32_t n) { return static_cast<uint32_t>((Next() >> 32) * n >> 32); }
+  // Uniform in [0, 1).
+  float UniformFloat() { return static_cast<float>(Next() >> 40) * (1.0f / 16777216.0f); }
+  // N(0, 1) by Box-Muller.
+  float Normal();
+
+ private:
+  uint64_t s_[4];
+};
+
+class Model {
+ public:
+  // An empty model (no entities, no relations, dim 0); assign one from Create.
+  Model() = default;
+
+  // A model with `num_entities` x dim and `num_relations` x dim parameters,
+  // each row drawn from N(0, init_scale^2) by a generator seeded from
+  // (seed, table, row), so Create(n) and Create(m).Resize(n) agree.
+  // InvalidArgument when ValidateModelOptions fails or the tables would
+  // exceed 2^32 rows.
+  static Result<Model> Create(const ModelOptions& options, size_t num_entities,
+                              size_t num_relations, uint64_t seed);
+
+  ModelKind kind() const { return options_.kind; }
+  uint32_t dim() const { return options_.dim; }
+  const ModelOptions& options() const { return options_; }
+  size_t num_entities() const { return num_entities_; }
+  size_t num_relations() const { return num_relations_; }
+  // Number of leading real-diagonal coordinates: d/2 rounded up to keep the
+  // complex part even for kAnalogy (100 of 200), d for kDistMult, 0 for kComplEx.
+  uint32_t real_dims() const { return real_dims_; }
+
+  // f(h, r, t) = v_h^T W_r v_t. REQUIRES: ids in range.
+  float Score(const Triple& x) const;
+
+  // out[e] = f(h, r, e) for every entity: one query vector q = v_h^T W_r,
+  // then one matrix-vector product E q.
+  // REQUIRES: h < num_entities(), r < num_relations().
+  // out: size num_entities().
+  void ScoreTails(EntityId h, RelationId r, float* out) const;
+  // out[e] = f(e, r, t) for every entity (q = W_r v_t, then E q).
+  // out: size num_entities().
+  void ScoreHeads(RelationId r, EntityId t, float* out) const;
+  // out[r] = f(h, r, t) for every relation (R (v_h o v_t) in the real
+  // part, the complex analogue in the block part).
+  // out: size num_relations().
+  void ScoreRelations(EntityId h, EntityId t, float* out) const;
+
+  // A model over existing tables (a decoded snapshot file): `entities` is
+  // num_entities x dim, `relations` num_relations x dim, row-major.
+  // InvalidArgument when the options are invalid or a size disagrees.
+  static Result<Model> FromTables(const ModelOptions& options, size_t num_entities,
+                                  size_t num_relations, std::vector<float> entities,
+                                  std::vector<float> relations);
+
+  // Grows the tables to at least the given counts (never shrinks); new rows
+  // are drawn as in Create with `seed`. Invalidates row pointers.
+  void Resize(size_t num_entities, size_t num_relations, uint64_t seed);
+
+  // Row views, size dim(). Valid until the next Resize or assignment.
+  // REQUIRES: id in range.
+  float* entity(EntityId e) { return entities_.data() + size_t{e} * options_.dim; }
+  const float* entity(EntityId e) const { return entities_.data() + size_t{e} * options_.dim; }
+  float* relation(RelationId r) { return relations_.data() + size_t{r} * options_.dim; }
+  const float* relation(RelationId r) const { return relations_.data() + size_t{r} * options_.dim; }
+
+  // Whole tables, row-major: num_entities() x dim() and num_relations() x dim().
+  float* entity_table() { return entities_.data(); }
+  const float* entity_table() const { return entities_.data(); }
+  float* relation_table() { return relations_.data(); }
+  const float* relation_table() const { return relations_.data(); }
+
+  // (|E| + |R|) * dim * 4.
+  size_t ParameterBytes() const { return (entities_.size() + relations_.size()) * sizeof(float); }
+
+  // Same kind, dim and bit-identical parameters.
+  friend bool operator==(const Model& a, const Model& b);
+
+ private:
+  ModelOptions options_{};
+  uint32_t real_dims_ = 0;
+  size_t num_entities_ = 0;
+  size_t num_relations_ = 0;
+  std::vector<float> entities_;   // num_entities_ x dim, row-major
+  std::vector<float> relations_;  // num_relations_ x dim, row-major
+};
+
+// The vector math of one triple, on raw rows of size d with the layout
+// described at the top. These are what the trainer's hot loop calls; they
+// allocate nothing. `real_dims` is Model::real_dims().
+namespace kernels {
+// v_h^T W_r v_t.
+float Score(const float* h, const float* r, const float* t, uint32_t dim, uint32_t real_dims);
+// q = v_h^T W_r (so f = <q, v_t>); q: out, size dim.
+void TailQuery(const float* h, const float* r, uint32_t dim, uint32_t real_dims, float* q);
+// p = W_r v_t (so f = <v_h, p>); p: out, size dim.
+void HeadQuery(const float* r, const float* t, uint32_t dim, uint32_t real_dims, float* p);
+// g = df/dW_r as the d stored numbers (so f = <g, r>); g: out, size dim.
+void RelationQuery(const float* h, const float* t, uint32_t dim, uint32_t real_dims, float* g);
+// <a, b>.
+float Dot(const float* a, const float* b, uint32_t dim);
+// Backward of TailQuery: given dq = dL/dq, adds dL/dh to dh and dL/dr to dr.
+void TailQueryBackward(const float* h, const float* r, const float* dq, uint32_t dim,
+                       uint32_t real_dims, float* dh, float* dr);
+// Backward of HeadQuery: given dp = dL/dp, adds dL/dr to dr and dL/dt to dt.
+void HeadQueryBackward(const float* r, const float* t, const float* dp, uint32_t dim,
+                       uint32_t real_dims, float* dr, float* dt);
+// One AdaGrad step on n parameters x with accumulator g2 and gradient
+// g = scale * d + l2 * x:  g2 += g*g;  x -= lr * g / sqrt(g2 + eps).
+// The inverse square root is the CPU's approximation refined by one Newton
+// step (relative error ~1e-7 on the same machine, reproducible run to run;
+// it may differ in the last bits between CPU vendors).
+void AdaGradUpdate(float* x, float* g2, const float* d, float scale, float l2, float lr,
+                   float eps, size_t n);
+// Dense products on row-major matrices, for batched (1-vs-all) training.
+// out (m x n) = A (m x k) * B^T, B being n x k.
+void GemmNT(const float* a, const float* b, size_t m, size_t n, size_t k, float* out);
+// out (m x n) = A^T * B, A being k x m and B k x n.
+void GemmTN(const float* a, const float* b, size_t m, size_t n, size_t k, float* out);
+// out (m x n) = A (m x k) * B (k x n).
+void GemmNN(const float* a, const float* b, size_t m, size_t n, size_t k, float* out);
+}  // namespace kernels
+
+struct ScoredId {
+  uint32_t id;
+  float score;
+  friend bool operator==(const ScoredId&, const ScoredId&) = default;
+};
+
+// The k best of scores[0..n) (or fewer when fewer are left), best first, by
+// partial selection (O(n + k log k)). Ties are broken by the smaller id so
+// the order is total and reproducible. Ids for which exclude(id) is true are
+// skipped; an empty `exclude` skips nothing. NaN scores rank last.
+// scores: size n.
+std::vector<ScoredId> TopK(const float* scores, size_t n, size_t k,
+                           const std::function<bool(uint32_t)>& exclude = {});
+
+}  // namespace robocse

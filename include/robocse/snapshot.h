@@ -1,0 +1,133 @@
+// Snapshots: the immutable served model (parameters + vocabularies +
+// metadata), the registry of retained versions, and the snapshot file
+// format (schemas/snapshot.md).
+//
+// A Snapshot never changes after construction; it is shared as
+// std::shared_ptr<const Snapshot> between the registry and the queries that
+// read it, and it is safe to read from any number of threads.
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <map>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <string_view>
+#include <variant>
+#include <vector>
+
+#include "robocse/model.h"
+#include "robocse/status.h"
+#include "robocse/triples.h"
+
+namespace robocse {
+
+// A hyperparameter value: a number or a string.
+using HyperValue = std::variant<double, std::string>;
+
+struct SnapshotMeta {
+  // The snapshot's version; versions increase by one with each publication
+  // of a daemon. 0 for a model trained offline and never published.
+  uint64_t version = 0;
+  // Creation time, milliseconds since the Unix epoch.
+  int64_t created_unix_ms = 0;
+  // Every observation with seq <= this had been trained on; 0 for none
+  // (offline training from files).
+  Seq trained_through_seq = 0;
+  // SGD steps applied to these parameters since they were created.
+  uint64_t training_steps = 0;
+  // Must equal the model's kind and dim (checked by the Snapshot constructor).
+  ModelKind kind = ModelKind::kAnalogy;
+  uint32_t dim = 0;
+  // The hyperparameters that produced the model ("lr", "l2", "negatives",
+  // "mode", ...). Informational; at most kMaxHyperparameters entries.
+  std::map<std::string, HyperValue> hyperparameters;
+  // Not stored separately in the file: they derive from the vocabularies and
+  // are filled in by the Snapshot constructor.
+  uint64_t num_entities = 0;
+  uint64_t num_relations = 0;
+};
+
+// Limits applied when decoding (a file beyond them is refused as TooLarge or
+// Corruption before anything is allocated).
+inline constexpr size_t kMaxSnapshotFileBytes = size_t{16} << 30;  // 16 GiB
+inline constexpr size_t kMaxHyperparameters = 256;
+inline constexpr size_t kMaxSnapshotRows = size_t{1} << 31;
+
+class Snapshot {
+ public:
+  // REQUIRES: model.num_entities() == entities.size(), model.num_relations()
+  // == relations.size(), meta.kind/dim agree with the model (or meta.dim is
+  // 0, then kind and dim are taken from the model). Violations abort: they
+  // are bugs of the caller, not input errors. meta.num_entities and
+  // meta.num_relations are set from the vocabularies.
+  Snapshot(SnapshotMeta meta, Vocabulary entities, Vocabulary relations, Model model);
+
+  const SnapshotMeta& meta() const { return meta_; }
+  const Vocabulary& entities() const { return entities_; }
+  const Vocabulary& relations() const { return relations_; }
+  const Model& model() const { return model_; }
+
+  // Approximate resident size: the parameters plus the vocabularies' names
+  // and index overhead.
+  size_t MemoryBytes() const;
+
+ private:
+  // Constant after construction.
+  SnapshotMeta meta_;
+  Vocabulary entities_;
+  Vocabulary relations_;
+  Model model_;
+};
+
+// The current (and only) snapshot file format version.
+inline constexpr uint32_t kSnapshotFormatVersion = 1;
+
+// The whole snapshot file as bytes (schemas/snapshot.md).
+std::string EncodeSnapshot(const Snapshot& snapshot);
+
+// Parses and validates a whole snapshot file: magic, format version, sizes
+// (checked against the bytes present before anything is allocated), the
+// checksum, the metadata, the vocabularies (valid, distinct names). Returns
+// Corruption for damaged or truncated bytes, InvalidArgument for a file of
+// an unsupported format version or kind, TooLarge past the limits above;
+// the message says what is wrong and where.
+Result<std::shared_ptr<const Snapshot>> DecodeSnapshot(std::string_view bytes);
+
+// Writes EncodeSnapshot(snapshot) to `path` atomically: a temporary file in
+// the same folder, fsync, rename over `path`, fsync of the folder. IOError
+// on failure, leaving any earlier file at `path` untouched.
+Status WriteSnapshotFile(const std::string& path, const Snapshot& snapshot);
+
+// Reads and decodes a file written by WriteSnapshotFile. IOError when it
+// cannot be read, TooLarge past kMaxSnapshotFileBytes, otherwise as
+// DecodeSnapshot (messages are prefixed with the path).
+Result<std::shared_ptr<const Snapshot>> ReadSnapshotFile(const std::string& path);
+
+// The published versions of a daemon's model. Thread-safe.
+class SnapshotRegistry {
+ public:
+  // Retains the `retain` most recently published versions (at least 1).
+  explicit SnapshotRegistry(size_t retain);
+
+  // Makes `snapshot` the latest, dropping the oldest retained one beyond
+  // `retain` (readers holding it keep it alive). REQUIRES: snapshot != nullptr.
+  void Publish(std::shared_ptr<const Snapshot> snapshot);
+  // The latest published snapshot, or nullptr before the first Publish.
+  std::shared_ptr<const Snapshot> Latest() const;
+  // The retained snapshot with meta().version == version, else UnknownVersion.
+  Result<std::shared_ptr<const Snapshot>> Get(uint64_t version) const;
+  // Metadata of the retained versions, oldest first.
+  std::vector<SnapshotMeta> List() const;
+  size_t retain() const { return retain_; }
+
+ private:
+  // Constant after construction.
+  const size_t retain_;
+  mutable std::mutex mu_;
+  // Guarded by mu_; oldest first.
+  std::vector<std::shared_ptr<const Snapshot>> retained_;
+};
+
+}  // namespace robocse

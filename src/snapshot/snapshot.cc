@@ -1,0 +1,504 @@
+#include "robocse/snapshot.h"
+
+#include <fcntl.h>
+#include <sys/stat.h>
+#include <unistd.h>
+
+#include <atomic>
+#include <bit>
+#include <cerrno>
+#include <cmath>
+#include <cstdio>
+#include <cstdlib>
+#include <cstring>
+#include <msgpack.hpp>
+
+#include "snapshot/crc32c.h"
+
+namespace robocse {
+
+namespace {
+
+constexpr char kMagic[8] = {'R', 'B', 'C', 'S', 'E', 'S', 'N', 'P'};
+constexpr size_t kFixedHeaderBytes = 16;  // magic, format version, metadata length
+constexpr size_t kChecksumBytes = 4;
+constexpr size_t kMaxMetaBytes = size_t{1} << 20;
+
+void PutU32(std::string* out, uint32_t v) {
+  char b[4];
+  for (int i = 0; i < 4; ++i) b[i] = static_cast<char>((v >> (8 * i)) & 0xff);
+  out->append(b, 4);
+}
+
+uint32_t GetU32(const char* p) {
+  uint32_t v = 0;
+  for (int i = 0; i < 4; ++i) v |= uint32_t{static_cast<unsigned char>(p[i])} << (8 * i);
+  return v;
+}
+
+void PutFloats(std::string* out, const float* data, size_t n) {
+  if constexpr (std::endian::native == std::endian::little) {
+    out->append(reinterpret_cast<const char*>(data), n * sizeof(float));
+  } else {
+    for (size_t i = 0; i < n; ++i) PutU32(out, std::bit_cast<uint32_t>(data[i]));
+  }
+}
+
+void GetFloats(const char* p, size_t n, float* out) {
+  if constexpr (std::endian::native == std::endian::little) {
+    std::memcpy(out, p, n * sizeof(float));
+  } else {
+    for (size_t i = 0; i < n; ++i) out[i] = std::bit_cast<float>(GetU32(p + 4 * i));
+  }
+}
+
+void PutVocabulary(std::string* out, const Vocabulary& v) {
+  for (const auto& name : v.names()) {
+    PutU32(out, static_cast<uint32_t>(name.size()));
+    out->append(name);
+  }
+}
+
+// Reads `count` length-prefixed names from bytes[*pos, end) into `vocab`.
+Status GetVocabulary(std::string_view bytes, size_t* pos, size_t end, uint64_t count,
+                     const char* what, Vocabulary* vocab) {
+  for (uint64_t i = 0; i < count; ++i) {
+    if (end - *pos < 4) {
+      return Status::Corruption(std::string(what) + " vocabulary truncated at name " +
+                                std::to_string(i));
+    }
+    uint32_t len = GetU32(bytes.data() + *pos);
+    *pos += 4;
+    if (len > kMaxNameBytes || end - *pos < len) {
+      return Status::Corruption(std::string(what) + " name " + std::to_string(i) +
+                                " has a bad length " + std::to_string(len));
+    }
+    std::string_view name = bytes.substr(*pos, len);
+    *pos += len;
+    Status s = ValidateName(name);
+    if (!s.ok()) {
+      return Status::Corruption(std::string(what) + " name " + std::to_string(i) +
+                                " is invalid: " + s.message());
+    }
+    if (vocab->Find(name)) {
+      return Status::Corruption(std::string(what) + " name " + std::to_string(i) + " ('" +
+                                std::string(name) + "') is a duplicate");
+    }
+    vocab->Add(name);
+  }
+  return Status::OK();
+}
+
+template <typename Packer>
+void PackHyper(Packer& pk, const HyperValue& v) {
+  if (const double* d = std::get_if<double>(&v)) {
+    pk.pack_double(*d);
+  } else {
+    pk.pack(std::get<std::string>(v));
+  }
+}
+
+Result<uint64_t> AsU64(const msgpack::object& o, const char* key) {
+  if (o.type == msgpack::type::POSITIVE_INTEGER) return uint64_t{o.via.u64};
+  return Status::Corruption(std::string("metadata '") + key + "' is not a non-negative integer");
+}
+
+Result<int64_t> AsI64(const msgpack::object& o, const char* key) {
+  if (o.type == msgpack::type::POSITIVE_INTEGER && o.via.u64 <= uint64_t{INT64_MAX}) {
+    return static_cast<int64_t>(o.via.u64);
+  }
+  if (o.type == msgpack::type::NEGATIVE_INTEGER) return int64_t{o.via.i64};
+  return Status::Corruption(std::string("metadata '") + key + "' is not an integer");
+}
+
+Result<double> AsNumber(const msgpack::object& o, const char* key) {
+  switch (o.type) {
+    case msgpack::type::POSITIVE_INTEGER: return static_cast<double>(o.via.u64);
+    case msgpack::type::NEGATIVE_INTEGER: return static_cast<double>(o.via.i64);
+    case msgpack::type::FLOAT32:
+    case msgpack::type::FLOAT64: return o.via.f64;
+    default: break;
+  }
+  return Status::Corruption(std::string("metadata '") + key + "' is not a number");
+}
+
+struct DecodedMeta {
+  SnapshotMeta meta;
+  float init_scale = ModelOptions{}.init_scale;
+  bool has[6] = {};  // version, created, kind, dim, num_entities, num_relations
+};
+
+Result<DecodedMeta> ParseMeta(const char* data, size_t len) {
+  msgpack::object_handle oh;
+  try {
+    size_t off = 0;
+    // Limits keep a hostile map from allocating much: at most the keys we
+    // know plus the hyperparameters, no nesting below the hyperparameters.
+    msgpack::unpack_limit limit(16, kMaxHyperparameters + 32, kMaxMetaBytes, 0, 0, 4);
+    oh = msgpack::unpack(data, len, off, nullptr, nullptr, limit);
+    if (off != len) return Status::Corruption("metadata has trailing bytes");
+  } catch (const std::exception& e) {
+    return Status::Corruption(std::string("metadata is not valid msgpack: ") + e.what());
+  }
+  const msgpack::object& root = oh.get();
+  if (root.type != msgpack::type::MAP) return Status::Corruption("metadata is not a map");
+  DecodedMeta d;
+  SnapshotMeta& m = d.meta;
+  for (uint32_t i = 0; i < root.via.map.size; ++i) {
+    const auto& kv = root.via.map.ptr[i];
+    if (kv.key.type != msgpack::type::STR) return Status::Corruption("metadata key is not a string");
+    std::string key(kv.key.via.str.ptr, kv.key.via.str.size);
+    const msgpack::object& v = kv.val;
+    if (key == "version") {
+      ROBOCSE_ASSIGN_OR_RETURN(m.version, AsU64(v, "version"));
+      d.has[0] = true;
+    } else if (key == "created_unix_ms") {
+      ROBOCSE_ASSIGN_OR_RETURN(m.created_unix_ms, AsI64(v, "created_unix_ms"));
+      d.has[1] = true;
+    } else if (key == "kind") {
+      ROBOCSE_ASSIGN_OR_RETURN(uint64_t k, AsU64(v, "kind"));
+      if (k > uint64_t{static_cast<uint8_t>(ModelKind::kComplEx)}) {
+        return Status::InvalidArgument("unsupported model kind " + std::to_string(k));
+      }
+      m.kind = static_cast<ModelKind>(k);
+      d.has[2] = true;
+    } else if (key == "dim") {
+      ROBOCSE_ASSIGN_OR_RETURN(uint64_t dim, AsU64(v, "dim"));
+      if (dim < 2 || dim > kMaxModelDim) {
+        return Status::Corruption("dim " + std::to_string(dim) + " is out of range");
+      }
+      m.dim = static_cast<uint32_t>(dim);
+      d.has[3] = true;
+    } else if (key == "num_entities") {
+      ROBOCSE_ASSIGN_OR_RETURN(m.num_entities, AsU64(v, "num_entities"));
+      d.has[4] = true;
+    } else if (key == "num_relations") {
+      ROBOCSE_ASSIGN_OR_RETURN(m.num_relations, AsU64(v, "num_relations"));
+      d.has[5] = true;
+    } else if (key == "trained_through_seq") {
+      ROBOCSE_ASSIGN_OR_RETURN(m.trained_through_seq, AsU64(v, "trained_through_seq"));
+    } else if (key == "training_steps") {
+      ROBOCSE_ASSIGN_OR_RETURN(m.training_steps, AsU64(v, "training_steps"));
+    } else if (key == "init_scale") {
+      ROBOCSE_ASSIGN_OR_RETURN(double s, AsNumber(v, "init_scale"));
+      if (!(s >= 0.0) || !std::isfinite(s)) return Status::Corruption("init_scale is invalid");
+      d.init_scale = static_cast<float>(s);
+    } else if (key == "hyperparameters") {
+      if (v.type != msgpack::type::MAP) {
+        return Status::Corruption("metadata 'hyperparameters' is not a map");
+      }
+      for (uint32_t j = 0; j < v.via.map.size; ++j) {
+        const auto& hk = v.via.map.ptr[j];
+        if (hk.key.type != msgpack::type::STR) {
+          return Status::Corruption("hyperparameter name is not a string");
+        }
+        std::string name(hk.key.via.str.ptr, hk.key.via.str.size);
+        if (hk.val.type == msgpack::type::STR) {
+          m.hyperparameters[name] = std::string(hk.val.via.str.ptr, hk.val.via.str.size);
+        } else {
+          ROBOCSE_ASSIGN_OR_RETURN(double x, AsNumber(hk.val, "hyperparameters"));
+          m.hyperparameters[name] = x;
+        }
+      }
+    }
+    // Other keys are ignored: later writers may add informational fields.
+  }
+  static const char* kRequired[6] = {"version", "created_unix_ms", "kind",
+                                     "dim",     "num_entities",    "num_relations"};
+  for (int i = 0; i < 6; ++i) {
+    if (!d.has[i]) return Status::Corruption(std::string("metadata lacks '") + kRequired[i] + "'");
+  }
+  return d;
+}
+
+}  // namespace
+
+// ---- Snapshot ----
+
+Snapshot::Snapshot(SnapshotMeta meta, Vocabulary entities, Vocabulary relations, Model model)
+    : meta_(std::move(meta)),
+      entities_(std::move(entities)),
+      relations_(std::move(relations)),
+      model_(std::move(model)) {
+  if (meta_.dim == 0) {
+    meta_.dim = model_.dim();
+    meta_.kind = model_.kind();
+  }
+  if (model_.num_entities() != entities_.size() || model_.num_relations() != relations_.size() ||
+      meta_.dim != model_.dim() || meta_.kind != model_.kind()) {
+    std::fprintf(stderr,
+                 "robocse: Snapshot built from a model (%zu entities, %zu relations, dim %u) that "
+                 "disagrees with its vocabularies (%zu, %zu) or metadata (dim %u)\n",
+                 model_.num_entities(), model_.num_relations(), model_.dim(), entities_.size(),
+                 relations_.size(), meta_.dim);
+    std::abort();
+  }
+  meta_.num_entities = entities_.size();
+  meta_.num_relations = relations_.size();
+}
+
+size_t Snapshot::MemoryBytes() const {
+  // A name costs its bytes twice (the id -> name vector and the name -> id
+  // map) plus roughly 64 bytes of string and hash-node overhead.
+  size_t names = 0;
+  for (const auto* v : {&entities_, &relations_}) {
+    for (const auto& n : v->names()) names += 2 * n.size() + 64;
+  }
+  return sizeof(*this) + model_.ParameterBytes() + names;
+}
+
+// ---- Encoding ----
+
+std::string EncodeSnapshot(const Snapshot& snap) {
+  const SnapshotMeta& m = snap.meta();
+  const Model& model = snap.model();
+  msgpack::sbuffer meta;
+  msgpack::packer<msgpack::sbuffer> pk(&meta);
+  pk.pack_map(10);
+  pk.pack(std::string("version"));
+  pk.pack(uint64_t{m.version});
+  pk.pack(std::string("created_unix_ms"));
+  pk.pack(int64_t{m.created_unix_ms});
+  pk.pack(std::string("kind"));
+  pk.pack(uint64_t{static_cast<uint8_t>(m.kind)});
+  pk.pack(std::string("dim"));
+  pk.pack(uint64_t{m.dim});
+  pk.pack(std::string("init_scale"));
+  pk.pack_double(model.options().init_scale);
+  pk.pack(std::string("trained_through_seq"));
+  pk.pack(uint64_t{m.trained_through_seq});
+  pk.pack(std::string("training_steps"));
+  pk.pack(uint64_t{m.training_steps});
+  pk.pack(std::string("num_entities"));
+  pk.pack(uint64_t{m.num_entities});
+  pk.pack(std::string("num_relations"));
+  pk.pack(uint64_t{m.num_relations});
+  pk.pack(std::string("hyperparameters"));
+  pk.pack_map(static_cast<uint32_t>(m.hyperparameters.size()));
+  for (const auto& [k, v] : m.hyperparameters) {
+    pk.pack(k);
+    PackHyper(pk, v);
+  }
+
+  std::string out;
+  out.reserve(kFixedHeaderBytes + meta.size() + model.ParameterBytes() + 64 +
+              16 * (m.num_entities + m.num_relations));
+  out.append(kMagic, sizeof(kMagic));
+  PutU32(&out, kSnapshotFormatVersion);
+  PutU32(&out, static_cast<uint32_t>(meta.size()));
+  out.append(meta.data(), meta.size());
+  PutVocabulary(&out, snap.entities());
+  PutVocabulary(&out, snap.relations());
+  PutFloats(&out, model.entity_table(), model.num_entities() * model.dim());
+  PutFloats(&out, model.relation_table(), model.num_relations() * model.dim());
+  PutU32(&out, Crc32c(out.data(), out.size()));
+  return out;
+}
+
+Result<std::shared_ptr<const Snapshot>> DecodeSnapshot(std::string_view bytes) {
+  if (bytes.size() > kMaxSnapshotFileBytes) {
+    return Status::TooLarge("snapshot of " + std::to_string(bytes.size()) +
+                            " bytes exceeds the limit of " + std::to_string(kMaxSnapshotFileBytes));
+  }
+  if (bytes.size() < kFixedHeaderBytes + kChecksumBytes) {
+    return Status::Corruption("snapshot truncated: " + std::to_string(bytes.size()) +
+                              " bytes is shorter than the header");
+  }
+  if (std::memcmp(bytes.data(), kMagic, sizeof(kMagic)) != 0) {
+    return Status::Corruption("not a robocse snapshot (bad magic)");
+  }
+  uint32_t format = GetU32(bytes.data() + 8);
+  if (format != kSnapshotFormatVersion) {
+    return Status::InvalidArgument("unsupported snapshot format version " + std::to_string(format) +
+                                   " (this build reads " +
+                                   std::to_string(kSnapshotFormatVersion) + ")");
+  }
+  const size_t body_end = bytes.size() - kChecksumBytes;
+  uint32_t stored = GetU32(bytes.data() + body_end);
+  uint32_t actual = Crc32c(bytes.data(), body_end);
+  if (stored != actual) {
+    char buf[96];
+    std::snprintf(buf, sizeof(buf), "snapshot checksum mismatch (stored %08x, computed %08x)",
+                  stored, actual);
+    return Status::Corruption(std::string(buf) + ": the file is truncated or altered");
+  }
+  uint32_t meta_len = GetU32(bytes.data() + 12);
+  if (meta_len > kMaxMetaBytes || meta_len > body_end - kFixedHeaderBytes) {
+    return Status::Corruption("metadata length " + std::to_string(meta_len) + " is out of range");
+  }
+  ROBOCSE_ASSIGN_OR_RETURN(DecodedMeta dm, ParseMeta(bytes.data() + kFixedHeaderBytes, meta_len));
+  SnapshotMeta& meta = dm.meta;
+  if (meta.num_entities > kMaxSnapshotRows || meta.num_relations > kMaxSnapshotRows) {
+    return Status::TooLarge("snapshot has too many entities or relations");
+  }
+  size_t pos = kFixedHeaderBytes + meta_len;
+  // Each name takes at least 5 bytes (length + one byte) and each row dim * 4:
+  // check that the counts fit in what is left before allocating anything.
+  const uint64_t rows = meta.num_entities + meta.num_relations;
+  const uint64_t param_bytes = rows * meta.dim * sizeof(float);
+  if (rows * 5 + param_bytes > body_end - pos) {
+    return Status::Corruption("snapshot truncated: " + std::to_string(meta.num_entities) +
+                              " entities and " + std::to_string(meta.num_relations) +
+                              " relations of dim " + std::to_string(meta.dim) +
+                              " do not fit in the file");
+  }
+  const size_t vocab_end = body_end - param_bytes;
+  Vocabulary entities, relations;
+  ROBOCSE_RETURN_IF_ERROR(GetVocabulary(bytes, &pos, vocab_end, meta.num_entities, "entity",
+                                        &entities));
+  ROBOCSE_RETURN_IF_ERROR(GetVocabulary(bytes, &pos, vocab_end, meta.num_relations, "relation",
+                                        &relations));
+  if (pos != vocab_end) {
+    return Status::Corruption("snapshot has " + std::to_string(vocab_end - pos) +
+                              " unexpected bytes between the vocabularies and the parameters");
+  }
+  std::vector<float> et(meta.num_entities * meta.dim), rt(meta.num_relations * meta.dim);
+  GetFloats(bytes.data() + pos, et.size(), et.data());
+  pos += et.size() * sizeof(float);
+  GetFloats(bytes.data() + pos, rt.size(), rt.data());
+  for (float x : et) {
+    if (!std::isfinite(x)) return Status::Corruption("entity parameters hold a non-finite value");
+  }
+  for (float x : rt) {
+    if (!std::isfinite(x)) return Status::Corruption("relation parameters hold a non-finite value");
+  }
+  ModelOptions options;
+  options.kind = meta.kind;
+  options.dim = meta.dim;
+  options.init_scale = dm.init_scale;
+  auto model = Model::FromTables(options, meta.num_entities, meta.num_relations, std::move(et),
+                                 std::move(rt));
+  if (!model.ok()) return Status::InvalidArgument(model.status().message());
+  return std::shared_ptr<const Snapshot>(std::make_shared<Snapshot>(
+      std::move(meta), std::move(entities), std::move(relations), std::move(model).value()));
+}
+
+// ---- Files ----
+
+namespace {
+
+std::string ErrnoMessage(const std::string& what, const std::string& path) {
+  return what + " " + path + ": " + std::strerror(errno);
+}
+
+Status WriteAll(int fd, const char* data, size_t n, const std::string& path) {
+  while (n > 0) {
+    ssize_t w = ::write(fd, data, n);
+    if (w < 0) {
+      if (errno == EINTR) continue;
+      return Status::IOError(ErrnoMessage("cannot write", path));
+    }
+    data += w;
+    n -= static_cast<size_t>(w);
+  }
+  return Status::OK();
+}
+
+}  // namespace
+
+Status WriteSnapshotFile(const std::string& path, const Snapshot& snapshot) {
+  static std::atomic<uint64_t> counter{0};
+  const std::string bytes = EncodeSnapshot(snapshot);
+  const std::string tmp =
+      path + ".tmp." + std::to_string(::getpid()) + "." + std::to_string(counter++);
+  int fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
+  if (fd < 0) return Status::IOError(ErrnoMessage("cannot create", tmp));
+  Status s = WriteAll(fd, bytes.data(), bytes.size(), tmp);
+  if (s.ok() && ::fsync(fd) != 0) s = Status::IOError(ErrnoMessage("cannot fsync", tmp));
+  if (::close(fd) != 0 && s.ok()) s = Status::IOError(ErrnoMessage("cannot close", tmp));
+  if (s.ok() && ::rename(tmp.c_str(), path.c_str()) != 0) {
+    s = Status::IOError(ErrnoMessage("cannot rename to", path));
+  }
+  if (!s.ok()) {
+    ::unlink(tmp.c_str());
+    return s;
+  }
+  // Make the rename itself durable.
+  std::string dir = ".";
+  if (auto slash = path.find_last_of('/'); slash != std::string::npos) {
+    dir = slash == 0 ? "/" : path.substr(0, slash);
+  }
+  int dfd = ::open(dir.c_str(), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
+  if (dfd >= 0) {
+    int rc = ::fsync(dfd);
+    ::close(dfd);
+    if (rc != 0) return Status::IOError(ErrnoMessage("cannot fsync folder", dir));
+  }
+  return Status::OK();
+}
+
+Result<std::shared_ptr<const Snapshot>> ReadSnapshotFile(const std::string& path) {
+  int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
+  if (fd < 0) return Status::IOError(ErrnoMessage("cannot open", path));
+  struct stat st;
+  if (::fstat(fd, &st) != 0) {
+    Status s = Status::IOError(ErrnoMessage("cannot stat", path));
+    ::close(fd);
+    return s;
+  }
+  if (static_cast<uint64_t>(st.st_size) > kMaxSnapshotFileBytes) {
+    ::close(fd);
+    return Status::TooLarge(path + ": snapshot file of " + std::to_string(st.st_size) +
+                            " bytes exceeds the limit");
+  }
+  std::string bytes(static_cast<size_t>(st.st_size), '\0');
+  size_t got = 0;
+  while (got < bytes.size()) {
+    ssize_t r = ::read(fd, bytes.data() + got, bytes.size() - got);
+    if (r < 0) {
+      if (errno == EINTR) continue;
+      Status s = Status::IOError(ErrnoMessage("cannot read", path));
+      ::close(fd);
+      return s;
+    }
+    if (r == 0) break;
+    got += static_cast<size_t>(r);
+  }
+  ::close(fd);
+  bytes.resize(got);
+  auto snap = DecodeSnapshot(bytes);
+  if (!snap.ok()) return snap.status().WithContext(path);
+  return snap;
+}
+
+// ---- Registry ----
+
+SnapshotRegistry::SnapshotRegistry(size_t retain) : retain_(retain == 0 ? 1 : retain) {}
+
+void SnapshotRegistry::Publish(std::shared_ptr<const Snapshot> snapshot) {
+  if (!snapshot) {
+    std::fprintf(stderr, "robocse: SnapshotRegistry::Publish(nullptr)\n");
+    std::abort();
+  }
+  std::shared_ptr<const Snapshot> dropped;  // released outside the lock
+  std::lock_guard<std::mutex> lock(mu_);
+  retained_.push_back(std::move(snapshot));
+  if (retained_.size() > retain_) {
+    dropped = std::move(retained_.front());
+    retained_.erase(retained_.begin());
+  }
+}
+
+std::shared_ptr<const Snapshot> SnapshotRegistry::Latest() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  return retained_.empty() ? nullptr : retained_.back();
+}
+
+Result<std::shared_ptr<const Snapshot>> SnapshotRegistry::Get(uint64_t version) const {
+  std::lock_guard<std::mutex> lock(mu_);
+  for (auto it = retained_.rbegin(); it != retained_.rend(); ++it) {
+    if ((*it)->meta().version == version) return *it;
+  }
+  return Status::UnknownVersion("snapshot version " + std::to_string(version) +
+                                " is not retained");
+}
+
+std::vector<SnapshotMeta> SnapshotRegistry::List() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  std::vector<SnapshotMeta> out;
+  out.reserve(retained_.size());
+  for (const auto& s : retained_) out.push_back(s->meta());
+  return out;
+}
+
+}  // namespace robocse

@@ -1,0 +1,217 @@
+#include <unistd.h>
+
+#include <catch2/catch.hpp>
+#include <cstdio>
+#include <cstdlib>
+#include <cstring>
+#include <filesystem>
+#include <fstream>
+#include <thread>
+
+#include "robocse/snapshot.h"
+#include "snapshot/crc32c.h"
+
+using namespace robocse;
+
+namespace {
+
+std::shared_ptr<const Snapshot> MakeSnapshot(uint64_t version = 3, ModelKind kind = ModelKind::kAnalogy) {
+  Vocabulary e, r;
+  for (const char* n : {"mug", "kitchen", "cup", "tasse \xC3\xA0 caf\xC3\xA9"}) e.Add(n);
+  for (const char* n : {"atLocation", "hasMaterial"}) r.Add(n);
+  ModelOptions o;
+  o.kind = kind;
+  o.dim = 6;
+  auto m = Model::Create(o, e.size(), r.size(), 11);
+  REQUIRE(m.ok());
+  SnapshotMeta meta;
+  meta.version = version;
+  meta.created_unix_ms = 1765600000123;
+  meta.trained_through_seq = 77;
+  meta.training_steps = 123456;
+  meta.hyperparameters["lr"] = 0.1;
+  meta.hyperparameters["mode"] = std::string("negative");
+  return std::make_shared<Snapshot>(meta, e, r, std::move(m).value());
+}
+
+void Rechecksum(std::string* bytes) {
+  uint32_t c = Crc32c(bytes->data(), bytes->size() - 4);
+  for (int i = 0; i < 4; ++i) (*bytes)[bytes->size() - 4 + i] = static_cast<char>((c >> (8 * i)) & 0xff);
+}
+
+std::string TempDir() {
+  char tmpl[] = "/tmp/robocse_snapshot_test_XXXXXX";
+  REQUIRE(mkdtemp(tmpl) != nullptr);
+  return tmpl;
+}
+
+}  // namespace
+
+TEST_CASE("crc32c matches the standard check value", "[snapshot]") {
+  CHECK(Crc32c("123456789", 9) == 0xE3069283u);
+  CHECK(Crc32c("", 0) == 0u);
+  // Incremental equals whole.
+  CHECK(Crc32c("6789", 4, Crc32c("12345", 5)) == 0xE3069283u);
+}
+
+TEST_CASE("a snapshot round-trips through its encoding", "[snapshot]") {
+  for (ModelKind k : {ModelKind::kAnalogy, ModelKind::kDistMult, ModelKind::kComplEx}) {
+    auto s = MakeSnapshot(3, k);
+    CHECK(s->meta().num_entities == 4);
+    CHECK(s->meta().num_relations == 2);
+    CHECK(s->meta().dim == 6);
+    CHECK(s->MemoryBytes() >= s->model().ParameterBytes());
+    std::string bytes = EncodeSnapshot(*s);
+    auto d = DecodeSnapshot(bytes);
+    REQUIRE(d.ok());
+    const Snapshot& x = **d;
+    CHECK(x.meta().version == 3);
+    CHECK(x.meta().created_unix_ms == 1765600000123);
+    CHECK(x.meta().trained_through_seq == 77);
+    CHECK(x.meta().training_steps == 123456);
+    CHECK(x.meta().kind == k);
+    CHECK(x.meta().dim == 6);
+    CHECK(x.meta().hyperparameters == s->meta().hyperparameters);
+    CHECK(x.entities() == s->entities());
+    CHECK(x.relations() == s->relations());
+    CHECK(x.model() == s->model());
+    CHECK(x.model().Score({0, 1, 2}) == s->model().Score({0, 1, 2}));
+    CHECK(EncodeSnapshot(x) == bytes);
+  }
+}
+
+TEST_CASE("a truncated snapshot is refused with a clear error", "[snapshot]") {
+  std::string bytes = EncodeSnapshot(*MakeSnapshot());
+  for (size_t len = 0; len < bytes.size(); ++len) {
+    auto d = DecodeSnapshot(std::string_view(bytes).substr(0, len));
+    REQUIRE(!d.ok());
+    REQUIRE((d.status().code() == StatusCode::kCorruption ||
+             d.status().code() == StatusCode::kInvalidArgument));
+    REQUIRE(!d.status().message().empty());
+  }
+  auto d = DecodeSnapshot(std::string_view(bytes).substr(0, bytes.size() - 1));
+  CHECK(d.status().message().find("checksum") != std::string::npos);
+}
+
+TEST_CASE("an altered snapshot is refused", "[snapshot]") {
+  const std::string bytes = EncodeSnapshot(*MakeSnapshot());
+  for (size_t pos = 0; pos < bytes.size(); ++pos) {
+    std::string x = bytes;
+    x[pos] ^= 0x10;
+    auto d = DecodeSnapshot(x);
+    REQUIRE(!d.ok());
+  }
+  std::string appended = bytes + "x";
+  CHECK(!DecodeSnapshot(appended).ok());
+}
+
+TEST_CASE("bad magic, format version and forged sizes are refused", "[snapshot]") {
+  const std::string bytes = EncodeSnapshot(*MakeSnapshot());
+  std::string magic = bytes;
+  magic[0] = 'X';
+  auto d = DecodeSnapshot(magic);
+  CHECK(d.status().code() == StatusCode::kCorruption);
+  CHECK(d.status().message().find("magic") != std::string::npos);
+
+  std::string version = bytes;
+  version[8] = 2;
+  Rechecksum(&version);
+  d = DecodeSnapshot(version);
+  CHECK(d.status().code() == StatusCode::kInvalidArgument);
+  CHECK(d.status().message().find("format version 2") != std::string::npos);
+
+  // A metadata length pointing past the end, with a valid checksum.
+  std::string meta_len = bytes;
+  meta_len[12] = '\xff';
+  meta_len[13] = '\xff';
+  meta_len[14] = '\xff';
+  Rechecksum(&meta_len);
+  CHECK(DecodeSnapshot(meta_len).status().code() == StatusCode::kCorruption);
+
+  // Huge entity counts with a valid checksum are refused before allocation:
+  // rebuild the file with a forged metadata count.
+  auto s = MakeSnapshot();
+  std::string good = EncodeSnapshot(*s);
+  // Find the msgpack key "num_entities" followed by positive fixint 4 and
+  // replace it by a uint64 would change the length; instead set the value
+  // byte to the largest positive fixint (127).
+  const std::string key = "num_entities";
+  size_t at = good.find(key);
+  REQUIRE(at != std::string::npos);
+  REQUIRE(good[at + key.size()] == 4);
+  good[at + key.size()] = 127;
+  Rechecksum(&good);
+  d = DecodeSnapshot(good);
+  CHECK(d.status().code() == StatusCode::kCorruption);
+  CHECK(d.status().message().find("do not fit") != std::string::npos);
+
+  CHECK(DecodeSnapshot("").status().code() == StatusCode::kCorruption);
+}
+
+TEST_CASE("snapshot files are written atomically and read back", "[snapshot]") {
+  const std::string dir = TempDir();
+  const std::string path = dir + "/model.rcse";
+  auto s = MakeSnapshot();
+  REQUIRE(WriteSnapshotFile(path, *s).ok());
+  auto r = ReadSnapshotFile(path);
+  REQUIRE(r.ok());
+  CHECK((*r)->model() == s->model());
+  // Overwrite with another version.
+  REQUIRE(WriteSnapshotFile(path, *MakeSnapshot(9)).ok());
+  CHECK((*ReadSnapshotFile(path))->meta().version == 9);
+  int files = 0;
+  for (auto& e : std::filesystem::directory_iterator(dir)) {
+    (void)e;
+    ++files;
+  }
+  CHECK(files == 1);  // no temporary left behind
+
+  // A truncated file on disk names the path.
+  {
+    std::string bytes = EncodeSnapshot(*s);
+    std::ofstream(path, std::ios::binary | std::ios::trunc).write(bytes.data(), 40);
+  }
+  r = ReadSnapshotFile(path);
+  CHECK(r.status().code() == StatusCode::kCorruption);
+  CHECK(r.status().message().find(path) != std::string::npos);
+  CHECK(ReadSnapshotFile(dir + "/missing").status().code() == StatusCode::kIOError);
+  CHECK(WriteSnapshotFile(dir + "/no/such/dir/x", *s).code() == StatusCode::kIOError);
+  std::filesystem::remove_all(dir);
+}
+
+TEST_CASE("the registry retains the last versions", "[snapshot]") {
+  SnapshotRegistry reg(2);
+  CHECK(reg.Latest() == nullptr);
+  CHECK(reg.Get(1).status().code() == StatusCode::kUnknownVersion);
+  auto v1 = MakeSnapshot(1), v2 = MakeSnapshot(2), v3 = MakeSnapshot(3);
+  reg.Publish(v1);
+  reg.Publish(v2);
+  CHECK(reg.Latest() == v2);
+  CHECK(*reg.Get(1) == v1);
+  reg.Publish(v3);
+  CHECK(reg.Latest() == v3);
+  CHECK(reg.Get(1).status().code() == StatusCode::kUnknownVersion);
+  CHECK(*reg.Get(2) == v2);
+  auto list = reg.List();
+  REQUIRE(list.size() == 2);
+  CHECK(list[0].version == 2);
+  CHECK(list[1].version == 3);
+  CHECK(v1.use_count() == 1);  // dropped by the registry, alive only here
+
+  // Concurrent publishers and readers.
+  SnapshotRegistry shared(3);
+  std::thread writer([&] {
+    for (uint64_t v = 10; v < 200; ++v) shared.Publish(MakeSnapshot(v));
+  });
+  uint64_t last = 0;
+  for (int i = 0; i < 2000; ++i) {
+    auto s = shared.Latest();
+    if (s) {
+      CHECK(s->meta().version >= last);
+      last = s->meta().version;
+    }
+  }
+  writer.join();
+  CHECK(shared.Latest()->meta().version == 199);
+  CHECK(shared.List().size() == 3);
+}
