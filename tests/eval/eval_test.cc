@@ -1,0 +1,94 @@
+#include <catch2/catch.hpp>
+#include <nlohmann/json.hpp>
+
+#include "robocse/eval.h"
+
+using namespace robocse;
+
+TEST_CASE("filtered rank counts ties as the mean of both ranks", "[eval]") {
+  //                 0     1     2     3     4     5
+  float s[6] = {0.9f, 0.5f, 0.5f, 0.7f, 0.5f, 0.1f};
+  // Answer 1 (0.5): greater {0, 3}, equal {2, 4} -> 1 + 2 + 1 = 4.
+  CHECK(FilteredRank(s, 6, 1, {}) == 4.0);
+  // Filtering 0 and 2 (other true answers) removes them: 1 + 1 + 0.5 = 2.5.
+  CHECK(FilteredRank(s, 6, 1, {0, 2, 1}) == 2.5);
+  CHECK(FilteredRank(s, 6, 0, {}) == 1.0);
+  CHECK(FilteredRank(s, 6, 5, {}) == 6.0);
+  float flat[4] = {1, 1, 1, 1};
+  CHECK(FilteredRank(flat, 4, 2, {}) == 2.5);  // (1 + 4) / 2
+  CHECK(FilteredRank(flat, 4, 2, {0, 1, 3}) == 1.0);
+}
+
+TEST_CASE("rank metrics aggregate", "[eval]") {
+  RankMetrics m;
+  m.AddRank(1);
+  m.AddRank(2.5);
+  m.AddRank(4);
+  m.AddRank(20);
+  CHECK(m.count == 4);
+  CHECK(m.mrr() == Approx((1 + 0.4 + 0.25 + 0.05) / 4));
+  CHECK(m.hits_at1() == 0.25);
+  CHECK(m.hits_at3() == 0.5);
+  CHECK(m.hits_at10() == 0.75);
+}
+
+TEST_CASE("filtered ranking on a hand-made graph", "[eval]") {
+  // DistMult with d = 1: f(h, r, t) = e_h * w_r * e_t.
+  ModelOptions o;
+  o.kind = ModelKind::kDistMult;
+  o.dim = 2;
+  // Entities 0..3 with first coordinate 3, 2, 2, 1 (second coordinate 0);
+  // relations 0 and 1 with weight 1 and 0.5.
+  std::vector<float> e = {3, 0, 2, 0, 2, 0, 1, 0};
+  std::vector<float> r = {1, 0, 0.5f, 0};
+  auto m = Model::FromTables(o, 4, 2, e, r);
+  REQUIRE(m.ok());
+  KnownTriples known;
+  known.Add({1, 0, 0});  // a train triple
+  known.Add({1, 0, 2});  // the test triple
+  known.Add({1, 0, 2});  // duplicates count once
+  CHECK(known.size() == 2);
+  CHECK(known.Contains({1, 0, 0}));
+  CHECK(!known.Contains({0, 0, 1}));
+  std::vector<Triple> test = {{1, 0, 2}};
+  RankingReport rep = EvaluateRanking(*m, test, known);
+  // Tail (1, 0, ?): scores 6, 4, 4, 2; entity 0 is filtered; the answer 2
+  // ties with entity 1 -> rank 1.5.
+  CHECK(rep.tail.count == 1);
+  CHECK(rep.tail.mrr() == Approx(1 / 1.5));
+  // Head (?, 0, 2): scores 6, 4, 4, 2; nothing filtered but the answer 1;
+  // entity 0 is above, entity 2 ties -> 1 + 1 + 0.5 = 2.5.
+  CHECK(rep.head.mrr() == Approx(1 / 2.5));
+  // Relation (1, ?, 2): scores 4, 2 -> the answer 0 is first.
+  CHECK(rep.relation.mrr() == 1.0);
+  CHECK(rep.overall.count == 2);
+  CHECK(rep.overall.mrr() == Approx((1 / 1.5 + 1 / 2.5) / 2));
+  CHECK(rep.overall.hits_at1() == 0.0);
+  CHECK(rep.overall.hits_at3() == 1.0);
+  REQUIRE(rep.per_relation.size() == 2);
+  CHECK(rep.per_relation[0].count == 2);
+  CHECK(rep.per_relation[1].count == 0);
+
+  // Threads give the same figures.
+  RankingOptions ro;
+  ro.threads = 3;
+  std::vector<Triple> more = {{1, 0, 2}, {0, 1, 3}, {3, 1, 0}, {2, 0, 1}};
+  for (auto& x : more) known.Add(x);
+  RankingReport a = EvaluateRanking(*m, more, known);
+  RankingReport b = EvaluateRanking(*m, more, known, ro);
+  CHECK(a.overall.sum_rr == Approx(b.overall.sum_rr));
+  CHECK(a.relation.count == b.relation.count);
+  CHECK(b.triples == 4);
+
+  std::string json = RankingReportJson(rep, {"r0", "r1"}, 5);
+  auto j = nlohmann::json::parse(json);
+  for (const char* k : {"overall", "head", "tail", "relation"}) {
+    REQUIRE(j.contains(k));
+    for (const char* f : {"mrr", "hits1", "hits3", "hits10"}) CHECK(j[k].contains(f));
+  }
+  CHECK(j["per_relation"].contains("r0"));
+  CHECK(!j["per_relation"].contains("r1"));
+  CHECK(j["skipped"] == 5);
+  CHECK(j["overall"]["mrr"].get<double>() == Approx(rep.overall.mrr()));
+  CHECK(RankingReportText(rep, {"r0", "r1"}, 5).find("5 skipped") != std::string::npos);
+}
