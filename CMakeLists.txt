@@ -44,6 +44,11 @@ if(ROBOCSE_SANITIZE)
   target_compile_options(robocse_build_flags INTERFACE
     -fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=undefined)
   target_link_options(robocse_build_flags INTERFACE -fsanitize=address,undefined)
+  # The sanitizers' instrumentation makes GCC's flow analysis report
+  # -Wmaybe-uninitialized inside libstdc++ (<regex>, used by Catch2).
+  if(CMAKE_CXX_COMPILER_ID STREQUAL "GNU")
+    target_compile_options(robocse_build_flags INTERFACE -Wno-maybe-uninitialized)
+  endif()
 endif()
 
 add_subdirectory(src)

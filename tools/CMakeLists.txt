@@ -14,3 +14,7 @@ endforeach()
 if(ROBOCSE_BUILD_BENCHMARKS AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/bench/CMakeLists.txt)
   add_subdirectory(bench)
 endif()
+
+if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/crash_test/CMakeLists.txt)
+  add_subdirectory(crash_test)
+endif()

@@ -1,0 +1,236 @@
+// The durable observation store: one RocksDB database holding the
+// vocabularies (entity, relation, environment and source name <-> dense id),
+// the observation log by sequence number, counts per unique triple and per
+// (environment, triple), persisted model snapshots by version, and metadata
+// (schema version, next seq, trained-through seq). The on-disk layout is
+// documented in schemas/storage.md.
+//
+// Ingest goes through one writer thread that group-commits: the batches of
+// concurrent Observe() callers are gathered into one RocksDB WriteBatch,
+// written with sync=true, and each caller returns only once its batch is
+// durable. A batch is all or nothing: its new names, its log records, its
+// counts and its dedup key are in the same WriteBatch.
+//
+// After a failed write (disk full, I/O error) the store latches the error:
+// every waiting and every later Observe(), PutSnapshot(),
+// SetTrainedThroughSeq() and DeleteSnapshot() fails with IOError until the
+// store is destroyed and opened again. Reads keep serving the state as of
+// the last durable write.
+//
+// Thread-safety: a Store is thread-safe; every method may be called from any
+// thread at any time.
+#pragma once
+
+#include <array>
+#include <cstddef>
+#include <cstdint>
+#include <memory>
+#include <optional>
+#include <random>
+#include <string>
+#include <string_view>
+#include <utility>
+#include <vector>
+
+#include "robocse/status.h"
+#include "robocse/triples.h"
+
+namespace rocksdb {
+class Env;
+}  // namespace rocksdb
+
+namespace robocse {
+
+// Environment and source ids are dense from 0 like entity ids; this value
+// stands for "none" (an observation sent without env or without source).
+inline constexpr uint32_t kNoEnv = 0xFFFFFFFFu;
+inline constexpr uint32_t kNoSource = 0xFFFFFFFFu;
+
+// The on-disk schema version this build reads and writes. A database with
+// any other version is refused at open.
+inline constexpr uint32_t kStoreSchemaVersion = 1;
+
+struct StoreOptions {
+  // Create the database (and its column families) when `dir` holds none.
+  // When false, opening a missing database fails with IOError.
+  // Default: true.
+  bool create_if_missing = true;
+
+  // The RocksDB Env used for all file I/O; not owned, must outlive the
+  // Store. Tests pass an Env built over a fault-injecting FileSystem
+  // (rocksdb::NewCompositeEnv). nullptr means rocksdb::Env::Default().
+  // Default: nullptr.
+  rocksdb::Env* env = nullptr;
+
+  // The most triples one Observe() batch may hold; a larger batch fails
+  // with TooLarge and writes nothing.
+  // Default: 100000.
+  size_t max_batch_triples = 100000;
+
+  // The writer stops adding waiting batches to a commit group once it holds
+  // this many observations (a single larger batch is still one group).
+  // Larger groups amortise the fsync over more callers; smaller ones bound
+  // the latency of the first caller in a group.
+  // Default: 200000.
+  size_t max_group_triples = 200000;
+
+  // Size of the RocksDB write buffer (memtable) per column family.
+  // Default: 64 MiB (RocksDB's own default).
+  size_t write_buffer_bytes = 64u << 20;
+
+  // Run the checks of Store::Verify() at open (a full scan of the log);
+  // a failure makes Open() fail with Corruption.
+  // Default: false (Open checks only cheap invariants: dense vocabulary
+  // ids, sum of counts == number of log records, next seq == last seq + 1).
+  bool verify_on_open = false;
+};
+
+// One observe request: triples of names, all observed in `env` by `source`.
+struct ObserveBatch {
+  std::vector<std::array<std::string, 3>> triples;  // [head, relation, tail]
+  std::string env;        // may be empty: no environment
+  std::string source;     // may be empty: no source
+  std::string batch_id;   // may be empty: no deduplication
+  int64_t time_unix_ms = 0;  // observation time, stored as given
+};
+
+struct ObserveResult {
+  uint32_t accepted = 0;  // observations stored (== batch size)
+  Seq first_seq = 0;      // seq of the first observation of the batch
+  Seq last_seq = 0;       // seq of the last; last_seq - first_seq + 1 == accepted
+  bool duplicate = false; // the (source, batch_id) was stored before; these
+                          // are the original figures and nothing was written
+};
+
+struct LoggedObservation {
+  Seq seq = 0;
+  Triple triple;
+  uint32_t env = kNoEnv;        // id in Envs(), or kNoEnv
+  uint32_t source = kNoSource;  // id in Sources(), or kNoSource
+  int64_t time_unix_ms = 0;
+};
+
+struct StoreStats {
+  uint64_t observations = 0;    // == last_seq()
+  uint64_t unique_triples = 0;
+  uint64_t entities = 0;
+  uint64_t relations = 0;
+  uint64_t envs = 0;
+  uint64_t sources = 0;
+  uint64_t snapshots = 0;
+  Seq last_seq = 0;
+  Seq trained_through_seq = 0;
+  uint32_t schema_version = kStoreSchemaVersion;
+  uint64_t bytes_on_disk = 0;   // SST files + WAL files, as RocksDB reports them
+  // Since this Store was opened:
+  uint64_t commit_groups = 0;         // synced WriteBatches of observations
+  uint64_t batches_committed = 0;     // Observe() batches stored (not duplicates)
+  uint64_t duplicates = 0;            // Observe() batches answered as duplicates
+  uint64_t observations_committed = 0;
+  double avg_batches_per_group = 0;   // batches_committed / commit_groups
+  double avg_observations_per_group = 0;
+  uint64_t write_errors = 0;          // failed WriteBatches (0 or 1: the error latches)
+  std::string latched_error;          // empty, or the error every write now returns
+};
+
+class Store {
+ public:
+  // Opens (or, with create_if_missing, creates) the store in `dir`.
+  // Fails with Corruption for an unknown schema version or a damaged
+  // database, IOError when RocksDB cannot open it (missing database without
+  // create_if_missing, locked by another process, unreadable files).
+  static Result<std::unique_ptr<Store>> Open(const std::string& dir, const StoreOptions& options);
+
+  Store() = default;
+  Store(const Store&) = delete;
+  Store& operator=(const Store&) = delete;
+  // Stops the writer (callers still waiting get NotReady) and closes the
+  // database.
+  virtual ~Store() = default;
+
+  // Stores the batch: new names get the next ids, each triple one seq, in
+  // order. Returns only after the batch is durable (WAL synced).
+  // A batch whose (source, batch_id) was stored before (batch_id non-empty)
+  // returns the original result with duplicate = true and writes nothing.
+  // Fails, writing nothing, with InvalidArgument for an empty batch or any
+  // invalid name (ValidateName; env, source and batch_id too when non-empty),
+  // TooLarge over max_batch_triples, IOError when the write failed or an
+  // earlier write failed (see the top of this file), NotReady while the
+  // store is closing.
+  virtual Result<ObserveResult> Observe(const ObserveBatch& batch) = 0;
+
+  // Ids of known names, or nullopt. Consistent with last_seq().
+  virtual std::optional<EntityId> FindEntity(std::string_view name) const = 0;
+  virtual std::optional<RelationId> FindRelation(std::string_view name) const = 0;
+  virtual std::optional<uint32_t> FindEnv(std::string_view name) const = 0;
+
+  // Copies of the vocabularies, consistent with last_seq() at the moment of
+  // the call (every id in the log up to that seq is in them).
+  virtual Vocabulary Entities() const = 0;
+  virtual Vocabulary Relations() const = 0;
+  virtual Vocabulary Envs() const = 0;
+  virtual Vocabulary Sources() const = 0;
+  virtual size_t num_entities() const = 0;
+  virtual size_t num_relations() const = 0;
+
+  // The seq of the newest durable observation; 0 when the log is empty.
+  // Seqs are dense: the log holds exactly 1..last_seq().
+  virtual Seq last_seq() const = 0;
+
+  // Replaces *out with the observations with seq >= from, ascending, at most
+  // `max` of them, none beyond last_seq(). Empty when from > last_seq().
+  // Fails with IOError or Corruption when a record cannot be read.
+  virtual Status ReadLog(Seq from, size_t max, std::vector<LoggedObservation>* out) const = 0;
+
+  // Whether the triple was ever observed (in memory; includes every
+  // acknowledged batch).
+  virtual bool IsKnown(const Triple& triple) const = 0;
+  // Times the triple was observed; 0 for an unknown triple.
+  virtual uint64_t Count(const Triple& triple) const = 0;
+  // Every observed triple once, with its count. The order is fixed while
+  // the store is open: ascending by (h, r, t) as loaded at Open, then the
+  // triples first observed since, in the order they were first observed.
+  virtual std::vector<std::pair<Triple, uint64_t>> UniqueTriples() const = 0;
+  virtual uint64_t num_unique_triples() const = 0;
+
+  // The distinct triples observed in `env`, ascending by (h, r, t); empty
+  // for an unknown env. Fails with IOError or Corruption on a read error.
+  virtual Result<std::vector<Triple>> EnvTriples(std::string_view env) const = 0;
+  // The same with per-env counts.
+  virtual Result<std::vector<std::pair<Triple, uint64_t>>> EnvTripleCounts(std::string_view env) const = 0;
+
+  // Replay sampling with the caller's RNG, O(log n): uniform over all
+  // observations (a triple with probability count/last_seq()), or uniform
+  // over the unique triples.
+  // REQUIRES: last_seq() > 0.
+  virtual Triple SampleObservation(std::mt19937_64& rng) const = 0;
+  virtual Triple SampleUniqueTriple(std::mt19937_64& rng) const = 0;
+
+  // Stores snapshot `version` (opaque bytes, replacing one of the same
+  // version) and sets trained_through_seq() to `trained_through`, in one
+  // synced write. Fails with InvalidArgument when trained_through >
+  // last_seq(), IOError on a write error.
+  virtual Status PutSnapshot(uint64_t version, std::string_view bytes, Seq trained_through) = 0;
+  // The bytes of snapshot `version`; UnknownVersion when absent, IOError on
+  // a read error.
+  virtual Result<std::string> GetSnapshot(uint64_t version) const = 0;
+  // The stored versions, ascending.
+  virtual std::vector<uint64_t> SnapshotVersions() const = 0;
+  // Removes snapshot `version` (synced); UnknownVersion when absent.
+  virtual Status DeleteSnapshot(uint64_t version) = 0;
+
+  // The newest seq a persisted model was trained through; 0 at first.
+  virtual Seq trained_through_seq() const = 0;
+  // Sets it (synced). Fails with InvalidArgument when seq > last_seq().
+  virtual Status SetTrainedThroughSeq(Seq seq) = 0;
+
+  virtual StoreStats Stats() const = 0;
+
+  // Full consistency check: the log is exactly 1..last_seq() with ids
+  // inside the vocabularies, the per-triple and per-(env, triple) counts
+  // equal a recount of the log, and the metadata matches. OK, or
+  // Corruption saying what differs. Reads the whole log: O(last_seq()).
+  virtual Status Verify() const = 0;
+};
+
+}  // namespace robocse

@@ -1,0 +1,935 @@
+#include "robocse/store.h"
+
+#include <rocksdb/db.h>
+#include <rocksdb/env.h>
+#include <rocksdb/memtablerep.h>
+#include <rocksdb/merge_operator.h>
+#include <rocksdb/options.h>
+#include <rocksdb/slice.h>
+#include <rocksdb/slice_transform.h>
+#include <rocksdb/write_batch.h>
+
+#include <algorithm>
+#include <atomic>
+#include <condition_variable>
+#include <deque>
+#include <filesystem>
+#include <map>
+#include <mutex>
+#include <set>
+#include <shared_mutex>
+#include <thread>
+#include <unordered_map>
+
+#include "store/encoding.h"
+#include "store/weighted_sampler.h"
+
+namespace robocse {
+namespace {
+
+using store::GetBE32;
+using store::GetBE64;
+
+Status FromRocks(const rocksdb::Status& s, std::string_view what) {
+  if (s.ok()) return Status::OK();
+  std::string m = std::string(what) + ": " + s.ToString();
+  if (s.IsCorruption()) return Status::Corruption(std::move(m));
+  return Status::IOError(std::move(m));
+}
+
+// Adds little-endian uint64 counts; the counts column family's merge operator.
+class CountAddOperator final : public rocksdb::AssociativeMergeOperator {
+ public:
+  bool Merge(const rocksdb::Slice&, const rocksdb::Slice* existing, const rocksdb::Slice& value,
+             std::string* new_value, rocksdb::Logger*) const override {
+    uint64_t a = 0;
+    if (existing != nullptr) {
+      if (existing->size() != 8) return false;
+      a = store::GetLE64(existing->data());
+    }
+    if (value.size() != 8) return false;
+    *new_value = store::EncodeLE64(a + store::GetLE64(value.data()));
+    return true;
+  }
+  const char* Name() const override { return "robocse.CountAdd"; }
+};
+
+constexpr uint32_t kUnresolved = 0xFFFFFFFFu;
+
+struct TripleEnvKey {
+  uint32_t env;
+  Triple triple;
+  friend bool operator==(const TripleEnvKey&, const TripleEnvKey&) = default;
+};
+struct TripleEnvHash {
+  size_t operator()(const TripleEnvKey& k) const noexcept {
+    return TripleHash{}(k.triple) ^ (size_t{k.env} * 0x9E3779B97F4A7C15ull);
+  }
+};
+
+Status ValidateBatch(const ObserveBatch& b, size_t max_triples) {
+  if (b.triples.empty()) return Status::InvalidArgument("observe: the batch holds no triples");
+  if (b.triples.size() > max_triples) {
+    return Status::TooLarge("observe: the batch holds " + std::to_string(b.triples.size()) +
+                            " triples, over the limit of " + std::to_string(max_triples));
+  }
+  if (!b.env.empty()) ROBOCSE_RETURN_IF_ERROR(ValidateName(b.env).WithContext("observe: env"));
+  if (!b.source.empty()) ROBOCSE_RETURN_IF_ERROR(ValidateName(b.source).WithContext("observe: source"));
+  if (!b.batch_id.empty()) ROBOCSE_RETURN_IF_ERROR(ValidateName(b.batch_id).WithContext("observe: batch_id"));
+  static constexpr const char* kPart[3] = {"head", "relation", "tail"};
+  for (size_t i = 0; i < b.triples.size(); ++i) {
+    for (int j = 0; j < 3; ++j) {
+      Status s = ValidateName(b.triples[i][j]);
+      if (!s.ok()) {
+        return s.WithContext("observe: triple " + std::to_string(i) + " " + kPart[j]);
+      }
+    }
+  }
+  return Status::OK();
+}
+
+class StoreImpl final : public Store {
+ public:
+  StoreImpl() = default;
+  ~StoreImpl() override;
+
+  Status Init(const std::string& dir, const StoreOptions& options);
+
+  Result<ObserveResult> Observe(const ObserveBatch& batch) override;
+
+  std::optional<EntityId> FindEntity(std::string_view name) const override {
+    std::shared_lock l(state_mu_);
+    return entities_.Find(name);
+  }
+  std::optional<RelationId> FindRelation(std::string_view name) const override {
+    std::shared_lock l(state_mu_);
+    return relations_.Find(name);
+  }
+  std::optional<uint32_t> FindEnv(std::string_view name) const override {
+    std::shared_lock l(state_mu_);
+    return envs_.Find(name);
+  }
+  Vocabulary Entities() const override {
+    std::shared_lock l(state_mu_);
+    return entities_;
+  }
+  Vocabulary Relations() const override {
+    std::shared_lock l(state_mu_);
+    return relations_;
+  }
+  Vocabulary Envs() const override {
+    std::shared_lock l(state_mu_);
+    return envs_;
+  }
+  Vocabulary Sources() const override {
+    std::shared_lock l(state_mu_);
+    return sources_;
+  }
+  size_t num_entities() const override {
+    std::shared_lock l(state_mu_);
+    return entities_.size();
+  }
+  size_t num_relations() const override {
+    std::shared_lock l(state_mu_);
+    return relations_.size();
+  }
+  Seq last_seq() const override {
+    std::shared_lock l(state_mu_);
+    return last_seq_;
+  }
+
+  Status ReadLog(Seq from, size_t max, std::vector<LoggedObservation>* out) const override;
+
+  bool IsKnown(const Triple& t) const override {
+    std::shared_lock l(state_mu_);
+    return unique_index_.count(t) != 0;
+  }
+  uint64_t Count(const Triple& t) const override {
+    std::shared_lock l(state_mu_);
+    auto it = unique_index_.find(t);
+    return it == unique_index_.end() ? 0 : unique_[it->second].second;
+  }
+  std::vector<std::pair<Triple, uint64_t>> UniqueTriples() const override {
+    std::shared_lock l(state_mu_);
+    return unique_;
+  }
+  uint64_t num_unique_triples() const override {
+    std::shared_lock l(state_mu_);
+    return unique_.size();
+  }
+  Result<std::vector<Triple>> EnvTriples(std::string_view env) const override;
+  Result<std::vector<std::pair<Triple, uint64_t>>> EnvTripleCounts(std::string_view env) const override;
+
+  Triple SampleObservation(std::mt19937_64& rng) const override {
+    std::shared_lock l(state_mu_);
+    assert(sampler_.total() > 0);
+    return unique_[sampler_.Sample(rng)].first;
+  }
+  Triple SampleUniqueTriple(std::mt19937_64& rng) const override {
+    std::shared_lock l(state_mu_);
+    assert(!unique_.empty());
+    std::uniform_int_distribution<size_t> d(0, unique_.size() - 1);
+    return unique_[d(rng)].first;
+  }
+
+  Status PutSnapshot(uint64_t version, std::string_view bytes, Seq trained_through) override;
+  Result<std::string> GetSnapshot(uint64_t version) const override;
+  std::vector<uint64_t> SnapshotVersions() const override {
+    std::shared_lock l(state_mu_);
+    return {snapshots_.begin(), snapshots_.end()};
+  }
+  Status DeleteSnapshot(uint64_t version) override;
+  Seq trained_through_seq() const override {
+    std::shared_lock l(state_mu_);
+    return trained_through_;
+  }
+  Status SetTrainedThroughSeq(Seq seq) override;
+
+  StoreStats Stats() const override;
+  Status Verify() const override;
+
+ private:
+  // One Observe() call waiting for the writer.
+  struct Waiter {
+    const ObserveBatch* batch = nullptr;
+    // Ids of the batch's names as known when it was queued, resolved by the
+    // caller's thread; kUnresolved for a name new at that moment.
+    std::vector<std::array<uint32_t, 3>> ids;
+    std::optional<Result<ObserveResult>> result;  // set by the writer before `done`
+    bool done = false;                            // guarded by queue_mu_
+    std::condition_variable cv;
+  };
+
+  Status Load();
+  void WriterLoop();
+  void CommitGroup(const std::vector<Waiter*>& group);
+  // Writes `wb` synced; on failure latches the error. REQUIRES: commit_mu_ held.
+  Status WriteSynced(rocksdb::WriteBatch* wb, std::string_view what);
+  Status LatchedError() const;
+
+  // Constant after construction.
+  std::string dir_;
+  StoreOptions options_;
+  std::unique_ptr<rocksdb::DB> db_;
+  rocksdb::ColumnFamilyHandle* vocab_cf_ = nullptr;
+  rocksdb::ColumnFamilyHandle* log_cf_ = nullptr;
+  rocksdb::ColumnFamilyHandle* counts_cf_ = nullptr;
+  rocksdb::ColumnFamilyHandle* snapshots_cf_ = nullptr;
+  rocksdb::ColumnFamilyHandle* meta_cf_ = nullptr;
+  rocksdb::ColumnFamilyHandle* dedup_cf_ = nullptr;
+  std::vector<rocksdb::ColumnFamilyHandle*> handles_;
+  std::thread writer_;
+
+  // Serialises every write to the database and the in-memory update that
+  // follows it, so that a holder sees the database and memory agree.
+  mutable std::mutex commit_mu_;
+
+  // Guarded by state_mu_ (written only while also holding commit_mu_, so
+  // the writer reads them without state_mu_).
+  mutable std::shared_mutex state_mu_;
+  Vocabulary entities_, relations_, envs_, sources_;
+  std::vector<std::pair<Triple, uint64_t>> unique_;
+  std::unordered_map<Triple, uint32_t, TripleHash> unique_index_;
+  store::WeightedSampler sampler_;  // weights: unique_[i].second
+  Seq last_seq_ = 0;
+  Seq trained_through_ = 0;
+  std::set<uint64_t> snapshots_;
+  Status latched_;
+  // Stats since open.
+  uint64_t commit_groups_ = 0, batches_committed_ = 0, duplicates_ = 0, observations_committed_ = 0,
+           write_errors_ = 0;
+
+  // Guarded by queue_mu_.
+  std::mutex queue_mu_;
+  std::condition_variable queue_cv_;
+  std::deque<Waiter*> queue_;
+  bool stopping_ = false;
+};
+
+StoreImpl::~StoreImpl() {
+  {
+    std::lock_guard l(queue_mu_);
+    stopping_ = true;
+  }
+  queue_cv_.notify_all();
+  if (writer_.joinable()) writer_.join();
+  if (db_ != nullptr) {
+    for (auto* h : handles_) db_->DestroyColumnFamilyHandle(h).PermitUncheckedError();
+    db_->Close().PermitUncheckedError();
+  }
+}
+
+Status StoreImpl::Init(const std::string& dir, const StoreOptions& options) {
+  dir_ = dir;
+  options_ = options;
+  rocksdb::DBOptions dbo;
+  dbo.create_if_missing = options.create_if_missing;
+  dbo.create_missing_column_families = options.create_if_missing;
+  dbo.manual_wal_flush = false;  // every synced write reaches the WAL file itself
+  dbo.max_background_jobs = 2;
+  dbo.keep_log_file_num = 5;
+  // One writer thread commits observations, so nothing is lost by inserting
+  // into memtables from one thread; it lets the counts use a vector memtable.
+  dbo.allow_concurrent_memtable_write = false;
+  if (options.env != nullptr) dbo.env = options.env;
+
+  rocksdb::ColumnFamilyOptions cfo;
+  cfo.write_buffer_size = options.write_buffer_bytes;
+  rocksdb::ColumnFamilyOptions counts_cfo = cfo;
+  counts_cfo.merge_operator = std::make_shared<CountAddOperator>();
+  // Count keys arrive in random order, two per observation, and are read
+  // back only by whole-range scans (open, EnvTriples, Verify): an unsorted
+  // vector memtable makes each insert O(1) and sorts once per scan or flush.
+  counts_cfo.memtable_factory = std::make_shared<rocksdb::VectorRepFactory>();
+  // Log keys arrive in ascending order from one writer: a memtable insert
+  // hint per 4-byte prefix makes each insert start at the previous one
+  // instead of searching the skiplist from the top.
+  rocksdb::ColumnFamilyOptions log_cfo = cfo;
+  log_cfo.memtable_insert_with_hint_prefix_extractor.reset(rocksdb::NewFixedPrefixTransform(4));
+
+  std::vector<rocksdb::ColumnFamilyDescriptor> cfs = {
+      {rocksdb::kDefaultColumnFamilyName, cfo}, {store::kVocabCf, cfo},   {store::kLogCf, log_cfo},
+      {store::kCountsCf, counts_cfo},           {store::kSnapshotsCf, cfo}, {store::kMetaCf, cfo},
+      {store::kDedupCf, cfo}};
+  rocksdb::DB* raw = nullptr;
+  rocksdb::Status s = rocksdb::DB::Open(dbo, dir, cfs, &handles_, &raw);
+  if (!s.ok()) return FromRocks(s, "open store " + dir);
+  db_.reset(raw);
+  vocab_cf_ = handles_[1];
+  log_cf_ = handles_[2];
+  counts_cf_ = handles_[3];
+  snapshots_cf_ = handles_[4];
+  meta_cf_ = handles_[5];
+  dedup_cf_ = handles_[6];
+
+  ROBOCSE_RETURN_IF_ERROR(Load().WithContext("open store " + dir));
+  if (options.verify_on_open) ROBOCSE_RETURN_IF_ERROR(Verify().WithContext("open store " + dir));
+  writer_ = std::thread([this] { WriterLoop(); });
+  return Status::OK();
+}
+
+bool CfIsEmpty(rocksdb::DB* db, rocksdb::ColumnFamilyHandle* cf) {
+  std::unique_ptr<rocksdb::Iterator> it(db->NewIterator(rocksdb::ReadOptions(), cf));
+  it->SeekToFirst();
+  return !it->Valid();
+}
+
+Status StoreImpl::Load() {
+  rocksdb::ReadOptions ro;
+  std::string v;
+  rocksdb::Status s = db_->Get(ro, meta_cf_, store::kMetaSchemaVersion, &v);
+  if (s.IsNotFound()) {
+    for (auto* cf : {vocab_cf_, log_cf_, counts_cf_, snapshots_cf_, meta_cf_, dedup_cf_}) {
+      if (!CfIsEmpty(db_.get(), cf)) {
+        return Status::Corruption("the database holds data but no schema version");
+      }
+    }
+    rocksdb::WriteBatch wb;
+    wb.Put(meta_cf_, store::kMetaSchemaVersion, store::EncodeLE32(kStoreSchemaVersion));
+    wb.Put(meta_cf_, store::kMetaNextSeq, store::EncodeLE64(1));
+    wb.Put(meta_cf_, store::kMetaTrainedThrough, store::EncodeLE64(0));
+    rocksdb::WriteOptions wo;
+    wo.sync = true;
+    return FromRocks(db_->Write(wo, &wb), "write schema version");
+  }
+  ROBOCSE_RETURN_IF_ERROR(FromRocks(s, "read schema version"));
+  auto version = store::DecodeLE32(v);
+  if (!version) return Status::Corruption("the schema version record is not 4 bytes");
+  if (*version != kStoreSchemaVersion) {
+    return Status::Corruption("unknown schema version " + std::to_string(*version) + " (this build reads " +
+                              std::to_string(kStoreSchemaVersion) + ")");
+  }
+
+  // Vocabularies: ids must be dense from 0 per kind.
+  {
+    std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(ro, vocab_cf_));
+    for (it->SeekToFirst(); it->Valid(); it->Next()) {
+      rocksdb::Slice k = it->key();
+      if (k.size() != 5) return Status::Corruption("vocab key of " + std::to_string(k.size()) + " bytes");
+      Vocabulary* voc = nullptr;
+      switch (k[0]) {
+        case store::kEntityKind: voc = &entities_; break;
+        case store::kRelationKind: voc = &relations_; break;
+        case store::kEnvKind: voc = &envs_; break;
+        case store::kSourceKind: voc = &sources_; break;
+        default: return Status::Corruption("vocab key of unknown kind");
+      }
+      const uint32_t id = GetBE32(k.data() + 1);
+      if (id != voc->size()) {
+        return Status::Corruption(std::string("vocab kind '") + k[0] + "': id " + std::to_string(id) +
+                                  " where " + std::to_string(voc->size()) + " was expected (ids not dense)");
+      }
+      std::string_view name(it->value().data(), it->value().size());
+      ROBOCSE_RETURN_IF_ERROR(ValidateName(name).WithContext("vocab id " + std::to_string(id)));
+      if (voc->Find(name)) return Status::Corruption("vocab name given two ids: " + std::string(name));
+      voc->Add(name);
+    }
+    ROBOCSE_RETURN_IF_ERROR(FromRocks(it->status(), "read vocabularies"));
+  }
+
+  // Per-triple counts.
+  {
+    std::vector<uint64_t> weights;
+    std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(ro, counts_cf_));
+    const std::string prefix(1, store::kTripleCountPrefix);
+    for (it->Seek(prefix); it->Valid() && it->key().starts_with(prefix); it->Next()) {
+      if (it->key().size() != 13) return Status::Corruption("triple count key of wrong size");
+      auto c = store::DecodeLE64(std::string_view(it->value().data(), it->value().size()));
+      if (!c || *c == 0) return Status::Corruption("triple count value damaged");
+      const Triple t = store::DecodeTripleAt(it->key().data() + 1);
+      if (t.h >= entities_.size() || t.t >= entities_.size() || t.r >= relations_.size()) {
+        return Status::Corruption("a counted triple names an id outside the vocabulary");
+      }
+      unique_index_.emplace(t, static_cast<uint32_t>(unique_.size()));
+      unique_.emplace_back(t, *c);
+      weights.push_back(*c);
+    }
+    ROBOCSE_RETURN_IF_ERROR(FromRocks(it->status(), "read counts"));
+    sampler_.Assign(weights);
+  }
+
+  // Last seq, and the metadata that must agree with it.
+  {
+    std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(ro, log_cf_));
+    it->SeekToLast();
+    ROBOCSE_RETURN_IF_ERROR(FromRocks(it->status(), "read log"));
+    if (it->Valid()) {
+      if (it->key().size() != 8) return Status::Corruption("log key of wrong size");
+      last_seq_ = GetBE64(it->key().data());
+    }
+  }
+  s = db_->Get(ro, meta_cf_, store::kMetaNextSeq, &v);
+  ROBOCSE_RETURN_IF_ERROR(FromRocks(s, "read next seq"));
+  auto next = store::DecodeLE64(v);
+  if (!next || *next != last_seq_ + 1) {
+    return Status::Corruption("next seq record disagrees with the log (last seq " + std::to_string(last_seq_) + ")");
+  }
+  if (sampler_.total() != last_seq_) {
+    return Status::Corruption("counts sum to " + std::to_string(sampler_.total()) + " but the log holds " +
+                              std::to_string(last_seq_) + " observations");
+  }
+  s = db_->Get(ro, meta_cf_, store::kMetaTrainedThrough, &v);
+  ROBOCSE_RETURN_IF_ERROR(FromRocks(s, "read trained-through seq"));
+  auto tt = store::DecodeLE64(v);
+  if (!tt || *tt > last_seq_) return Status::Corruption("trained-through seq record damaged");
+  trained_through_ = *tt;
+
+  {
+    std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(ro, meta_cf_));
+    const std::string_view prefix = store::kMetaSnapshotPrefix;
+    for (it->Seek(rocksdb::Slice(prefix.data(), prefix.size()));
+         it->Valid() && it->key().starts_with(rocksdb::Slice(prefix.data(), prefix.size())); it->Next()) {
+      if (it->key().size() != prefix.size() + 8) return Status::Corruption("snapshot index key of wrong size");
+      snapshots_.insert(GetBE64(it->key().data() + prefix.size()));
+    }
+    ROBOCSE_RETURN_IF_ERROR(FromRocks(it->status(), "read snapshot index"));
+  }
+  return Status::OK();
+}
+
+Status StoreImpl::LatchedError() const {
+  if (latched_.ok()) return latched_;
+  return Status::IOError("the store refuses writes after an earlier write error (reopen it): " +
+                         latched_.message());
+}
+
+Result<ObserveResult> StoreImpl::Observe(const ObserveBatch& batch) {
+  ROBOCSE_RETURN_IF_ERROR(ValidateBatch(batch, options_.max_batch_triples));
+  Waiter w;
+  w.batch = &batch;
+  // Name lookups run here, in parallel across callers; ids never change,
+  // so they stay right however long the batch waits.
+  w.ids.resize(batch.triples.size());
+  {
+    std::shared_lock l(state_mu_);
+    for (size_t i = 0; i < batch.triples.size(); ++i) {
+      const auto& x = batch.triples[i];
+      w.ids[i] = {entities_.Find(x[0]).value_or(kUnresolved), relations_.Find(x[1]).value_or(kUnresolved),
+                  entities_.Find(x[2]).value_or(kUnresolved)};
+    }
+  }
+  std::unique_lock l(queue_mu_);
+  if (stopping_) return Status::NotReady("the store is closing");
+  queue_.push_back(&w);
+  if (queue_.size() == 1) queue_cv_.notify_one();
+  w.cv.wait(l, [&] { return w.done; });
+  return std::move(*w.result);
+}
+
+void StoreImpl::WriterLoop() {
+  std::vector<Waiter*> group;
+  for (;;) {
+    group.clear();
+    {
+      std::unique_lock l(queue_mu_);
+      queue_cv_.wait(l, [&] { return stopping_ || !queue_.empty(); });
+      if (stopping_) {
+        for (Waiter* w : queue_) {
+          w->result.emplace(Status::NotReady("the store is closing"));
+          w->done = true;
+          w->cv.notify_one();
+        }
+        queue_.clear();
+        return;
+      }
+      size_t n = 0;
+      while (!queue_.empty()) {
+        const size_t k = queue_.front()->batch->triples.size();
+        if (!group.empty() && n + k > options_.max_group_triples) break;
+        n += k;
+        group.push_back(queue_.front());
+        queue_.pop_front();
+      }
+    }
+    CommitGroup(group);
+    {
+      std::lock_guard l(queue_mu_);
+      for (Waiter* w : group) {
+        w->done = true;
+        w->cv.notify_one();
+      }
+    }
+  }
+}
+
+Status StoreImpl::WriteSynced(rocksdb::WriteBatch* wb, std::string_view what) {
+  {
+    std::shared_lock l(state_mu_);
+    if (!latched_.ok()) return LatchedError();
+  }
+  rocksdb::WriteOptions wo;
+  wo.sync = true;
+  rocksdb::Status s = db_->Write(wo, wb);
+  if (s.ok()) return Status::OK();
+  Status err = Status::IOError(std::string(what) + ": " + s.ToString());
+  std::unique_lock l(state_mu_);
+  latched_ = err;
+  ++write_errors_;
+  return err;
+}
+
+// Resolves names to ids for one commit group: known names from the store's
+// vocabulary, new ones numbered after it in order of first appearance.
+class GroupNames {
+ public:
+  explicit GroupNames(const Vocabulary* base) : base_(base) {}
+  uint32_t Id(const std::string& name) {
+    if (auto id = base_->Find(name)) return *id;
+    auto [it, inserted] = added_.try_emplace(name, static_cast<uint32_t>(base_->size() + order_.size()));
+    if (inserted) order_.push_back(&it->first);
+    return it->second;
+  }
+  // New names in id order.
+  const std::vector<const std::string*>& added() const { return order_; }
+
+ private:
+  const Vocabulary* base_;
+  std::unordered_map<std::string, uint32_t> added_;
+  std::vector<const std::string*> order_;
+};
+
+void StoreImpl::CommitGroup(const std::vector<Waiter*>& group) {
+  std::lock_guard commit(commit_mu_);
+  {
+    std::shared_lock l(state_mu_);
+    if (!latched_.ok()) {
+      for (Waiter* w : group) w->result.emplace(LatchedError());
+      return;
+    }
+  }
+  // state_ members are only written under commit_mu_, which this thread
+  // holds: reading them here needs no state_mu_.
+  GroupNames ents(&entities_), rels(&relations_), envs(&envs_), srcs(&sources_);
+  struct Delta {
+    uint64_t add = 0;
+    uint32_t index = kUnresolved;  // in unique_, or kUnresolved for a new triple
+  };
+  using DeltaMap = std::unordered_map<Triple, Delta, TripleHash>;
+  DeltaMap deltas;
+  std::vector<DeltaMap::value_type*> new_triples;  // first-seen order; map nodes are stable
+  std::unordered_map<TripleEnvKey, uint64_t, TripleEnvHash> env_deltas;
+  std::unordered_map<std::string, ObserveResult> dedup_in_group;
+  std::vector<size_t> stored;  // indices in `group` that write records
+  size_t n_obs = 0;
+  for (const Waiter* w : group) n_obs += w->batch->triples.size();
+  rocksdb::WriteBatch wb(n_obs * 96 + 256);
+  Seq seq = last_seq_ + 1;
+  deltas.reserve(n_obs);
+  std::string key, value;
+  key.reserve(8);
+  value.reserve(store::kLogValueBytes);
+  store::LogRecord rec;
+
+  for (size_t gi = 0; gi < group.size(); ++gi) {
+    Waiter* w = group[gi];
+    const ObserveBatch& b = *w->batch;
+    std::string dkey;
+    if (!b.batch_id.empty()) {
+      dkey = store::DedupKey(b.source, b.batch_id);
+      if (auto it = dedup_in_group.find(dkey); it != dedup_in_group.end()) {
+        ObserveResult r = it->second;
+        r.duplicate = true;
+        w->result.emplace(r);
+        continue;
+      }
+      std::string old;
+      rocksdb::Status s = db_->Get(rocksdb::ReadOptions(), dedup_cf_, dkey, &old);
+      if (s.ok()) {
+        if (old.size() != store::kDedupValueBytes) {
+          w->result.emplace(Status::Corruption("observe: dedup record damaged"));
+          continue;
+        }
+        ObserveResult r;
+        r.first_seq = store::GetLE64(old.data());
+        r.last_seq = store::GetLE64(old.data() + 8);
+        r.accepted = store::GetLE32(old.data() + 16);
+        r.duplicate = true;
+        w->result.emplace(r);
+        continue;
+      }
+      if (!s.IsNotFound()) {
+        w->result.emplace(FromRocks(s, "observe: read dedup record"));
+        continue;
+      }
+    }
+    rec.env = b.env.empty() ? kNoEnv : envs.Id(b.env);
+    rec.source = b.source.empty() ? kNoSource : srcs.Id(b.source);
+    rec.time_unix_ms = b.time_unix_ms;
+    ObserveResult r;
+    r.first_seq = seq;
+    for (size_t i = 0; i < b.triples.size(); ++i) {
+      const auto& x = b.triples[i];
+      const auto& id = w->ids[i];
+      rec.triple = Triple{id[0] != kUnresolved ? id[0] : ents.Id(x[0]), id[1] != kUnresolved ? id[1] : rels.Id(x[1]),
+                          id[2] != kUnresolved ? id[2] : ents.Id(x[2])};
+      key.clear();
+      store::PutBE64(&key, seq++);
+      store::EncodeLogValue(rec, &value);
+      wb.Put(log_cf_, key, value);
+      auto [it, inserted] = deltas.try_emplace(rec.triple);
+      if (inserted) {
+        auto u = unique_index_.find(rec.triple);
+        if (u == unique_index_.end()) {
+          new_triples.push_back(&*it);
+        } else {
+          it->second.index = u->second;
+        }
+      }
+      ++it->second.add;
+      if (rec.env != kNoEnv) ++env_deltas[TripleEnvKey{rec.env, rec.triple}];
+    }
+    r.last_seq = seq - 1;
+    r.accepted = static_cast<uint32_t>(b.triples.size());
+    r.duplicate = false;
+    if (!dkey.empty()) {
+      wb.Put(dedup_cf_, dkey, store::EncodeDedupValue(r.first_seq, r.last_seq, r.accepted));
+      dedup_in_group.emplace(std::move(dkey), r);
+    }
+    w->result.emplace(r);
+    stored.push_back(gi);
+  }
+
+  if (stored.empty()) {  // only duplicates and refusals: nothing to write
+    std::unique_lock l(state_mu_);
+    for (Waiter* w : group) duplicates_ += w->result->ok() ? 1 : 0;
+    return;
+  }
+
+  auto put_names = [&](const GroupNames& g, char kind, const Vocabulary& base) {
+    for (size_t i = 0; i < g.added().size(); ++i) {
+      wb.Put(vocab_cf_, store::VocabKey(kind, static_cast<uint32_t>(base.size() + i)), *g.added()[i]);
+    }
+  };
+  put_names(ents, store::kEntityKind, entities_);
+  put_names(rels, store::kRelationKind, relations_);
+  put_names(envs, store::kEnvKind, envs_);
+  put_names(srcs, store::kSourceKind, sources_);
+  for (const auto& [t, d] : deltas) {
+    const uint64_t total = (d.index == kUnresolved ? 0 : unique_[d.index].second) + d.add;
+    wb.Put(counts_cf_, store::TripleCountKey(t), store::EncodeLE64(total));
+  }
+  for (const auto& [k, d] : env_deltas) {
+    wb.Merge(counts_cf_, store::EnvTripleCountKey(k.env, k.triple), store::EncodeLE64(d));
+  }
+  wb.Put(meta_cf_, store::kMetaNextSeq, store::EncodeLE64(seq));
+
+  Status ws = WriteSynced(&wb, "observe: synced write");
+  if (!ws.ok()) {
+    // Nothing of this group is acknowledged; duplicates of batches from this
+    // same group are not durable either.
+    for (Waiter* w : group) w->result.emplace(ws);
+    return;
+  }
+
+  std::unique_lock l(state_mu_);
+  for (const std::string* n : ents.added()) entities_.Add(*n);
+  for (const std::string* n : rels.added()) relations_.Add(*n);
+  for (const std::string* n : envs.added()) envs_.Add(*n);
+  for (const std::string* n : srcs.added()) sources_.Add(*n);
+  for (const auto& [t, d] : deltas) {
+    if (d.index == kUnresolved) continue;
+    unique_[d.index].second += d.add;
+    sampler_.Add(d.index, d.add);
+  }
+  for (const auto* n : new_triples) {
+    unique_index_.emplace(n->first, static_cast<uint32_t>(unique_.size()));
+    unique_.emplace_back(n->first, n->second.add);
+    sampler_.Append(n->second.add);
+  }
+  last_seq_ = seq - 1;
+  ++commit_groups_;
+  batches_committed_ += stored.size();
+  for (Waiter* w : group) duplicates_ += (w->result->ok() && w->result->value().duplicate) ? 1 : 0;
+  observations_committed_ += last_seq_ + 1 - group[stored.front()]->result->value().first_seq;
+}
+
+Status StoreImpl::ReadLog(Seq from, size_t max, std::vector<LoggedObservation>* out) const {
+  out->clear();
+  Seq last;
+  {
+    std::shared_lock l(state_mu_);
+    last = last_seq_;
+  }
+  if (from == 0) from = 1;
+  if (from > last || max == 0) return Status::OK();
+  const Seq end = std::min<Seq>(last, from + std::min<Seq>(max, last) - 1);  // inclusive
+  const std::string lo = store::LogKey(from), hi = store::LogKey(end + 1);
+  rocksdb::Slice upper(hi);
+  rocksdb::ReadOptions ro;
+  ro.iterate_upper_bound = &upper;
+  std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(ro, log_cf_));
+  out->reserve(end - from + 1);
+  Seq expect = from;
+  store::LogRecord rec;
+  for (it->Seek(lo); it->Valid(); it->Next()) {
+    if (it->key().size() != 8 || GetBE64(it->key().data()) != expect ||
+        !store::DecodeLogValue(std::string_view(it->value().data(), it->value().size()), &rec)) {
+      out->clear();
+      return Status::Corruption("log record at seq " + std::to_string(expect) + " missing or damaged");
+    }
+    out->push_back(LoggedObservation{expect, rec.triple, rec.env, rec.source, rec.time_unix_ms});
+    ++expect;
+  }
+  Status s = FromRocks(it->status(), "read log");
+  if (!s.ok()) {
+    out->clear();
+    return s;
+  }
+  if (expect != end + 1) {
+    out->clear();
+    return Status::Corruption("log record at seq " + std::to_string(expect) + " missing");
+  }
+  return Status::OK();
+}
+
+Result<std::vector<std::pair<Triple, uint64_t>>> StoreImpl::EnvTripleCounts(std::string_view env) const {
+  std::optional<uint32_t> id = FindEnv(env);
+  std::vector<std::pair<Triple, uint64_t>> out;
+  if (!id) return out;
+  const std::string prefix = store::EnvTripleCountPrefix(*id);
+  std::string hi = store::EnvTripleCountPrefix(*id + 1);
+  rocksdb::Slice upper(hi);
+  rocksdb::ReadOptions ro;
+  ro.iterate_upper_bound = &upper;
+  std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(ro, counts_cf_));
+  for (it->Seek(prefix); it->Valid(); it->Next()) {
+    auto c = store::DecodeLE64(std::string_view(it->value().data(), it->value().size()));
+    if (it->key().size() != 17 || !c) return Status::Corruption("env count record damaged");
+    out.emplace_back(store::DecodeTripleAt(it->key().data() + 5), *c);
+  }
+  ROBOCSE_RETURN_IF_ERROR(FromRocks(it->status(), "read env counts"));
+  return out;
+}
+
+Result<std::vector<Triple>> StoreImpl::EnvTriples(std::string_view env) const {
+  ROBOCSE_ASSIGN_OR_RETURN(auto counts, EnvTripleCounts(env));
+  std::vector<Triple> out;
+  out.reserve(counts.size());
+  for (const auto& [t, c] : counts) out.push_back(t);
+  return out;
+}
+
+Status StoreImpl::PutSnapshot(uint64_t version, std::string_view bytes, Seq trained_through) {
+  std::lock_guard commit(commit_mu_);
+  if (trained_through > last_seq_) {
+    return Status::InvalidArgument("snapshot trained through seq " + std::to_string(trained_through) +
+                                   " beyond the last seq " + std::to_string(last_seq_));
+  }
+  rocksdb::WriteBatch wb;
+  wb.Put(snapshots_cf_, store::SnapshotKey(version), rocksdb::Slice(bytes.data(), bytes.size()));
+  wb.Put(meta_cf_, store::SnapshotIndexKey(version), store::EncodeLE64(bytes.size()));
+  wb.Put(meta_cf_, store::kMetaTrainedThrough, store::EncodeLE64(trained_through));
+  ROBOCSE_RETURN_IF_ERROR(WriteSynced(&wb, "put snapshot"));
+  std::unique_lock l(state_mu_);
+  snapshots_.insert(version);
+  trained_through_ = trained_through;
+  return Status::OK();
+}
+
+Result<std::string> StoreImpl::GetSnapshot(uint64_t version) const {
+  std::string v;
+  rocksdb::Status s = db_->Get(rocksdb::ReadOptions(), snapshots_cf_, store::SnapshotKey(version), &v);
+  if (s.IsNotFound()) return Status::UnknownVersion("no snapshot version " + std::to_string(version));
+  ROBOCSE_RETURN_IF_ERROR(FromRocks(s, "read snapshot " + std::to_string(version)));
+  return v;
+}
+
+Status StoreImpl::DeleteSnapshot(uint64_t version) {
+  std::lock_guard commit(commit_mu_);
+  if (snapshots_.count(version) == 0) {
+    return Status::UnknownVersion("no snapshot version " + std::to_string(version));
+  }
+  rocksdb::WriteBatch wb;
+  wb.Delete(snapshots_cf_, store::SnapshotKey(version));
+  wb.Delete(meta_cf_, store::SnapshotIndexKey(version));
+  ROBOCSE_RETURN_IF_ERROR(WriteSynced(&wb, "delete snapshot"));
+  std::unique_lock l(state_mu_);
+  snapshots_.erase(version);
+  return Status::OK();
+}
+
+Status StoreImpl::SetTrainedThroughSeq(Seq seq) {
+  std::lock_guard commit(commit_mu_);
+  if (seq > last_seq_) {
+    return Status::InvalidArgument("trained-through seq " + std::to_string(seq) + " beyond the last seq " +
+                                   std::to_string(last_seq_));
+  }
+  rocksdb::WriteBatch wb;
+  wb.Put(meta_cf_, store::kMetaTrainedThrough, store::EncodeLE64(seq));
+  ROBOCSE_RETURN_IF_ERROR(WriteSynced(&wb, "set trained-through seq"));
+  std::unique_lock l(state_mu_);
+  trained_through_ = seq;
+  return Status::OK();
+}
+
+StoreStats StoreImpl::Stats() const {
+  StoreStats st;
+  {
+    std::shared_lock l(state_mu_);
+    st.observations = last_seq_;
+    st.unique_triples = unique_.size();
+    st.entities = entities_.size();
+    st.relations = relations_.size();
+    st.envs = envs_.size();
+    st.sources = sources_.size();
+    st.snapshots = snapshots_.size();
+    st.last_seq = last_seq_;
+    st.trained_through_seq = trained_through_;
+    st.commit_groups = commit_groups_;
+    st.batches_committed = batches_committed_;
+    st.duplicates = duplicates_;
+    st.observations_committed = observations_committed_;
+    st.write_errors = write_errors_;
+    st.latched_error = latched_.ok() ? std::string() : latched_.ToString();
+  }
+  if (st.commit_groups > 0) {
+    st.avg_batches_per_group = static_cast<double>(st.batches_committed) / static_cast<double>(st.commit_groups);
+    st.avg_observations_per_group =
+        static_cast<double>(st.observations_committed) / static_cast<double>(st.commit_groups);
+  }
+  uint64_t sst = 0;
+  for (auto* h : handles_) {
+    uint64_t v = 0;
+    if (db_->GetIntProperty(h, rocksdb::DB::Properties::kTotalSstFilesSize, &v)) sst += v;
+  }
+  uint64_t wal = 0;
+  rocksdb::VectorLogPtr files;
+  if (db_->GetSortedWalFiles(files).ok()) {
+    for (const auto& f : files) wal += f->SizeFileBytes();
+  }
+  st.bytes_on_disk = sst + wal;
+  return st;
+}
+
+Status StoreImpl::Verify() const {
+  // Holding commit_mu_ keeps the writer out: memory and database agree.
+  std::lock_guard commit(commit_mu_);
+  rocksdb::ReadOptions ro;
+  const Seq last = last_seq_;
+  std::unordered_map<Triple, uint64_t, TripleHash> counts;
+  std::map<std::pair<uint32_t, Triple>, uint64_t> env_counts;
+  {
+    std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(ro, log_cf_));
+    Seq expect = 1;
+    store::LogRecord rec;
+    for (it->SeekToFirst(); it->Valid(); it->Next(), ++expect) {
+      if (it->key().size() != 8 || GetBE64(it->key().data()) != expect) {
+        return Status::Corruption("log: seq " + std::to_string(expect) + " missing");
+      }
+      if (!store::DecodeLogValue(std::string_view(it->value().data(), it->value().size()), &rec)) {
+        return Status::Corruption("log: record " + std::to_string(expect) + " damaged");
+      }
+      const Triple& t = rec.triple;
+      if (t.h >= entities_.size() || t.t >= entities_.size() || t.r >= relations_.size() ||
+          (rec.env != kNoEnv && rec.env >= envs_.size()) ||
+          (rec.source != kNoSource && rec.source >= sources_.size())) {
+        return Status::Corruption("log: record " + std::to_string(expect) + " names an id outside the vocabulary");
+      }
+      ++counts[t];
+      if (rec.env != kNoEnv) ++env_counts[{rec.env, t}];
+    }
+    ROBOCSE_RETURN_IF_ERROR(FromRocks(it->status(), "verify: read log"));
+    if (expect - 1 != last) {
+      return Status::Corruption("log holds " + std::to_string(expect - 1) + " records, last seq is " +
+                                std::to_string(last));
+    }
+  }
+  if (counts.size() != unique_.size()) return Status::Corruption("in-memory unique triples differ from the log");
+  for (const auto& [t, c] : unique_) {
+    auto it = counts.find(t);
+    if (it == counts.end() || it->second != c) return Status::Corruption("in-memory count differs from the log");
+  }
+  if (sampler_.total() != last) return Status::Corruption("sampler weights differ from the log");
+  {
+    std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(ro, counts_cf_));
+    size_t n_triple = 0, n_env = 0;
+    for (it->SeekToFirst(); it->Valid(); it->Next()) {
+      auto c = store::DecodeLE64(std::string_view(it->value().data(), it->value().size()));
+      if (!c) return Status::Corruption("counts: value damaged");
+      const rocksdb::Slice k = it->key();
+      if (k.size() == 13 && k[0] == store::kTripleCountPrefix) {
+        auto f = counts.find(store::DecodeTripleAt(k.data() + 1));
+        if (f == counts.end() || f->second != *c) return Status::Corruption("counts: a triple count differs from the log");
+        ++n_triple;
+      } else if (k.size() == 17 && k[0] == store::kEnvTripleCountPrefix) {
+        auto f = env_counts.find({GetBE32(k.data() + 1), store::DecodeTripleAt(k.data() + 5)});
+        if (f == env_counts.end() || f->second != *c) {
+          return Status::Corruption("counts: an (env, triple) count differs from the log");
+        }
+        ++n_env;
+      } else {
+        return Status::Corruption("counts: key damaged");
+      }
+    }
+    ROBOCSE_RETURN_IF_ERROR(FromRocks(it->status(), "verify: read counts"));
+    if (n_triple != counts.size()) return Status::Corruption("counts: triples missing");
+    if (n_env != env_counts.size()) return Status::Corruption("counts: (env, triple) counts missing");
+  }
+  {
+    std::string v;
+    ROBOCSE_RETURN_IF_ERROR(FromRocks(db_->Get(ro, meta_cf_, store::kMetaNextSeq, &v), "verify: next seq"));
+    if (store::DecodeLE64(v) != last + 1) return Status::Corruption("meta: next seq differs from the log");
+  }
+  {
+    std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(ro, dedup_cf_));
+    for (it->SeekToFirst(); it->Valid(); it->Next()) {
+      const rocksdb::Slice v = it->value();
+      if (v.size() != store::kDedupValueBytes) return Status::Corruption("dedup: value damaged");
+      const Seq a = store::GetLE64(v.data()), b = store::GetLE64(v.data() + 8);
+      const uint32_t n = store::GetLE32(v.data() + 16);
+      if (a < 1 || b > last || a > b || b - a + 1 != n) return Status::Corruption("dedup: range outside the log");
+    }
+    ROBOCSE_RETURN_IF_ERROR(FromRocks(it->status(), "verify: read dedup"));
+  }
+  return Status::OK();
+}
+
+}  // namespace
+
+Result<std::unique_ptr<Store>> Store::Open(const std::string& dir, const StoreOptions& options) {
+  auto s = std::make_unique<StoreImpl>();
+  ROBOCSE_RETURN_IF_ERROR(s->Init(dir, options));
+  return std::unique_ptr<Store>(std::move(s));
+}
+
+}  // namespace robocse

@@ -1,0 +1,378 @@
+#include "robocse/store.h"
+
+#include <rocksdb/db.h>
+
+#include <catch2/catch.hpp>
+#include <map>
+#include <set>
+#include <thread>
+
+#include "store/encoding.h"
+#include "store/weighted_sampler.h"
+#include "store/test_util.h"
+
+using namespace robocse;
+using robocse::testing::MakeBatch;
+using robocse::testing::Num;
+using robocse::testing::TempDir;
+
+namespace {
+
+std::unique_ptr<Store> OpenOrDie(const std::string& dir, StoreOptions o = {}) {
+  auto s = Store::Open(dir, o);
+  INFO(s.status().ToString());
+  REQUIRE(s.ok());
+  return std::move(s).value();
+}
+
+Triple T(const Store& s, const std::string& h, const std::string& r, const std::string& t) {
+  return Triple{s.FindEntity(h).value(), s.FindRelation(r).value(), s.FindEntity(t).value()};
+}
+
+}  // namespace
+
+TEST_CASE("Store gives dense ids and seqs and keeps them across reopen") {
+  TempDir tmp("store_basic");
+  {
+    auto s = OpenOrDie(tmp.db());
+    CHECK(s->last_seq() == 0);
+    CHECK(s->num_entities() == 0);
+    auto r = s->Observe(MakeBatch({{"mug", "in", "kitchen"}, {"plate", "in", "kitchen"}, {"mug", "in", "kitchen"}},
+                                  "house1", "robot-a", "", 1000));
+    REQUIRE(r.ok());
+    CHECK(r->accepted == 3);
+    CHECK(r->first_seq == 1);
+    CHECK(r->last_seq == 3);
+    CHECK_FALSE(r->duplicate);
+    CHECK(s->FindEntity("mug") == 0u);
+    CHECK(s->FindEntity("kitchen") == 1u);
+    CHECK(s->FindEntity("plate") == 2u);
+    CHECK(s->FindRelation("in") == 0u);
+    CHECK(s->FindEnv("house1") == 0u);
+    CHECK_FALSE(s->FindEntity("spoon").has_value());
+    CHECK(s->last_seq() == 3);
+    CHECK(s->Count(T(*s, "mug", "in", "kitchen")) == 2);
+    CHECK(s->Count(T(*s, "plate", "in", "kitchen")) == 1);
+    CHECK(s->IsKnown(T(*s, "plate", "in", "kitchen")));
+    CHECK_FALSE(s->IsKnown(T(*s, "kitchen", "in", "mug")));
+    auto r2 = s->Observe(MakeBatch({{"spoon", "on", "table"}}));
+    REQUIRE(r2.ok());
+    CHECK(r2->first_seq == 4);
+    CHECK(r2->last_seq == 4);
+    CHECK(s->num_entities() == 5);
+    CHECK(s->num_relations() == 2);
+    CHECK(s->num_unique_triples() == 3);
+    CHECK(s->Verify().ok());
+  }
+  auto s = OpenOrDie(tmp.db());
+  CHECK(s->last_seq() == 4);
+  CHECK(s->Entities().names() == std::vector<std::string>{"mug", "kitchen", "plate", "spoon", "table"});
+  CHECK(s->Relations().names() == std::vector<std::string>{"in", "on"});
+  CHECK(s->Envs().names() == std::vector<std::string>{"house1"});
+  CHECK(s->Sources().names() == std::vector<std::string>{"robot-a"});
+  CHECK(s->Count(T(*s, "mug", "in", "kitchen")) == 2);
+  CHECK(s->num_unique_triples() == 3);
+  auto r3 = s->Observe(MakeBatch({{"fork", "on", "table"}}));
+  REQUIRE(r3.ok());
+  CHECK(r3->first_seq == 5);
+  CHECK(s->FindEntity("fork") == 5u);
+  CHECK(s->Verify().ok());
+
+  std::vector<LoggedObservation> log;
+  REQUIRE(s->ReadLog(1, 100, &log).ok());
+  REQUIRE(log.size() == 5);
+  CHECK(log[0].seq == 1);
+  CHECK(log[0].triple == T(*s, "mug", "in", "kitchen"));
+  CHECK(log[0].env == 0);
+  CHECK(log[0].source == 0);
+  CHECK(log[0].time_unix_ms == 1000);
+  CHECK(log[3].env == kNoEnv);
+  CHECK(log[3].source == kNoSource);
+  CHECK(log[4].triple == T(*s, "fork", "on", "table"));
+  REQUIRE(s->ReadLog(2, 2, &log).ok());
+  REQUIRE(log.size() == 2);
+  CHECK(log[0].seq == 2);
+  CHECK(log[1].seq == 3);
+  REQUIRE(s->ReadLog(6, 10, &log).ok());
+  CHECK(log.empty());
+  REQUIRE(s->ReadLog(0, 1, &log).ok());
+  REQUIRE(log.size() == 1);
+  CHECK(log[0].seq == 1);
+}
+
+TEST_CASE("Store refuses a batch with one bad name whole and writes nothing") {
+  TempDir tmp("store_invalid");
+  auto s = OpenOrDie(tmp.db());
+  REQUIRE(s->Observe(MakeBatch({{"a", "r", "b"}})).ok());
+  const std::vector<ObserveBatch> bad = {
+      MakeBatch({{"new1", "r", "b"}, {"", "r", "b"}}),
+      MakeBatch({{"new1", "r", "b"}, {std::string(kMaxNameBytes + 1, 'x'), "r", "b"}}),
+      MakeBatch({{"new1", "r", "b"}, {"a", "bad\tname", "b"}}),
+      MakeBatch({{"new1", "r", "b"}, {"a", "r", "nl\n"}}),
+      MakeBatch({{"new1", "r", "b"}}, "env\x01"),
+      MakeBatch({{"new1", "r", "b"}}, "", "\xff"),
+      MakeBatch({{"new1", "r", "b"}}, "", "src", std::string("id\0", 3)),
+      ObserveBatch{},
+  };
+  for (const auto& b : bad) {
+    auto r = s->Observe(b);
+    CHECK(r.status().code() == StatusCode::kInvalidArgument);
+    CHECK_FALSE(r.status().message().empty());
+  }
+  auto r = s->Observe(MakeBatch({{"", "r", "b"}}));
+  CHECK(r.status().message().find("triple 0 head") != std::string::npos);
+  CHECK(s->last_seq() == 1);
+  CHECK_FALSE(s->FindEntity("new1").has_value());
+  CHECK(s->num_entities() == 2);
+  CHECK(s->Envs().size() == 0);
+
+  StoreOptions small;
+  small.max_batch_triples = 2;
+  s.reset();
+  s = OpenOrDie(tmp.db(), small);
+  CHECK(s->Observe(MakeBatch({{"a", "r", "b"}, {"a", "r", "b"}, {"a", "r", "b"}})).status().code() ==
+        StatusCode::kTooLarge);
+  CHECK(s->Observe(MakeBatch({{"a", "r", "b"}, {"a", "r", "b"}})).ok());
+  CHECK(s->last_seq() == 3);
+  CHECK(s->Verify().ok());
+}
+
+TEST_CASE("Store acknowledges a re-sent (source, batch_id) with its original seqs") {
+  TempDir tmp("store_dedup");
+  Seq first = 0, last = 0;
+  {
+    auto s = OpenOrDie(tmp.db());
+    REQUIRE(s->Observe(MakeBatch({{"x", "r", "y"}})).ok());
+    auto a = s->Observe(MakeBatch({{"a", "r", "b"}, {"b", "r", "c"}}, "", "robot", "batch-7"));
+    REQUIRE(a.ok());
+    CHECK_FALSE(a->duplicate);
+    first = a->first_seq;
+    last = a->last_seq;
+    auto again = s->Observe(MakeBatch({{"a", "r", "b"}, {"b", "r", "c"}}, "", "robot", "batch-7"));
+    REQUIRE(again.ok());
+    CHECK(again->duplicate);
+    CHECK(again->first_seq == first);
+    CHECK(again->last_seq == last);
+    CHECK(again->accepted == 2);
+    CHECK(s->last_seq() == 3);
+    // Same batch_id from another source is another batch.
+    auto other = s->Observe(MakeBatch({{"a", "r", "b"}}, "", "robot2", "batch-7"));
+    REQUIRE(other.ok());
+    CHECK_FALSE(other->duplicate);
+    CHECK(other->first_seq == 4);
+    // Without batch_id there is no deduplication.
+    REQUIRE(s->Observe(MakeBatch({{"a", "r", "b"}}, "", "robot")).ok());
+    REQUIRE(s->Observe(MakeBatch({{"a", "r", "b"}}, "", "robot")).ok());
+    CHECK(s->last_seq() == 6);
+    CHECK(s->Count(T(*s, "a", "r", "b")) == 4);
+    CHECK(s->Stats().duplicates == 1);
+  }
+  auto s = OpenOrDie(tmp.db());
+  auto again = s->Observe(MakeBatch({{"a", "r", "b"}, {"b", "r", "c"}}, "", "robot", "batch-7"));
+  REQUIRE(again.ok());
+  CHECK(again->duplicate);
+  CHECK(again->first_seq == first);
+  CHECK(again->last_seq == last);
+  CHECK(s->last_seq() == 6);
+  CHECK(s->Verify().ok());
+}
+
+TEST_CASE("Store group-commits concurrent writers and gives each a disjoint seq range") {
+  TempDir tmp("store_group");
+  auto s = OpenOrDie(tmp.db());
+  constexpr int kThreads = 8, kBatches = 40, kSize = 5;
+  std::vector<std::vector<ObserveResult>> results(kThreads);
+  std::vector<std::thread> threads;
+  for (int i = 0; i < kThreads; ++i) {
+    threads.emplace_back([&, i] {
+      for (int b = 0; b < kBatches; ++b) {
+        ObserveBatch batch;
+        for (int k = 0; k < kSize; ++k) {
+          batch.triples.push_back({Num("e", i * 1000 + b), Num("r", k % 3),
+                                   Num("e", b % 7)});
+        }
+        batch.env = Num("env", i % 2);
+        batch.source = Num("t", i);
+        batch.batch_id = std::to_string(b);
+        auto r = s->Observe(batch);
+        if (r.ok()) results[i].push_back(*r);
+        // The acknowledged triples are known at once.
+        if (r.ok() && !s->IsKnown(Triple{s->FindEntity(batch.triples[0][0]).value(),
+                                         s->FindRelation(batch.triples[0][1]).value(),
+                                         s->FindEntity(batch.triples[0][2]).value()})) {
+          results[i].clear();
+          return;
+        }
+      }
+    });
+  }
+  for (auto& t : threads) t.join();
+  std::set<Seq> seen;
+  for (const auto& v : results) {
+    REQUIRE(v.size() == kBatches);
+    for (const auto& r : v) {
+      CHECK(r.accepted == kSize);
+      CHECK(r.last_seq - r.first_seq + 1 == kSize);
+      for (Seq q = r.first_seq; q <= r.last_seq; ++q) CHECK(seen.insert(q).second);
+    }
+  }
+  CHECK(seen.size() == kThreads * kBatches * kSize);
+  CHECK(*seen.rbegin() == s->last_seq());
+  StoreStats st = s->Stats();
+  CHECK(st.batches_committed == kThreads * kBatches);
+  CHECK(st.commit_groups <= st.batches_committed);
+  CHECK(st.commit_groups > 0);
+  CHECK(st.avg_batches_per_group >= 1.0);
+  CHECK(st.bytes_on_disk > 0);
+  CHECK(st.observations == s->last_seq());
+  // Each batch's records are contiguous and carry its source.
+  std::vector<LoggedObservation> log;
+  REQUIRE(s->ReadLog(1, 1 << 20, &log).ok());
+  REQUIRE(log.size() == seen.size());
+  for (const auto& v : results) {
+    for (const auto& r : v) {
+      for (Seq q = r.first_seq; q <= r.last_seq; ++q) CHECK(log[q - 1].source == log[r.first_seq - 1].source);
+    }
+  }
+  CHECK(s->Verify().ok());
+}
+
+TEST_CASE("Store counts per env and lists the triples of an env") {
+  TempDir tmp("store_env");
+  auto s = OpenOrDie(tmp.db());
+  REQUIRE(s->Observe(MakeBatch({{"mug", "in", "kitchen"}, {"mug", "in", "kitchen"}}, "house1")).ok());
+  REQUIRE(s->Observe(MakeBatch({{"mug", "in", "sink"}, {"mug", "in", "kitchen"}}, "house2")).ok());
+  REQUIRE(s->Observe(MakeBatch({{"plate", "in", "kitchen"}})).ok());
+  auto h1 = s->EnvTripleCounts("house1");
+  REQUIRE(h1.ok());
+  REQUIRE(h1->size() == 1);
+  CHECK((*h1)[0].first == T(*s, "mug", "in", "kitchen"));
+  CHECK((*h1)[0].second == 2);
+  auto h2 = s->EnvTriples("house2");
+  REQUIRE(h2.ok());
+  CHECK(*h2 == std::vector<Triple>{T(*s, "mug", "in", "kitchen"), T(*s, "mug", "in", "sink")});
+  auto none = s->EnvTriples("garage");
+  REQUIRE(none.ok());
+  CHECK(none->empty());
+  CHECK(s->Count(T(*s, "mug", "in", "kitchen")) == 3);
+  auto all = s->UniqueTriples();
+  CHECK(all.size() == 3);
+  uint64_t sum = 0;
+  for (const auto& [t, c] : all) sum += c;
+  CHECK(sum == s->last_seq());
+}
+
+TEST_CASE("Store samples observations by count and unique triples uniformly") {
+  TempDir tmp("store_sample");
+  auto s = OpenOrDie(tmp.db());
+  ObserveBatch b;
+  for (int i = 0; i < 90; ++i) b.triples.push_back({"a", "r", "b"});
+  for (int i = 0; i < 10; ++i) b.triples.push_back({"c", "r", "d"});
+  REQUIRE(s->Observe(b).ok());
+  const Triple ab = T(*s, "a", "r", "b");
+  std::mt19937_64 rng(7);
+  int n_ab = 0;
+  constexpr int kDraws = 20000;
+  for (int i = 0; i < kDraws; ++i) n_ab += s->SampleObservation(rng) == ab;
+  CHECK(n_ab > kDraws * 0.87);
+  CHECK(n_ab < kDraws * 0.93);
+  n_ab = 0;
+  for (int i = 0; i < kDraws; ++i) n_ab += s->SampleUniqueTriple(rng) == ab;
+  CHECK(n_ab > kDraws * 0.47);
+  CHECK(n_ab < kDraws * 0.53);
+}
+
+TEST_CASE("WeightedSampler finds the element a unit of weight falls in, growing by appends") {
+  store::WeightedSampler w;
+  std::vector<uint64_t> ref;
+  std::mt19937_64 rng(1);
+  for (int i = 0; i < 300; ++i) {
+    const uint64_t x = rng() % 5;
+    w.Append(x);
+    ref.push_back(x);
+    if (i % 3 == 0) {
+      const size_t j = rng() % ref.size();
+      w.Add(j, 2);
+      ref[j] += 2;
+    }
+  }
+  store::WeightedSampler built;
+  built.Assign(ref);
+  uint64_t u = 0;
+  for (size_t i = 0; i < ref.size(); ++i) {
+    for (uint64_t k = 0; k < ref[i]; ++k, ++u) {
+      REQUIRE(w.Find(u) == i);
+      REQUIRE(built.Find(u) == i);
+    }
+  }
+  CHECK(w.total() == u);
+  CHECK(built.total() == u);
+}
+
+TEST_CASE("Store persists snapshots and the trained-through seq") {
+  TempDir tmp("store_snap");
+  {
+    auto s = OpenOrDie(tmp.db());
+    CHECK(s->SnapshotVersions().empty());
+    CHECK(s->GetSnapshot(1).status().code() == StatusCode::kUnknownVersion);
+    REQUIRE(s->Observe(MakeBatch({{"a", "r", "b"}, {"a", "r", "c"}})).ok());
+    CHECK(s->PutSnapshot(1, "one", 3).code() == StatusCode::kInvalidArgument);
+    REQUIRE(s->PutSnapshot(1, "one", 1).ok());
+    std::string big(1 << 20, '\0');
+    for (size_t i = 0; i < big.size(); ++i) big[i] = static_cast<char>(i * 31);
+    REQUIRE(s->PutSnapshot(2, big, 2).ok());
+    REQUIRE(s->PutSnapshot(10, std::string("\0\1\2", 3), 2).ok());
+    CHECK(s->trained_through_seq() == 2);
+    CHECK(s->SnapshotVersions() == std::vector<uint64_t>{1, 2, 10});
+    REQUIRE(s->DeleteSnapshot(1).ok());
+    CHECK(s->DeleteSnapshot(1).code() == StatusCode::kUnknownVersion);
+    CHECK(*s->GetSnapshot(2) == big);
+    REQUIRE(s->SetTrainedThroughSeq(1).ok());
+    CHECK(s->SetTrainedThroughSeq(99).code() == StatusCode::kInvalidArgument);
+  }
+  auto s = OpenOrDie(tmp.db());
+  CHECK(s->SnapshotVersions() == std::vector<uint64_t>{2, 10});
+  CHECK(s->GetSnapshot(10).value() == std::string("\0\1\2", 3));
+  CHECK(s->GetSnapshot(2)->size() == (1u << 20));
+  CHECK(s->GetSnapshot(1).status().code() == StatusCode::kUnknownVersion);
+  CHECK(s->trained_through_seq() == 1);
+  CHECK(s->Stats().snapshots == 2);
+}
+
+TEST_CASE("Store refuses an unknown schema version at open") {
+  TempDir tmp("store_schema");
+  { auto s = OpenOrDie(tmp.db()); }
+  {
+    rocksdb::DBOptions o;
+    std::vector<rocksdb::ColumnFamilyDescriptor> cfs;
+    std::vector<std::string> names;
+    REQUIRE(rocksdb::DB::ListColumnFamilies(o, tmp.db(), &names).ok());
+    for (const auto& n : names) cfs.emplace_back(n, rocksdb::ColumnFamilyOptions());
+    std::vector<rocksdb::ColumnFamilyHandle*> hs;
+    rocksdb::DB* db = nullptr;
+    REQUIRE(rocksdb::DB::Open(o, tmp.db(), cfs, &hs, &db).ok());
+    rocksdb::ColumnFamilyHandle* meta = nullptr;
+    for (size_t i = 0; i < names.size(); ++i) {
+      if (names[i] == store::kMetaCf) meta = hs[i];
+    }
+    REQUIRE(meta != nullptr);
+    REQUIRE(db->Put(rocksdb::WriteOptions(), meta, store::kMetaSchemaVersion, store::EncodeLE32(2)).ok());
+    for (auto* h : hs) REQUIRE(db->DestroyColumnFamilyHandle(h).ok());
+    delete db;
+  }
+  auto r = Store::Open(tmp.db(), {});
+  CHECK(r.status().code() == StatusCode::kCorruption);
+  CHECK(r.status().message().find("unknown schema version 2") != std::string::npos);
+}
+
+TEST_CASE("Store open fails cleanly on a missing database without create_if_missing") {
+  TempDir tmp("store_missing");
+  StoreOptions o;
+  o.create_if_missing = false;
+  auto r = Store::Open(tmp.db(), o);
+  CHECK(r.status().code() == StatusCode::kIOError);
+  // A second Open of a database already open is refused by its lock.
+  auto s = OpenOrDie(tmp.db());
+  auto again = Store::Open(tmp.db(), {});
+  CHECK(again.status().code() == StatusCode::kIOError);
+}
