@@ -1,0 +1,290 @@
+// Online training: the trainer that follows a Store's observation log while
+// the daemon serves, and publishes new snapshots as it learns.
+//
+// Every step mixes fresh observations with replayed old ones:
+//   - fresh: observations read from the log (ReadLog, ascending seq). A new
+//     observation gets its first pass before anything else ("first pass";
+//     once every observation up to seq s had it, s is the trained-through
+//     seq), then `fresh_passes - 1` further passes in later steps, drawn at
+//     random from the pool of recent observations still owed passes;
+//   - replay: `replay_ratio` positives per fresh one, drawn from the whole
+//     history in the store (Store::SampleObservation or SampleUniqueTriple);
+// and the positives of a step go through SgdWorker::Step with negatives
+// filtered against every observed triple (Store::IsKnown), as offline
+// training does. AdaGrad state is carried from step to step.
+//
+// New entities and relations grow the tables (and the AdaGrad state, new
+// rows at zero) when their first observation is read. A new entity's vector
+// starts as the mean of its relation-typed neighbours already trained: for
+// an observation (e, r, t) the other known heads of (?, r, t), for (h, r, e)
+// the other known tails of (h, r, ?); without such neighbours it starts
+// along W_r v_t (resp. v_h^T W_r), the direction that scores the
+// observation highest, scaled to the mean entity norm; without a trained
+// partner at all, at random. Its first observations are trained in the same
+// step, so it is answerable from the first snapshot published after it was
+// read.
+//
+// Start-up: with a snapshot to resume from, the model continues from it and
+// reads the log from its trained-through seq + 1 (entities are matched by
+// name, so a snapshot restored from another daemon is also usable). Without
+// one, when the store already holds observations, a full offline-quality
+// pass (initial.epochs epochs over the whole log) runs before the first
+// publish. The AdaGrad accumulators are not in the snapshot; on resume every
+// accumulator starts at the per-table mean that the snapshot's
+// hyperparameters record ("adagrad_entity_mean", "adagrad_relation_mean").
+//
+// Publishing: every publish_every_steps steps or publish_every_seconds
+// seconds, when the model changed, the trainer builds an immutable Snapshot
+// (copies of the parameters and vocabularies) and hands it to the publish
+// callback, which persists and serves it (robocse::Service::Publish).
+//
+// Serving first: in the trainer thread (Start), each step is followed by a
+// sleep that keeps the thread's duty cycle at cpu_share, and no step starts
+// while the queue-depth callback reports at least backoff_queue_depth
+// waiting requests (for at most max_backoff_ms at a time).
+//
+// Thread-safety: OnlineTrainer is thread-safe: Stats() and
+// NoteAcknowledged() may be called from any thread at any time; Start(),
+// Stop() and RunUntilCaughtUp() from one controlling thread.
+#pragma once
+
+#include <atomic>
+#include <condition_variable>
+#include <cstddef>
+#include <cstdint>
+#include <functional>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <string_view>
+#include <thread>
+
+#include "robocse/model.h"
+#include "robocse/status.h"
+#include "robocse/train.h"
+#include "robocse/triples.h"
+
+namespace robocse {
+
+class Snapshot;
+class Store;
+
+// How replayed positives are drawn from the history.
+enum class ReplayWeighting : uint8_t {
+  kByObservation = 0,   // a triple with probability count / observations
+  kByUniqueTriple = 1,  // every distinct triple equally
+};
+std::string_view ReplayWeightingName(ReplayWeighting w);  // "observation", "unique"
+Result<ReplayWeighting> ParseReplayWeighting(std::string_view name);
+
+struct OnlineTrainerOptions {
+  // The first full pass (no model yet, data in the store) and the model
+  // created for it: initial.model (kind, dim, init_scale), initial.sgd,
+  // initial.epochs, initial.batch_size, initial.threads (Hogwild) and
+  // initial.seed are used; its validation fields are not (the daemon has
+  // no validation set: the pass runs all its epochs, or stops at
+  // initial.time_limit_seconds). Default: TrainOptions defaults (ANALOGY,
+  // d = 200, 100 epochs, 1 thread).
+  TrainOptions initial;
+
+  // Hyperparameters of the online steps (learning rate, negatives, filter).
+  // Default: SgdOptions defaults (lr 0.1, 9 filtered negatives).
+  SgdOptions sgd;
+
+  // Fresh positives per step (at most; fewer when fewer are pending).
+  // Default: 256. Larger steps amortise sampling; smaller ones publish
+  // fresher models under load.
+  uint32_t batch_size = 256;
+
+  // Replayed positives per fresh one (stochastically rounded per step).
+  // 0 is plain fine-tuning, which forgets. Default: 2 (docs/continual.md:
+  // with fresh_passes 20, about a quarter of retraining's compute).
+  double replay_ratio = 2.0;
+
+  // Replay by observation (frequent triples more often) or by unique triple.
+  // Default: kByObservation (the offline trainer's weighting).
+  ReplayWeighting replay_weighting = ReplayWeighting::kByObservation;
+
+  // Passes each fresh observation gets (its first plus fresh_passes - 1
+  // later ones, at random among the recent observations still owed).
+  // Default: 20. More learns new data better and costs proportionally more.
+  uint32_t fresh_passes = 20;
+
+  // Consolidation: once no fresh observation is pending, replay-only steps
+  // (batch_size x (1 + replay_ratio) replayed positives each) continue
+  // until they have drawn idle_epochs x the history's size (observations,
+  // or unique triples under kByUniqueTriple) positives since the last fresh
+  // observation; then the trainer idles and the model stops changing.
+  // Needs replay_ratio > 0. 0 disables. Default: 5.
+  double idle_epochs = 5.0;
+
+  // The most observations owed further passes; beyond it owed passes are
+  // dropped at random (the observations remain in replay). Bounds memory
+  // and the work owed after a burst. Default: 1,000,000.
+  size_t max_pool = 1000000;
+
+  // When the oldest acknowledged observation not yet trained on is older
+  // than this, steps do first passes only (no replay, no further passes)
+  // until the backlog is cleared, so freshness holds under a burst.
+  // 0 disables. Default: 0.5 s.
+  double catch_up_lag_seconds = 0.5;
+
+  // Publish after this many steps since the last publish (0: no step
+  // cadence), or this many seconds (0: no time cadence), when the model
+  // changed. Default: 0 steps, 0.25 s.
+  uint64_t publish_every_steps = 0;
+  double publish_every_seconds = 0.25;
+
+  // Publish (when changed) at Stop(), so a restart resumes from the newest
+  // state. Default: true.
+  bool publish_on_stop = true;
+
+  // Trainer thread: fraction of wall time spent stepping, in (0, 1]; after
+  // a step of t seconds it sleeps t (1 - cpu_share) / cpu_share. Ignored by
+  // RunUntilCaughtUp. Default: 0.5 (one of two cores, at most).
+  double cpu_share = 0.5;
+
+  // Trainer thread: no step starts while queue_depth() >= this (0: never
+  // back off); it sleeps backoff_sleep_ms and asks again, for at most
+  // max_backoff_ms in a row, then does one step anyway so training never
+  // stops entirely. Default: 4 requests, 2 ms, 250 ms.
+  size_t backoff_queue_depth = 4;
+  uint32_t backoff_sleep_ms = 2;
+  uint32_t max_backoff_ms = 250;
+
+  // Trainer thread: how often the log is polled for new observations when
+  // idle (NoteAcknowledged wakes it at once). Default: 10 ms.
+  uint32_t poll_interval_ms = 10;
+
+  // Log records read per ReadLog call. Default: 65536.
+  size_t read_chunk = 65536;
+
+  // Neighbours averaged to initialise a new entity. Default: 32.
+  uint32_t max_init_neighbours = 32;
+
+  // Seeds replay sampling, the new rows and the SGD worker. Default: 1.
+  uint64_t seed = 1;
+};
+
+// OK when the options are usable, else InvalidArgument saying why.
+Status ValidateOnlineTrainerOptions(const OnlineTrainerOptions& options);
+
+// Ack-to-served latency percentiles over the most recent samples.
+struct LagPercentiles {
+  uint64_t samples = 0;  // in the window
+  double p50_seconds = 0, p99_seconds = 0, max_seconds = 0;
+};
+
+struct OnlineStats {
+  bool running = false;             // the trainer thread is alive
+  bool prepared = false;            // the model is ready (resumed, first pass done, or empty store)
+  bool initial_pass_done = false;   // a full pass ran (this process)
+  double initial_pass_seconds = 0;
+  uint64_t initial_pass_updates = 0;
+
+  // Cumulative, since construction (the initial pass excluded).
+  uint64_t steps = 0;
+  uint64_t sgd_updates = 0;         // triples (positive or negative) stepped
+  uint64_t fresh_positives = 0;     // first passes + further passes
+  uint64_t first_pass_positives = 0;
+  uint64_t replay_positives = 0;   // consolidation included
+  uint64_t consolidation_positives = 0;
+  double train_seconds = 0;         // wall time inside steps
+  // Recent (exponentially smoothed over about 2 s of steps).
+  double steps_per_second = 0;
+  double updates_per_second = 0;
+  double loss = 0;                  // mean loss per update
+  double fresh_fraction = 0;        // fresh / (fresh + replay) positives
+
+  Seq last_seq = 0;                 // the store's newest acknowledged seq
+  Seq read_through_seq = 0;         // newest seq read from the log
+  Seq trained_through_seq = 0;      // every seq <= this had its first pass
+  Seq served_through_seq = 0;       // trained-through seq of the newest publish
+  uint64_t served_version = 0;      // version the publish callback returned
+  uint64_t lag_observations = 0;    // last_seq - served_through_seq
+  double lag_seconds = 0;           // age of the oldest acknowledged observation not yet served
+  LagPercentiles ack_to_served;     // per acknowledgement, over the last 4096
+
+  uint64_t publishes = 0;
+  double last_publish_seconds = 0;  // time the last publish callback took
+  uint64_t entities = 0, relations = 0;  // rows of the live model
+  uint64_t new_entities = 0;        // rows added online
+  uint64_t neighbour_inits = 0;     // of them, initialised from neighbours
+  bool caught_up = false;           // nothing pending: no backlog, no owed passes, consolidated
+  uint64_t pool = 0;                // observations still owed further passes
+  uint64_t backlog = 0;             // observations read, first pass pending
+  uint64_t backoffs = 0;            // sleeps for a deep query queue
+  double throttled_seconds = 0;     // slept for cpu_share
+  uint64_t errors = 0;
+  std::string last_error;           // empty when none
+};
+
+class OnlineTrainer {
+ public:
+  using PublishFn = std::function<Result<uint64_t>(std::shared_ptr<const Snapshot>)>;
+  using QueueDepthFn = std::function<size_t()>;
+
+  // `store` is not owned and must outlive the trainer. `publish` persists
+  // and serves a snapshot and returns its version (Service::Publish); it is
+  // called on the trainer's thread (or RunUntilCaughtUp's caller).
+  // `resume_from` (may be null): the newest served snapshot. `queue_depth`
+  // (may be empty): the requests waiting to be served.
+  // Nothing runs until Start() or RunUntilCaughtUp().
+  OnlineTrainer(Store* store, OnlineTrainerOptions options, PublishFn publish,
+                std::shared_ptr<const Snapshot> resume_from = nullptr,
+                QueueDepthFn queue_depth = {});
+  OnlineTrainer(const OnlineTrainer&) = delete;
+  OnlineTrainer& operator=(const OnlineTrainer&) = delete;
+  // Stop().
+  ~OnlineTrainer();
+
+  // Validates the options, then starts the trainer thread, which prepares
+  // the model (resume or initial pass) and then follows the log until
+  // Stop(). InvalidArgument for bad options, NotReady when already started.
+  // Errors inside the thread (a log read, a publish) are counted in Stats()
+  // and retried; they never end the process.
+  Status Start();
+
+  // Stops the thread and joins it, publishing first when publish_on_stop
+  // and the model changed since the last publish. Idempotent.
+  void Stop();
+
+  // On the calling thread, without pacing: prepares the model if not yet
+  // done, trains until every observation up to the store's last_seq() (as
+  // of each check) had all its passes, then publishes when the model
+  // changed. `max_steps` bounds the steps (0: no bound). Returns the first
+  // error (log read, publish, bad options). REQUIRES: not Start()ed.
+  Status RunUntilCaughtUp(uint64_t max_steps = 0);
+
+  // Tells the trainer that observations up to `seq` were acknowledged now;
+  // the ack-to-served lag is measured from this moment (otherwise from the
+  // moment the trainer first saw them in the store), and the trainer wakes.
+  void NoteAcknowledged(Seq seq);
+
+  OnlineStats Stats() const;
+
+  const OnlineTrainerOptions& options() const { return options_; }
+
+ private:
+  struct State;
+  void ThreadMain();
+
+  // Constant after construction.
+  Store* const store_;
+  const OnlineTrainerOptions options_;
+  const PublishFn publish_;
+  const QueueDepthFn queue_depth_;
+
+  // The model, optimizer and pools; used by one thread at a time (the
+  // trainer thread, or the caller of RunUntilCaughtUp).
+  std::unique_ptr<State> state_;
+
+  std::mutex thread_mu_;  // Start / Stop
+  std::thread thread_;
+  std::atomic<bool> stop_{false};
+  std::mutex wake_mu_;
+  std::condition_variable wake_cv_;
+  bool wake_ = false;  // guarded by wake_mu_: NoteAcknowledged since the last idle wait
+};
+
+}  // namespace robocse

@@ -1,0 +1,231 @@
+// Training of a Model: the reusable SGD core (AdaGrad state, per-thread
+// workers, filtered negative sampling, one step on a batch of positives) and
+// offline training from triple files built on it.
+//
+// Loss. Negative sampling: for every positive (h, r, t) and each of
+// `negatives` corruptions (head or tail replaced by a uniformly drawn
+// entity, or the relation replaced when corrupt_relations is set; a
+// corruption that is a known triple is redrawn, so a negative is known only
+// when every corruption of its positive is), the logistic loss
+// -log sigma(y f(h,r,t)) with y = +1 / -1, plus l2 * (|v_h|^2 + |W_r|^2 +
+// |v_t|^2) / 2 for the rows the triple touches. Every triple's gradient step
+// is applied at once (one "SGD update"), with AdaGrad:
+//   G += g*g;  x -= lr * g / sqrt(G + eps).
+// 1-vs-all: each positive gives a tail query (h, r, ?) and a head query
+// (?, r, t) scored against every entity; softmax cross-entropy on the true
+// answer, mean over a batch, with the same L2 on the batch's rows; the whole
+// entity table gets the dense gradient of the batch.
+//
+// Thread-safety: an SgdWorker belongs to one thread. Several workers may run
+// SgdStep on the same Model and AdaGradState at once: rows are then read and
+// written without locks (Hogwild; Recht et al. 2011). The races are benign
+// for quality, deliberate, and confined to the trainer's own live Model,
+// never to a Model held by a published Snapshot.
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <functional>
+#include <string>
+#include <vector>
+
+#include "robocse/eval.h"
+#include "robocse/model.h"
+#include "robocse/status.h"
+#include "robocse/triples.h"
+
+namespace robocse {
+
+// Says whether a triple is known to be true, so it is never used as a
+// negative. Implementations must be safe for concurrent const calls.
+class TripleFilter {
+ public:
+  virtual ~TripleFilter() = default;
+  virtual bool IsKnown(const Triple& x) const = 0;
+};
+
+// A TripleFilter over an in-memory open-addressing hash set (one probe
+// sequence in a flat array, so a lookup costs about one cache miss).
+// Not synchronised: fill it first, then share it for concurrent lookups.
+class TripleSetFilter : public TripleFilter {
+ public:
+  void Add(const Triple& x);
+  void Add(const std::vector<Triple>& xs) {
+    for (const auto& x : xs) Add(x);
+  }
+  bool IsKnown(const Triple& x) const override;
+  size_t size() const { return count_; }
+
+ private:
+  void Grow();
+  std::vector<Triple> slots_;  // kEmptySlot marks a free slot; size a power of two
+  size_t count_ = 0;
+};
+
+// AdaGrad's accumulated squared gradients, one float per parameter, laid out
+// as the model's tables. Grows with the model (new rows start at zero).
+class AdaGradState {
+ public:
+  AdaGradState() = default;
+  explicit AdaGradState(const Model& model) { Resize(model); }
+  // Grows to the model's current table sizes.
+  void Resize(const Model& model);
+  float* entity(EntityId e) { return entities_.data() + size_t{e} * dim_; }
+  float* relation(RelationId r) { return relations_.data() + size_t{r} * dim_; }
+  float* entity_table() { return entities_.data(); }
+  size_t num_entities() const { return dim_ ? entities_.size() / dim_ : 0; }
+  size_t num_relations() const { return dim_ ? relations_.size() / dim_ : 0; }
+
+ private:
+  uint32_t dim_ = 0;
+  std::vector<float> entities_;
+  std::vector<float> relations_;
+};
+
+enum class TrainMode : uint8_t {
+  kNegativeSampling = 0,  // logistic loss on each positive and its corruptions
+  kOneVsAll = 1,          // softmax over all entities per query
+};
+std::string_view TrainModeName(TrainMode mode);  // "negative", "1vsall"
+Result<TrainMode> ParseTrainMode(std::string_view name);
+
+// Hyperparameters of one SGD step (shared by offline and online training).
+struct SgdOptions {
+  // Loss and candidate scheme. Default: kNegativeSampling (RoboCSE).
+  TrainMode mode = TrainMode::kNegativeSampling;
+  // Negatives per positive (negative sampling). Default: 9 (RoboCSE).
+  // More negatives: better ranking, proportionally slower epochs.
+  uint32_t negatives = 9;
+  // Also corrupt the relation: one negative in three replaces the relation
+  // instead of an entity. Default: false (RoboCSE corrupted head and tail).
+  bool corrupt_relations = false;
+  // Redraw a corruption that is a known triple (see SampleNegative).
+  // Default: true (RoboCSE found filtered sampling better).
+  bool filter_negatives = true;
+  // AdaGrad base learning rate. Default: 0.1 (Liu et al. 2017).
+  float learning_rate = 0.1f;
+  // L2 weight on the rows a triple touches. Default: 1e-3.
+  float l2 = 1e-3f;
+  // AdaGrad's epsilon in x -= lr g / sqrt(G + eps). Default: 1e-8.
+  float adagrad_eps = 1e-8f;
+};
+
+// What one call to SgdStep did.
+struct StepStats {
+  double loss = 0;         // summed loss of every scored triple or query
+  uint64_t updates = 0;    // triples (positive or negative) or queries stepped
+  uint64_t positives = 0;  // positives consumed
+};
+
+// Per-thread scratch and RNG. Preallocated for a dimension and an entity
+// count; SgdStep grows it when the model grew.
+class SgdWorker {
+ public:
+  // `seed` seeds the worker's RNG (use base + thread index).
+  explicit SgdWorker(uint64_t seed) : rng_(seed) {}
+  Rng& rng() { return rng_; }
+
+  // One SGD pass over `positives` (each id within the model). Negative
+  // sampling: each positive, then each of its negatives, is one update.
+  // 1-vs-all: the positives form one batch of 2 * n queries.
+  // `known` may be nullptr (no filtering). Returns what was done.
+  StepStats Step(const SgdOptions& options, const TripleFilter* known, const Triple* positives,
+                 size_t n, Model* model, AdaGradState* adagrad);
+
+  // One corruption of `positive` as Step draws it: head or tail (or, with
+  // corrupt_relations, one time in three the relation) replaced by a uniform
+  // id, redrawn up to 10 times while `known` (may be nullptr) says it is
+  // known, then found by a scan of the slots; known only when every
+  // corruption is. REQUIRES: num_entities > 0, num_relations > 0.
+  Triple SampleNegative(const SgdOptions& options, const TripleFilter* known,
+                        const Triple& positive, uint32_t num_entities, uint32_t num_relations);
+
+ private:
+  void EnsureScratch(const Model& model, size_t batch);
+  void Prefetch(const Triple& x, const Model& m, AdaGradState* g);
+  double UpdateTriple(const SgdOptions& o, const Triple& x, float y, Model* m, AdaGradState* g);
+  StepStats StepOneVsAll(const SgdOptions& o, const Triple* positives, size_t n, Model* m,
+                         AdaGradState* g);
+
+  Rng rng_;
+  uint32_t dim_ = 0;
+  // Triple step: df/dh, df/dr, df/dt.
+  std::vector<float> dh_, dr_, dt_;
+  // Negative sampling: the positive and its negatives of one step.
+  std::vector<Triple> group_;
+  // 1-vs-all: queries (2n x d), scores (2n x |E|), query gradients, entity
+  // gradient (|E| x d).
+  std::vector<float> queries_, scores_, dqueries_, dentities_;
+};
+
+// Progress of offline training, reported after each epoch.
+struct EpochProgress {
+  uint32_t epoch = 0;          // 1-based
+  uint32_t epochs = 0;         // planned
+  double mean_loss = 0;        // per update
+  double updates_per_second = 0;
+  double triples_per_second = 0;  // positives per second
+  double elapsed_seconds = 0;
+  double eta_seconds = 0;      // at the current pace, for the planned epochs
+  double valid_mrr = -1;       // filtered MRR on validation if evaluated this epoch, else -1
+  bool improved = false;
+};
+
+struct TrainOptions {
+  // Model kind, dimension and initialisation. Default: ANALOGY, d = 200.
+  ModelOptions model;
+  // The step's hyperparameters.
+  SgdOptions sgd;
+  // Passes over the training triples. Default: 100.
+  uint32_t epochs = 100;
+  // Positives per SgdStep call (and per 1-vs-all batch). Default: 256.
+  uint32_t batch_size = 256;
+  // Hogwild worker threads. 1 is bit-identical across runs with a fixed
+  // seed; more are faster and, by design, not bit-reproducible.
+  // Default: 1.
+  uint32_t threads = 1;
+  // Seeds the initial parameters, the shuffles and the workers. Default: 1.
+  uint64_t seed = 1;
+  // Evaluate filtered MRR (head + tail) on the validation triples every this
+  // many epochs (0: never); the best model seen is returned. Default: 5.
+  uint32_t eval_every = 5;
+  // Stop after this many evaluations without improvement (0: never stop
+  // early). Default: 3.
+  uint32_t patience = 3;
+  // Validation triples used for early stopping (0: all). Default: 0.
+  size_t valid_max = 0;
+  // Stop after this many seconds of training (0: no limit). Default: 0.
+  double time_limit_seconds = 0;
+};
+
+// OK when the options are usable, else InvalidArgument saying why.
+Status ValidateTrainOptions(const TrainOptions& options);
+
+struct TrainResult {
+  Model model;            // the best model (by validation MRR when validated)
+  uint64_t training_steps = 0;  // updates applied to reach `model`
+  uint32_t epochs_run = 0;
+  uint32_t best_epoch = 0;
+  double best_valid_mrr = -1;   // -1 when never validated
+  double seconds = 0;
+};
+
+using ProgressFn = std::function<void(const EpochProgress&)>;
+
+// Trains a model on `train` (repeated triples are repeated observations and
+// weigh accordingly) over `num_entities` x `num_relations` ids, with early
+// stopping on `valid` (may be empty) filtered by `known` (train + valid; may
+// be nullptr when valid is empty). Negatives are filtered against the
+// distinct training triples. `progress` (may be empty) is called after each
+// epoch on the calling thread. InvalidArgument for bad options or ids out of
+// range; Internal if a worker failed.
+Result<TrainResult> TrainOffline(const std::vector<Triple>& train, const std::vector<Triple>& valid,
+                                 const KnownTriples* known, size_t num_entities,
+                                 size_t num_relations, const TrainOptions& options,
+                                 const ProgressFn& progress = {});
+
+// A ProgressFn printing "epoch 3/100 loss 0.2134 1.23M upd/s 123k triples/s
+// valid_mrr 0.512* ETA 1m20s" lines to stderr.
+ProgressFn StderrProgress();
+
+}  // namespace robocse

@@ -1,0 +1,232 @@
+// Offline training: epochs over a fixed set of triples, Hogwild workers,
+// early stopping on validation filtered MRR.
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <exception>
+#include <memory>
+#include <mutex>
+#include <thread>
+
+#include "robocse/train.h"
+
+namespace robocse {
+
+namespace {
+
+using Clock = std::chrono::steady_clock;
+
+double Seconds(Clock::time_point a, Clock::time_point b) {
+  return std::chrono::duration<double>(b - a).count();
+}
+
+std::string Duration(double s) {
+  char buf[64];
+  if (s < 60) {
+    std::snprintf(buf, sizeof(buf), "%.0fs", s);
+  } else if (s < 3600) {
+    std::snprintf(buf, sizeof(buf), "%dm%02ds", int(s) / 60, int(s) % 60);
+  } else {
+    std::snprintf(buf, sizeof(buf), "%dh%02dm", int(s) / 3600, (int(s) % 3600) / 60);
+  }
+  return buf;
+}
+
+std::string Rate(double x) {
+  char buf[32];
+  if (x >= 1e6) {
+    std::snprintf(buf, sizeof(buf), "%.2fM", x / 1e6);
+  } else if (x >= 1e3) {
+    std::snprintf(buf, sizeof(buf), "%.1fk", x / 1e3);
+  } else {
+    std::snprintf(buf, sizeof(buf), "%.0f", x);
+  }
+  return buf;
+}
+
+}  // namespace
+
+Status ValidateTrainOptions(const TrainOptions& o) {
+  ROBOCSE_RETURN_IF_ERROR(ValidateModelOptions(o.model));
+  if (o.epochs == 0) return Status::InvalidArgument("epochs must be >= 1");
+  if (o.batch_size == 0) return Status::InvalidArgument("batch_size must be >= 1");
+  if (o.threads == 0 || o.threads > 256) return Status::InvalidArgument("threads must be in [1, 256]");
+  if (!(o.sgd.learning_rate > 0) || !std::isfinite(o.sgd.learning_rate)) {
+    return Status::InvalidArgument("learning rate must be finite and > 0");
+  }
+  if (!(o.sgd.l2 >= 0) || !std::isfinite(o.sgd.l2)) {
+    return Status::InvalidArgument("l2 must be finite and >= 0");
+  }
+  if (!(o.sgd.adagrad_eps > 0)) return Status::InvalidArgument("adagrad_eps must be > 0");
+  if (o.sgd.negatives > 1000) return Status::InvalidArgument("negatives must be <= 1000");
+  if (o.sgd.mode == TrainMode::kNegativeSampling && o.sgd.negatives == 0) {
+    return Status::InvalidArgument("negative sampling needs negatives >= 1");
+  }
+  if (o.time_limit_seconds < 0) return Status::InvalidArgument("time limit must be >= 0");
+  return Status::OK();
+}
+
+Result<TrainResult> TrainOffline(const std::vector<Triple>& train, const std::vector<Triple>& valid,
+                                 const KnownTriples* known, size_t num_entities,
+                                 size_t num_relations, const TrainOptions& options,
+                                 const ProgressFn& progress) {
+  ROBOCSE_RETURN_IF_ERROR(ValidateTrainOptions(options));
+  if (train.empty()) return Status::InvalidArgument("no training triples");
+  for (const auto* set : {&train, &valid}) {
+    for (const Triple& x : *set) {
+      if (x.h >= num_entities || x.t >= num_entities || x.r >= num_relations) {
+        return Status::InvalidArgument("a triple's ids are outside the entity/relation counts");
+      }
+    }
+  }
+  ROBOCSE_ASSIGN_OR_RETURN(Model model,
+                           Model::Create(options.model, num_entities, num_relations, options.seed));
+  AdaGradState adagrad(model);
+  TripleSetFilter filter;
+  filter.Add(train);
+  KnownTriples own_known;
+  if (!valid.empty() && known == nullptr) {
+    own_known.Add(train);
+    own_known.Add(valid);
+    known = &own_known;
+  }
+
+  const uint32_t threads = options.threads;
+  std::vector<std::unique_ptr<SgdWorker>> workers;
+  for (uint32_t w = 0; w < threads; ++w) {
+    // Distinct streams per thread: base + thread index, mixed by the Rng's seeding.
+    workers.push_back(std::make_unique<SgdWorker>(options.seed * 0x9E3779B97F4A7C15ull + 1 + w));
+  }
+  std::vector<std::vector<Triple>> batches(threads);
+  Rng shuffle_rng(options.seed ^ 0x5DEECE66Dull);
+  std::vector<uint32_t> order(train.size());
+  for (size_t i = 0; i < order.size(); ++i) order[i] = static_cast<uint32_t>(i);
+
+  TrainResult result;
+  bool have_best = false;
+  uint32_t bad_evals = 0;
+  uint64_t steps = 0;
+  const auto start = Clock::now();
+
+  for (uint32_t epoch = 1; epoch <= options.epochs; ++epoch) {
+    const auto epoch_start = Clock::now();
+    for (size_t i = order.size(); i > 1; --i) {
+      std::swap(order[i - 1], order[shuffle_rng.Uniform(static_cast<uint32_t>(i))]);
+    }
+    std::vector<StepStats> stats(threads);
+    std::exception_ptr error;
+    std::mutex error_mu;
+    auto work = [&](uint32_t w) {
+      try {
+        const size_t begin = order.size() * w / threads;
+        const size_t end = order.size() * (w + 1) / threads;
+        auto& batch = batches[w];
+        batch.reserve(options.batch_size);
+        for (size_t i = begin; i < end; i += options.batch_size) {
+          batch.clear();
+          for (size_t j = i; j < std::min(end, i + options.batch_size); ++j) {
+            batch.push_back(train[order[j]]);
+          }
+          StepStats s = workers[w]->Step(options.sgd, &filter, batch.data(), batch.size(), &model,
+                                         &adagrad);
+          stats[w].loss += s.loss;
+          stats[w].updates += s.updates;
+          stats[w].positives += s.positives;
+          std::lock_guard<std::mutex> lock(error_mu);
+          if (error) return;
+        }
+      } catch (...) {
+        std::lock_guard<std::mutex> lock(error_mu);
+        if (!error) error = std::current_exception();
+      }
+    };
+    if (threads == 1) {
+      work(0);
+    } else {
+      std::vector<std::thread> pool;
+      for (uint32_t w = 0; w < threads; ++w) pool.emplace_back(work, w);
+      for (auto& t : pool) t.join();
+    }
+    if (error) {
+      try {
+        std::rethrow_exception(error);
+      } catch (const std::exception& e) {
+        return Status::Internal(std::string("training worker failed: ") + e.what());
+      } catch (...) {
+        return Status::Internal("training worker failed");
+      }
+    }
+    StepStats total;
+    for (const auto& s : stats) {
+      total.loss += s.loss;
+      total.updates += s.updates;
+      total.positives += s.positives;
+    }
+    steps += total.updates;
+    const auto now = Clock::now();
+    const double epoch_seconds = std::max(1e-9, Seconds(epoch_start, now));
+    EpochProgress p;
+    p.epoch = epoch;
+    p.epochs = options.epochs;
+    p.mean_loss = total.updates ? total.loss / static_cast<double>(total.updates) : 0;
+    p.updates_per_second = static_cast<double>(total.updates) / epoch_seconds;
+    p.triples_per_second = static_cast<double>(total.positives) / epoch_seconds;
+    p.elapsed_seconds = Seconds(start, now);
+    p.eta_seconds = p.elapsed_seconds / epoch * (options.epochs - epoch);
+    if (!std::isfinite(p.mean_loss)) {
+      return Status::Internal("training diverged (loss is not finite) at epoch " +
+                              std::to_string(epoch) + "; lower the learning rate");
+    }
+
+    const bool last = epoch == options.epochs;
+    const bool out_of_time =
+        options.time_limit_seconds > 0 && p.elapsed_seconds >= options.time_limit_seconds;
+    bool stop = out_of_time;
+    if (!valid.empty() && options.eval_every > 0 &&
+        (epoch % options.eval_every == 0 || last || out_of_time)) {
+      RankingOptions ro;
+      ro.relations = false;
+      ro.max_triples = options.valid_max;
+      ro.threads = threads;
+      double mrr = EvaluateRanking(model, valid, *known, ro).overall.mrr();
+      p.valid_mrr = mrr;
+      if (!have_best || mrr > result.best_valid_mrr) {
+        p.improved = true;
+        have_best = true;
+        bad_evals = 0;
+        result.model = model;
+        result.best_valid_mrr = mrr;
+        result.best_epoch = epoch;
+        result.training_steps = steps;
+      } else if (options.patience > 0 && ++bad_evals >= options.patience) {
+        stop = true;
+      }
+    }
+    result.epochs_run = epoch;
+    if (progress) progress(p);
+    if (stop) break;
+  }
+  if (!have_best) {
+    result.model = std::move(model);
+    result.best_epoch = result.epochs_run;
+    result.training_steps = steps;
+  }
+  result.seconds = Seconds(start, Clock::now());
+  return result;
+}
+
+ProgressFn StderrProgress() {
+  return [](const EpochProgress& p) {
+    char valid[64] = "";
+    if (p.valid_mrr >= 0) {
+      std::snprintf(valid, sizeof(valid), " valid_mrr %.4f%s", p.valid_mrr, p.improved ? "*" : "");
+    }
+    std::fprintf(stderr, "epoch %u/%u loss %.4f %s upd/s %s triples/s%s elapsed %s ETA %s\n",
+                 p.epoch, p.epochs, p.mean_loss, Rate(p.updates_per_second).c_str(),
+                 Rate(p.triples_per_second).c_str(), valid, Duration(p.elapsed_seconds).c_str(),
+                 Duration(p.eta_seconds).c_str());
+  };
+}
+
+}  // namespace robocse

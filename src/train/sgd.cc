@@ -1,0 +1,297 @@
+// The SGD core: one step of negative-sampling or 1-vs-all training.
+#include <algorithm>
+#include <cmath>
+#include <limits>
+
+#include "robocse/train.h"
+
+namespace robocse {
+
+namespace {
+
+// log sigma(x) and sigma(x) on [-kMaxX, kMaxX], linearly interpolated; the
+// hot loop computes one of each per triple.
+constexpr int kTableSize = 4096;
+constexpr float kMaxX = 16.0f;
+
+struct SigmoidTables {
+  float sigmoid[kTableSize + 2];
+  float log_sigmoid[kTableSize + 2];
+  SigmoidTables() {
+    for (int i = 0; i <= kTableSize + 1; ++i) {
+      double x = -kMaxX + 2.0 * kMaxX * i / kTableSize;
+      sigmoid[i] = static_cast<float>(1.0 / (1.0 + std::exp(-x)));
+      // log sigma(x) = -log(1 + e^-x), computed stably.
+      log_sigmoid[i] = static_cast<float>(x < 0 ? x - std::log1p(std::exp(x)) : -std::log1p(std::exp(-x)));
+    }
+  }
+};
+
+const SigmoidTables& Tables() {
+  static const SigmoidTables tables;
+  return tables;
+}
+
+inline float Lookup(const float* table, float x) {
+  float pos = (x + kMaxX) * (kTableSize / (2.0f * kMaxX));
+  int i = static_cast<int>(pos);
+  float frac = pos - static_cast<float>(i);
+  return table[i] + frac * (table[i + 1] - table[i]);
+}
+
+inline float Sigmoid(const SigmoidTables& t, float x) {
+  if (!(x > -kMaxX)) return 0.0f;  // NaN lands here too
+  if (x >= kMaxX) return 1.0f;
+  return Lookup(t.sigmoid, x);
+}
+
+inline float LogSigmoid(const SigmoidTables& t, float x) {
+  if (!(x > -kMaxX)) return x;  // log sigma(x) ~ x there (and NaN stays NaN)
+  if (x >= kMaxX) return 0.0f;
+  return Lookup(t.log_sigmoid, x);
+}
+
+}  // namespace
+
+std::string_view TrainModeName(TrainMode mode) {
+  return mode == TrainMode::kOneVsAll ? "1vsall" : "negative";
+}
+
+Result<TrainMode> ParseTrainMode(std::string_view name) {
+  if (name == "negative" || name == "negative_sampling" || name == "ns") {
+    return TrainMode::kNegativeSampling;
+  }
+  if (name == "1vsall" || name == "1-vs-all" || name == "onevsall") return TrainMode::kOneVsAll;
+  return Status::InvalidArgument("unknown training mode '" + std::string(name) +
+                                 "' (expected negative or 1vsall)");
+}
+
+namespace {
+// Ids are < 2^32 - 1 (Model::Create), so this triple never occurs.
+constexpr Triple kEmptySlot{UINT32_MAX, UINT32_MAX, UINT32_MAX};
+}  // namespace
+
+void TripleSetFilter::Add(const Triple& x) {
+  if (2 * (count_ + 1) > slots_.size()) Grow();
+  const size_t mask = slots_.size() - 1;
+  for (size_t i = TripleHash{}(x) & mask;; i = (i + 1) & mask) {
+    if (slots_[i] == x) return;
+    if (slots_[i] == kEmptySlot) {
+      slots_[i] = x;
+      ++count_;
+      return;
+    }
+  }
+}
+
+bool TripleSetFilter::IsKnown(const Triple& x) const {
+  if (slots_.empty()) return false;
+  const size_t mask = slots_.size() - 1;
+  for (size_t i = TripleHash{}(x) & mask;; i = (i + 1) & mask) {
+    if (slots_[i] == x) return true;
+    if (slots_[i] == kEmptySlot) return false;
+  }
+}
+
+void TripleSetFilter::Grow() {
+  std::vector<Triple> old = std::move(slots_);
+  slots_.assign(old.empty() ? 16 : 2 * old.size(), kEmptySlot);
+  count_ = 0;
+  for (const Triple& x : old) {
+    if (!(x == kEmptySlot)) Add(x);
+  }
+}
+
+void AdaGradState::Resize(const Model& model) {
+  dim_ = model.dim();
+  entities_.resize(model.num_entities() * dim_, 0.0f);
+  relations_.resize(model.num_relations() * dim_, 0.0f);
+}
+
+void SgdWorker::EnsureScratch(const Model& model, size_t batch) {
+  const uint32_t d = model.dim();
+  if (dim_ != d) {
+    dim_ = d;
+    dh_.assign(d, 0.0f);
+    dr_.assign(d, 0.0f);
+    dt_.assign(d, 0.0f);
+  }
+  if (batch > 0) {
+    const size_t q = 2 * batch;
+    if (queries_.size() < q * d) queries_.resize(q * d);
+    if (dqueries_.size() < q * d) dqueries_.resize(q * d);
+    if (scores_.size() < q * model.num_entities()) scores_.resize(q * model.num_entities());
+    const size_t dense = (model.num_entities() + model.num_relations()) * d;
+    if (dentities_.size() < dense) dentities_.resize(dense);
+  }
+}
+
+namespace {
+inline void PrefetchRow(const float* row, uint32_t dim) {
+  const char* p = reinterpret_cast<const char*>(row);
+  for (size_t off = 0; off < size_t{dim} * sizeof(float); off += 64) __builtin_prefetch(p + off, 1);
+}
+}  // namespace
+
+void SgdWorker::Prefetch(const Triple& x, const Model& m, AdaGradState* g) {
+  const uint32_t d = m.dim();
+  PrefetchRow(m.entity(x.h), d);
+  PrefetchRow(m.entity(x.t), d);
+  PrefetchRow(g->entity(x.h), d);
+  PrefetchRow(g->entity(x.t), d);
+}
+
+double SgdWorker::UpdateTriple(const SgdOptions& o, const Triple& x, float y, Model* m,
+                               AdaGradState* g) {
+  static const SigmoidTables& tables = Tables();
+  const uint32_t d = m->dim(), rd = m->real_dims();
+  // Hogwild: these rows may be written by other workers at the same time.
+  float* h = m->entity(x.h);
+  float* r = m->relation(x.r);
+  float* t = m->entity(x.t);
+  kernels::HeadQuery(r, t, d, rd, dh_.data());      // df/dh
+  kernels::TailQuery(h, r, d, rd, dt_.data());      // df/dt
+  kernels::RelationQuery(h, t, d, rd, dr_.data());  // df/dr
+  const float f = kernels::Dot(h, dh_.data(), d);
+  const float z = y * f;
+  // d(-log sigma(z))/df = -y sigma(-z).
+  const float scale = -y * Sigmoid(tables, -z);
+  kernels::AdaGradUpdate(h, g->entity(x.h), dh_.data(), scale, o.l2, o.learning_rate,
+                         o.adagrad_eps, d);
+  kernels::AdaGradUpdate(t, g->entity(x.t), dt_.data(), scale, o.l2, o.learning_rate,
+                         o.adagrad_eps, d);
+  kernels::AdaGradUpdate(r, g->relation(x.r), dr_.data(), scale, o.l2, o.learning_rate,
+                         o.adagrad_eps, d);
+  return -static_cast<double>(LogSigmoid(tables, z));
+}
+
+Triple SgdWorker::SampleNegative(const SgdOptions& o, const TripleFilter* known,
+                                 const Triple& pos, uint32_t ne, uint32_t nr) {
+  Triple neg = pos;
+  for (int attempt = 0; attempt < 10; ++attempt) {
+    neg = pos;
+    const uint64_t bits = rng_.Next();
+    if (o.corrupt_relations && nr > 1 && (bits >> 32) % 3 == 0) {
+      neg.r = rng_.Uniform(nr);
+    } else if (bits & 1) {
+      neg.h = rng_.Uniform(ne);
+    } else {
+      neg.t = rng_.Uniform(ne);
+    }
+    if (known == nullptr || !known->IsKnown(neg)) return neg;
+  }
+  // Rare (a densely known neighbourhood): scan the slots from a random
+  // offset for any unknown corruption.
+  const uint32_t start = rng_.Uniform(ne);
+  for (int slot = 0; slot < 3; ++slot) {
+    if (slot == 2 && !o.corrupt_relations) break;
+    const uint32_t n = slot == 2 ? nr : ne;
+    for (uint32_t i = 0; i < n; ++i) {
+      Triple c = pos;
+      const uint32_t id = (start + i) % n;
+      (slot == 0 ? c.t : slot == 1 ? c.h : c.r) = id;
+      if (!known->IsKnown(c)) return c;
+    }
+  }
+  return neg;  // every corruption is known: the last draw
+}
+
+StepStats SgdWorker::Step(const SgdOptions& o, const TripleFilter* known, const Triple* positives,
+                          size_t n, Model* m, AdaGradState* g) {
+  if (o.mode == TrainMode::kOneVsAll) {
+    EnsureScratch(*m, n);
+    return StepOneVsAll(o, positives, n, m, g);
+  }
+  EnsureScratch(*m, 0);
+  StepStats stats;
+  const uint32_t ne = static_cast<uint32_t>(m->num_entities());
+  const uint32_t nr = static_cast<uint32_t>(m->num_relations());
+  const bool filter = o.filter_negatives && known != nullptr;
+  group_.resize(size_t{o.negatives} + 1);
+  for (size_t i = 0; i < n; ++i) {
+    const Triple& pos = positives[i];
+    group_[0] = pos;
+    for (uint32_t k = 1; k <= o.negatives; ++k) {
+      group_[k] = SampleNegative(o, filter ? known : nullptr, pos, ne, nr);
+    }
+    for (size_t k = 0; k < group_.size(); ++k) {
+      // The next triple's new rows are likely out of cache: fetch them while
+      // this one computes.
+      if (k + 1 < group_.size()) Prefetch(group_[k + 1], *m, g);
+      stats.loss += UpdateTriple(o, group_[k], k == 0 ? 1.0f : -1.0f, m, g);
+    }
+    stats.updates += 1 + o.negatives;
+    ++stats.positives;
+  }
+  return stats;
+}
+
+StepStats SgdWorker::StepOneVsAll(const SgdOptions& o, const Triple* positives, size_t n, Model* m,
+                                  AdaGradState* g) {
+  StepStats stats;
+  if (n == 0) return stats;
+  const uint32_t d = m->dim(), rd = m->real_dims();
+  const size_t ne = m->num_entities(), nr = m->num_relations();
+  const size_t q = 2 * n;
+  float* Q = queries_.data();
+  float* S = scores_.data();
+  float* dQ = dqueries_.data();
+  float* dE = dentities_.data();
+  float* dR = dE + ne * d;
+  // Rows 0..n-1: tail queries q = v_h^T W_r; rows n..2n-1: head queries W_r v_t.
+  for (size_t i = 0; i < n; ++i) {
+    const Triple& x = positives[i];
+    kernels::TailQuery(m->entity(x.h), m->relation(x.r), d, rd, Q + i * d);
+    kernels::HeadQuery(m->relation(x.r), m->entity(x.t), d, rd, Q + (n + i) * d);
+  }
+  kernels::GemmNT(Q, m->entity_table(), q, ne, d, S);
+  // Softmax cross-entropy per query, mean over the batch: S becomes dL/dS.
+  const float inv_q = 1.0f / static_cast<float>(q);
+  for (size_t i = 0; i < q; ++i) {
+    float* s = S + i * ne;
+    const uint32_t answer = i < n ? positives[i].t : positives[i - n].h;
+    float mx = -std::numeric_limits<float>::infinity();
+    for (size_t e = 0; e < ne; ++e) mx = std::max(mx, s[e]);
+    double sum = 0;
+    for (size_t e = 0; e < ne; ++e) {
+      s[e] = std::exp(s[e] - mx);
+      sum += s[e];
+    }
+    const float target = s[answer];
+    stats.loss += std::log(sum) - std::log(static_cast<double>(target));
+    const float norm = static_cast<float>(inv_q / sum);
+    for (size_t e = 0; e < ne; ++e) s[e] *= norm;
+    s[answer] -= inv_q;
+  }
+  kernels::GemmTN(S, Q, ne, d, q, dE);                 // dL/dE through the candidates
+  kernels::GemmNN(S, m->entity_table(), q, d, ne, dQ);  // dL/dQ
+  std::fill(dR, dR + nr * d, 0.0f);
+  const float l2 = o.l2 * inv_q;
+  for (size_t i = 0; i < n; ++i) {
+    const Triple& x = positives[i];
+    const float* h = m->entity(x.h);
+    const float* r = m->relation(x.r);
+    const float* t = m->entity(x.t);
+    kernels::TailQueryBackward(h, r, dQ + i * d, d, rd, dE + size_t{x.h} * d, dR + size_t{x.r} * d);
+    kernels::HeadQueryBackward(r, t, dQ + (n + i) * d, d, rd, dR + size_t{x.r} * d,
+                               dE + size_t{x.t} * d);
+    // L2 on the rows this positive touches (twice: one per query).
+    for (uint32_t j = 0; j < d; ++j) {
+      dE[size_t{x.h} * d + j] += 2 * l2 * h[j];
+      dE[size_t{x.t} * d + j] += 2 * l2 * t[j];
+      dR[size_t{x.r} * d + j] += 2 * l2 * r[j];
+    }
+  }
+  // Hogwild: the dense update races with other workers' updates.
+  kernels::AdaGradUpdate(m->entity_table(), g->entity_table(), dE, 1.0f, 0.0f, o.learning_rate,
+                         o.adagrad_eps, ne * d);
+  if (nr > 0) {
+    kernels::AdaGradUpdate(m->relation_table(), g->relation(0), dR, 1.0f, 0.0f, o.learning_rate,
+                           o.adagrad_eps, nr * d);
+  }
+  stats.updates = q;
+  stats.positives = n;
+  return stats;
+}
+
+}  // namespace robocse

@@ -1,0 +1,440 @@
+// The online trainer against a real Store in a temporary folder.
+#include <unistd.h>
+
+#include <array>
+#include <atomic>
+#include <catch2/catch.hpp>
+#include <chrono>
+#include <filesystem>
+#include <map>
+#include <memory>
+#include <mutex>
+#include <random>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "robocse/eval.h"
+#include "robocse/online.h"
+#include "robocse/snapshot.h"
+#include "robocse/store.h"
+#include "robocse/train.h"
+
+namespace {
+
+using namespace robocse;
+using Names = std::array<std::string, 3>;
+
+class TempDir {
+ public:
+  TempDir() {
+    std::random_device rd;
+    std::string name = "robocse_online_";
+    name.append(std::to_string(::getpid())).append("_").append(std::to_string(rd()));
+    path_ = (std::filesystem::temp_directory_path() / name).string();
+    std::filesystem::create_directories(path_);
+  }
+  ~TempDir() {
+    std::error_code ec;
+    std::filesystem::remove_all(path_, ec);
+  }
+  std::string db() const { return path_ + "/db"; }
+
+ private:
+  std::string path_;
+};
+
+std::unique_ptr<Store> OpenStore(const TempDir& dir) {
+  auto s = Store::Open(dir.db(), StoreOptions{});
+  REQUIRE(s.ok());
+  return std::move(*s);
+}
+
+// A dataset file as name triples.
+std::vector<Names> ReadNames(const std::string& file) {
+  Vocabulary e, r;
+  auto f = ReadTripleFile(std::string(ROBOCSE_DATA_DIR) + "/" + file, &e, &r, UnknownNames::kAdd);
+  REQUIRE(f.ok());
+  std::vector<Names> out;
+  for (const Triple& x : f->triples) out.push_back({e.Name(x.h), r.Name(x.r), e.Name(x.t)});
+  return out;
+}
+
+Seq Observe(Store* store, const std::vector<Names>& triples, size_t begin, size_t end) {
+  ObserveBatch b;
+  b.triples.assign(triples.begin() + static_cast<long>(begin), triples.begin() + static_cast<long>(end));
+  auto r = store->Observe(b);
+  REQUIRE(r.ok());
+  return r->last_seq;
+}
+
+// Filtered MRR (head + tail) of a model over `entities`/`relations` on
+// `test`, filtered by `known`; name triples outside the vocabularies skipped.
+double Mrr(const Model& model, const Vocabulary& entities, const Vocabulary& relations,
+           const std::vector<Names>& test, const std::vector<Names>& known_names) {
+  auto map = [&](const Names& n, Triple* x) {
+    auto h = entities.Find(n[0]), r = relations.Find(n[1]), t = entities.Find(n[2]);
+    if (!h || !r || !t) return false;
+    *x = {*h, *r, *t};
+    return true;
+  };
+  KnownTriples known;
+  std::vector<Triple> ids;
+  Triple x;
+  for (const auto& n : known_names) {
+    if (map(n, &x)) known.Add(x);
+  }
+  for (const auto& n : test) {
+    if (map(n, &x)) ids.push_back(x);
+  }
+  RankingOptions ro;
+  ro.relations = false;
+  return EvaluateRanking(model, ids, known, ro).overall.mrr();
+}
+
+// Publishing as the daemon does: persist in the store, then serve.
+struct Published {
+  Store* store = nullptr;
+  std::mutex mu;
+  std::shared_ptr<const Snapshot> latest;
+  std::vector<uint64_t> handed_versions;  // meta().version of what the trainer handed over
+  uint64_t version = 0;
+  int calls = 0;
+  OnlineTrainer::PublishFn Fn() {
+    return [this](std::shared_ptr<const Snapshot> s) -> Result<uint64_t> {
+      std::lock_guard<std::mutex> l(mu);
+      handed_versions.push_back(s->meta().version);
+      const uint64_t v = ++version;
+      SnapshotMeta meta = s->meta();
+      meta.version = v;
+      auto snap = std::make_shared<const Snapshot>(meta, s->entities(), s->relations(), s->model());
+      ROBOCSE_RETURN_IF_ERROR(store->PutSnapshot(v, EncodeSnapshot(*snap), meta.trained_through_seq));
+      latest = std::move(snap);
+      ++calls;
+      return v;
+    };
+  }
+  std::shared_ptr<const Snapshot> Latest() {
+    std::lock_guard<std::mutex> l(mu);
+    return latest;
+  }
+};
+
+OnlineTrainerOptions SmallOptions() {
+  OnlineTrainerOptions o;
+  o.initial.model.dim = 32;
+  o.initial.epochs = 40;
+  o.initial.batch_size = 128;
+  o.batch_size = 128;
+  o.publish_every_seconds = 0;
+  o.cpu_share = 1.0;
+  return o;
+}
+
+template <typename Pred>
+bool WaitFor(Pred pred, double seconds) {
+  const auto deadline = std::chrono::steady_clock::now() + std::chrono::duration<double>(seconds);
+  while (std::chrono::steady_clock::now() < deadline) {
+    if (pred()) return true;
+    std::this_thread::sleep_for(std::chrono::milliseconds(5));
+  }
+  return pred();
+}
+
+TEST_CASE("online: first start with data and no model trains a full pass before the first publish",
+          "[online]") {
+  TempDir dir;
+  auto store = OpenStore(dir);
+  const auto train = ReadNames("robocse-thor-u/train.txt");
+  Observe(store.get(), train, 0, 800);
+  Observe(store.get(), train, 800, train.size());
+  Published pub;
+  pub.store = store.get();
+  OnlineTrainerOptions o = SmallOptions();
+  OnlineTrainer trainer(store.get(), o, pub.Fn());
+  REQUIRE(trainer.RunUntilCaughtUp().ok());
+  const OnlineStats st = trainer.Stats();
+  CHECK(st.initial_pass_done);
+  CHECK(st.initial_pass_updates == uint64_t{o.initial.epochs} * train.size() * (1 + o.sgd.negatives));
+  CHECK(st.steps == 0);  // nothing arrived after the pass
+  REQUIRE(pub.calls == 1);
+  auto snap = pub.Latest();
+  CHECK(snap->meta().trained_through_seq == store->last_seq());
+  CHECK(snap->meta().training_steps == st.initial_pass_updates);
+  CHECK(snap->entities() == store->Entities());
+  CHECK(store->trained_through_seq() == store->last_seq());
+  const double mrr = Mrr(snap->model(), snap->entities(), snap->relations(),
+                         ReadNames("robocse-thor-u/test.txt"), ReadNames("robocse-thor-u/gt.txt"));
+  CHECK(mrr > 0.25);  // random is about 0.03
+}
+
+TEST_CASE("online: streaming observations reaches offline quality on the same data", "[online]") {
+  TempDir dir;
+  auto store = OpenStore(dir);
+  const auto train = ReadNames("robocse-thor-u/train.txt");
+  const auto test = ReadNames("robocse-thor-u/test.txt");
+  const auto gt = ReadNames("robocse-thor-u/gt.txt");
+  Published pub;
+  pub.store = store.get();
+  OnlineTrainerOptions o = SmallOptions();
+  o.publish_every_seconds = 0.05;
+  // Streaming from an empty store (no initial pass): fewer passes per fresh
+  // observation and more replay than the defaults overfit thor-u less.
+  o.fresh_passes = 10;
+  o.replay_ratio = 4;
+  o.idle_epochs = 0;
+  OnlineTrainer trainer(store.get(), o, pub.Fn());
+  REQUIRE(trainer.Start().ok());
+  for (size_t i = 0; i < train.size(); i += 100) {
+    trainer.NoteAcknowledged(Observe(store.get(), train, i, std::min(train.size(), i + 100)));
+  }
+  REQUIRE(WaitFor(
+      [&] {
+        OnlineStats s = trainer.Stats();
+        return s.served_through_seq == store->last_seq() && s.caught_up && s.lag_observations == 0;
+      },
+      120));
+  trainer.Stop();
+  const OnlineStats st = trainer.Stats();
+  CHECK_FALSE(st.running);
+  CHECK(st.errors == 0);
+  CHECK_FALSE(st.initial_pass_done);  // the store was empty at start
+  CHECK(st.first_pass_positives == train.size());
+  CHECK(st.fresh_positives == train.size() * o.fresh_passes);
+  CHECK(st.ack_to_served.samples >= 1);
+  CHECK(st.ack_to_served.p99_seconds > 0);
+  CHECK(st.ack_to_served.p99_seconds <= st.ack_to_served.max_seconds);
+  auto snap = pub.Latest();
+  const double online = Mrr(snap->model(), snap->entities(), snap->relations(), test, gt);
+
+  // Offline training on the same triples, same model size and epochs.
+  Vocabulary e, r;
+  std::vector<Triple> ids;
+  for (const auto& n : train) ids.push_back({e.Add(n[0]), r.Add(n[1]), e.Add(n[2])});
+  TrainOptions to = o.initial;
+  auto off = TrainOffline(ids, {}, nullptr, e.size(), r.size(), to);
+  REQUIRE(off.ok());
+  const double offline = Mrr(off->model, e, r, test, gt);
+  INFO("online MRR " << online << " offline MRR " << offline);
+  WARN("streamed online MRR " << online << ", offline MRR " << offline);
+  // Measured 0.94..1.01 x offline over repeated runs (the interleaving of
+  // ingest and steps varies); 0.9 keeps the test stable.
+  CHECK(online >= 0.9 * offline);
+}
+
+TEST_CASE("online: a new entity observed once is in the next snapshot and answerable", "[online]") {
+  TempDir dir;
+  auto store = OpenStore(dir);
+  const auto train = ReadNames("robocse-thor-u/train.txt");
+  Observe(store.get(), train, 0, train.size());
+  Published pub;
+  pub.store = store.get();
+  OnlineTrainerOptions o = SmallOptions();
+  o.publish_every_seconds = 0.02;
+  OnlineTrainer trainer(store.get(), o, pub.Fn());
+  REQUIRE(trainer.Start().ok());
+  REQUIRE(WaitFor([&] { return pub.Latest() != nullptr; }, 60));
+  const uint64_t before = pub.Latest()->meta().version;
+  CHECK_FALSE(pub.Latest()->entities().Find("SpaceMug.o").has_value());
+
+  // Pick a (relation, tail) with many known heads: the new object's neighbours.
+  std::map<std::pair<std::string, std::string>, int> heads;
+  for (const auto& n : train) ++heads[{n[1], n[2]}];
+  auto best = std::max_element(heads.begin(), heads.end(),
+                               [](const auto& a, const auto& b) { return a.second < b.second; });
+  const std::string rel = best->first.first, tail = best->first.second;
+  ObserveBatch b;
+  b.triples.push_back({"SpaceMug.o", rel, tail});
+  auto r = store->Observe(b);
+  REQUIRE(r.ok());
+  trainer.NoteAcknowledged(r->last_seq);
+  // The first snapshot whose trained-through covers the observation has it.
+  REQUIRE(WaitFor([&] { return trainer.Stats().served_through_seq >= r->last_seq; }, 30));
+  auto snap = pub.Latest();
+  CHECK(snap->meta().version > before);
+  auto id = snap->entities().Find("SpaceMug.o");
+  REQUIRE(id.has_value());
+  CHECK(snap->model().num_entities() == snap->entities().size());
+  CHECK(trainer.Stats().neighbour_inits >= 1);
+  // Answerable: for (?, rel, tail), with the other known heads filtered out,
+  // the new object ranks in the top tenth.
+  const auto rid = *snap->relations().Find(rel);
+  const auto tid = *snap->entities().Find(tail);
+  std::vector<float> scores(snap->model().num_entities());
+  snap->model().ScoreHeads(rid, tid, scores.data());
+  auto top = TopK(scores.data(), scores.size(), scores.size() / 10, [&](uint32_t e) {
+    return e != *id && store->IsKnown({e, rid, tid});
+  });
+  bool found = false;
+  for (const auto& s : top) found |= s.id == *id;
+  CHECK(found);
+  trainer.Stop();
+  trainer.Stop();  // idempotent
+}
+
+TEST_CASE("online: restart resumes from the newest persisted snapshot and its seq", "[online]") {
+  TempDir dir;
+  const auto train = ReadNames("robocse-thor-u/train.txt");
+  uint64_t version = 0, steps = 0;
+  Seq through = 0;
+  {
+    auto store = OpenStore(dir);
+    Observe(store.get(), train, 0, 1000);
+    Published pub;
+    pub.store = store.get();
+    OnlineTrainer trainer(store.get(), SmallOptions(), pub.Fn());
+    REQUIRE(trainer.RunUntilCaughtUp().ok());
+    Observe(store.get(), train, 1000, 1200);
+    REQUIRE(trainer.RunUntilCaughtUp().ok());
+    version = pub.Latest()->meta().version;
+    steps = pub.Latest()->meta().training_steps;
+    through = pub.Latest()->meta().trained_through_seq;
+    CHECK(through == 1200);
+    CHECK(pub.handed_versions.back() == version);  // the trainer numbers on from the callback
+  }
+  auto store = OpenStore(dir);
+  CHECK(store->trained_through_seq() == through);
+  auto versions = store->SnapshotVersions();
+  REQUIRE(!versions.empty());
+  REQUIRE(versions.back() == version);
+  auto bytes = store->GetSnapshot(versions.back());
+  REQUIRE(bytes.ok());
+  auto snap = DecodeSnapshot(*bytes);
+  REQUIRE(snap.ok());
+  Observe(store.get(), train, 1200, 1250);
+  Published pub;
+  pub.store = store.get();
+  pub.version = version;
+  OnlineTrainer trainer(store.get(), SmallOptions(), pub.Fn(), *snap);
+  REQUIRE(trainer.RunUntilCaughtUp().ok());
+  const OnlineStats st = trainer.Stats();
+  CHECK_FALSE(st.initial_pass_done);
+  CHECK(st.first_pass_positives == 50);  // only what came after the snapshot
+  CHECK(st.trained_through_seq == 1250);
+  REQUIRE(pub.calls == 1);
+  CHECK(pub.handed_versions.back() == version + 1);
+  CHECK(pub.Latest()->meta().training_steps == steps + st.sgd_updates);
+  // The resumed model keeps what it knew: its rows for old entities start
+  // from the snapshot's (same ids, same names).
+  CHECK(pub.Latest()->entities().Name(0) == (*snap)->entities().Name(0));
+}
+
+TEST_CASE("online: replay mix follows the ratio and the weighting", "[online]") {
+  const auto train = ReadNames("robocse-thor-u/train.txt");
+  for (auto weighting : {ReplayWeighting::kByObservation, ReplayWeighting::kByUniqueTriple}) {
+    for (double ratio : {0.0, 2.0}) {
+      TempDir dir;
+      auto store = OpenStore(dir);
+      OnlineTrainerOptions o = SmallOptions();
+      o.replay_ratio = ratio;
+      o.replay_weighting = weighting;
+      o.fresh_passes = 3;
+      Published pub;
+      pub.store = store.get();
+      OnlineTrainer trainer(store.get(), o, pub.Fn());
+      REQUIRE(trainer.RunUntilCaughtUp().ok());  // prepared on an empty store: no initial pass
+      CHECK(pub.calls == 0);
+      Observe(store.get(), train, 0, 600);
+      Observe(store.get(), train, 0, 100);  // repeated observations
+      REQUIRE(trainer.RunUntilCaughtUp().ok());
+      const OnlineStats st = trainer.Stats();
+      CHECK(st.first_pass_positives == 700);
+      CHECK(st.fresh_positives == 2100);
+      if (ratio == 0) {
+        CHECK(st.replay_positives == 0);
+      } else {
+        const double mixed = static_cast<double>(st.replay_positives - st.consolidation_positives);
+        CHECK(mixed > 2100 * 2 * 0.95);
+        CHECK(mixed < 2100 * 2 * 1.05);
+        // Then consolidation: idle_epochs x the history, in whole steps.
+        const double history = weighting == ReplayWeighting::kByUniqueTriple
+                                   ? static_cast<double>(store->num_unique_triples())
+                                   : static_cast<double>(store->last_seq());
+        CHECK(st.consolidation_positives >= o.idle_epochs * history);
+        CHECK(st.consolidation_positives < o.idle_epochs * history + 4 * o.batch_size * (1 + ratio));
+      }
+      CHECK(st.sgd_updates == (st.fresh_positives + st.replay_positives) * (1 + o.sgd.negatives));
+    }
+  }
+}
+
+TEST_CASE("online: the trainer backs off while the query queue is deep", "[online]") {
+  TempDir dir;
+  auto store = OpenStore(dir);
+  const auto train = ReadNames("robocse-thor-u/train.txt");
+  std::atomic<size_t> depth{100};
+  OnlineTrainerOptions o = SmallOptions();
+  o.backoff_queue_depth = 4;
+  o.max_backoff_ms = 1000000;
+  Published pub;
+  pub.store = store.get();
+  OnlineTrainer trainer(store.get(), o, pub.Fn(), nullptr, [&] { return depth.load(); });
+  REQUIRE(trainer.Start().ok());
+  REQUIRE(WaitFor([&] { return trainer.Stats().prepared; }, 10));
+  Observe(store.get(), train, 0, 300);
+  std::this_thread::sleep_for(std::chrono::milliseconds(200));
+  OnlineStats st = trainer.Stats();
+  CHECK(st.steps == 0);
+  CHECK(st.backoffs > 10);
+  depth = 0;
+  REQUIRE(WaitFor([&] { return trainer.Stats().trained_through_seq == 300; }, 30));
+  CHECK(trainer.Stats().steps > 0);
+}
+
+TEST_CASE("online: cpu_share bounds the trainer's duty cycle", "[online]") {
+  TempDir dir;
+  auto store = OpenStore(dir);
+  const auto train = ReadNames("robocse-thor-u/train.txt");
+  OnlineTrainerOptions o = SmallOptions();
+  o.cpu_share = 0.25;
+  o.fresh_passes = 1000;  // more work than the test waits for
+  o.catch_up_lag_seconds = 0;
+  Published pub;
+  pub.store = store.get();
+  OnlineTrainer trainer(store.get(), o, pub.Fn());
+  REQUIRE(trainer.Start().ok());
+  REQUIRE(WaitFor([&] { return trainer.Stats().prepared; }, 10));
+  Observe(store.get(), train, 0, train.size());
+  REQUIRE(WaitFor([&] { return trainer.Stats().steps >= 20; }, 30));
+  trainer.Stop();
+  const OnlineStats st = trainer.Stats();
+  // Each step of t seconds is followed by 3t of sleep.
+  CHECK(st.throttled_seconds >= 2.5 * st.train_seconds);
+  CHECK(st.throttled_seconds <= 5.0 * st.train_seconds);  // sleeps overshoot a little
+  CHECK(st.updates_per_second > 0);
+  CHECK(st.fresh_fraction == Approx(1.0 / 3.0).margin(0.05));
+  CHECK(st.loss > 0);
+}
+
+TEST_CASE("online: bad options are refused and Start is single", "[online]") {
+  TempDir dir;
+  auto store = OpenStore(dir);
+  auto bad = [&](auto edit) {
+    OnlineTrainerOptions o = SmallOptions();
+    edit(o);
+    OnlineTrainer t(store.get(), o, {});
+    CHECK(t.Start().code() == StatusCode::kInvalidArgument);
+    CHECK(t.RunUntilCaughtUp().code() == StatusCode::kInvalidArgument);
+  };
+  bad([](OnlineTrainerOptions& o) { o.cpu_share = 0; });
+  bad([](OnlineTrainerOptions& o) { o.cpu_share = 1.5; });
+  bad([](OnlineTrainerOptions& o) { o.fresh_passes = 0; });
+  bad([](OnlineTrainerOptions& o) { o.replay_ratio = -1; });
+  bad([](OnlineTrainerOptions& o) { o.batch_size = 0; });
+  bad([](OnlineTrainerOptions& o) { o.sgd.learning_rate = 0; });
+  bad([](OnlineTrainerOptions& o) { o.initial.model.dim = 3; });
+  CHECK(ParseReplayWeighting("unique").value() == ReplayWeighting::kByUniqueTriple);
+  CHECK(ParseReplayWeighting("observation").value() == ReplayWeighting::kByObservation);
+  CHECK_FALSE(ParseReplayWeighting("sometimes").ok());
+
+  OnlineTrainer t(store.get(), SmallOptions(), {});
+  REQUIRE(t.Start().ok());
+  CHECK(t.Start().code() == StatusCode::kNotReady);
+  CHECK(t.RunUntilCaughtUp().code() == StatusCode::kNotReady);
+  CHECK(t.Stats().running);
+  t.Stop();
+  t.Stop();
+  CHECK_FALSE(t.Stats().running);
+}
+
+}  // namespace

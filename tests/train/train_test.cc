@@ -1,0 +1,186 @@
+#include <catch2/catch.hpp>
+#include <cmath>
+
+#include "robocse/train.h"
+
+using namespace robocse;
+
+namespace {
+
+struct Data {
+  Vocabulary entities, relations;
+  std::vector<Triple> train, valid, test;
+  KnownTriples known;
+};
+
+// UMLS (135 entities, 46 relations), read from ROBOCSE_DATA_DIR.
+const Data& Umls() {
+  static Data* d = [] {
+    auto* x = new Data;
+    const std::string dir = std::string(ROBOCSE_DATA_DIR) + "/umls/";
+    auto tr = ReadTripleFile(dir + "train.txt", &x->entities, &x->relations, UnknownNames::kAdd);
+    auto va = ReadTripleFile(dir + "valid.txt", &x->entities, &x->relations, UnknownNames::kSkip);
+    auto te = ReadTripleFile(dir + "test.txt", &x->entities, &x->relations, UnknownNames::kSkip);
+    REQUIRE(tr.ok());
+    REQUIRE(va.ok());
+    REQUIRE(te.ok());
+    x->train = tr->triples;
+    x->valid = va->triples;
+    x->test = te->triples;
+    x->known.Add(x->train);
+    x->known.Add(x->valid);
+    x->known.Add(x->test);
+    return x;
+  }();
+  return *d;
+}
+
+TrainOptions SmallOptions() {
+  TrainOptions o;
+  o.model.dim = 32;
+  o.epochs = 15;
+  o.eval_every = 0;
+  o.seed = 7;
+  return o;
+}
+
+}  // namespace
+
+TEST_CASE("train options and modes are validated", "[train]") {
+  CHECK(ValidateTrainOptions(TrainOptions{}).ok());
+  TrainOptions o;
+  o.threads = 0;
+  CHECK(!ValidateTrainOptions(o).ok());
+  o = TrainOptions{};
+  o.sgd.learning_rate = -1;
+  CHECK(!ValidateTrainOptions(o).ok());
+  o = TrainOptions{};
+  o.sgd.negatives = 0;
+  CHECK(!ValidateTrainOptions(o).ok());
+  CHECK(*ParseTrainMode("1vsall") == TrainMode::kOneVsAll);
+  CHECK(*ParseTrainMode("negative") == TrainMode::kNegativeSampling);
+  CHECK(!ParseTrainMode("bogus").ok());
+  std::vector<Triple> bad = {{0, 0, 5}};
+  CHECK(TrainOffline(bad, {}, nullptr, 3, 1, SmallOptions()).status().code() ==
+        StatusCode::kInvalidArgument);
+}
+
+TEST_CASE("negatives are never known triples", "[train]") {
+  // Entities 0..4, relation 0, relation 1; the known set holds many corruptions.
+  TripleSetFilter known;
+  for (EntityId t = 0; t < 4; ++t) known.Add({0, 0, t});
+  for (EntityId h = 0; h < 4; ++h) known.Add({h, 0, 1});
+  SgdOptions o;
+  o.corrupt_relations = true;
+  SgdWorker w(3);
+  int relation_corruptions = 0;
+  for (int i = 0; i < 2000; ++i) {
+    Triple pos{0, 0, 1};
+    Triple neg = w.SampleNegative(o, &known, pos, 5, 2);
+    REQUIRE(!known.IsKnown(neg));
+    // Exactly one slot differs.
+    int diff = (neg.h != pos.h) + (neg.r != pos.r) + (neg.t != pos.t);
+    REQUIRE(diff == 1);
+    relation_corruptions += neg.r != pos.r;
+  }
+  CHECK(relation_corruptions > 300);
+  // Without a filter the corruption may hit a known triple.
+  bool hit = false;
+  for (int i = 0; i < 200 && !hit; ++i) hit = known.IsKnown(w.SampleNegative(o, nullptr, {0, 0, 1}, 5, 2));
+  CHECK(hit);
+}
+
+TEST_CASE("one step raises a positive's score and lowers the loss", "[train]") {
+  for (TrainMode mode : {TrainMode::kNegativeSampling, TrainMode::kOneVsAll}) {
+    ModelOptions mo;
+    mo.dim = 16;
+    auto m = Model::Create(mo, 10, 2, 1);
+    REQUIRE(m.ok());
+    AdaGradState g(*m);
+    SgdOptions o;
+    o.mode = mode;
+    o.negatives = 2;
+    o.learning_rate = 0.05f;
+    SgdWorker w(1);
+    Triple pos[2] = {{1, 0, 2}, {3, 1, 4}};
+    const float before = m->Score(pos[0]);
+    StepStats first = w.Step(o, nullptr, pos, 2, &*m, &g);
+    StepStats last;
+    for (int i = 0; i < 30; ++i) last = w.Step(o, nullptr, pos, 2, &*m, &g);
+    CHECK(m->Score(pos[0]) > before);
+    CHECK(last.loss < first.loss);
+    CHECK(first.positives == 2);
+    CHECK(first.updates == (mode == TrainMode::kOneVsAll ? 4u : 6u));
+  }
+}
+
+TEST_CASE("AdaGrad state grows with the model", "[train]") {
+  ModelOptions mo;
+  mo.dim = 4;
+  auto m = Model::Create(mo, 3, 1, 1);
+  AdaGradState g(*m);
+  g.entity(2)[3] = 5.0f;
+  m->Resize(6, 2, 1);
+  g.Resize(*m);
+  CHECK(g.num_entities() == 6);
+  CHECK(g.num_relations() == 2);
+  CHECK(g.entity(2)[3] == 5.0f);
+  CHECK(g.entity(5)[0] == 0.0f);
+}
+
+TEST_CASE("one thread with a fixed seed is bit-identical across runs", "[train]") {
+  const Data& d = Umls();
+  TrainOptions o = SmallOptions();
+  o.epochs = 2;
+  auto a = TrainOffline(d.train, {}, nullptr, d.entities.size(), d.relations.size(), o);
+  auto b = TrainOffline(d.train, {}, nullptr, d.entities.size(), d.relations.size(), o);
+  REQUIRE(a.ok());
+  REQUIRE(b.ok());
+  CHECK(a->model == b->model);
+  CHECK(a->training_steps == b->training_steps);
+  CHECK(a->training_steps == d.train.size() * 10 * 2);
+  o.seed = 8;
+  auto c = TrainOffline(d.train, {}, nullptr, d.entities.size(), d.relations.size(), o);
+  CHECK(!(a->model == c->model));
+}
+
+// The CI smoke test: train and evaluate on UMLS in seconds (also under ASan).
+TEST_CASE("smoke: UMLS trains to a filtered MRR well above random", "[train][smoke]") {
+  const Data& d = Umls();
+  for (uint32_t threads : {1u, 2u}) {
+    TrainOptions o = SmallOptions();
+    o.threads = threads;
+    o.eval_every = 5;
+    o.patience = 2;
+    std::vector<EpochProgress> seen;
+    auto r = TrainOffline(d.train, d.valid, &d.known, d.entities.size(), d.relations.size(), o,
+                          [&](const EpochProgress& p) { seen.push_back(p); });
+    REQUIRE(r.ok());
+    REQUIRE(!seen.empty());
+    CHECK(seen.back().updates_per_second > 0);
+    CHECK(r->best_valid_mrr > 0);
+    RankingOptions ro;
+    ro.relations = false;
+    double mrr = EvaluateRanking(r->model, d.test, d.known, ro).overall.mrr();
+    INFO("threads " << threads << " test filtered MRR " << mrr);
+    // Random ranking among 135 entities gives an MRR near 0.04.
+    CHECK(mrr > 0.5);
+  }
+}
+
+TEST_CASE("smoke: 1-vs-all training on UMLS", "[train][smoke]") {
+  const Data& d = Umls();
+  TrainOptions o = SmallOptions();
+  o.sgd.mode = TrainMode::kOneVsAll;
+  o.sgd.learning_rate = 0.1f;
+  o.sgd.l2 = 0.0f;
+  o.batch_size = 128;
+  o.epochs = 20;
+  auto r = TrainOffline(d.train, {}, nullptr, d.entities.size(), d.relations.size(), o);
+  REQUIRE(r.ok());
+  RankingOptions ro;
+  ro.relations = false;
+  double mrr = EvaluateRanking(r->model, d.test, d.known, ro).overall.mrr();
+  INFO("test filtered MRR " << mrr);
+  CHECK(mrr > 0.5);
+}
