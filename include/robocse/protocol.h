@@ -1,0 +1,269 @@
+// Protocol v1: the messages robocsed accepts and sends, their msgpack
+// encoding, and the validation of everything that comes from a client.
+// schemas/protocol.md is the wire definition; this header is its C++ form.
+//
+// One request is one msgpack map in one ZeroMQ frame; one reply likewise.
+// DecodeRequest() never throws, never reads past the buffer, refuses any
+// buffer that holds more (or less) than exactly one msgpack object, bounds
+// every allocation the decoder makes by DecodeLimits, and checks every field
+// (types, ranges, names, unknown fields) before a handler sees the request.
+//
+// Thread-safety: every function here is pure; the structs are values.
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <optional>
+#include <string>
+#include <string_view>
+#include <variant>
+#include <vector>
+
+#include "robocse/status.h"
+#include "robocse/triples.h"
+
+namespace robocse::protocol {
+
+// The protocol version a ping reports.
+inline constexpr int kProtocolVersion = 1;
+
+// Bounds applied while decoding a request. Every limit is checked before the
+// memory it guards is allocated.
+struct DecodeLimits {
+  // Largest request accepted, in bytes. A larger buffer gets too_large
+  // (the server's ZMQ_MAXMSGSIZE drops such a message before it gets here).
+  // Default: 64 MiB, room for a snapshot file of about 16M floats.
+  size_t max_message_bytes = size_t{64} << 20;
+  // Most triples in one observe or score request; more gets too_large.
+  // Default: 10000. Larger batches lengthen the time one worker is busy.
+  size_t max_batch_triples = 10000;
+  // Largest k of a query. Default: 1000.
+  uint32_t max_k = 1000;
+  // Longest string anywhere in a request, in bytes (names are further held
+  // to kMaxNameBytes). Default: 4096.
+  size_t max_string_bytes = 4096;
+};
+
+// The longest id, source, env and batch_id string, in bytes.
+inline constexpr size_t kMaxIdBytes = 256;
+
+enum class Op { kPing, kObserve, kQuery, kScore, kSnapshots, kExport, kRestore, kStats };
+inline constexpr int kOpCount = 8;
+
+// "ping", "observe", ... The view is static.
+std::string_view OpName(Op op);
+// The Op named `name`, or nullopt.
+std::optional<Op> OpFromName(std::string_view name);
+
+// A triple as a client names it.
+struct NamedTriple {
+  std::string h, r, t;
+  friend bool operator==(const NamedTriple&, const NamedTriple&) = default;
+};
+
+// Which slot of a query triple is to be completed.
+enum class Slot { kHead, kRelation, kTail };
+// "h", "r" or "t".
+std::string_view SlotName(Slot slot);
+
+struct PingRequest {
+  friend bool operator==(const PingRequest&, const PingRequest&) = default;
+};
+
+struct ObserveRequest {
+  std::vector<NamedTriple> triples;   // 1..max_batch_triples, names valid
+  std::string env;                    // "" when not sent
+  std::string source;                 // "" when not sent
+  std::optional<double> time;         // client's clock, seconds since the Unix epoch
+  // A client's id for this batch; a batch re-sent with the same
+  // (source, batch_id) is acknowledged again, not stored twice. An integer
+  // batch_id is carried as its decimal text, so 7 and "7" are the same id.
+  std::optional<std::string> batch_id;
+  friend bool operator==(const ObserveRequest&, const ObserveRequest&) = default;
+};
+
+struct QueryRequest {
+  // Exactly one of h, r, t is nullopt: the slot `missing`.
+  std::optional<std::string> h, r, t;
+  Slot missing = Slot::kTail;
+  uint32_t k = 10;                      // 1..max_k
+  std::optional<uint64_t> version;      // a retained snapshot; nullopt: the latest
+  bool exclude_known = false;           // drop completions already observed
+  friend bool operator==(const QueryRequest&, const QueryRequest&) = default;
+};
+
+struct ScoreRequest {
+  std::vector<NamedTriple> triples;     // 1..max_batch_triples
+  std::optional<uint64_t> version;
+  friend bool operator==(const ScoreRequest&, const ScoreRequest&) = default;
+};
+
+struct SnapshotsRequest {
+  friend bool operator==(const SnapshotsRequest&, const SnapshotsRequest&) = default;
+};
+
+struct ExportRequest {
+  std::optional<uint64_t> version;
+  friend bool operator==(const ExportRequest&, const ExportRequest&) = default;
+};
+
+struct RestoreRequest {
+  std::string data;                     // a whole snapshot file, bytes
+  friend bool operator==(const RestoreRequest&, const RestoreRequest&) = default;
+};
+
+struct StatsRequest {
+  friend bool operator==(const StatsRequest&, const StatsRequest&) = default;
+};
+
+using RequestBody = std::variant<PingRequest, ObserveRequest, QueryRequest, ScoreRequest,
+                                 SnapshotsRequest, ExportRequest, RestoreRequest, StatsRequest>;
+
+struct Request {
+  // The request's `id` exactly as its msgpack encoding came (a nil, bool,
+  // number, or string of at most kMaxIdBytes), echoed verbatim into the
+  // reply; empty when the request had none.
+  std::string id;
+  RequestBody body;
+  Op op() const { return static_cast<Op>(body.index()); }
+  friend bool operator==(const Request&, const Request&) = default;
+};
+
+// Decodes and validates one request from `data[0, size)`.
+// On success fills *request and returns OK. On failure returns
+// InvalidArgument (not msgpack, trailing bytes, wrong type, missing or
+// unknown field, value out of range, invalid name), TooLarge (over a
+// DecodeLimits bound) or UnknownOp, with a message naming the field; then
+// request->id still holds the id when the request was a map with a valid
+// id, so that the error reply can echo it. Never throws.
+Status DecodeRequest(const char* data, size_t size, const DecodeLimits& limits, Request* request);
+
+// The msgpack encoding of `request`, as a client sends it. Throws only
+// std::bad_alloc. `request.id` must be empty or one encoded msgpack value.
+std::string EncodeRequest(const Request& request);
+
+// ---- Replies ---------------------------------------------------------------
+
+struct PingReply {
+  std::string server;                   // "robocsed <software version>"
+  std::optional<uint64_t> version;      // latest snapshot version; nullopt before the first
+};
+
+struct ObserveReply {
+  uint64_t accepted = 0;                // triples in the batch
+  Seq seq = 0;                          // sequence number of the batch's last observation
+  bool duplicate = false;               // the (source, batch_id) had been stored before
+};
+
+struct Completion {
+  std::string name;
+  float score = 0;                      // f(h, r, t) of the completed triple
+  float confidence = 0;                 // sigmoid(score), see schemas/query.reply.json
+};
+
+struct QueryReply {
+  uint64_t version = 0;
+  Slot missing = Slot::kTail;
+  std::vector<Completion> results;      // best first, at most k
+};
+
+struct ScoreReply {
+  uint64_t version = 0;
+  std::vector<float> scores;            // one per requested triple, in order
+  std::vector<float> confidences;       // sigmoid(scores[i])
+};
+
+struct SnapshotInfo {
+  uint64_t version = 0;
+  int64_t created_unix_ms = 0;
+  Seq trained_through_seq = 0;
+  uint64_t entities = 0;
+  uint64_t relations = 0;
+  uint32_t dim = 0;
+  uint64_t steps = 0;
+  std::optional<double> loss;
+};
+
+struct SnapshotsReply {
+  std::optional<uint64_t> latest;
+  std::vector<SnapshotInfo> snapshots;  // oldest first
+};
+
+struct ExportReply {
+  uint64_t version = 0;
+  std::string data;                     // the snapshot file's bytes
+};
+
+struct RestoreReply {
+  uint64_t version = 0;                 // the version the file was published as
+};
+
+// Per-op request counters and latency percentiles, over the daemon's life.
+struct OpStats {
+  Op op = Op::kPing;
+  uint64_t requests = 0;
+  uint64_t errors = 0;
+  double p50_ms = 0, p90_ms = 0, p99_ms = 0;
+};
+
+// The online trainer's state, when one runs (robocse/online.h).
+struct TrainingStats {
+  bool running = false;                 // the trainer thread is alive
+  bool caught_up = false;               // nothing pending: every observation trained and consolidated
+  uint64_t steps = 0;                   // since the daemon started
+  uint64_t sgd_updates = 0;
+  double steps_per_s = 0;               // recent
+  double updates_per_s = 0;             // recent
+  double loss = 0;                      // recent mean loss per update
+  double fresh_fraction = 0;            // fresh / (fresh + replayed) positives
+  Seq trained_through_seq = 0;          // every observation up to it had its first pass
+  Seq served_through_seq = 0;           // trained-through seq of the newest served snapshot
+  uint64_t lag_observations = 0;        // newest acknowledged seq - served_through_seq
+  double lag_s = 0;                     // age of the oldest acknowledged observation not yet served
+  double ack_to_served_p50_s = 0;       // acknowledgement to the first snapshot trained on it
+  double ack_to_served_p99_s = 0;
+  uint64_t publishes = 0;
+  uint64_t backoffs = 0;                // steps deferred for a deep request queue
+  uint64_t errors = 0;
+  std::string last_error;               // "" when none
+};
+
+struct StatsReply {
+  uint64_t entities = 0;
+  uint64_t relations = 0;
+  uint64_t observations = 0;            // every observation stored (the last seq)
+  uint64_t unique_triples = 0;
+  std::optional<uint64_t> version;      // latest snapshot
+  uint64_t snapshots_retained = 0;
+  double uptime_s = 0;
+  double ingest_per_s = 0;              // observations per second over the daemon's life
+  uint64_t in_flight = 0;               // requests being handled or queued for a worker
+  uint32_t workers = 0;
+  uint64_t training_steps = 0;          // of the latest snapshot
+  std::optional<double> training_loss;  // of the latest snapshot
+  uint64_t rss_bytes = 0;               // resident memory of the process
+  uint64_t model_bytes = 0;             // parameters of the retained snapshots
+  std::optional<TrainingStats> training;  // nullopt when no trainer runs
+  std::vector<OpStats> ops;
+};
+
+// The encodings of the replies. `id` is Request::id (possibly empty).
+// Each returns one msgpack map with ok = true. They throw only std::bad_alloc.
+std::string EncodePingReply(std::string_view id, const PingReply& reply);
+std::string EncodeObserveReply(std::string_view id, const ObserveReply& reply);
+std::string EncodeQueryReply(std::string_view id, const QueryReply& reply);
+std::string EncodeScoreReply(std::string_view id, const ScoreReply& reply);
+std::string EncodeSnapshotsReply(std::string_view id, const SnapshotsReply& reply);
+std::string EncodeExportReply(std::string_view id, const ExportReply& reply);
+std::string EncodeRestoreReply(std::string_view id, const RestoreReply& reply);
+std::string EncodeStatsReply(std::string_view id, const StatsReply& reply);
+
+// {ok: false, id?, error: {code: status.WireCode(), message: status.message()}}.
+// REQUIRES: !status.ok()
+std::string EncodeError(std::string_view id, const Status& status);
+
+// sigmoid(score): the probability the model gives the triple being true
+// under its logistic loss -log sigmoid(y f). Saturates cleanly at 0 and 1.
+float Confidence(float score);
+
+}  // namespace robocse::protocol
