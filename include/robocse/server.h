@@ -1,0 +1,236 @@
+// The robocsed server: protocol v1 over ZeroMQ, and the service that answers
+// it from the Store and the published snapshots.
+//
+// Sockets. One ROUTER front end bound on ServerOptions::bind (so REQ and
+// DEALER clients both work), a pool of worker threads behind an inproc
+// backend, and one front thread that moves messages between them. The
+// backend is a ROUTER used as a load balancer: a request goes only to an
+// idle worker, so a slow request (an fsync'd observe, a large restore)
+// never holds up the queries queued behind it; while every worker is busy
+// requests wait in the front end's queue (bounded by its high-water mark).
+// A message over max_message_bytes makes ZeroMQ drop that connection
+// (ZMQ_MAXMSGSIZE); every other request gets exactly one reply.
+//
+// Envelopes. A REQ client's message reaches a worker as [peer, "", request]
+// and a DEALER client's as [peer, request] or [peer, "", request]; the reply
+// goes back with the very envelope the request came with. Anything else
+// (more frames) is answered with bad_request.
+//
+// Snapshots. The served model is an immutable Snapshot; Service::Publish
+// persists it in the Store, then swaps it in (a shared_ptr swap in the
+// SnapshotRegistry), so queries never lock against a publisher and a query
+// answers from one version from start to end, the version its reply names.
+//
+// Thread-safety: Server and Service are thread-safe. Handler
+// implementations are called from every worker thread at once.
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <functional>
+#include <memory>
+#include <mutex>
+#include <optional>
+#include <string>
+
+#include "robocse/protocol.h"
+#include "robocse/status.h"
+#include "robocse/triples.h"
+
+namespace robocse {
+
+class Snapshot;
+class SnapshotRegistry;
+class Store;
+
+// The software version a ping reports.
+inline constexpr const char* kServerName = "robocsed 0.1.0";
+
+// Answers the decoded requests of protocol v1, one method per op. Each
+// returns its reply, or a non-OK Status that becomes the error reply.
+// A method must not change anything when it fails.
+class Handler {
+ public:
+  virtual ~Handler() = default;
+  virtual Result<protocol::PingReply> Ping(const protocol::PingRequest& request) = 0;
+  virtual Result<protocol::ObserveReply> Observe(const protocol::ObserveRequest& request) = 0;
+  virtual Result<protocol::QueryReply> Query(const protocol::QueryRequest& request) = 0;
+  virtual Result<protocol::ScoreReply> Score(const protocol::ScoreRequest& request) = 0;
+  virtual Result<protocol::SnapshotsReply> Snapshots(const protocol::SnapshotsRequest& request) = 0;
+  virtual Result<protocol::ExportReply> Export(const protocol::ExportRequest& request) = 0;
+  virtual Result<protocol::RestoreReply> Restore(const protocol::RestoreRequest& request) = 0;
+  // The Server fills in the fields it knows (in_flight, workers, ops, uptime).
+  virtual Result<protocol::StatsReply> Stats(const protocol::StatsRequest& request) = 0;
+};
+
+// Decodes `data[0, size)`, calls the handler's method for its op and returns
+// the encoded reply: the op's reply, or the error reply (with the request's
+// id when it had a readable one). A handler that throws gets an internal
+// error reply. Never throws anything but std::bad_alloc. Sets *op to the
+// decoded op (nullopt when the request did not decode) and *failed to
+// whether the reply is an error.
+std::string HandleRequest(Handler& handler, const char* data, size_t size,
+                          const protocol::DecodeLimits& limits, std::optional<protocol::Op>* op,
+                          bool* failed);
+
+// What the daemon's other parts (the online trainer) hear from the
+// Service. Every member may be empty. They are called on worker threads.
+struct ServiceHooks {
+  // After an observe batch was acknowledged (durable), with its last seq.
+  std::function<void(Seq last_seq)> observed;
+  // Around the publication of a restored snapshot: `before_restore` once
+  // the file was validated, `after_restore` with what was published (or
+  // nullptr when publishing failed). Restores are serialised.
+  std::function<void()> before_restore;
+  std::function<void(std::shared_ptr<const Snapshot> published)> after_restore;
+  // Fills in stats fields the Service does not own (reply->training).
+  std::function<void(protocol::StatsReply* reply)> stats;
+};
+
+struct ServiceOptions {
+  // Published versions kept in memory for pinned queries and in the store.
+  // Default: 5. Each costs about (|E| + |R|) x dim x 4 bytes of memory.
+  size_t retain_snapshots = 5;
+  // What ping reports as `server`. Default: kServerName.
+  std::string server_name = kServerName;
+};
+
+// The ops of protocol v1 over a Store and a SnapshotRegistry.
+class Service : public Handler {
+ public:
+  // Loads the newest `retain_snapshots` snapshots persisted in `store`, so
+  // the newest is served at once; one that fails to decode is skipped with
+  // a warning in the log (it stays in the store). `store` is not owned and
+  // must outlive the Service. Fails only when a stored snapshot cannot be
+  // read at all (IOError).
+  static Result<std::unique_ptr<Service>> Open(Store* store, const ServiceOptions& options);
+  ~Service() override;
+
+  // Publishes `snapshot` as version latest + 1 (max of every version ever
+  // persisted or published, plus one): persists it in the store with its
+  // trained-through seq (clamped to the store's last seq), then swaps it in
+  // as the latest, then deletes persisted versions beyond the retained
+  // window. A snapshot whose meta().version differs is copied once with
+  // the new version. Returns the version. On failure (IOError from the
+  // store) nothing is published. Publishers are serialised.
+  // REQUIRES: snapshot != nullptr.
+  Result<uint64_t> Publish(std::shared_ptr<const Snapshot> snapshot);
+
+  // Replaces the hooks. Thread-safe; a request in progress finishes with
+  // the hooks it started with.
+  void SetHooks(ServiceHooks hooks);
+
+  // The latest published snapshot, or nullptr before the first.
+  std::shared_ptr<const Snapshot> Latest() const;
+  const SnapshotRegistry& registry() const { return *registry_; }
+  Store* store() const { return store_; }
+
+  Result<protocol::PingReply> Ping(const protocol::PingRequest& request) override;
+  Result<protocol::ObserveReply> Observe(const protocol::ObserveRequest& request) override;
+  Result<protocol::QueryReply> Query(const protocol::QueryRequest& request) override;
+  Result<protocol::ScoreReply> Score(const protocol::ScoreRequest& request) override;
+  Result<protocol::SnapshotsReply> Snapshots(const protocol::SnapshotsRequest& request) override;
+  Result<protocol::ExportReply> Export(const protocol::ExportRequest& request) override;
+  Result<protocol::RestoreReply> Restore(const protocol::RestoreRequest& request) override;
+  Result<protocol::StatsReply> Stats(const protocol::StatsRequest& request) override;
+
+ private:
+  Service(Store* store, const ServiceOptions& options);
+  // The snapshot a request asks for: the pinned version or the latest.
+  Result<std::shared_ptr<const Snapshot>> Resolve(const std::optional<uint64_t>& version) const;
+
+  // Constant after construction.
+  Store* const store_;
+  const ServiceOptions options_;
+  const std::unique_ptr<SnapshotRegistry> registry_;
+  const int64_t started_unix_ms_;
+
+  std::shared_ptr<const ServiceHooks> Hooks() const;
+
+  mutable std::mutex hooks_mu_;
+  std::shared_ptr<const ServiceHooks> hooks_;  // guarded by hooks_mu_; never null
+  std::mutex restore_mu_;                      // serialises Restore
+
+  std::mutex publish_mu_;
+  // Guarded by publish_mu_: the highest version ever persisted or published.
+  uint64_t max_version_ = 0;
+};
+
+struct ServerOptions {
+  // The ZeroMQ endpoint of the ROUTER front end. "tcp://127.0.0.1:*" binds
+  // an ephemeral port (read it back from Server::endpoint()).
+  // Default: loopback only, port 5555.
+  std::string bind = "tcp://127.0.0.1:5555";
+  // Worker threads. Queries are CPU-bound; observes mostly wait for the
+  // WAL fsync, and concurrent observes share one fsync (group commit), so
+  // a few more workers than cores help ingest. Default: 4 (measured best
+  // on 2 cores, see schemas/config.md).
+  uint32_t workers = 4;
+  // ZMQ_SNDHWM and ZMQ_RCVHWM of every socket, in messages. Beyond it the
+  // front end stops reading (clients see backpressure) and replies to
+  // vanished peers are dropped. Default: 1000.
+  int send_hwm = 1000;
+  int receive_hwm = 1000;
+  // The largest request, in bytes: ZMQ_MAXMSGSIZE of the front end (a
+  // larger message drops the connection) and limits.max_message_bytes.
+  // Default: 64 MiB.
+  size_t max_message_bytes = size_t{64} << 20;
+  // Decoding bounds (max_message_bytes above overrides its own field).
+  protocol::DecodeLimits limits;
+  // Published versions retained (ServiceOptions::retain_snapshots) when the
+  // server builds its own Service. Default: 5.
+  size_t retain_snapshots = 5;
+  // Stop(): how long requests in flight may take to finish, and then how
+  // long their replies may take to be sent. Default: 5000 ms and 1000 ms.
+  int drain_timeout_ms = 5000;
+  int linger_ms = 1000;
+};
+
+// Per-op counters and latency percentiles (of the handling, from receipt by
+// a worker to its reply), kept by the Server.
+struct ServerCounters {
+  uint64_t requests = 0;     // replied to
+  uint64_t errors = 0;       // replied to with an error
+  uint64_t in_flight = 0;    // received, not yet replied to
+  uint64_t rejected_while_stopping = 0;
+};
+
+class Server {
+ public:
+  // Opens a Service over `store` (not owned, must outlive the Server) and
+  // serves it. Fails as Service::Open, or with IOError when the endpoint
+  // cannot be bound (in use, bad address), InvalidArgument for unusable
+  // options (0 workers, a negative hwm).
+  static Result<std::unique_ptr<Server>> Start(const ServerOptions& options, Store* store);
+  // Serves `handler` (not owned, must outlive the Server): for tests and
+  // other back ends. service() is then nullptr.
+  static Result<std::unique_ptr<Server>> StartWithHandler(const ServerOptions& options, Handler* handler);
+
+  Server(const Server&) = delete;
+  Server& operator=(const Server&) = delete;
+  // Stop(), if not yet done.
+  ~Server();
+
+  // The endpoint actually bound (ZMQ_LAST_ENDPOINT), e.g. tcp://127.0.0.1:41235.
+  const std::string& endpoint() const;
+
+  // Stops serving: new requests are answered not_ready, requests in flight
+  // finish (up to drain_timeout_ms) and their replies are sent, then the
+  // threads are joined and the sockets closed. Idempotent.
+  void Stop();
+
+  // The built-in Service (Start), or nullptr (StartWithHandler).
+  Service* service() const;
+  // Publishes through the built-in Service (the seam a trainer uses).
+  // REQUIRES: service() != nullptr.
+  Result<uint64_t> Publish(std::shared_ptr<const Snapshot> snapshot);
+
+  ServerCounters counters() const;
+
+ private:
+  struct Impl;
+  explicit Server(std::unique_ptr<Impl> impl);
+  std::unique_ptr<Impl> impl_;
+};
+
+}  // namespace robocse

@@ -1,0 +1,453 @@
+// robocsed: the robocse daemon. Opens the store, serves protocol v1 on a
+// ZeroMQ ROUTER socket, trains a first model when it has observations but
+// none, and on SIGINT/SIGTERM finishes the requests in flight, checks the
+// latest snapshot is persisted and closes the store. schemas/config.md
+// documents every option and the config file.
+#include <signal.h>
+#include <spdlog/sinks/stdout_color_sinks.h>
+#include <spdlog/spdlog.h>
+
+#include <CLI/CLI.hpp>
+#include <algorithm>
+#include <atomic>
+#include <chrono>
+#include <condition_variable>
+#include <cstdio>
+#include <cstdlib>
+#include <fstream>
+#include <mutex>
+#include <nlohmann/json.hpp>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "robocse/server.h"
+#include "robocse/snapshot.h"
+#include "robocse/store.h"
+#include "robocse/online.h"
+#include "robocse/train.h"
+
+namespace {
+
+using namespace robocse;
+
+struct DaemonOptions {
+  std::string db = "./robocse-data";
+  std::string bind = "tcp://127.0.0.1:5555";
+  std::string config;
+  uint32_t workers = 4;
+  int hwm = 1000;
+  size_t max_message_mb = 64;
+  size_t max_batch = 10000;
+  uint32_t max_k = 1000;
+  size_t retain = 5;
+  int drain_timeout_ms = 5000;
+  // The online trainer (robocse/online.h).
+  bool train = true;
+  std::string model = "analogy";
+  uint32_t dim = 200;
+  uint32_t epochs = 100;
+  uint32_t train_threads = 1;
+  float learning_rate = 0.1f;
+  float l2 = 1e-3f;
+  uint32_t negatives = 9;
+  uint64_t seed = 1;
+  double train_time_limit = 0;
+  uint32_t train_batch = 256;
+  double replay_ratio = 2.0;
+  std::string replay_weighting = "observation";
+  uint32_t fresh_passes = 20;
+  double idle_epochs = 5.0;
+  double catch_up_lag = 0.5;
+  uint64_t publish_every_steps = 0;
+  double publish_every_seconds = 1.0;
+  double cpu_share = 0.5;
+  size_t backoff_queue_depth = 4;
+  uint32_t max_backoff_ms = 250;
+  std::string log_level = "info";
+};
+
+// Exit codes.
+constexpr int kExitOk = 0;
+constexpr int kExitFailure = 1;
+constexpr int kExitUsage = 2;
+
+// Turns the config file's keys into command-line arguments placed before
+// the real ones, so that a flag given on the command line wins (every
+// option takes its last value). A key is the option's long name without
+// the leading dashes, with '_' or '-': {"max_message_mb": 128}.
+Result<std::vector<std::string>> ConfigArgs(const std::string& path, const CLI::App& app) {
+  std::ifstream in(path);
+  if (!in) return Status::IOError("cannot read config file " + path);
+  nlohmann::json j;
+  try {
+    j = nlohmann::json::parse(in);
+  } catch (const nlohmann::json::exception& e) {
+    return Status::InvalidArgument("config file " + path + " is not valid JSON: " + e.what());
+  }
+  if (!j.is_object()) return Status::InvalidArgument("config file " + path + " must hold one JSON object");
+  std::vector<std::string> args;
+  for (const auto& [key, value] : j.items()) {
+    std::string flag = key;
+    for (char& c : flag) {
+      if (c == '_') c = '-';
+    }
+    flag = "--" + flag;
+    if (flag == "--config") return Status::InvalidArgument("config file " + path + ": 'config' cannot nest");
+    try {
+      (void)app.get_option(flag);
+    } catch (const CLI::OptionNotFound&) {
+      return Status::InvalidArgument("config file " + path + ": unknown key '" + key + "'");
+    }
+    std::string text;
+    if (value.is_string()) {
+      text = value.get<std::string>();
+    } else if (value.is_boolean()) {
+      text = value.get<bool>() ? "true" : "false";
+    } else if (value.is_number()) {
+      text = value.dump();
+    } else {
+      return Status::InvalidArgument("config file " + path + ": key '" + key + "' must be a string, number or boolean");
+    }
+    args.push_back(flag + "=" + text);
+  }
+  return args;
+}
+
+OnlineTrainerOptions TrainerOptions(const DaemonOptions& o) {
+  OnlineTrainerOptions t;
+  auto kind = ParseModelKind(o.model);
+  t.initial.model.kind = kind.ok() ? *kind : ModelKind::kAnalogy;
+  t.initial.model.dim = o.dim;
+  t.initial.epochs = o.epochs;
+  t.initial.threads = o.train_threads;
+  t.initial.seed = o.seed;
+  t.initial.time_limit_seconds = o.train_time_limit;
+  t.initial.eval_every = 0;
+  t.sgd.learning_rate = o.learning_rate;
+  t.sgd.l2 = o.l2;
+  t.sgd.negatives = o.negatives;
+  t.initial.sgd = t.sgd;
+  t.batch_size = o.train_batch;
+  t.replay_ratio = o.replay_ratio;
+  auto weighting = ParseReplayWeighting(o.replay_weighting);
+  t.replay_weighting = weighting.ok() ? *weighting : ReplayWeighting::kByObservation;
+  t.fresh_passes = o.fresh_passes;
+  t.idle_epochs = o.idle_epochs;
+  t.catch_up_lag_seconds = o.catch_up_lag;
+  t.publish_every_steps = o.publish_every_steps;
+  t.publish_every_seconds = o.publish_every_seconds;
+  t.cpu_share = o.cpu_share;
+  t.backoff_queue_depth = o.backoff_queue_depth;
+  t.max_backoff_ms = o.max_backoff_ms;
+  t.seed = o.seed;
+  return t;
+}
+
+// The online trainer and its wiring to the server: it hears of every
+// acknowledged batch, backs off while requests queue, publishes through the
+// Service, pauses around a restore and resumes from the restored model, and
+// reports into `stats`.
+class TrainerLink {
+ public:
+  TrainerLink(const DaemonOptions& o, Store* store, Server* server)
+      : options_(TrainerOptions(o)), store_(store), server_(server) {}
+
+  Status Start() {
+    std::lock_guard<std::mutex> lock(mu_);
+    return StartLocked(server_->service()->Latest());
+  }
+
+  void Stop() {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (trainer_) trainer_->Stop();
+  }
+
+  ServiceHooks Hooks() {
+    ServiceHooks h;
+    h.observed = [this](Seq seq) {
+      std::lock_guard<std::mutex> lock(mu_);
+      if (trainer_) trainer_->NoteAcknowledged(seq);
+    };
+    h.before_restore = [this] {
+      std::lock_guard<std::mutex> lock(mu_);
+      if (!trainer_) return;
+      // Stop without publishing: the restored model replaces this one.
+      paused_stats_ = trainer_->Stats();
+      trainer_.reset();
+      restoring_ = true;
+    };
+    h.after_restore = [this](std::shared_ptr<const Snapshot> published) {
+      std::lock_guard<std::mutex> lock(mu_);
+      if (!restoring_) return;
+      restoring_ = false;
+      Status s = StartLocked(published ? published : server_->service()->Latest());
+      if (!s.ok()) spdlog::error("the trainer did not restart after the restore: {}", s.ToString());
+    };
+    h.stats = [this](protocol::StatsReply* r) {
+      std::lock_guard<std::mutex> lock(mu_);
+      const OnlineStats t = trainer_ ? trainer_->Stats() : paused_stats_;
+      protocol::TrainingStats out;
+      out.running = t.running;
+      out.caught_up = t.caught_up;
+      out.steps = t.steps;
+      out.sgd_updates = t.sgd_updates;
+      out.steps_per_s = t.steps_per_second;
+      out.updates_per_s = t.updates_per_second;
+      out.loss = t.loss;
+      out.fresh_fraction = t.fresh_fraction;
+      out.trained_through_seq = t.trained_through_seq;
+      out.served_through_seq = t.served_through_seq;
+      out.lag_observations = t.lag_observations;
+      out.lag_s = t.lag_seconds;
+      out.ack_to_served_p50_s = t.ack_to_served.p50_seconds;
+      out.ack_to_served_p99_s = t.ack_to_served.p99_seconds;
+      out.publishes = t.publishes;
+      out.backoffs = t.backoffs;
+      out.errors = t.errors;
+      out.last_error = t.last_error;
+      r->training = out;
+    };
+    return h;
+  }
+
+ private:
+  // REQUIRES: mu_ held.
+  Status StartLocked(std::shared_ptr<const Snapshot> resume_from) {
+    if (resume_from) {
+      spdlog::info("training online from snapshot {} (trained through seq {})", resume_from->meta().version,
+                   resume_from->meta().trained_through_seq);
+    } else if (store_->last_seq() > 0) {
+      spdlog::info("no model yet: a first training pass over {} observations ({} entities, {} relations)",
+                   store_->last_seq(), store_->num_entities(), store_->num_relations());
+    }
+    Server* server = server_;
+    // The first publication of each trainer, and one a minute after it, go to
+    // the log at info level; the rest (every --publish-every-seconds) at debug.
+    auto last_logged = std::make_shared<std::chrono::steady_clock::time_point>();
+    auto publish = [server, last_logged](std::shared_ptr<const Snapshot> snap) {
+      const size_t entities = snap->entities().size(), relations = snap->relations().size();
+      const Seq through = snap->meta().trained_through_seq;
+      Result<uint64_t> v = server->Publish(std::move(snap));
+      const auto now = std::chrono::steady_clock::now();
+      if (v.ok() && (last_logged->time_since_epoch().count() == 0 || now - *last_logged > std::chrono::minutes(1))) {
+        *last_logged = now;
+        spdlog::info("published snapshot {} ({} entities, {} relations, trained through seq {})", *v, entities,
+                     relations, through);
+      }
+      return v;
+    };
+    auto queue_depth = [server] { return static_cast<size_t>(server->counters().in_flight); };
+    trainer_ = std::make_unique<OnlineTrainer>(store_, options_, publish, std::move(resume_from), queue_depth);
+    return trainer_->Start();
+  }
+
+  const OnlineTrainerOptions options_;
+  Store* const store_;
+  Server* const server_;
+  std::mutex mu_;
+  // Guarded by mu_.
+  std::unique_ptr<OnlineTrainer> trainer_;
+  OnlineStats paused_stats_;
+  bool restoring_ = false;
+};
+
+int Run(const DaemonOptions& o) {
+  auto level = spdlog::level::from_str(o.log_level);
+  spdlog::set_level(level);
+
+  // SIGINT and SIGTERM are taken by sigwait in this thread only; block them
+  // before any other thread exists so every thread inherits the mask.
+  sigset_t signals;
+  sigemptyset(&signals);
+  sigaddset(&signals, SIGINT);
+  sigaddset(&signals, SIGTERM);
+  pthread_sigmask(SIG_BLOCK, &signals, nullptr);
+
+  StoreOptions so;
+  so.max_batch_triples = o.max_batch;
+  Result<std::unique_ptr<Store>> store = Store::Open(o.db, so);
+  if (!store.ok()) {
+    spdlog::error("cannot open the store in {}: {}", o.db, store.status().ToString());
+    return kExitFailure;
+  }
+  spdlog::info("store {}: {} observations, {} entities, {} relations", o.db, (*store)->last_seq(),
+               (*store)->num_entities(), (*store)->num_relations());
+
+  ServerOptions opts;
+  opts.bind = o.bind;
+  opts.workers = o.workers;
+  opts.send_hwm = o.hwm;
+  opts.receive_hwm = o.hwm;
+  opts.max_message_bytes = o.max_message_mb << 20;
+  opts.limits.max_batch_triples = o.max_batch;
+  opts.limits.max_k = o.max_k;
+  opts.retain_snapshots = o.retain;
+  opts.drain_timeout_ms = o.drain_timeout_ms;
+  Result<std::unique_ptr<Server>> server = Server::Start(opts, store->get());
+  if (!server.ok()) {
+    spdlog::error("cannot start the server: {}", server.status().ToString());
+    return kExitFailure;
+  }
+  // The line tests and scripts wait for; it names the bound endpoint.
+  std::printf("robocsed listening on %s\n", (*server)->endpoint().c_str());
+  std::fflush(stdout);
+
+  std::unique_ptr<TrainerLink> trainer;
+  if (o.train) {
+    trainer = std::make_unique<TrainerLink>(o, store->get(), server->get());
+    (*server)->service()->SetHooks(trainer->Hooks());
+    Status s = trainer->Start();
+    if (!s.ok()) {
+      spdlog::error("cannot start the trainer: {}", s.ToString());
+      return kExitFailure;
+    }
+  }
+
+  int sig = 0;
+  sigwait(&signals, &sig);
+  spdlog::info("received {}; finishing the requests in flight", sig == SIGINT ? "SIGINT" : "SIGTERM");
+
+  (*server)->Stop();
+  if (trainer) {
+    // Publishes the model's last state, so a restart resumes from it.
+    (*server)->service()->SetHooks({});
+    trainer->Stop();
+  }
+  if (auto latest = (*server)->service()->Latest()) {
+    const uint64_t v = latest->meta().version;
+    std::vector<uint64_t> stored = (*store)->SnapshotVersions();
+    if (std::find(stored.begin(), stored.end(), v) == stored.end()) {
+      Status s = (*store)->PutSnapshot(v, EncodeSnapshot(*latest),
+                                       std::min(latest->meta().trained_through_seq, (*store)->last_seq()));
+      if (!s.ok()) spdlog::error("persisting snapshot {} failed: {}", v, s.ToString());
+    }
+    spdlog::info("latest snapshot {} is persisted", v);
+  }
+  server->reset();
+  store->reset();
+  spdlog::info("store closed; bye");
+  spdlog::shutdown();
+  return kExitOk;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  spdlog::set_default_logger(spdlog::stderr_color_mt("robocsed"));
+  spdlog::set_pattern("%Y-%m-%dT%H:%M:%S.%e %^%l%$ %v");
+
+  DaemonOptions o;
+  CLI::App app{"robocsed: the robocse daemon (protocol v1 over ZeroMQ; see schemas/protocol.md)"};
+  app.option_defaults()->multi_option_policy(CLI::MultiOptionPolicy::TakeLast);
+  app.set_version_flag("--version", kServerName);
+  app.add_option("--db", o.db, "Data folder (RocksDB store)")->capture_default_str();
+  app.add_option("--bind", o.bind, "ZeroMQ endpoint of the ROUTER socket")->capture_default_str();
+  app.add_option("--config", o.config, "JSON config file; command-line flags override it");
+  app.add_option("--workers", o.workers, "Worker threads")->capture_default_str()->check(CLI::Range(1, 256));
+  app.add_option("--hwm", o.hwm, "ZMQ_SNDHWM and ZMQ_RCVHWM of every socket, in messages")
+      ->capture_default_str()
+      ->check(CLI::NonNegativeNumber);
+  app.add_option("--max-message-mb", o.max_message_mb, "Largest request in MiB (ZMQ_MAXMSGSIZE)")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 4095));
+  app.add_option("--max-batch", o.max_batch, "Most triples in one observe or score request")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 1000000));
+  app.add_option("--max-k", o.max_k, "Largest k of a query")->capture_default_str()->check(CLI::Range(1, 1000000));
+  app.add_option("--retain", o.retain, "Snapshot versions retained for pinned queries")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 1000));
+  app.add_option("--drain-timeout-ms", o.drain_timeout_ms, "On SIGINT/SIGTERM, how long requests in flight may take")
+      ->capture_default_str()
+      ->check(CLI::NonNegativeNumber);
+  app.add_option("--train", o.train,
+                 "Run the online trainer: a first pass when there are observations but no model, then "
+                 "fine-tuning on every new observation with replay of older ones")
+      ->capture_default_str();
+  app.add_option("--model", o.model, "Model kind: analogy, distmult or complex")
+      ->capture_default_str()
+      ->check(CLI::IsMember({"analogy", "distmult", "complex"}));
+  app.add_option("--dim", o.dim, "Embedding dimension")->capture_default_str()->check(CLI::Range(2, 8192));
+  app.add_option("--epochs", o.epochs, "Epochs of the first training pass")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 100000));
+  app.add_option("--train-threads", o.train_threads, "Hogwild threads of the first training pass")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 64));
+  app.add_option("--learning-rate", o.learning_rate, "AdaGrad learning rate")->capture_default_str();
+  app.add_option("--l2", o.l2, "L2 regularisation weight")->capture_default_str();
+  app.add_option("--negatives", o.negatives, "Filtered negatives per positive")->capture_default_str();
+  app.add_option("--seed", o.seed, "Training seed")->capture_default_str();
+  app.add_option("--train-time-limit", o.train_time_limit, "Seconds the first training pass may take (0: no limit)")
+      ->capture_default_str()
+      ->check(CLI::NonNegativeNumber);
+  app.add_option("--train-batch", o.train_batch, "Fresh positives per online step")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 1 << 20));
+  app.add_option("--replay-ratio", o.replay_ratio, "Replayed old positives per fresh one (0: plain fine-tuning)")
+      ->capture_default_str()
+      ->check(CLI::NonNegativeNumber);
+  app.add_option("--replay-weighting", o.replay_weighting, "Replay by observation count or by unique triple")
+      ->capture_default_str()
+      ->check(CLI::IsMember({"observation", "unique"}));
+  app.add_option("--fresh-passes", o.fresh_passes, "Passes each new observation gets")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 10000));
+  app.add_option("--idle-epochs", o.idle_epochs,
+                 "Replay-only consolidation after new data, in epochs of the history (0: none)")
+      ->capture_default_str()
+      ->check(CLI::NonNegativeNumber);
+  app.add_option("--catch-up-lag", o.catch_up_lag,
+                 "Seconds of backlog after which steps train only on new observations (0: never)")
+      ->capture_default_str()
+      ->check(CLI::NonNegativeNumber);
+  app.add_option("--publish-every-steps", o.publish_every_steps, "Publish after this many steps (0: off)")
+      ->capture_default_str();
+  app.add_option("--publish-every-seconds", o.publish_every_seconds,
+                 "Publish after this many seconds when the model changed (0: off)")
+      ->capture_default_str()
+      ->check(CLI::NonNegativeNumber);
+  app.add_option("--cpu-share", o.cpu_share, "Share of one core the trainer may use, in (0, 1]")
+      ->capture_default_str()
+      ->check(CLI::Range(0.01, 1.0));
+  app.add_option("--backoff-queue-depth", o.backoff_queue_depth,
+                 "The trainer waits while this many requests are in flight (0: never)")
+      ->capture_default_str();
+  app.add_option("--max-backoff-ms", o.max_backoff_ms, "The longest the trainer waits in a row for the queue")
+      ->capture_default_str();
+  app.add_option("--log-level", o.log_level, "trace, debug, info, warn, error, critical or off")
+      ->capture_default_str()
+      ->check(CLI::IsMember({"trace", "debug", "info", "warn", "error", "critical", "off"}));
+
+  std::vector<std::string> args;
+  for (int i = 1; i < argc; ++i) args.emplace_back(argv[i]);
+  // The config file, if named, is read first; its values go before the
+  // command line's so that the command line wins.
+  std::string config;
+  for (size_t i = 0; i < args.size(); ++i) {
+    if (args[i] == "--config" && i + 1 < args.size()) config = args[i + 1];
+    if (args[i].rfind("--config=", 0) == 0) config = args[i].substr(9);
+  }
+  if (!config.empty()) {
+    auto extra = ConfigArgs(config, app);
+    if (!extra.ok()) {
+      std::fprintf(stderr, "robocsed: %s\n", extra.status().message().c_str());
+      return extra.status().code() == StatusCode::kIOError ? kExitFailure : kExitUsage;
+    }
+    args.insert(args.begin(), extra->begin(), extra->end());
+  }
+  std::reverse(args.begin(), args.end());  // CLI11 takes the vector reversed
+  try {
+    app.parse(args);
+  } catch (const CLI::ParseError& e) {
+    int code = app.exit(e);
+    return code == 0 ? kExitOk : kExitUsage;
+  }
+  try {
+    return Run(o);
+  } catch (const std::exception& e) {
+    spdlog::critical("robocsed stopped: {}", e.what());
+    return kExitFailure;
+  }
+}

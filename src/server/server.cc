@@ -1,0 +1,416 @@
+#include "robocse/server.h"
+
+#include <spdlog/spdlog.h>
+
+#include <array>
+#include <atomic>
+#include <chrono>
+#include <cmath>
+#include <deque>
+#include <thread>
+#include <vector>
+#include <zmq.hpp>
+#include <zmq_addon.hpp>
+
+namespace robocse {
+namespace {
+
+using Clock = std::chrono::steady_clock;
+using protocol::Op;
+
+// Log-scale latency buckets: bucket i holds latencies in
+// [2^(i/4), 2^((i+1)/4)) microseconds, so percentiles are within 19%.
+class LatencyHistogram {
+ public:
+  static constexpr int kBuckets = 100;  // up to 2^25 us = 33 s
+
+  void Record(double us) {
+    int i = us <= 1 ? 0 : static_cast<int>(std::floor(4 * std::log2(us)));
+    if (i >= kBuckets) i = kBuckets - 1;
+    buckets_[i].fetch_add(1, std::memory_order_relaxed);
+  }
+
+  // The upper bound of the bucket holding the p-quantile, in milliseconds;
+  // 0 with no samples.
+  double PercentileMs(double p) const {
+    std::array<uint64_t, kBuckets> counts;
+    uint64_t total = 0;
+    for (int i = 0; i < kBuckets; ++i) total += counts[i] = buckets_[i].load(std::memory_order_relaxed);
+    if (total == 0) return 0;
+    const uint64_t rank = static_cast<uint64_t>(std::ceil(p * static_cast<double>(total)));
+    uint64_t seen = 0;
+    for (int i = 0; i < kBuckets; ++i) {
+      seen += counts[i];
+      if (seen >= rank && counts[i] > 0) return std::exp2((i + 1) / 4.0) / 1000.0;
+    }
+    return std::exp2(kBuckets / 4.0) / 1000.0;
+  }
+
+ private:
+  std::array<std::atomic<uint64_t>, kBuckets> buckets_{};
+};
+
+struct OpCounters {
+  std::atomic<uint64_t> requests{0};
+  std::atomic<uint64_t> errors{0};
+  LatencyHistogram latency;
+};
+
+template <typename R>
+std::string Reply(const std::string& id, Result<R> r, std::string (*encode)(std::string_view, const R&),
+                  bool* failed) {
+  if (!r.ok()) {
+    *failed = true;
+    return protocol::EncodeError(id, r.status());
+  }
+  *failed = false;
+  return encode(id, *r);
+}
+
+std::string Dispatch(Handler& h, const protocol::Request& req, bool* failed) {
+  using namespace protocol;
+  switch (req.op()) {
+    case Op::kPing: return Reply(req.id, h.Ping(std::get<PingRequest>(req.body)), EncodePingReply, failed);
+    case Op::kObserve:
+      return Reply(req.id, h.Observe(std::get<ObserveRequest>(req.body)), EncodeObserveReply, failed);
+    case Op::kQuery: return Reply(req.id, h.Query(std::get<QueryRequest>(req.body)), EncodeQueryReply, failed);
+    case Op::kScore: return Reply(req.id, h.Score(std::get<ScoreRequest>(req.body)), EncodeScoreReply, failed);
+    case Op::kSnapshots:
+      return Reply(req.id, h.Snapshots(std::get<SnapshotsRequest>(req.body)), EncodeSnapshotsReply, failed);
+    case Op::kExport:
+      return Reply(req.id, h.Export(std::get<ExportRequest>(req.body)), EncodeExportReply, failed);
+    case Op::kRestore:
+      return Reply(req.id, h.Restore(std::get<RestoreRequest>(req.body)), EncodeRestoreReply, failed);
+    case Op::kStats: return Reply(req.id, h.Stats(std::get<StatsRequest>(req.body)), EncodeStatsReply, failed);
+  }
+  *failed = true;
+  return EncodeError(req.id, Status::Internal("op without a handler"));
+}
+
+}  // namespace
+
+std::string HandleRequest(Handler& handler, const char* data, size_t size, const protocol::DecodeLimits& limits,
+                          std::optional<protocol::Op>* op, bool* failed) {
+  protocol::Request req;
+  Status s = protocol::DecodeRequest(data, size, limits, &req);
+  if (!s.ok()) {
+    *failed = true;
+    return protocol::EncodeError(req.id, s);
+  }
+  *op = req.op();
+  try {
+    return Dispatch(handler, req, failed);
+  } catch (const std::bad_alloc&) {
+    *failed = true;
+    return protocol::EncodeError(req.id, Status::TooLarge("the request needs more memory than is available"));
+  } catch (const std::exception& e) {
+    spdlog::error("{} request failed with an exception: {}", protocol::OpName(req.op()), e.what());
+    *failed = true;
+    return protocol::EncodeError(req.id, Status::Internal(std::string("unexpected exception: ") + e.what()));
+  }
+}
+
+// ---- Server ------------------------------------------------------------------
+
+struct Server::Impl : public Handler {
+  // Constant after construction.
+  ServerOptions options;
+  protocol::DecodeLimits limits;
+  std::unique_ptr<Service> own_service;
+  Handler* handler = nullptr;
+  std::string endpoint;
+  const std::string backend_endpoint = "inproc://robocse-workers";
+  const Clock::time_point started = Clock::now();
+
+  zmq::context_t ctx;
+  // Owned by the front thread while it runs, then closed by Stop().
+  zmq::socket_t frontend;
+  zmq::socket_t backend;
+  std::thread front;
+  std::vector<std::thread> workers;
+
+  std::mutex stop_mu;
+  bool stopped = false;  // guarded by stop_mu
+  std::atomic<bool> stopping{false};
+  std::atomic<bool> workers_stop{false};
+  std::atomic<int64_t> drain_deadline_ns{0};
+  std::atomic<uint64_t> in_flight{0};
+  std::atomic<uint64_t> rejected{0};
+  std::array<OpCounters, protocol::kOpCount> ops;
+  std::atomic<uint64_t> undecoded_requests{0};
+  std::atomic<uint64_t> undecoded_errors{0};
+
+  void FrontLoop();
+  void WorkerLoop(uint32_t index);
+  void Reject(std::vector<zmq::message_t>& frames);
+
+  // Handler: forwards to `handler`, adding the server's own figures to stats.
+  Result<protocol::PingReply> Ping(const protocol::PingRequest& r) override { return handler->Ping(r); }
+  Result<protocol::ObserveReply> Observe(const protocol::ObserveRequest& r) override { return handler->Observe(r); }
+  Result<protocol::QueryReply> Query(const protocol::QueryRequest& r) override { return handler->Query(r); }
+  Result<protocol::ScoreReply> Score(const protocol::ScoreRequest& r) override { return handler->Score(r); }
+  Result<protocol::SnapshotsReply> Snapshots(const protocol::SnapshotsRequest& r) override {
+    return handler->Snapshots(r);
+  }
+  Result<protocol::ExportReply> Export(const protocol::ExportRequest& r) override { return handler->Export(r); }
+  Result<protocol::RestoreReply> Restore(const protocol::RestoreRequest& r) override { return handler->Restore(r); }
+  Result<protocol::StatsReply> Stats(const protocol::StatsRequest& r) override {
+    ROBOCSE_ASSIGN_OR_RETURN(protocol::StatsReply s, handler->Stats(r));
+    s.in_flight = in_flight.load();
+    s.workers = options.workers;
+    s.uptime_s = std::chrono::duration<double>(Clock::now() - started).count();
+    s.ops.clear();
+    for (int i = 0; i < protocol::kOpCount; ++i) {
+      protocol::OpStats o;
+      o.op = static_cast<Op>(i);
+      o.requests = ops[i].requests.load();
+      o.errors = ops[i].errors.load();
+      o.p50_ms = ops[i].latency.PercentileMs(0.50);
+      o.p90_ms = ops[i].latency.PercentileMs(0.90);
+      o.p99_ms = ops[i].latency.PercentileMs(0.99);
+      s.ops.push_back(o);
+    }
+    return s;
+  }
+};
+
+namespace {
+
+void SetCommon(zmq::socket_t& s, const ServerOptions& o) {
+  s.set(zmq::sockopt::sndhwm, o.send_hwm);
+  s.set(zmq::sockopt::rcvhwm, o.receive_hwm);
+  s.set(zmq::sockopt::linger, 0);
+}
+
+// The reply envelope of a request as a worker receives it: every frame up
+// to and including the first empty delimiter (REQ clients, and DEALER
+// clients that imitate them, possibly through proxies), or just the peer
+// identity when there is none (a bare DEALER client). *payload is set to
+// the index of the request frame, or frames.size() when the request is not
+// exactly one frame.
+size_t EnvelopeEnd(const std::vector<zmq::message_t>& frames, size_t* payload) {
+  for (size_t i = 1; i < frames.size(); ++i) {
+    if (frames[i].size() == 0) {
+      *payload = (i + 2 == frames.size()) ? i + 1 : frames.size();
+      return i + 1;
+    }
+  }
+  *payload = frames.size() == 2 ? 1 : frames.size();
+  return 1;
+}
+
+}  // namespace
+
+void Server::Impl::Reject(std::vector<zmq::message_t>& frames) {
+  // Answered by the front thread itself while stopping: not_ready, with
+  // the request's id when it has one.
+  size_t payload = 0;
+  const size_t env_end = EnvelopeEnd(frames, &payload);
+  std::string id;
+  if (payload < frames.size()) {
+    protocol::Request req;
+    (void)protocol::DecodeRequest(static_cast<const char*>(frames[payload].data()), frames[payload].size(),
+                                  limits, &req);
+    id = req.id;
+  }
+  std::string reply = protocol::EncodeError(id, Status::NotReady("the daemon is shutting down"));
+  std::vector<zmq::message_t> out;
+  for (size_t i = 0; i < env_end; ++i) out.emplace_back(frames[i].data(), frames[i].size());
+  out.emplace_back(reply.data(), reply.size());
+  (void)zmq::send_multipart(frontend, out, zmq::send_flags::dontwait);
+  rejected.fetch_add(1);
+}
+
+void Server::Impl::FrontLoop() {
+  // Identities of idle workers, oldest first. A request is handed only to
+  // an idle worker; while none is, requests stay queued in the front end.
+  std::deque<std::string> idle;
+  std::vector<zmq::message_t> frames;
+  try {
+    while (true) {
+      const bool is_stopping = stopping.load();
+      if (is_stopping) {
+        if (in_flight.load() == 0) break;
+        if (Clock::now().time_since_epoch().count() > drain_deadline_ns.load()) {
+          spdlog::warn("stopping with {} requests still in flight after the drain timeout", in_flight.load());
+          break;
+        }
+      }
+      zmq::pollitem_t items[2] = {{backend.handle(), 0, ZMQ_POLLIN, 0}, {frontend.handle(), 0, ZMQ_POLLIN, 0}};
+      const size_t n = (!idle.empty() || is_stopping) ? 2 : 1;
+      zmq::poll(items, n, std::chrono::milliseconds(is_stopping ? 10 : 100));
+
+      if (items[0].revents & ZMQ_POLLIN) {
+        frames.clear();
+        if (!zmq::recv_multipart(backend, std::back_inserter(frames))) continue;
+        if (frames.empty()) continue;
+        idle.emplace_back(static_cast<const char*>(frames[0].data()), frames[0].size());
+        if (frames.size() > 2) {  // a reply; a 2-frame message is a worker saying it is ready
+          in_flight.fetch_sub(1);
+          std::vector<zmq::message_t> out;
+          out.reserve(frames.size() - 1);
+          for (size_t i = 1; i < frames.size(); ++i) out.push_back(std::move(frames[i]));
+          (void)zmq::send_multipart(frontend, out, zmq::send_flags::dontwait);
+        }
+      }
+      if (n == 2 && (items[1].revents & ZMQ_POLLIN)) {
+        frames.clear();
+        if (!zmq::recv_multipart(frontend, std::back_inserter(frames))) continue;
+        if (frames.empty()) continue;
+        if (is_stopping) {
+          Reject(frames);
+          continue;
+        }
+        std::vector<zmq::message_t> out;
+        out.reserve(frames.size() + 1);
+        out.emplace_back(idle.front().data(), idle.front().size());
+        idle.pop_front();
+        for (auto& f : frames) out.push_back(std::move(f));
+        in_flight.fetch_add(1);
+        (void)zmq::send_multipart(backend, out);
+      }
+    }
+  } catch (const zmq::error_t& e) {
+    spdlog::error("server front loop stopped: {}", e.what());
+  }
+}
+
+void Server::Impl::WorkerLoop(uint32_t index) {
+  try {
+    zmq::socket_t sock(ctx, zmq::socket_type::dealer);
+    SetCommon(sock, options);
+    sock.connect(backend_endpoint);
+    sock.send(zmq::str_buffer("R"), zmq::send_flags::none);
+    std::vector<zmq::message_t> frames;
+    while (!workers_stop.load()) {
+      zmq::pollitem_t item{sock.handle(), 0, ZMQ_POLLIN, 0};
+      zmq::poll(&item, 1, std::chrono::milliseconds(100));
+      if (!(item.revents & ZMQ_POLLIN)) continue;
+      frames.clear();
+      if (!zmq::recv_multipart(sock, std::back_inserter(frames))) continue;
+      if (frames.empty()) continue;
+      const auto t0 = Clock::now();
+      size_t payload = 0;
+      const size_t env_end = EnvelopeEnd(frames, &payload);
+      std::string reply;
+      bool failed = true;
+      std::optional<Op> op;
+      if (payload < frames.size()) {
+        reply = HandleRequest(*this, static_cast<const char*>(frames[payload].data()), frames[payload].size(),
+                              limits, &op, &failed);
+      } else {
+        reply = protocol::EncodeError(
+            {}, Status::InvalidArgument("a request is exactly one frame holding one msgpack map; got " +
+                                        std::to_string(frames.size() - env_end) + " frames"));
+      }
+      const double us = std::chrono::duration<double, std::micro>(Clock::now() - t0).count();
+      if (op) {
+        auto& c = ops[static_cast<int>(*op)];
+        c.requests.fetch_add(1, std::memory_order_relaxed);
+        if (failed) c.errors.fetch_add(1, std::memory_order_relaxed);
+        c.latency.Record(us);
+      } else {
+        undecoded_requests.fetch_add(1, std::memory_order_relaxed);
+        undecoded_errors.fetch_add(1, std::memory_order_relaxed);
+      }
+      std::vector<zmq::message_t> out;
+      out.reserve(env_end + 1);
+      for (size_t i = 0; i < env_end; ++i) out.push_back(std::move(frames[i]));
+      out.emplace_back(reply.data(), reply.size());
+      (void)zmq::send_multipart(sock, out);
+    }
+  } catch (const zmq::error_t& e) {
+    if (e.num() != ETERM) spdlog::error("server worker {} stopped: {}", index, e.what());
+  }
+}
+
+Server::Server(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
+
+Server::~Server() { Stop(); }
+
+const std::string& Server::endpoint() const { return impl_->endpoint; }
+
+Service* Server::service() const { return impl_->own_service.get(); }
+
+Result<uint64_t> Server::Publish(std::shared_ptr<const Snapshot> snapshot) {
+  assert(impl_->own_service != nullptr);
+  return impl_->own_service->Publish(std::move(snapshot));
+}
+
+ServerCounters Server::counters() const {
+  ServerCounters c;
+  for (const auto& o : impl_->ops) {
+    c.requests += o.requests.load();
+    c.errors += o.errors.load();
+  }
+  c.requests += impl_->undecoded_requests.load();
+  c.errors += impl_->undecoded_errors.load();
+  c.in_flight = impl_->in_flight.load();
+  c.rejected_while_stopping = impl_->rejected.load();
+  return c;
+}
+
+void Server::Stop() {
+  std::lock_guard<std::mutex> lock(impl_->stop_mu);
+  if (impl_->stopped) return;
+  impl_->stopped = true;
+  const auto deadline = Clock::now() + std::chrono::milliseconds(impl_->options.drain_timeout_ms);
+  impl_->drain_deadline_ns.store(deadline.time_since_epoch().count());
+  impl_->stopping.store(true);
+  if (impl_->front.joinable()) impl_->front.join();
+  impl_->workers_stop.store(true);
+  for (auto& w : impl_->workers) {
+    if (w.joinable()) w.join();
+  }
+  impl_->frontend.set(zmq::sockopt::linger, impl_->options.linger_ms);
+  impl_->frontend.close();
+  impl_->backend.close();
+  impl_->ctx.close();
+}
+
+Result<std::unique_ptr<Server>> Server::Start(const ServerOptions& options, Store* store) {
+  ServiceOptions so;
+  so.retain_snapshots = options.retain_snapshots;
+  ROBOCSE_ASSIGN_OR_RETURN(std::unique_ptr<Service> service, Service::Open(store, so));
+  Handler* h = service.get();
+  auto server = StartWithHandler(options, h);
+  if (!server.ok()) return server.status();
+  (*server)->impl_->own_service = std::move(service);
+  return server;
+}
+
+Result<std::unique_ptr<Server>> Server::StartWithHandler(const ServerOptions& options, Handler* handler) {
+  if (options.workers == 0 || options.workers > 256) {
+    return Status::InvalidArgument("workers must be between 1 and 256, got " + std::to_string(options.workers));
+  }
+  if (options.send_hwm < 0 || options.receive_hwm < 0) {
+    return Status::InvalidArgument("high-water marks must not be negative");
+  }
+  if (options.max_message_bytes < 1024 || options.max_message_bytes > (size_t{1} << 32)) {
+    return Status::InvalidArgument("max_message_bytes must be between 1 KiB and 4 GiB");
+  }
+  auto impl = std::make_unique<Impl>();
+  impl->options = options;
+  impl->limits = options.limits;
+  impl->limits.max_message_bytes = options.max_message_bytes;
+  impl->handler = handler;
+  try {
+    impl->frontend = zmq::socket_t(impl->ctx, zmq::socket_type::router);
+    SetCommon(impl->frontend, options);
+    impl->frontend.set(zmq::sockopt::maxmsgsize, static_cast<int64_t>(options.max_message_bytes));
+    impl->frontend.bind(options.bind);
+    impl->endpoint = impl->frontend.get(zmq::sockopt::last_endpoint);
+    impl->backend = zmq::socket_t(impl->ctx, zmq::socket_type::router);
+    SetCommon(impl->backend, options);
+    impl->backend.bind(impl->backend_endpoint);
+  } catch (const zmq::error_t& e) {
+    return Status::IOError("cannot bind " + options.bind + ": " + e.what());
+  }
+  Impl* p = impl.get();
+  for (uint32_t i = 0; i < options.workers; ++i) p->workers.emplace_back([p, i] { p->WorkerLoop(i); });
+  p->front = std::thread([p] { p->FrontLoop(); });
+  spdlog::info("serving protocol v1 on {} with {} workers", p->endpoint, options.workers);
+  return std::unique_ptr<Server>(new Server(std::move(impl)));
+}
+
+}  // namespace robocse

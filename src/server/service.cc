@@ -1,0 +1,363 @@
+#include <spdlog/spdlog.h>
+#include <unistd.h>
+
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <fstream>
+#include <functional>
+
+#include "robocse/model.h"
+#include "robocse/server.h"
+#include "robocse/snapshot.h"
+#include "robocse/store.h"
+
+namespace robocse {
+namespace {
+
+using protocol::Slot;
+
+int64_t NowUnixMs() {
+  return std::chrono::duration_cast<std::chrono::milliseconds>(
+             std::chrono::system_clock::now().time_since_epoch())
+      .count();
+}
+
+std::shared_ptr<const Snapshot> WithVersion(const Snapshot& s, uint64_t version) {
+  SnapshotMeta meta = s.meta();
+  meta.version = version;
+  return std::make_shared<const Snapshot>(meta, s.entities(), s.relations(), s.model());
+}
+
+std::string Q(std::string_view s) {
+  std::string q;
+  q.reserve(s.size() + 2);
+  q += '\'';
+  q += s;
+  q += '\'';
+  return q;
+}
+
+uint64_t ResidentBytes() {
+  std::ifstream in("/proc/self/statm");
+  uint64_t pages_total = 0, pages_resident = 0;
+  if (!(in >> pages_total >> pages_resident)) return 0;
+  return pages_resident * static_cast<uint64_t>(sysconf(_SC_PAGESIZE));
+}
+
+}  // namespace
+
+Service::Service(Store* store, const ServiceOptions& options)
+    : store_(store),
+      options_(options),
+      registry_(std::make_unique<SnapshotRegistry>(options.retain_snapshots)),
+      started_unix_ms_(NowUnixMs()),
+      hooks_(std::make_shared<const ServiceHooks>()) {}
+
+Service::~Service() = default;
+
+Result<std::unique_ptr<Service>> Service::Open(Store* store, const ServiceOptions& options) {
+  std::unique_ptr<Service> svc(new Service(store, options));
+  std::vector<uint64_t> versions = store->SnapshotVersions();
+  if (versions.empty()) return svc;
+  svc->max_version_ = versions.back();
+  const size_t retain = svc->registry_->retain();
+  const size_t first = versions.size() > retain ? versions.size() - retain : 0;
+  for (size_t i = first; i < versions.size(); ++i) {
+    const uint64_t v = versions[i];
+    Result<std::string> bytes = store->GetSnapshot(v);
+    if (!bytes.ok()) {
+      if (bytes.status().code() == StatusCode::kIOError) {
+        return bytes.status().WithContext("reading snapshot " + std::to_string(v));
+      }
+      spdlog::warn("snapshot {} is not served: {}", v, bytes.status().ToString());
+      continue;
+    }
+    Result<std::shared_ptr<const Snapshot>> snap = DecodeSnapshot(*bytes);
+    if (!snap.ok()) {
+      spdlog::warn("stored snapshot {} is damaged and not served: {}", v, snap.status().ToString());
+      continue;
+    }
+    std::shared_ptr<const Snapshot> s = std::move(snap).value();
+    if (s->meta().version != v) s = WithVersion(*s, v);
+    svc->registry_->Publish(std::move(s));
+  }
+  if (auto latest = svc->registry_->Latest()) {
+    spdlog::info("serving snapshot {} ({} entities, {} relations, trained through seq {})",
+                 latest->meta().version, latest->meta().num_entities, latest->meta().num_relations,
+                 latest->meta().trained_through_seq);
+  }
+  return svc;
+}
+
+Result<uint64_t> Service::Publish(std::shared_ptr<const Snapshot> snapshot) {
+  assert(snapshot != nullptr);
+  std::lock_guard<std::mutex> lock(publish_mu_);
+  const uint64_t version = max_version_ + 1;
+  if (snapshot->meta().version != version) snapshot = WithVersion(*snapshot, version);
+  const std::string bytes = EncodeSnapshot(*snapshot);
+  const Seq through = std::min(snapshot->meta().trained_through_seq, store_->last_seq());
+  ROBOCSE_RETURN_IF_ERROR(store_->PutSnapshot(version, bytes, through).WithContext(
+      "persisting snapshot " + std::to_string(version)));
+  max_version_ = version;
+  registry_->Publish(snapshot);
+  // The store keeps the same window as the registry.
+  std::vector<uint64_t> versions = store_->SnapshotVersions();
+  const size_t retain = registry_->retain();
+  for (size_t i = 0; i + retain < versions.size(); ++i) {
+    Status s = store_->DeleteSnapshot(versions[i]);
+    if (!s.ok()) spdlog::warn("could not delete old snapshot {}: {}", versions[i], s.ToString());
+  }
+  spdlog::debug("published snapshot {} ({} entities, {} relations, trained through seq {})", version,
+               snapshot->meta().num_entities, snapshot->meta().num_relations, through);
+  return version;
+}
+
+std::shared_ptr<const Snapshot> Service::Latest() const { return registry_->Latest(); }
+
+Result<std::shared_ptr<const Snapshot>> Service::Resolve(const std::optional<uint64_t>& version) const {
+  if (version) {
+    Result<std::shared_ptr<const Snapshot>> s = registry_->Get(*version);
+    if (!s.ok()) {
+      std::string retained;
+      for (const auto& m : registry_->List()) {
+        if (!retained.empty()) retained += ", ";
+        retained += std::to_string(m.version);
+      }
+      return Status::UnknownVersion("version " + std::to_string(*version) + " is not retained (retained: " +
+                                    (retained.empty() ? std::string("none") : retained) + ")");
+    }
+    return s;
+  }
+  std::shared_ptr<const Snapshot> latest = registry_->Latest();
+  if (!latest) {
+    return Status::NotReady("no model has been published yet (" + std::to_string(store_->last_seq()) +
+                            " observations stored); retry once the first training pass has finished");
+  }
+  return latest;
+}
+
+namespace {
+
+// Resolves a name in a snapshot's vocabulary, saying why when it fails.
+Result<uint32_t> Lookup(const Snapshot& snap, const Store& store, const std::string& name, bool relation,
+                        std::string_view where) {
+  const Vocabulary& vocab = relation ? snap.relations() : snap.entities();
+  if (auto id = vocab.Find(name)) return *id;
+  const bool observed = relation ? store.FindRelation(name).has_value() : store.FindEntity(name).has_value();
+  std::string msg = std::string(where) + ": " + (relation ? "relation " : "entity ") + Q(name) + " is ";
+  msg += observed ? "observed but not yet in model version " + std::to_string(snap.meta().version) +
+                        "; it is answerable once a snapshot trained on it is published"
+                  : "unknown to model version " + std::to_string(snap.meta().version) + " and never observed";
+  return relation ? Status::UnknownRelation(msg) : Status::UnknownEntity(msg);
+}
+
+}  // namespace
+
+Result<protocol::PingReply> Service::Ping(const protocol::PingRequest&) {
+  protocol::PingReply r;
+  r.server = options_.server_name;
+  if (auto latest = registry_->Latest()) r.version = latest->meta().version;
+  return r;
+}
+
+Result<protocol::ObserveReply> Service::Observe(const protocol::ObserveRequest& req) {
+  ObserveBatch batch;
+  batch.triples.reserve(req.triples.size());
+  for (const auto& t : req.triples) batch.triples.push_back({t.h, t.r, t.t});
+  batch.env = req.env;
+  batch.source = req.source;
+  batch.batch_id = req.batch_id.value_or("");
+  batch.time_unix_ms = req.time ? static_cast<int64_t>(std::llround(*req.time * 1000.0)) : NowUnixMs();
+  ROBOCSE_ASSIGN_OR_RETURN(ObserveResult res, store_->Observe(batch));
+  protocol::ObserveReply r;
+  r.accepted = res.accepted;
+  r.seq = res.last_seq;
+  r.duplicate = res.duplicate;
+  if (!res.duplicate) {
+    if (auto hooks = Hooks(); hooks->observed) hooks->observed(res.last_seq);
+  }
+  return r;
+}
+
+Result<protocol::QueryReply> Service::Query(const protocol::QueryRequest& q) {
+  ROBOCSE_ASSIGN_OR_RETURN(std::shared_ptr<const Snapshot> snap, Resolve(q.version));
+  const Model& model = snap->model();
+  const Vocabulary& entities = snap->entities();
+  const Vocabulary& relations = snap->relations();
+  // One scratch buffer per worker thread; it only grows.
+  thread_local std::vector<float> scores;
+
+  // With exclude_known, a candidate is dropped when the completed triple is
+  // known to the store, which includes every acknowledged observe (the
+  // snapshot may be older). The store's ids are looked up by name, since a
+  // restored snapshot may number its vocabulary differently.
+  std::function<bool(uint32_t)> exclude;
+  std::optional<EntityId> sh, st;
+  std::optional<RelationId> sr;
+  if (q.exclude_known) {
+    if (q.h) sh = store_->FindEntity(*q.h);
+    if (q.r) sr = store_->FindRelation(*q.r);
+    if (q.t) st = store_->FindEntity(*q.t);
+  }
+
+  size_t n = 0;
+  switch (q.missing) {
+    case Slot::kTail: {
+      ROBOCSE_ASSIGN_OR_RETURN(uint32_t h, Lookup(*snap, *store_, *q.h, false, "query.h"));
+      ROBOCSE_ASSIGN_OR_RETURN(uint32_t r, Lookup(*snap, *store_, *q.r, true, "query.r"));
+      n = entities.size();
+      scores.resize(n);
+      model.ScoreTails(h, r, scores.data());
+      if (sh && sr) {
+        exclude = [&](uint32_t id) {
+          auto e = store_->FindEntity(entities.Name(id));
+          return e && store_->IsKnown(Triple{*sh, *sr, *e});
+        };
+      }
+      break;
+    }
+    case Slot::kHead: {
+      ROBOCSE_ASSIGN_OR_RETURN(uint32_t r, Lookup(*snap, *store_, *q.r, true, "query.r"));
+      ROBOCSE_ASSIGN_OR_RETURN(uint32_t t, Lookup(*snap, *store_, *q.t, false, "query.t"));
+      n = entities.size();
+      scores.resize(n);
+      model.ScoreHeads(r, t, scores.data());
+      if (sr && st) {
+        exclude = [&](uint32_t id) {
+          auto e = store_->FindEntity(entities.Name(id));
+          return e && store_->IsKnown(Triple{*e, *sr, *st});
+        };
+      }
+      break;
+    }
+    case Slot::kRelation: {
+      ROBOCSE_ASSIGN_OR_RETURN(uint32_t h, Lookup(*snap, *store_, *q.h, false, "query.h"));
+      ROBOCSE_ASSIGN_OR_RETURN(uint32_t t, Lookup(*snap, *store_, *q.t, false, "query.t"));
+      n = relations.size();
+      scores.resize(n);
+      model.ScoreRelations(h, t, scores.data());
+      if (sh && st) {
+        exclude = [&](uint32_t id) {
+          auto r = store_->FindRelation(relations.Name(id));
+          return r && store_->IsKnown(Triple{*sh, *r, *st});
+        };
+      }
+      break;
+    }
+  }
+
+  std::vector<ScoredId> top = TopK(scores.data(), n, q.k, exclude);
+  protocol::QueryReply reply;
+  reply.version = snap->meta().version;
+  reply.missing = q.missing;
+  reply.results.reserve(top.size());
+  const Vocabulary& names = q.missing == Slot::kRelation ? relations : entities;
+  for (const ScoredId& s : top) {
+    reply.results.push_back({names.Name(s.id), s.score, protocol::Confidence(s.score)});
+  }
+  return reply;
+}
+
+Result<protocol::ScoreReply> Service::Score(const protocol::ScoreRequest& req) {
+  ROBOCSE_ASSIGN_OR_RETURN(std::shared_ptr<const Snapshot> snap, Resolve(req.version));
+  protocol::ScoreReply reply;
+  reply.version = snap->meta().version;
+  reply.scores.reserve(req.triples.size());
+  reply.confidences.reserve(req.triples.size());
+  for (size_t i = 0; i < req.triples.size(); ++i) {
+    const auto& t = req.triples[i];
+    const std::string where = "score.triples[" + std::to_string(i) + "]";
+    ROBOCSE_ASSIGN_OR_RETURN(uint32_t h, Lookup(*snap, *store_, t.h, false, where));
+    ROBOCSE_ASSIGN_OR_RETURN(uint32_t r, Lookup(*snap, *store_, t.r, true, where));
+    ROBOCSE_ASSIGN_OR_RETURN(uint32_t tt, Lookup(*snap, *store_, t.t, false, where));
+    const float s = snap->model().Score(Triple{h, r, tt});
+    reply.scores.push_back(s);
+    reply.confidences.push_back(protocol::Confidence(s));
+  }
+  return reply;
+}
+
+Result<protocol::SnapshotsReply> Service::Snapshots(const protocol::SnapshotsRequest&) {
+  protocol::SnapshotsReply reply;
+  if (auto latest = registry_->Latest()) reply.latest = latest->meta().version;
+  for (const SnapshotMeta& m : registry_->List()) {
+    protocol::SnapshotInfo info;
+    info.version = m.version;
+    info.created_unix_ms = m.created_unix_ms;
+    info.trained_through_seq = m.trained_through_seq;
+    info.entities = m.num_entities;
+    info.relations = m.num_relations;
+    info.dim = m.dim;
+    info.steps = m.training_steps;
+    if (auto it = m.hyperparameters.find("loss"); it != m.hyperparameters.end()) {
+      if (const double* d = std::get_if<double>(&it->second)) info.loss = *d;
+    }
+    reply.snapshots.push_back(info);
+  }
+  return reply;
+}
+
+Result<protocol::ExportReply> Service::Export(const protocol::ExportRequest& req) {
+  ROBOCSE_ASSIGN_OR_RETURN(std::shared_ptr<const Snapshot> snap, Resolve(req.version));
+  protocol::ExportReply reply;
+  reply.version = snap->meta().version;
+  reply.data = EncodeSnapshot(*snap);
+  return reply;
+}
+
+Result<protocol::RestoreReply> Service::Restore(const protocol::RestoreRequest& req) {
+  // DecodeSnapshot checks the whole file (sizes, checksum, names) before
+  // anything is published or persisted.
+  Result<std::shared_ptr<const Snapshot>> snap = DecodeSnapshot(req.data);
+  if (!snap.ok()) return snap.status().WithContext("restore: the snapshot file is refused");
+  std::lock_guard<std::mutex> lock(restore_mu_);
+  auto hooks = Hooks();
+  // The trainer pauses while the restored model goes in, then resumes from it
+  // (so it never publishes its own model over the restored one).
+  if (hooks->before_restore) hooks->before_restore();
+  Result<uint64_t> version = Publish(std::move(snap).value());
+  if (hooks->after_restore) hooks->after_restore(version.ok() ? Latest() : nullptr);
+  if (!version.ok()) return version.status();
+  return protocol::RestoreReply{*version};
+}
+
+Result<protocol::StatsReply> Service::Stats(const protocol::StatsRequest&) {
+  const StoreStats s = store_->Stats();
+  protocol::StatsReply r;
+  r.entities = s.entities;
+  r.relations = s.relations;
+  r.observations = s.observations;
+  r.unique_triples = s.unique_triples;
+  const double uptime_s = static_cast<double>(NowUnixMs() - started_unix_ms_) / 1000.0;
+  r.uptime_s = uptime_s;
+  r.ingest_per_s = uptime_s > 0 ? static_cast<double>(s.observations_committed) / uptime_s : 0;
+  const std::vector<SnapshotMeta> retained = registry_->List();
+  r.snapshots_retained = retained.size();
+  for (const SnapshotMeta& m : retained) {
+    if (auto snap = registry_->Get(m.version); snap.ok()) r.model_bytes += (*snap)->MemoryBytes();
+  }
+  if (auto latest = registry_->Latest()) {
+    r.version = latest->meta().version;
+    r.training_steps = latest->meta().training_steps;
+    if (auto it = latest->meta().hyperparameters.find("loss"); it != latest->meta().hyperparameters.end()) {
+      if (const double* d = std::get_if<double>(&it->second)) r.training_loss = *d;
+    }
+  }
+  r.rss_bytes = ResidentBytes();
+  if (auto hooks = Hooks(); hooks->stats) hooks->stats(&r);
+  return r;
+}
+
+void Service::SetHooks(ServiceHooks hooks) {
+  auto h = std::make_shared<const ServiceHooks>(std::move(hooks));
+  std::lock_guard<std::mutex> lock(hooks_mu_);
+  hooks_ = std::move(h);
+}
+
+std::shared_ptr<const ServiceHooks> Service::Hooks() const {
+  std::lock_guard<std::mutex> lock(hooks_mu_);
+  return hooks_;
+}
+
+}  // namespace robocse
