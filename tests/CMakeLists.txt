@@ -33,7 +33,7 @@ if(TARGET robocse_snapshot)
   robocse_tests(snapshot LIBS robocse_snapshot)
 endif()
 if(TARGET robocse_eval)
-  robocse_tests(eval LIBS robocse_eval)
+  robocse_tests(eval LIBS robocse_eval robocse_train)
 endif()
 if(TARGET robocse_train)
   robocse_tests(train LIBS robocse_train)
@@ -57,3 +57,19 @@ foreach(prog robocse robocsed)
     add_dependencies(robocse_tools_tests ${prog})
   endif()
 endforeach()
+# The server tests also run the robocsed binary as a process.
+if(TARGET robocse_server_tests AND TARGET robocsed)
+  add_dependencies(robocse_server_tests robocsed)
+endif()
+
+# The Python client and the robocse tool against a real daemon, run with
+# Debian's /usr/bin/python3 (python3-zmq, python3-msgpack, python3-numpy).
+find_program(ROBOCSE_DEBIAN_PYTHON NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
+if(ROBOCSE_DEBIAN_PYTHON AND TARGET robocsed)
+  foreach(pytest client cli)
+    add_test(NAME python/${pytest}
+      COMMAND ${ROBOCSE_DEBIAN_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/python/${pytest}_test.py
+              ${CMAKE_RUNTIME_OUTPUT_DIRECTORY} ${PROJECT_SOURCE_DIR})
+    set_tests_properties(python/${pytest} PROPERTIES TIMEOUT 300)
+  endforeach()
+endif()

@@ -1,0 +1,191 @@
+#!/usr/bin/python3
+"""Every `robocse` subcommand that talks to a daemon, run as a user would,
+against a real robocsed; and `robocse embeddings`, loaded with NumPy.
+
+    /usr/bin/python3 tests/python/cli_test.py BIN_DIR SOURCE_DIR
+"""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import unittest
+
+import numpy as np
+
+BIN_DIR, SOURCE_DIR = sys.argv[1], sys.argv[2]
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from daemon import Daemon, wait_for  # noqa: E402
+
+ROBOCSE = os.path.join(BIN_DIR, "robocse")
+TRIPLES = ["mug", "atLocation", "kitchen", "mug", "hasMaterial", "ceramic", "plate", "atLocation", "kitchen",
+           "plate", "hasMaterial", "ceramic", "towel", "atLocation", "bathroom", "towel", "hasMaterial", "fabric",
+           "pillow", "atLocation", "bedroom", "pillow", "hasMaterial", "fabric"]
+
+
+def run(*args, timeout=60):
+    p = subprocess.run([ROBOCSE, *args], capture_output=True, text=True, timeout=timeout)
+    return p.returncode, p.stdout, p.stderr
+
+
+def names(path):
+    """name -> id from an id<TAB>name file."""
+    with open(path) as f:
+        return {name: int(i) for i, name in (line.rstrip("\n").split("\t") for line in f)}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class CliAgainstDaemon(unittest.TestCase):
+    @classmethod
+    def setUpClass(cls):
+        cls.daemon = Daemon(BIN_DIR).start()
+        cls.ep = ["--connect", cls.daemon.endpoint]
+        cls.tmp = tempfile.TemporaryDirectory()
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.daemon.kill()
+        cls.daemon.tmp.cleanup()
+        cls.tmp.cleanup()
+
+    def wait_model(self):
+        def ready():
+            code, out, _ = run("query", "mug", "atLocation", "?", *self.ep, "--json")
+            return json.loads(out) if code == 0 else None
+        q = wait_for(ready)
+        self.assertIsNotNone(q, "no model was published")
+        return q
+
+    def test_1_ping_observe_query_score_snapshots_stats(self):
+        code, out, err = run("ping", *self.ep)
+        self.assertEqual(code, 0, err)
+        self.assertIn("protocol 1", out)
+        code, out, err = run("observe", *TRIPLES, "--env", "house1", *self.ep)
+        self.assertEqual(code, 0, err)
+        self.assertIn("8 observations acknowledged", out)
+        tsv = os.path.join(self.tmp.name, "more.tsv")
+        with open(tsv, "w") as f:
+            f.write("cup\tatLocation\tkitchen\thouse2\nsoap\tatLocation\tbathroom\thouse2\n")
+        code, out, err = run("observe", "--tsv", tsv, *self.ep, "--json")
+        self.assertEqual(code, 0, err)
+        self.assertEqual(json.loads(out)["accepted"], 2)
+        q = self.wait_model()
+        self.assertTrue(q["ok"])
+        self.assertLessEqual(len(q["results"]), 10)
+        code, out, err = run("query", "?", "atLocation", "kitchen", "-k", "2", *self.ep)
+        self.assertEqual(code, 0, err)
+        self.assertIn("rank", out)
+        self.assertEqual(len([l for l in out.splitlines() if l.strip()[:1].isdigit()]), 2)
+        code, out, err = run("query", "mug", "?", "kitchen", *self.ep, "--json")
+        self.assertEqual(code, 0, err)
+        self.assertIn(json.loads(out)["results"][0]["name"], ["atLocation", "hasMaterial"])
+        code, out, err = run("score", "mug", "atLocation", "kitchen", "mug", "atLocation", "bathroom", *self.ep, "--json")
+        self.assertEqual(code, 0, err)
+        self.assertEqual(len(json.loads(out)["scores"]), 2)
+        code, out, err = run("snapshots", *self.ep)
+        self.assertEqual(code, 0, err)
+        self.assertIn("(latest)", out)
+        code, out, err = run("stats", *self.ep, "--json")
+        self.assertEqual(code, 0, err)
+        self.assertEqual(json.loads(out)["observations"], 10)
+
+    def test_2_export_restore_and_embeddings(self):
+        self.wait_model()
+        snap = os.path.join(self.tmp.name, "model.snap")
+        code, out, err = run("export", "-o", snap, *self.ep)
+        self.assertEqual(code, 0, err)
+        self.assertGreater(os.path.getsize(snap), 8)
+        code, out, err = run("restore", snap, *self.ep, "--json")
+        self.assertEqual(code, 0, err)
+        restored = json.loads(out)["version"]
+        # The vectors, loaded with NumPy, give the daemon's score for the same version.
+        out_dir = os.path.join(self.tmp.name, "emb")
+        code, out, err = run("embeddings", "--model", snap, "--out", out_dir)
+        self.assertEqual(code, 0, err)
+        E = np.load(os.path.join(out_dir, "entities.npy"))
+        R = np.load(os.path.join(out_dir, "relations.npy"))
+        with open(os.path.join(out_dir, "model.json")) as f:
+            meta = json.load(f)
+        ents, rels = names(os.path.join(out_dir, "entities.tsv")), names(os.path.join(out_dir, "relations.tsv"))
+        self.assertEqual(E.shape, (len(ents), meta["dim"]))
+        self.assertEqual(E.dtype, np.float32)
+        h, r, t = E[ents["mug"]], R[rels["atLocation"]], E[ents["kitchen"]]
+        n = meta["real_dims"]
+        real = float(np.sum(h[:n] * r[:n] * t[:n]))
+        hc = h[n::2] + 1j * h[n + 1::2]
+        rc = r[n::2] + 1j * r[n + 1::2]
+        tc = t[n::2] + 1j * t[n + 1::2]
+        mine = real + float(np.real(np.sum(np.conj(hc) * rc * tc)))
+        code, out, err = run("score", "mug", "atLocation", "kitchen", "--version", str(restored), *self.ep, "--json")
+        self.assertEqual(code, 0, err)
+        self.assertAlmostEqual(json.loads(out)["scores"][0], mine, places=3)
+        # The same from the running daemon.
+        out2 = os.path.join(self.tmp.name, "emb2")
+        code, out, err = run("embeddings", "--connect", self.daemon.endpoint, "--version", str(restored),
+                             "--out", out2, "--format", "tsv")
+        self.assertEqual(code, 0, err)
+        vec = np.loadtxt(os.path.join(out2, "entities_vectors.tsv"), dtype=np.float32, ndmin=2)
+        np.testing.assert_allclose(vec, E, rtol=1e-6)
+
+    def test_3_errors_exit_codes_and_usage(self):
+        self.wait_model()
+        code, out, err = run("query", "unicorn", "atLocation", "?", *self.ep)
+        self.assertEqual(code, 1)
+        self.assertIn("unknown_entity", err)
+        code, out, err = run("query", "mug", "atLocation", *self.ep)
+        self.assertEqual(code, 2)
+        code, out, err = run("query", "mug", "?", "?", *self.ep)
+        self.assertEqual(code, 2)
+        self.assertIn("exactly one", err)
+        code, out, err = run("observe", "mug", "atLocation", *self.ep)
+        self.assertEqual(code, 2)
+        code, out, err = run("frobnicate")
+        self.assertEqual(code, 2)
+        good = os.path.join(self.tmp.name, "good.snap")
+        code, out, err = run("export", "-o", good, *self.ep)
+        self.assertEqual(code, 0, err)
+        bad = os.path.join(self.tmp.name, "truncated.snap")
+        with open(good, "rb") as f, open(bad, "wb") as g:
+            g.write(f.read()[:-7])
+        code, out, err = run("restore", bad, *self.ep)
+        self.assertEqual(code, 1)
+        self.assertIn("corruption", err)
+
+
+class CliWithoutDaemon(unittest.TestCase):
+    def test_no_daemon_gives_a_clear_error_and_exit_3_within_the_timeout(self):
+        ep = f"tcp://127.0.0.1:{free_port()}"
+        for args in (["ping"], ["query", "mug", "atLocation", "?"], ["stats"], ["snapshots"]):
+            start = time.monotonic()
+            code, out, err = run(*args, "--connect", ep, "--timeout", "0.3", "--retries", "1")
+            elapsed = time.monotonic() - start
+            self.assertEqual(code, 3, args)
+            self.assertIn("unavailable", err)
+            self.assertIn("is robocsed running?", err)
+            self.assertLess(elapsed, 3.0)
+
+    def test_a_daemon_killed_mid_request_is_retried_and_reported(self):
+        with Daemon(BIN_DIR) as d:
+            code, _, err = run("observe", *TRIPLES[:3], "--connect", d.endpoint)
+            self.assertEqual(code, 0, err)
+            d.proc.send_signal(19)  # SIGSTOP: the daemon stops answering mid-conversation
+            try:
+                start = time.monotonic()
+                code, out, err = run("ping", "--connect", d.endpoint, "--timeout", "0.3", "--retries", "2")
+                self.assertEqual(code, 3)
+                self.assertIn("after 3 attempts", err)
+                self.assertLess(time.monotonic() - start, 3.0)
+            finally:
+                d.proc.send_signal(18)  # SIGCONT
+
+
+if __name__ == "__main__":
+    unittest.main(argv=[sys.argv[0], "-v"])

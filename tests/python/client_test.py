@@ -1,0 +1,164 @@
+#!/usr/bin/python3
+"""The Python client (examples/python/robocse_client.py) against a real robocsed.
+
+    /usr/bin/python3 tests/python/client_test.py BIN_DIR SOURCE_DIR
+"""
+
+import os
+import socket
+import sys
+import tempfile
+import time
+import unittest
+
+BIN_DIR, SOURCE_DIR = sys.argv[1], sys.argv[2]
+sys.path.insert(0, os.path.join(SOURCE_DIR, "examples", "python"))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from daemon import Daemon, wait_for  # noqa: E402
+from robocse_client import Client, RobocseError, Unavailable  # noqa: E402
+
+HOUSEHOLD = [
+    ("mug", "atLocation", "kitchen"), ("mug", "hasMaterial", "ceramic"), ("mug", "hasAffordance", "fill"),
+    ("plate", "atLocation", "kitchen"), ("plate", "hasMaterial", "ceramic"), ("cup", "hasAffordance", "fill"),
+    ("towel", "atLocation", "bathroom"), ("towel", "hasMaterial", "fabric"), ("soap", "atLocation", "bathroom"),
+    ("pillow", "atLocation", "bedroom"), ("pillow", "hasMaterial", "fabric"), ("book", "atLocation", "bedroom"),
+]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_model(c: Client, h="mug", r="atLocation"):
+    def ready():
+        try:
+            return c.query(h=h, r=r, k=3)
+        except RobocseError as e:
+            if e.code in ("not_ready", "unknown_entity"):
+                return None
+            raise
+    return wait_for(ready)
+
+
+class ClientAgainstDaemon(unittest.TestCase):
+    @classmethod
+    def setUpClass(cls):
+        cls.daemon = Daemon(BIN_DIR).start()
+        cls.c = Client(cls.daemon.endpoint, timeout=5.0)
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.c.close()
+        cls.daemon.kill()
+        cls.daemon.tmp.cleanup()
+
+    def test_1_every_op_round_trips(self):
+        c = self.c
+        self.assertEqual(c.ping()["protocol"], 1)
+        with self.assertRaises(RobocseError) as e:
+            c.query(h="mug", r="atLocation")
+        self.assertEqual(e.exception.code, "not_ready")
+        ack = c.observe(HOUSEHOLD, env="house1_kitchen")
+        self.assertEqual(ack.accepted, len(HOUSEHOLD))
+        self.assertEqual(ack.seq, len(HOUSEHOLD))
+        self.assertFalse(ack.duplicate)
+        q = wait_model(c)
+        self.assertIsNotNone(q, "no model was published")
+        self.assertEqual(len(q.results), 3)
+        self.assertTrue(all(0.0 <= x.confidence <= 1.0 for x in q.results))
+        self.assertGreaterEqual(q.results[0].score, q.results[-1].score)
+        version, scores = c.score([("mug", "atLocation", "kitchen")], version=q.version)
+        self.assertEqual(version, q.version)
+        self.assertEqual(len(scores), 1)
+        snaps = c.snapshots()
+        self.assertIn(q.version, [s.version for s in snaps])
+        v, data = c.export(q.version)
+        self.assertEqual(v, q.version)
+        self.assertEqual(data[:8], b"RBCSESNP")  # schemas/snapshot.md
+        restored = c.restore(data)
+        self.assertGreater(restored, q.version)
+        st = c.stats()
+        self.assertEqual(st["observations"], len(HOUSEHOLD))
+        self.assertIn("training", st)
+
+    def test_2_errors_have_stable_codes(self):
+        c = self.c
+        wait_model(c)
+        with self.assertRaises(RobocseError) as e:
+            c.query(h="unicorn", r="atLocation")
+        self.assertEqual(e.exception.code, "unknown_entity")
+        with self.assertRaises(RobocseError) as e:
+            c.query(h="mug", r="isFriendOf")
+        self.assertEqual(e.exception.code, "unknown_relation")
+        with self.assertRaises(RobocseError) as e:
+            c.query(h="mug", r="atLocation", version=10**9)
+        self.assertEqual(e.exception.code, "unknown_version")
+        with self.assertRaises(RobocseError) as e:
+            c.query(h="mug", k=3)
+        self.assertEqual(e.exception.code, "bad_request")
+        with self.assertRaises(RobocseError) as e:
+            c.restore(b"not a snapshot file")
+        self.assertEqual(e.exception.code, "corruption")
+        with self.assertRaises(RobocseError) as e:
+            c.call("no_such_op")
+        self.assertEqual(e.exception.code, "unknown_op")
+
+    def test_3_a_retried_batch_is_not_stored_twice(self):
+        c = self.c
+        before = c.stats()["observations"]
+        a = c.observe([("lamp", "atLocation", "bedroom")], batch_id="retry-1")
+        b = c.observe([("lamp", "atLocation", "bedroom")], batch_id="retry-1")
+        self.assertFalse(a.duplicate)
+        self.assertTrue(b.duplicate)
+        self.assertEqual(a.seq, b.seq)
+        self.assertEqual(c.stats()["observations"], before + 1)
+
+    def test_4_exclude_known_drops_observed_completions(self):
+        c = self.c
+        wait_model(c)
+        q = c.query(h="mug", r="atLocation", k=20, exclude_known=True)
+        self.assertNotIn("kitchen", [x.name for x in q.results])
+
+
+class ClientFailures(unittest.TestCase):
+    def test_no_daemon_is_unavailable_within_the_timeout(self):
+        c = Client(f"tcp://127.0.0.1:{free_port()}", timeout=0.3, retries=1)
+        start = time.monotonic()
+        with self.assertRaises(Unavailable) as e:
+            c.ping()
+        elapsed = time.monotonic() - start
+        self.assertEqual(e.exception.code, "unavailable")
+        self.assertLess(elapsed, 2.0)
+        self.assertGreaterEqual(elapsed, 0.55)
+        c.close()
+
+    def test_a_daemon_killed_mid_stream_is_retried_then_reported(self):
+        with tempfile.TemporaryDirectory() as tmp:
+            db = os.path.join(tmp, "db")
+            d = Daemon(BIN_DIR, db=db).start()
+            self.addCleanup(d.tmp.cleanup)
+            c = Client(d.endpoint, timeout=0.5, retries=2)
+            c.observe(HOUSEHOLD[:3], batch_id="k-1")
+            d.kill()
+            start = time.monotonic()
+            with self.assertRaises(Unavailable):
+                c.observe(HOUSEHOLD[3:6], batch_id="k-2")
+            self.assertLess(time.monotonic() - start, 3.0)
+            c.close()
+            # A restarted daemon has every acknowledged observation, and only those.
+            d2 = Daemon(BIN_DIR, db=db).start()
+            self.addCleanup(d2.tmp.cleanup)
+            try:
+                c2 = Client(d2.endpoint, timeout=5.0)
+                self.assertEqual(c2.stats()["observations"], 3)
+                self.assertTrue(c2.observe(HOUSEHOLD[:3], batch_id="k-1").duplicate)
+                c2.close()
+            finally:
+                d2.kill()
+
+
+if __name__ == "__main__":
+    unittest.main(argv=[sys.argv[0], "-v"])
