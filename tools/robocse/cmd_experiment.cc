@@ -1,0 +1,273 @@
+// `robocse experiment NAME --data DIR --out DIR [--json]`: the paper's
+// experiments (triple-generalization, environment-generalization, memory)
+// and the dispatch of every experiment registered in experiment.h.
+//
+// Each run writes DIR/results.json and DIR/report.md; tools/plot_paper.py
+// draws the figures from results.json.
+#include <chrono>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <map>
+#include <memory>
+#include <nlohmann/json.hpp>
+#include <sstream>
+#include <string>
+#include <vector>
+
+#include "robocse/command.h"
+#include "robocse/eval.h"
+#include "robocse/experiment.h"
+#include "robocse/experiments.h"
+#include "robocse/snapshot.h"
+#include "robocse/train.h"
+
+namespace robocse::cli {
+
+std::vector<CommandInfo>& Experiments() {
+  static std::vector<CommandInfo> experiments;
+  return experiments;
+}
+
+}  // namespace robocse::cli
+
+namespace {
+
+using namespace robocse;
+using json = nlohmann::json;
+
+// Flags every paper experiment shares.
+struct PaperArgs {
+  std::string name;
+  std::string data, out;
+  bool json_out = false;
+  bool quiet = false;
+  TrainOptions train;
+  // triple-generalization
+  TripleGeneralizationOptions tg;
+  // environment-generalization
+  EnvironmentGeneralizationOptions eg;
+  // memory
+  MemoryOptions memory;
+};
+
+int Fail(const std::string& name, const Status& s) {
+  std::fprintf(stderr, "robocse experiment %s: %s\n", name.c_str(), s.ToString().c_str());
+  return cli::kExitFailure;
+}
+
+// The command line of this process, for the report.
+std::string CommandLine() {
+  std::ifstream in("/proc/self/cmdline", std::ios::binary);
+  std::string all((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+  std::string out;
+  bool first = true;
+  size_t start = 0;
+  for (size_t i = 0; i <= all.size(); ++i) {
+    if (i == all.size() || all[i] == '\0') {
+      if (i > start) {
+        std::string arg = all.substr(start, i - start);
+        if (first) {
+          arg = std::filesystem::path(arg).filename().string();
+          first = false;
+        }
+        out += (out.empty() ? "" : " ") + arg;
+      }
+      start = i + 1;
+    }
+  }
+  return out;
+}
+
+json SettingsJson(const PaperArgs& a) {
+  const TrainOptions& o = a.train;
+  return {{"model", std::string(ModelKindName(o.model.kind))},
+          {"dim", o.model.dim},
+          {"init_scale", o.model.init_scale},
+          {"mode", std::string(TrainModeName(o.sgd.mode))},
+          {"negatives", o.sgd.negatives},
+          {"corrupt_relations", o.sgd.corrupt_relations},
+          {"filter_negatives", o.sgd.filter_negatives},
+          {"lr", o.sgd.learning_rate},
+          {"l2", o.sgd.l2},
+          {"epochs", o.epochs},
+          {"batch", o.batch_size},
+          {"eval_every", o.eval_every},
+          {"patience", o.patience},
+          {"threads", o.threads},
+          {"seed", o.seed}};
+}
+
+// Trains with TrainOffline, early stopping on `valid` filtered by train +
+// valid; seed = base seed + run. Records each run's facts in `runs`.
+ModelTrainer MakeTrainer(const PaperArgs& a, json* runs) {
+  return [&a, runs](const std::vector<Triple>& train, const std::vector<Triple>& valid, size_t ne,
+                    size_t nr, uint32_t run) -> Result<Model> {
+    TrainOptions o = a.train;
+    o.seed = a.train.seed + run;
+    KnownTriples known;
+    known.Add(train);
+    known.Add(valid);
+    ROBOCSE_ASSIGN_OR_RETURN(TrainResult r, TrainOffline(train, valid, valid.empty() ? nullptr : &known,
+                                                         ne, nr, o));
+    runs->push_back({{"run", run},
+                     {"train_observations", train.size()},
+                     {"epochs_run", r.epochs_run},
+                     {"best_epoch", r.best_epoch},
+                     {"best_valid_mrr", r.best_valid_mrr},
+                     {"seconds", r.seconds}});
+    if (!a.quiet) {
+      std::fprintf(stderr,
+                   "robocse experiment %s: run %u: %zu observations, %u epochs (best %u, valid "
+                   "MRR %.3f) in %.1fs\n",
+                   a.name.c_str(), run, train.size(), r.epochs_run, r.best_epoch, r.best_valid_mrr,
+                   r.seconds);
+    }
+    return std::move(r.model);
+  };
+}
+
+int Finish(const PaperArgs& a, const std::string& results, const json& runs, double seconds) {
+  json j = json::parse(results);
+  j["command"] = CommandLine();
+  if (a.name != "memory") {
+    j["settings"] = SettingsJson(a);
+    j["runs"] = runs;
+  }
+  j["seconds"] = seconds;
+  const std::string text = j.dump(2);
+  const std::string report = ExperimentReportMarkdown(j.dump(), j["command"].get<std::string>());
+  std::error_code ec;
+  std::filesystem::create_directories(a.out, ec);
+  for (const auto& [file, body] : {std::pair{std::string("results.json"), text + "\n"},
+                                   std::pair{std::string("report.md"), report}}) {
+    const std::string path = a.out + "/" + file;
+    std::ofstream f(path);
+    f << body;
+    if (!f) return Fail(a.name, Status::IOError("cannot write " + path));
+  }
+  std::printf("%s", a.json_out ? (text + "\n").c_str() : report.c_str());
+  if (!a.quiet) std::fprintf(stderr, "robocse experiment %s: wrote %s/results.json and report.md\n",
+                             a.name.c_str(), a.out.c_str());
+  return cli::kExitOk;
+}
+
+int RunPaper(PaperArgs& a) {
+  const auto t0 = std::chrono::steady_clock::now();
+  if (Status s = ValidateTrainOptions(a.train); !s.ok()) return Fail(a.name, s);
+  auto data = LoadExperimentData(a.data);
+  if (!data.ok()) return Fail(a.name, data.status());
+  json runs = json::array();
+  Result<std::string> results = Status::Internal("unknown experiment");
+  if (a.name == "triple-generalization") {
+    if (data->layout == "env") {
+      return Fail(a.name, Status::InvalidArgument(a.data + " is env data; give a dataset folder"));
+    }
+    results = RunTripleGeneralization(*data, a.tg, MakeTrainer(a, &runs));
+  } else if (a.name == "environment-generalization") {
+    if (data->layout != "env") {
+      return Fail(a.name, Status::InvalidArgument(
+                              a.data + " carries no environment ids; give a TSV file with a 4th "
+                              "column (env), e.g. from examples/household/simulate.py"));
+    }
+    results = RunEnvironmentGeneralization(*data, a.eg, MakeTrainer(a, &runs));
+  } else if (a.name == "memory") {
+    a.memory.hold_snapshot = [](const ExperimentData& d, const Model& m) -> std::shared_ptr<const void> {
+      std::string bytes;
+      {
+        Snapshot s(SnapshotMeta{}, d.entities, d.relations, m);
+        bytes = EncodeSnapshot(s);
+      }
+      auto decoded = DecodeSnapshot(bytes);
+      if (!decoded.ok()) return nullptr;
+      return *decoded;
+    };
+    results = RunMemory(*data, a.memory);
+  }
+  if (!results.ok()) return Fail(a.name, results.status());
+  const double secs =
+      std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  return Finish(a, *results, runs, secs);
+}
+
+// Adds the flags of the paper experiment `name` to `app`.
+cli::Runner SetupPaper(const std::string& name, CLI::App& app) {
+  auto a = std::make_shared<PaperArgs>();
+  a->name = name;
+  TrainOptions& o = a->train;
+  o.model.dim = 100;  // the paper's d ((117 + 3) x d x 8 = 96 KB)
+  app.add_option("--data", a->data,
+                 name == "environment-generalization"
+                     ? "TSV of head, relation, tail, env (room type = text after the last '_')"
+                     : "Dataset folder (fold_k/ + gt.txt, or train/valid/test [+ *_counts.txt])")
+      ->required();
+  app.add_option("--out", a->out, "Folder for results.json and report.md")->required();
+  app.add_flag("--json", a->json_out, "Print results.json on stdout instead of the report");
+  app.add_flag("--quiet", a->quiet, "No progress on stderr");
+  if (name == "memory") {
+    app.add_option("--dims", a->memory.dims, "Dimensions measured")->delimiter(',')->capture_default_str();
+    app.add_option("--scale-entities", a->memory.scale_entities, "Synthetic entity counts measured")
+        ->delimiter(',')->capture_default_str();
+  } else {
+    app.add_option("--dim", o.model.dim, "Embedding dimension (the paper: 100)")->capture_default_str();
+    app.add_option("--epochs", o.epochs, "Maximum epochs per run")->capture_default_str();
+    app.add_option("--negatives", o.sgd.negatives, "Filtered negatives per positive")->capture_default_str();
+    app.add_option("--lr", o.sgd.learning_rate, "AdaGrad learning rate")->capture_default_str();
+    app.add_flag("--corrupt-relations", o.sgd.corrupt_relations,
+                 "Also corrupt relations (one negative in three)");
+    app.add_option("--init-scale", o.model.init_scale, "Stddev of initial parameters")->capture_default_str();
+    app.add_option("--l2", o.sgd.l2, "L2 weight")->capture_default_str();
+    app.add_option("--batch", o.batch_size, "Positives per step")->capture_default_str();
+    app.add_option("--eval-every", o.eval_every, "Epochs between validations (0: never)")->capture_default_str();
+    app.add_option("--patience", o.patience, "Validations without improvement before stopping")
+        ->capture_default_str();
+    app.add_option("--threads", o.threads, "Hogwild training threads")->capture_default_str();
+    app.add_option("--seed", o.seed, "Base seed (run k uses seed + k)")->capture_default_str();
+    app.add_option("--max-folds", name == "triple-generalization" ? a->tg.max_folds : a->eg.max_folds,
+                   "Run only the first N folds (0: all)")->capture_default_str();
+  }
+  if (name == "triple-generalization") {
+    app.add_option("--folds", a->tg.folds, "'published' or a number k of folds made from the whole data")
+        ->capture_default_str();
+    app.add_option("--fold-seed", a->tg.fold_seed, "Seed of the made folds")->capture_default_str();
+  }
+  if (name == "environment-generalization") {
+    app.add_option("--rooms", a->eg.rooms, "Training rooms per type, the trend's x values")
+        ->delimiter(',')->capture_default_str();
+    app.add_option("--folds", a->eg.folds, "Folds over rooms")->capture_default_str();
+    app.add_option("--fold-seed", a->eg.seed, "Seed of the room shuffles")->capture_default_str();
+  }
+  return [a] { return RunPaper(*a); };
+}
+
+cli::RegisterExperiment reg_tg(
+    "triple-generalization",
+    "The paper's 5-fold triple generalization: MRR*/Hits@5* per relation and query side against "
+    "frequency, type-specific chance and random",
+    [](CLI::App& app) { return SetupPaper("triple-generalization", app); });
+cli::RegisterExperiment reg_eg(
+    "environment-generalization",
+    "The paper's environment generalization: MRR*/Hits@5* against training rooms per type, robocse "
+    "vs frequency",
+    [](CLI::App& app) { return SetupPaper("environment-generalization", app); });
+cli::RegisterExperiment reg_mem(
+    "memory", "Measured bytes of a model and a snapshot against (|E|+|R|) x d x 8",
+    [](CLI::App& app) { return SetupPaper("memory", app); });
+
+cli::Command reg("experiment", "Run an experiment protocol (robocse experiment NAME --help)",
+                 [](CLI::App& app) -> cli::Runner {
+                   app.require_subcommand(1);
+                   auto runners = std::make_shared<std::vector<std::pair<CLI::App*, cli::Runner>>>();
+                   for (auto& e : cli::Experiments()) {
+                     CLI::App* sub = app.add_subcommand(e.name, e.description);
+                     runners->emplace_back(sub, e.setup(*sub));
+                   }
+                   return [runners]() -> int {
+                     for (auto& [sub, run] : *runners) {
+                       if (sub->parsed()) return run();
+                     }
+                     return cli::kExitUsage;
+                   };
+                 });
+
+}  // namespace
