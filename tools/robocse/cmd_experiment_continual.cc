@@ -1,0 +1,570 @@
+// `robocse experiment continual`: the continual-learning protocol of Daruna
+// et al., "Continual Learning of Knowledge Graph Embeddings" (RA-L 2021),
+// driven through the daemon's own path: a real Store in a temporary folder,
+// observations going in through Store::Observe, an OnlineTrainer consuming
+// them and publishing snapshots that are persisted in the store.
+//
+// The training triples arrive in S sessions (disjoint random fifths for
+// S = 5). After each session every method is evaluated (filtered MRR and
+// Hits@10, head and tail queries, filtered by train + valid + test) on the
+// test triples of every session so far. The test triples of session j are
+// the j-th of S disjoint random parts of test.txt, keeping those whose
+// entities and relation all occur in the training triples of sessions
+// 1..j. Methods:
+//   replay    one store and one trainer for all sessions, replay on;
+//   finetune  the same with replay_ratio 0 (the lower bound: it forgets);
+//   retrain   after each session a fresh store holding sessions 1..j and a
+//             fresh trainer, whose full initial pass trains from scratch
+//             (the upper bound).
+// Reported: the accuracy matrices a[i][j] (after session i, on the test of
+// session j), ACC = mean_j a[S][j], BWT = mean_{j<S} (a[S][j] - a[j][j]),
+// and the SGD updates and seconds each method used.
+#include <unistd.h>
+
+#include <algorithm>
+#include <array>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <memory>
+#include <nlohmann/json.hpp>
+#include <numeric>
+#include <random>
+#include <string>
+#include <vector>
+
+#include "robocse/command.h"
+#include "robocse/experiment.h"
+#include "robocse/eval.h"
+#include "robocse/online.h"
+#include "robocse/snapshot.h"
+#include "robocse/store.h"
+#include "robocse/train.h"
+#include "robocse/triples.h"
+
+namespace {
+
+using namespace robocse;
+using json = nlohmann::json;
+using Clock = std::chrono::steady_clock;
+
+struct ContinualArgs {
+  std::string data, out;
+  uint32_t sessions = 5;
+  bool json_out = false;
+  std::string methods = "replay,finetune,retrain";
+  std::string weighting = "observation";
+  size_t observe_batch = 1000;
+  uint32_t eval_threads = 1;
+  bool keep_stores = false;
+  uint32_t finetune_passes = 0;
+  uint32_t repeats = 1;
+  OnlineTrainerOptions trainer;
+};
+
+int Fail(const Status& s) {
+  std::fprintf(stderr, "robocse experiment continual: %s\n", s.ToString().c_str());
+  return cli::kExitFailure;
+}
+
+double Seconds(Clock::time_point a, Clock::time_point b) {
+  return std::chrono::duration<double>(b - a).count();
+}
+
+// The dataset in the tool's own (global) ids, with names for Observe.
+struct Dataset {
+  Vocabulary entities, relations;
+  std::vector<Triple> train, valid, test;
+};
+
+struct SessionResult {
+  std::vector<double> mrr, hits10;  // on the test of sessions 1..i
+  uint64_t updates = 0;             // SGD updates spent in this session
+  double train_seconds = 0;         // inside SGD (initial pass + steps)
+  double wall_seconds = 0;          // observe + train + publish
+  uint64_t entities = 0;
+};
+
+struct MethodResult {
+  std::string name;
+  std::vector<SessionResult> sessions;
+};
+
+// Evaluates `snap` on each test set, mapping the tool's ids to the
+// snapshot's by name.
+void Evaluate(const Snapshot& snap, const Dataset& ds, const std::vector<std::vector<Triple>>& tests,
+              size_t upto, uint32_t threads, SessionResult* out) {
+  std::vector<int64_t> emap(ds.entities.size(), -1), rmap(ds.relations.size(), -1);
+  for (size_t i = 0; i < emap.size(); ++i) {
+    auto id = snap.entities().Find(ds.entities.Name(static_cast<uint32_t>(i)));
+    if (id) emap[i] = *id;
+  }
+  for (size_t i = 0; i < rmap.size(); ++i) {
+    auto id = snap.relations().Find(ds.relations.Name(static_cast<uint32_t>(i)));
+    if (id) rmap[i] = *id;
+  }
+  auto map = [&](const Triple& x, Triple* y) {
+    if (emap[x.h] < 0 || emap[x.t] < 0 || rmap[x.r] < 0) return false;
+    *y = {static_cast<EntityId>(emap[x.h]), static_cast<RelationId>(rmap[x.r]),
+          static_cast<EntityId>(emap[x.t])};
+    return true;
+  };
+  KnownTriples known;
+  for (const auto* set : {&ds.train, &ds.valid, &ds.test}) {
+    for (const Triple& x : *set) {
+      Triple y;
+      if (map(x, &y)) known.Add(y);
+    }
+  }
+  RankingOptions ro;
+  ro.relations = false;
+  ro.threads = threads;
+  for (size_t j = 0; j < upto; ++j) {
+    std::vector<Triple> mapped;
+    for (const Triple& x : tests[j]) {
+      Triple y;
+      if (map(x, &y)) mapped.push_back(y);
+    }
+    RankingReport r = EvaluateRanking(snap.model(), mapped, known, ro);
+    out->mrr.push_back(r.overall.mrr());
+    out->hits10.push_back(r.overall.hits_at10());
+  }
+}
+
+// A store in a fresh temporary folder, removed with it (unless kept).
+struct TempStore {
+  std::string dir;
+  std::unique_ptr<Store> store;
+  bool keep = false;
+  ~TempStore() {
+    store.reset();
+    if (!keep && !dir.empty()) {
+      std::error_code ec;
+      std::filesystem::remove_all(dir, ec);
+    }
+  }
+};
+
+Result<std::unique_ptr<TempStore>> MakeStore(bool keep) {
+  std::string tmpl = (std::filesystem::temp_directory_path() / "robocse-continual-XXXXXX").string();
+  if (mkdtemp(tmpl.data()) == nullptr) return Status::IOError("cannot create a temporary folder");
+  auto ts = std::make_unique<TempStore>();
+  ts->dir = tmpl;
+  ts->keep = keep;
+  ROBOCSE_ASSIGN_OR_RETURN(ts->store, Store::Open(ts->dir + "/db", StoreOptions{}));
+  return ts;
+}
+
+// Publishing as the daemon does it: persist, then serve (here: keep).
+struct Publisher {
+  Store* store = nullptr;
+  std::shared_ptr<const Snapshot> latest;
+  uint64_t version = 0;
+  OnlineTrainer::PublishFn Fn() {
+    return [this](std::shared_ptr<const Snapshot> s) -> Result<uint64_t> {
+      const uint64_t v = ++version;
+      std::shared_ptr<const Snapshot> snap = s;
+      if (s->meta().version != v) {
+        SnapshotMeta meta = s->meta();
+        meta.version = v;
+        snap = std::make_shared<const Snapshot>(meta, s->entities(), s->relations(), s->model());
+      }
+      ROBOCSE_RETURN_IF_ERROR(store->PutSnapshot(v, EncodeSnapshot(*snap), snap->meta().trained_through_seq));
+      latest = std::move(snap);
+      return v;
+    };
+  }
+};
+
+Status ObserveSession(Store* store, const Dataset& ds, const std::vector<uint32_t>& order,
+                      size_t begin, size_t end, size_t batch_size, uint32_t session) {
+  ObserveBatch batch;
+  batch.source = "continual";
+  size_t k = 0;
+  for (size_t i = begin; i < end; i += batch_size) {
+    batch.triples.clear();
+    for (size_t j = i; j < std::min(end, i + batch_size); ++j) {
+      const Triple& x = ds.train[order[j]];
+      batch.triples.push_back({ds.entities.Name(x.h), ds.relations.Name(x.r), ds.entities.Name(x.t)});
+    }
+    batch.batch_id = "s" + std::to_string(session) + "-b" + std::to_string(k++);
+    ROBOCSE_ASSIGN_OR_RETURN(ObserveResult r, store->Observe(batch));
+    (void)r;
+  }
+  return Status::OK();
+}
+
+uint64_t UpdatesOf(const OnlineStats& s) { return s.initial_pass_updates + s.sgd_updates; }
+double TrainSecondsOf(const OnlineStats& s) { return s.initial_pass_seconds + s.train_seconds; }
+
+json Matrix(const MethodResult& m, bool hits) {
+  json rows = json::array();
+  for (const auto& s : m.sessions) rows.push_back(hits ? s.hits10 : s.mrr);
+  return rows;
+}
+
+// ACC and BWT of an accuracy matrix given row by row (row i has i+1 entries).
+std::pair<double, double> AccBwt(const std::vector<std::vector<double>>& a) {
+  const size_t n = a.size();
+  if (n == 0) return {0, 0};
+  const auto& last = a.back();
+  double acc = std::accumulate(last.begin(), last.end(), 0.0) / static_cast<double>(last.size());
+  double bwt = 0;
+  for (size_t j = 0; j + 1 < n; ++j) bwt += last[j] - a[j][j];
+  if (n > 1) bwt /= static_cast<double>(n - 1);
+  return {acc, bwt};
+}
+
+Status RunRepeat(const ContinualArgs& a, const Dataset& ds, uint64_t seed, json* out);
+void PrintRepeat(const json& j);
+
+int RunContinual(ContinualArgs& a) {
+  if (a.repeats < 1) return Fail(Status::InvalidArgument("repeats must be >= 1"));
+  if (a.sessions < 1 || a.sessions > 100) return Fail(Status::InvalidArgument("sessions must be in [1, 100]"));
+  auto w = ParseReplayWeighting(a.weighting);
+  if (!w.ok()) return Fail(w.status());
+  a.trainer.replay_weighting = *w;
+  // The experiment drives the trainer synchronously: no cadence publishes
+  // mid-session (one publish when a session is caught up).
+  a.trainer.publish_every_seconds = 0;
+  a.trainer.publish_every_steps = 0;
+  a.trainer.catch_up_lag_seconds = 0;
+  if (Status s = ValidateOnlineTrainerOptions(a.trainer); !s.ok()) return Fail(s);
+
+  Dataset ds;
+  auto train = ReadTripleFile(a.data + "/train.txt", &ds.entities, &ds.relations, UnknownNames::kAdd);
+  if (!train.ok()) return Fail(train.status());
+  ds.train = std::move(train->triples);
+  for (auto [name, dst] : {std::pair{"valid.txt", &ds.valid}, std::pair{"test.txt", &ds.test}}) {
+    auto f = ReadTripleFile(a.data + "/" + name, &ds.entities, &ds.relations, UnknownNames::kAdd);
+    if (!f.ok()) return Fail(f.status());
+    *dst = std::move(f->triples);
+  }
+  json all;
+  all["experiment"] = "continual";
+  all["data"] = a.data;
+  all["sessions"] = a.sessions;
+  all["repeats"] = json::array();
+  for (uint32_t k = 0; k < a.repeats; ++k) {
+    json j;
+    if (Status s = RunRepeat(a, ds, a.trainer.seed + k, &j); !s.ok()) return Fail(s);
+    all["repeats"].push_back(std::move(j));
+  }
+  // Mean and standard deviation over the repeats.
+  json summary = json::object();
+  for (auto& [name, m0] : all["repeats"][0]["methods"].items()) {
+    (void)m0;
+    json sm = json::object();
+    for (const char* key : {"acc_mrr", "bwt_mrr", "acc_hits10", "bwt_hits10", "updates",
+                            "train_seconds", "acc_mrr_vs_retrain", "updates_vs_retrain"}) {
+      std::vector<double> v;
+      for (const auto& r : all["repeats"]) {
+        if (r["methods"][name].contains(key)) v.push_back(r["methods"][name][key].get<double>());
+      }
+      if (v.empty()) continue;
+      const double mean = std::accumulate(v.begin(), v.end(), 0.0) / static_cast<double>(v.size());
+      double var = 0;
+      for (double x : v) var += (x - mean) * (x - mean);
+      const double sd = v.size() > 1 ? std::sqrt(var / static_cast<double>(v.size() - 1)) : 0.0;
+      sm[key] = {{"mean", mean}, {"sd", sd}, {"values", v}};
+    }
+    summary[name] = sm;
+  }
+  all["summary"] = summary;
+  std::error_code ec;
+  std::filesystem::create_directories(a.out, ec);
+  const std::string path = a.out + "/continual.json";
+  {
+    std::ofstream f(path);
+    f << all.dump(2) << "\n";
+    if (!f) return Fail(Status::IOError("cannot write " + path));
+  }
+  if (a.json_out) {
+    std::printf("%s\n", all.dump(2).c_str());
+    return cli::kExitOk;
+  }
+  for (const auto& j : all["repeats"]) PrintRepeat(j);
+  std::printf("\nover %u repeat(s) (seeds %llu..%llu): mean (sd)\n", a.repeats,
+              static_cast<unsigned long long>(a.trainer.seed),
+              static_cast<unsigned long long>(a.trainer.seed + a.repeats - 1));
+  for (auto& [name, sm] : summary.items()) {
+    auto f = [&](const char* key) {
+      return sm.contains(key) ? std::pair{sm[key]["mean"].get<double>(), sm[key]["sd"].get<double>()}
+                              : std::pair{0.0, 0.0};
+    };
+    std::printf("  %-8s ACC(MRR) %.4f (%.4f)  BWT(MRR) %+.4f (%.4f)  ACC(H@10) %.4f  BWT(H@10) %+.4f"
+                "  updates %.2fM  ACC/retrain %.3f  updates/retrain %.3f\n",
+                name.c_str(), f("acc_mrr").first, f("acc_mrr").second, f("bwt_mrr").first,
+                f("bwt_mrr").second, f("acc_hits10").first, f("bwt_hits10").first,
+                f("updates").first / 1e6, f("acc_mrr_vs_retrain").first,
+                f("updates_vs_retrain").first);
+  }
+  std::printf("\nwrote %s\n", path.c_str());
+  return cli::kExitOk;
+}
+
+// One run of the protocol with `seed` (session split, test split, trainers).
+Status RunRepeat(const ContinualArgs& a, const Dataset& ds, uint64_t seed, json* out) {
+  const uint32_t S = a.sessions;
+  std::mt19937_64 rng(seed * 7919 + 1);
+  std::vector<uint32_t> order(ds.train.size());
+  std::iota(order.begin(), order.end(), 0u);
+  std::shuffle(order.begin(), order.end(), rng);
+  std::vector<size_t> bounds(S + 1);
+  for (uint32_t i = 0; i <= S; ++i) bounds[i] = order.size() * i / S;
+
+  // Test triples per session.
+  std::vector<uint32_t> test_order(ds.test.size());
+  std::iota(test_order.begin(), test_order.end(), 0u);
+  std::shuffle(test_order.begin(), test_order.end(), rng);
+  std::vector<uint8_t> seen_e(ds.entities.size(), 0), seen_r(ds.relations.size(), 0);
+  std::vector<std::vector<Triple>> tests(S);
+  std::vector<size_t> test_dropped(S, 0);
+  for (uint32_t i = 0; i < S; ++i) {
+    for (size_t j = bounds[i]; j < bounds[i + 1]; ++j) {
+      const Triple& x = ds.train[order[j]];
+      seen_e[x.h] = seen_e[x.t] = seen_r[x.r] = 1;
+    }
+    const size_t tb = test_order.size() * i / S, te = test_order.size() * (i + 1) / S;
+    for (size_t j = tb; j < te; ++j) {
+      const Triple& x = ds.test[test_order[j]];
+      if (seen_e[x.h] && seen_e[x.t] && seen_r[x.r]) {
+        tests[i].push_back(x);
+      } else {
+        ++test_dropped[i];
+      }
+    }
+  }
+  if (!a.json_out) {
+    std::fprintf(stderr, "continual (seed %llu):", static_cast<unsigned long long>(seed));
+    std::fprintf(stderr, " %zu train triples in %u sessions; test per session:", ds.train.size(), S);
+    for (uint32_t i = 0; i < S; ++i) std::fprintf(stderr, " %zu (-%zu)", tests[i].size(), test_dropped[i]);
+    std::fprintf(stderr, "\n");
+  }
+
+  std::vector<std::string> methods;
+  {
+    std::string m = a.methods;
+    size_t p = 0;
+    while (p <= m.size()) {
+      size_t q = m.find(',', p);
+      if (q == std::string::npos) q = m.size();
+      if (q > p) methods.push_back(m.substr(p, q - p));
+      p = q + 1;
+    }
+  }
+  std::vector<MethodResult> results;
+  for (const std::string& method : methods) {
+    if (method != "replay" && method != "finetune" && method != "retrain") {
+      return Status::InvalidArgument("unknown method '" + method + "'");
+    }
+    MethodResult mr;
+    mr.name = method;
+    OnlineTrainerOptions o = a.trainer;
+    o.seed = seed;
+    o.initial.seed = seed;
+    if (method == "finetune") {
+      // Equal compute by default: the passes replay spends on fresh and
+      // replayed positives all go to the fresh ones.
+      o.fresh_passes = a.finetune_passes > 0
+                           ? a.finetune_passes
+                           : static_cast<uint32_t>(std::lround(o.fresh_passes * (1.0 + o.replay_ratio)));
+      o.replay_ratio = 0;
+    }
+    std::unique_ptr<TempStore> ts;
+    Publisher pub;
+    std::unique_ptr<OnlineTrainer> trainer;
+    uint64_t prev_updates = 0;
+    double prev_seconds = 0;
+    for (uint32_t i = 0; i < S; ++i) {
+      const auto t0 = Clock::now();
+      if (method == "retrain" || i == 0) {
+        trainer.reset();
+        ts.reset();
+        auto made = MakeStore(a.keep_stores);
+        if (!made.ok()) return made.status();
+        ts = std::move(*made);
+        pub = Publisher{};
+        pub.store = ts->store.get();
+        prev_updates = 0;
+        prev_seconds = 0;
+        // A fresh store receives every session so far.
+        const size_t begin = method == "retrain" ? 0 : bounds[i];
+        if (Status s = ObserveSession(ts->store.get(), ds, order, begin, bounds[i + 1], a.observe_batch, i + 1); !s.ok()) {
+          return s;
+        }
+        trainer = std::make_unique<OnlineTrainer>(ts->store.get(), o, pub.Fn());
+      } else {
+        if (Status s = ObserveSession(ts->store.get(), ds, order, bounds[i], bounds[i + 1], a.observe_batch, i + 1); !s.ok()) {
+          return s;
+        }
+      }
+      ROBOCSE_RETURN_IF_ERROR(trainer->RunUntilCaughtUp());
+      const auto t1 = Clock::now();
+      if (!pub.latest) return Status::Internal("the trainer published nothing");
+      const OnlineStats st = trainer->Stats();
+      if (st.trained_through_seq != ts->store->last_seq()) {
+        return Status::Internal("the trainer did not catch up with the log");
+      }
+      SessionResult sr;
+      sr.updates = UpdatesOf(st) - prev_updates;
+      sr.train_seconds = TrainSecondsOf(st) - prev_seconds;
+      sr.wall_seconds = Seconds(t0, t1);
+      sr.entities = pub.latest->meta().num_entities;
+      prev_updates = UpdatesOf(st);
+      prev_seconds = TrainSecondsOf(st);
+      Evaluate(*pub.latest, ds, tests, i + 1, a.eval_threads, &sr);
+      if (!a.json_out) {
+        std::fprintf(stderr, "  %-8s session %u: %.2fM updates %.1fs; MRR", method.c_str(), i + 1,
+                     sr.updates / 1e6, sr.train_seconds);
+        for (double x : sr.mrr) std::fprintf(stderr, " %.3f", x);
+        std::fprintf(stderr, "\n");
+      }
+      mr.sessions.push_back(std::move(sr));
+    }
+    results.push_back(std::move(mr));
+  }
+
+  json j;
+  j["experiment"] = "continual";
+  j["protocol"] = "Daruna et al. RA-L 2021: training triples in disjoint random sessions; "
+                  "after each session filtered MRR / Hits@10 (head + tail, filtered by "
+                  "train+valid+test, ties: mean of optimistic and pessimistic rank) on every "
+                  "session's test triples so far";
+  j["data"] = a.data;
+  j["sessions"] = S;
+  j["train_per_session"] = json::array();
+  for (uint32_t i = 0; i < S; ++i) j["train_per_session"].push_back(bounds[i + 1] - bounds[i]);
+  j["test_per_session"] = json::array();
+  j["test_dropped_per_session"] = json::array();
+  for (uint32_t i = 0; i < S; ++i) {
+    j["test_per_session"].push_back(tests[i].size());
+    j["test_dropped_per_session"].push_back(test_dropped[i]);
+  }
+  const OnlineTrainerOptions& o = a.trainer;
+  j["config"] = {{"dim", o.initial.model.dim},
+                 {"kind", std::string(ModelKindName(o.initial.model.kind))},
+                 {"initial_epochs", o.initial.epochs},
+                 {"initial_batch", o.initial.batch_size},
+                 {"threads", o.initial.threads},
+                 {"lr", o.sgd.learning_rate},
+                 {"l2", o.sgd.l2},
+                 {"negatives", o.sgd.negatives},
+                 {"batch", o.batch_size},
+                 {"replay_ratio", o.replay_ratio},
+                 {"replay_weighting", std::string(ReplayWeightingName(o.replay_weighting))},
+                 {"fresh_passes", o.fresh_passes},
+                 {"finetune_passes", a.finetune_passes > 0 ? a.finetune_passes
+                                     : static_cast<uint32_t>(std::lround(o.fresh_passes * (1.0 + o.replay_ratio)))},
+                 {"seed", seed}};
+  j["methods"] = json::object();
+  for (const auto& m : results) {
+    std::vector<std::vector<double>> mrr, h10;
+    json per = json::array();
+    uint64_t updates = 0;
+    double secs = 0, wall = 0;
+    for (const auto& s : m.sessions) {
+      mrr.push_back(s.mrr);
+      h10.push_back(s.hits10);
+      updates += s.updates;
+      secs += s.train_seconds;
+      wall += s.wall_seconds;
+      per.push_back({{"updates", s.updates}, {"train_seconds", s.train_seconds},
+                     {"wall_seconds", s.wall_seconds}, {"entities", s.entities}});
+    }
+    auto [acc, bwt] = AccBwt(mrr);
+    auto [acc10, bwt10] = AccBwt(h10);
+    j["methods"][m.name] = {{"mrr", Matrix(m, false)},
+                            {"hits10", Matrix(m, true)},
+                            {"acc_mrr", acc},
+                            {"bwt_mrr", bwt},
+                            {"acc_hits10", acc10},
+                            {"bwt_hits10", bwt10},
+                            {"updates", updates},
+                            {"train_seconds", secs},
+                            {"wall_seconds", wall},
+                            {"per_session", per}};
+  }
+  if (j["methods"].contains("retrain")) {
+    const json& r = j["methods"]["retrain"];
+    for (auto& [name, m] : j["methods"].items()) {
+      m["acc_mrr_vs_retrain"] = r["acc_mrr"].get<double>() > 0
+                                    ? m["acc_mrr"].get<double>() / r["acc_mrr"].get<double>() : 0.0;
+      m["updates_vs_retrain"] = r["updates"].get<double>() > 0
+                                    ? m["updates"].get<double>() / r["updates"].get<double>() : 0.0;
+    }
+  }
+  *out = std::move(j);
+  return Status::OK();
+}
+
+void PrintRepeat(const json& j) {
+  std::printf("continual learning, %u sessions, seed %llu (filtered MRR, head+tail)\n",
+              j["sessions"].get<unsigned>(), j["config"]["seed"].get<unsigned long long>());
+  for (auto& [name, jm] : j["methods"].items()) {
+    std::printf("\n%s: MRR matrix (row: after session i; column: test of session j)\n", name.c_str());
+    for (const auto& row : jm["mrr"]) {
+      std::printf("  ");
+      for (const auto& x : row) std::printf(" %.3f", x.get<double>());
+      std::printf("\n");
+    }
+    std::printf("  ACC(MRR) %.4f  BWT(MRR) %+.4f  ACC(H@10) %.4f  BWT(H@10) %+.4f\n",
+                jm["acc_mrr"].get<double>(), jm["bwt_mrr"].get<double>(),
+                jm["acc_hits10"].get<double>(), jm["bwt_hits10"].get<double>());
+    std::printf("  compute: %.2fM SGD updates, %.1fs in SGD, %.1fs wall", jm["updates"].get<double>() / 1e6,
+                jm["train_seconds"].get<double>(), jm["wall_seconds"].get<double>());
+    if (jm.contains("acc_mrr_vs_retrain")) {
+      std::printf("; vs retrain: ACC x%.3f, updates x%.3f", jm["acc_mrr_vs_retrain"].get<double>(),
+                  jm["updates_vs_retrain"].get<double>());
+    }
+    std::printf("\n");
+  }
+  std::printf("\n");
+}
+
+cli::RegisterExperiment reg(
+    "continual",
+    "Continual learning in sessions (Daruna et al. 2021): replay vs fine-tuning vs retraining",
+    [](CLI::App& app) -> cli::Runner {
+  auto a = std::make_shared<ContinualArgs>();
+  CLI::App* c = &app;
+  OnlineTrainerOptions& o = a->trainer;
+  o.publish_on_stop = false;
+  c->add_option("--data", a->data, "Dataset folder with train.txt, valid.txt, test.txt")->required();
+  c->add_option("--out", a->out, "Folder for continual.json")->required();
+  c->add_option("--sessions", a->sessions, "Sessions the training data arrives in")->capture_default_str();
+  c->add_flag("--json", a->json_out, "Print the results as JSON on stdout");
+  c->add_option("--methods", a->methods, "Comma-separated: replay, finetune, retrain")->capture_default_str();
+  c->add_option("--dim", o.initial.model.dim, "Embedding dimension")->capture_default_str();
+  c->add_option("--epochs", o.initial.epochs, "Epochs of a full (initial / retraining) pass")->capture_default_str();
+  c->add_option("--initial-batch", o.initial.batch_size, "Positives per step of a full pass")->capture_default_str();
+  c->add_option("--threads", o.initial.threads, "Hogwild threads of a full pass")->capture_default_str();
+  c->add_option("--lr", o.sgd.learning_rate, "AdaGrad learning rate (online and full passes)")->capture_default_str();
+  c->add_option("--l2", o.sgd.l2, "L2 weight")->capture_default_str();
+  c->add_option("--negatives", o.sgd.negatives, "Negatives per positive")->capture_default_str();
+  c->add_option("--batch", o.batch_size, "Fresh positives per online step")->capture_default_str();
+  c->add_option("--replay-ratio", o.replay_ratio, "Replayed positives per fresh one (replay method)")->capture_default_str();
+  c->add_option("--replay-weighting", a->weighting, "observation or unique")->capture_default_str();
+  c->add_option("--fresh-passes", o.fresh_passes, "Passes per fresh observation")->capture_default_str();
+  c->add_option("--seed", o.seed, "Seed of the session split and the trainers")->capture_default_str();
+  c->add_option("--observe-batch", a->observe_batch, "Triples per Store::Observe batch")->capture_default_str();
+  c->add_option("--eval-threads", a->eval_threads, "Threads for ranking")->capture_default_str();
+  c->add_option("--finetune-passes", a->finetune_passes,
+                "Passes per fresh observation of finetune (0: fresh-passes x (1 + replay-ratio), "
+                "the replay method's compute)")
+      ->capture_default_str();
+  c->add_option("--repeats", a->repeats, "Runs with seeds seed, seed+1, ... (mean and sd reported)")
+      ->capture_default_str();
+  c->add_flag("--keep-stores", a->keep_stores, "Keep the temporary stores");
+  return [a]() -> int {
+    a->trainer.initial.sgd.learning_rate = a->trainer.sgd.learning_rate;
+    a->trainer.initial.sgd.l2 = a->trainer.sgd.l2;
+    a->trainer.initial.sgd.negatives = a->trainer.sgd.negatives;
+    a->trainer.initial.seed = a->trainer.seed;
+    return RunContinual(*a);
+  };
+});
+
+}  // namespace
