@@ -34,9 +34,14 @@ def main() -> int:
         with Client(args.connect, timeout=3.0, source=f"robot-house{args.house}") as robot:
             print(f"connected: {robot.ping()['server']}")
             print(f"task: fetch a {args.looking_for}")
-            where = robot.query(h=args.looking_for, r="atLocation", k=3)
-            print(f"  robocse v{where.version}: a {args.looking_for} is most likely at " +
-                  ", ".join(f"{c.name} ({c.confidence:.2f})" for c in where.results))
+            try:
+                where = robot.query(h=args.looking_for, r="atLocation", k=3)
+                print(f"  robocse v{where.version}: a {args.looking_for} is most likely at " +
+                      ", ".join(f"{c.name} ({c.confidence:.2f})" for c in where.results))
+            except RobocseError as e:
+                if e.code not in ("unknown_entity", "unknown_relation", "not_ready"):
+                    raise
+                print(f"  robocse cannot tell yet ({e.code}): the robot searches room by room")
             found = False
             for env, triples in rooms:
                 ack = robot.observe(triples, env=env)
@@ -46,12 +51,21 @@ def main() -> int:
                     spot = next(t for h, r, t in triples if h == args.looking_for and r == "atLocation")
                     print(f"  found the {args.looking_for} at the {spot}")
                     found = True
-                    uses = robot.query(h=args.looking_for, r="hasAffordance", k=4)
-                    print(f"  what can I do with it? " + ", ".join(c.name for c in uses.results))
+                    try:
+                        uses = robot.query(h=args.looking_for, r="hasAffordance", k=4)
+                        print("  what can I do with it? " + ", ".join(c.name for c in uses.results))
+                    except RobocseError as e:
+                        print(f"  what can I do with it? robocse cannot tell yet ({e.code})")
                     break
                 room = env.split("_", 1)[1]
-                likely = robot.query(r="inRoom", t=room, k=5, exclude_known=False)
-                print(f"  robocse expects in a {room}: " + ", ".join(c.name for c in likely.results))
+                try:
+                    likely = robot.query(r="inRoom", t=room, k=5)
+                    print(f"  robocse v{likely.version} expects in a {room}: " +
+                          ", ".join(c.name for c in likely.results))
+                except RobocseError as e:
+                    if e.code not in ("unknown_entity", "unknown_relation", "not_ready"):
+                        raise
+                    print(f"  robocse has not learned about {room}s yet ({e.code})")
             if not found:
                 print(f"  no {args.looking_for} in this house")
     except Unavailable as e:

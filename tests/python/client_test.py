@@ -116,6 +116,14 @@ class ClientAgainstDaemon(unittest.TestCase):
         self.assertEqual(a.seq, b.seq)
         self.assertEqual(c.stats()["observations"], before + 1)
 
+    def test_5_the_household_robot_example_runs(self):
+        import subprocess
+        p = subprocess.run(["/usr/bin/python3", os.path.join(SOURCE_DIR, "examples", "python", "household_robot.py"),
+                            "--connect", self.daemon.endpoint], capture_output=True, text=True, timeout=120)
+        self.assertEqual(p.returncode, 0, p.stderr)
+        self.assertIn("task: fetch a towel", p.stdout)
+        self.assertRegex(p.stdout, r"observations stored \(seq \d+\)")
+
     def test_4_exclude_known_drops_observed_completions(self):
         c = self.c
         wait_model(c)
