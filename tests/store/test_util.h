@@ -1,9 +1,6 @@
 // Helpers shared by the store tests: temporary directories, batch builders,
-// and a RocksDB FileSystem that fails writes on demand.
+// and (store/fault_fs.h) a RocksDB FileSystem that fails writes on demand.
 #pragma once
-
-#include <rocksdb/env.h>
-#include <rocksdb/file_system.h>
 
 #include <atomic>
 #include <filesystem>
@@ -14,6 +11,7 @@
 #include <unistd.h>
 
 #include "robocse/store.h"
+#include "store/fault_fs.h"
 
 namespace robocse::testing {
 
@@ -57,81 +55,5 @@ inline ObserveBatch MakeBatch(std::initializer_list<std::array<std::string, 3>> 
   b.time_unix_ms = time;
   return b;
 }
-
-// What FaultFileSystem does to writes while armed.
-enum class Fault { kNone, kNoSpace, kSyncError };
-
-// Wraps a FileSystem; while a fault is armed, every Append to a writable
-// file fails with NoSpace (disk full), or every Sync/Fsync fails with an
-// IOError (the data may have reached the file but is not durable).
-class FaultFileSystem : public rocksdb::FileSystemWrapper {
- public:
-  explicit FaultFileSystem(std::shared_ptr<rocksdb::FileSystem> target)
-      : rocksdb::FileSystemWrapper(std::move(target)) {}
-  const char* Name() const override { return "FaultFileSystem"; }
-
-  void Arm(Fault f) { fault_.store(f); }
-  int failures() const { return failures_.load(); }
-
-  rocksdb::IOStatus NewWritableFile(const std::string& f, const rocksdb::FileOptions& o,
-                                    std::unique_ptr<rocksdb::FSWritableFile>* r,
-                                    rocksdb::IODebugContext* dbg) override {
-    if (fault_.load() == Fault::kNoSpace) {
-      ++failures_;
-      return rocksdb::IOStatus::NoSpace("injected: no space for " + f);
-    }
-    std::unique_ptr<rocksdb::FSWritableFile> inner;
-    rocksdb::IOStatus s = target()->NewWritableFile(f, o, &inner, dbg);
-    if (s.ok()) r->reset(new File(std::move(inner), this));
-    return s;
-  }
-
- private:
-  class File : public rocksdb::FSWritableFileOwnerWrapper {
-   public:
-    File(std::unique_ptr<rocksdb::FSWritableFile> t, FaultFileSystem* fs)
-        : rocksdb::FSWritableFileOwnerWrapper(std::move(t)), fs_(fs) {}
-    rocksdb::IOStatus Append(const rocksdb::Slice& d, const rocksdb::IOOptions& o,
-                             rocksdb::IODebugContext* dbg) override {
-      if (fs_->fault_.load() == Fault::kNoSpace) return fs_->Fail(true);
-      return target()->Append(d, o, dbg);
-    }
-    rocksdb::IOStatus Append(const rocksdb::Slice& d, const rocksdb::IOOptions& o,
-                             const rocksdb::DataVerificationInfo& v, rocksdb::IODebugContext* dbg) override {
-      if (fs_->fault_.load() == Fault::kNoSpace) return fs_->Fail(true);
-      return target()->Append(d, o, v, dbg);
-    }
-    rocksdb::IOStatus PositionedAppend(const rocksdb::Slice& d, uint64_t off, const rocksdb::IOOptions& o,
-                                       rocksdb::IODebugContext* dbg) override {
-      if (fs_->fault_.load() == Fault::kNoSpace) return fs_->Fail(true);
-      return target()->PositionedAppend(d, off, o, dbg);
-    }
-    rocksdb::IOStatus Sync(const rocksdb::IOOptions& o, rocksdb::IODebugContext* dbg) override {
-      if (fs_->fault_.load() != Fault::kNone) return fs_->Fail(false);
-      return target()->Sync(o, dbg);
-    }
-    rocksdb::IOStatus Fsync(const rocksdb::IOOptions& o, rocksdb::IODebugContext* dbg) override {
-      if (fs_->fault_.load() != Fault::kNone) return fs_->Fail(false);
-      return target()->Fsync(o, dbg);
-    }
-    rocksdb::IOStatus RangeSync(uint64_t off, uint64_t n, const rocksdb::IOOptions& o,
-                                rocksdb::IODebugContext* dbg) override {
-      if (fs_->fault_.load() != Fault::kNone) return fs_->Fail(false);
-      return target()->RangeSync(off, n, o, dbg);
-    }
-
-   private:
-    FaultFileSystem* fs_;
-  };
-
-  rocksdb::IOStatus Fail(bool no_space) {
-    ++failures_;
-    return no_space ? rocksdb::IOStatus::NoSpace("injected: disk full")
-                    : rocksdb::IOStatus::IOError("injected: sync failed");
-  }
-
-  std::atomic<Fault> fault_{Fault::kNone};
-  std::atomic<int> failures_{0};
-};
 
 }  // namespace robocse::testing
