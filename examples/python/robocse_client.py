@@ -8,6 +8,11 @@ batch of observations always carries a (source, batch_id) pair, so a retried
 
 Needs Debian's python3-zmq and python3-msgpack: run with /usr/bin/python3.
 
+Against a daemon with CurveZMQ on, pass its public key and this client's key
+pair file (written by `robocse keygen`):
+
+    Client("tcp://daemon:5555", server_key="...", key_file="robot1.key")
+
     from robocse_client import Client
     with Client("tcp://127.0.0.1:5555") as c:
         c.observe([("mug", "atLocation", "countertop")], env="house1_kitchen")
@@ -72,12 +77,44 @@ class SnapshotInfo:
     meta: dict[str, Any] = field(default_factory=dict)
 
 
+def read_key_file(path: str) -> tuple[str, str]:
+    """The (public, secret) Z85 keys of a `robocse keygen` file.
+
+    Refuses a file that others may access, as the daemon does."""
+    if os.stat(path).st_mode & 0o007:
+        raise ValueError(f"key file {path} holds a secret key but others may access it; run: chmod 600 {path}")
+    keys: dict[str, str] = {}
+    with open(path, encoding="ascii") as f:
+        for n, line in enumerate(f, 1):
+            words = line.split()
+            if not words or words[0].startswith("#"):
+                continue
+            name, _, value = line.partition(":")
+            value = value.split()[0] if value.split() else ""
+            if name.strip() not in ("public", "secret") or len(value) != 40:
+                raise ValueError(f"key file {path} line {n}: expected 'public: KEY' or 'secret: KEY'")
+            keys[name.strip()] = value
+    if "secret" not in keys:
+        raise ValueError(f"key file {path} has no 'secret:' line")
+    public = zmq.curve_public(keys["secret"].encode()).decode()
+    if keys.get("public", public) != public:
+        raise ValueError(f"key file {path}: the public key does not belong to the secret key")
+    return public, keys["secret"]
+
+
 class Client:
     """A connection to one daemon. Not thread-safe: use one Client per thread."""
 
     def __init__(self, endpoint: str = DEFAULT_ENDPOINT, timeout: float = 2.5, retries: int = 3,
-                 source: Optional[str] = None, context: Optional[zmq.Context] = None):
+                 source: Optional[str] = None, context: Optional[zmq.Context] = None,
+                 server_key: Optional[str] = None, key_file: Optional[str] = None):
+        """`server_key` (the daemon's Z85 public key) and `key_file` (this
+        client's key pair) turn on CurveZMQ; give both or neither."""
+        if (server_key is None) != (key_file is None):
+            raise ValueError("CurveZMQ needs both server_key and key_file")
         self.endpoint = endpoint
+        self._server_key = server_key
+        self._keys = read_key_file(key_file) if key_file else None
         self.timeout_ms = int(timeout * 1000)
         self.retries = retries
         self.source = source or f"{socket.gethostname()}-{os.getpid()}"
@@ -92,6 +129,10 @@ class Client:
     def _connect(self) -> zmq.Socket:
         s = self._ctx.socket(zmq.REQ)
         s.setsockopt(zmq.LINGER, 0)
+        if self._server_key is not None and self._keys is not None:
+            s.curve_serverkey = self._server_key.encode()
+            s.curve_publickey = self._keys[0].encode()
+            s.curve_secretkey = self._keys[1].encode()
         s.connect(self.endpoint)
         return s
 

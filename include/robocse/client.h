@@ -8,6 +8,10 @@
 // sends a (source, batch_id) pair, generated when the caller gives none, so
 // a retried batch is acknowledged again by the daemon, never stored twice.
 //
+// CurveZMQ. With curve_server_key set, the connection is encrypted and
+// authenticated with the client's own key pair; a daemon that does not
+// admit the key never answers, so calls end Unavailable.
+//
 // Thread-safety: a Client is not thread-safe; use one per thread.
 #pragma once
 
@@ -33,7 +37,26 @@ struct ClientOptions {
   // The `source` sent with observe batches that name none.
   // Default: "" = "<hostname>-<pid>".
   std::string source;
+  // The daemon's CURVE public key (Z85, 40 characters), printed by
+  // `robocse keygen` for its key file. Default: "" = plaintext.
+  std::string curve_server_key;
+  // This client's key pair (Z85), e.g. from LoadClientKeyFile. Required
+  // with curve_server_key, ignored without. Default: "".
+  std::string curve_public_key;
+  std::string curve_secret_key;
 };
+
+// Reads a key pair file written by `robocse keygen` ("public: KEY" and
+// "secret: KEY" lines, '#' comments) into options->curve_public_key and
+// curve_secret_key. IOError when it cannot be read; InvalidArgument when it
+// is malformed, its keys do not belong together, or others may access it.
+Status LoadClientKeyFile(const std::string& path, ClientOptions* options);
+
+// Writes a new CURVE key pair (zmq_curve_keypair) to `path`, mode 0600, in
+// the format LoadClientKeyFile reads, and returns its public key (Z85).
+// An existing file is kept and refused with InvalidArgument unless
+// `overwrite`; IOError when it cannot be written.
+Result<std::string> WriteNewKeyFile(const std::string& path, bool overwrite);
 
 // A decoded reply whose fields the caller reads generically (stats).
 struct RawReply {

@@ -12,7 +12,8 @@
 // (ZMQ_MAXMSGSIZE); every other request gets exactly one reply.
 //
 // Envelopes. A REQ client's message reaches a worker as [peer, "", request]
-// and a DEALER client's as [peer, request] or [peer, "", request]; the reply
+// and a DEALER client's as [peer, request] or [peer, "", request], each after
+// one frame holding the caller's CURVE key (empty without CURVE); the reply
 // goes back with the very envelope the request came with. Anything else
 // (more frames) is answered with bad_request.
 //
@@ -20,6 +21,15 @@
 // persists it in the Store, then swaps it in (a shared_ptr swap in the
 // SnapshotRegistry), so queries never lock against a publisher and a query
 // answers from one version from start to end, the version its reply names.
+//
+// Security. With ServerOptions::curve set, the front end is a CurveZMQ
+// server: a ZAP 1.0 handler (RFC 27) on inproc://zeromq.zap.01 admits only
+// the client public keys in curve.allowed_keys (and curve.admin_keys),
+// denying every other key with status 400 before any request is read, and
+// names the admitted client by its Z85 key (the ZAP User-Id). The front
+// thread passes that key to the worker with the request, and only admin
+// keys may run the admin op (restore); any other key gets unauthorized.
+// Without curve, every client may run every op.
 //
 // Thread-safety: Server and Service are thread-safe. Handler
 // implementations are called from every worker thread at once.
@@ -32,6 +42,7 @@
 #include <mutex>
 #include <optional>
 #include <string>
+#include <vector>
 
 #include "robocse/protocol.h"
 #include "robocse/status.h"
@@ -63,15 +74,50 @@ class Handler {
   virtual Result<protocol::StatsReply> Stats(const protocol::StatsRequest& request) = 0;
 };
 
+// Who sent a request, as the front end authenticated it.
+struct Caller {
+  // The client's CURVE public key in Z85 (40 characters), or "" when the
+  // server runs without CURVE.
+  std::string key;
+  // Whether the caller may run admin ops (IsAdminOp). Default: true, as
+  // without CURVE.
+  bool admin = true;
+};
+
+// Whether `op` changes the served state on an operator's behalf and so
+// needs an admin caller: restore.
+bool IsAdminOp(protocol::Op op);
+
 // Decodes `data[0, size)`, calls the handler's method for its op and returns
 // the encoded reply: the op's reply, or the error reply (with the request's
-// id when it had a readable one). A handler that throws gets an internal
-// error reply. Never throws anything but std::bad_alloc. Sets *op to the
-// decoded op (nullopt when the request did not decode) and *failed to
-// whether the reply is an error.
+// id when it had a readable one). An admin op from a caller that is not an
+// admin is answered unauthorized without calling the handler. A handler
+// that throws gets an internal error reply. Never throws anything but
+// std::bad_alloc. Sets *op to the decoded op (nullopt when the request did
+// not decode) and *failed to whether the reply is an error.
 std::string HandleRequest(Handler& handler, const char* data, size_t size,
                           const protocol::DecodeLimits& limits, std::optional<protocol::Op>* op,
-                          bool* failed);
+                          bool* failed, const Caller& caller = {});
+
+// A CurveZMQ key pair, each key in Z85 (40 characters).
+struct CurveKeyPair {
+  std::string public_key;
+  std::string secret_key;
+};
+
+// CurveZMQ on the front end (ServerOptions::curve).
+struct CurveServerOptions {
+  // The server's key pair (robocse keygen). Clients name public_key as
+  // the server key. Required.
+  CurveKeyPair keys;
+  // Client public keys (Z85) admitted; every other key is denied by the
+  // ZAP handler. Must not be empty together with admin_keys: a CURVE
+  // server that admits nobody is refused.
+  std::vector<std::string> allowed_keys;
+  // Client public keys (Z85) that may also run admin ops (restore); they
+  // are admitted whether or not allowed_keys lists them. Default: none.
+  std::vector<std::string> admin_keys;
+};
 
 // What the daemon's other parts (the online trainer) hear from the
 // Service. Every member may be empty. They are called on worker threads.
@@ -184,6 +230,10 @@ struct ServerOptions {
   // long their replies may take to be sent. Default: 5000 ms and 1000 ms.
   int drain_timeout_ms = 5000;
   int linger_ms = 1000;
+  // CurveZMQ encryption and client authentication (see "Security" above).
+  // Default: none (plaintext; every client may run every op), which is
+  // safe only on a loopback or otherwise trusted bind.
+  std::optional<CurveServerOptions> curve;
 };
 
 // Per-op counters and latency percentiles (of the handling, from receipt by
@@ -200,7 +250,8 @@ class Server {
   // Opens a Service over `store` (not owned, must outlive the Server) and
   // serves it. Fails as Service::Open, or with IOError when the endpoint
   // cannot be bound (in use, bad address), InvalidArgument for unusable
-  // options (0 workers, a negative hwm).
+  // options (0 workers, a negative hwm, a malformed CURVE key, CURVE with
+  // no client key allowed).
   static Result<std::unique_ptr<Server>> Start(const ServerOptions& options, Store* store);
   // Serves `handler` (not owned, must outlive the Server): for tests and
   // other back ends. service() is then nullptr.
@@ -232,5 +283,21 @@ class Server {
   explicit Server(std::unique_ptr<Impl> impl);
   std::unique_ptr<Impl> impl_;
 };
+
+// Whether `key` is a well-formed Z85 CurveZMQ key (40 characters that
+// decode to 32 bytes).
+bool IsZ85Key(const std::string& key);
+
+// Reads a key pair file written by `robocse keygen`: lines "public: KEY"
+// and "secret: KEY", '#' comments. IOError when it cannot be read,
+// InvalidArgument when it is malformed, the keys do not belong together,
+// or the file is readable or writable by others (its mode must not grant
+// any permission to "other"; chmod 600 it).
+Result<CurveKeyPair> ReadCurveKeyPairFile(const std::string& path);
+
+// Reads an allowlist: one Z85 public key per line; '#' starts a comment,
+// blank lines are skipped. IOError when it cannot be read,
+// InvalidArgument naming the line of a malformed key.
+Result<std::vector<std::string>> ReadCurveKeyList(const std::string& path);
 
 }  // namespace robocse

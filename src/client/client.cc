@@ -1,8 +1,13 @@
 #include "robocse/client.h"
 
+#include <fcntl.h>
+#include <sys/stat.h>
 #include <unistd.h>
 
+#include <cerrno>
 #include <chrono>
+#include <cstring>
+#include <fstream>
 #include <msgpack.hpp>
 #include <random>
 #include <zmq.hpp>
@@ -79,7 +84,94 @@ std::string DefaultSource() {
   return std::string(host[0] ? host : "client") + "-" + std::to_string(getpid());
 }
 
+bool IsZ85Key(const std::string& key) {
+  uint8_t bin[32];
+  return key.size() == 40 && zmq_z85_decode(bin, key.c_str()) != nullptr;
+}
+
+// A line's first word, or "" for a blank or comment line. Z85 keys hold
+// '#', so a comment starts only a line or a word: "KEY  # robot 7".
+std::string FirstWord(const std::string& line, size_t from = 0) {
+  const char* blanks = " \t\r\n";
+  const size_t b = line.find_first_not_of(blanks, from);
+  if (b == std::string::npos || line[b] == '#') return {};
+  const size_t e = line.find_first_of(blanks, b);
+  return line.substr(b, e == std::string::npos ? std::string::npos : e - b);
+}
+
 }  // namespace
+
+Status LoadClientKeyFile(const std::string& path, ClientOptions* options) {
+  struct stat st;
+  if (stat(path.c_str(), &st) != 0) return Status::IOError("cannot read key file " + path);
+  if (st.st_mode & S_IRWXO) {
+    return Status::InvalidArgument("key file " + path +
+                                   " holds a secret key but others may access it; run: chmod 600 " + path);
+  }
+  std::ifstream in(path);
+  if (!in) return Status::IOError("cannot read key file " + path);
+  std::string public_key, secret_key, line;
+  size_t n = 0;
+  while (std::getline(in, line)) {
+    ++n;
+    if (FirstWord(line).empty()) continue;
+    const size_t colon = line.find(':');
+    const std::string name = colon == std::string::npos ? "" : FirstWord(line.substr(0, colon));
+    const std::string value = colon == std::string::npos ? "" : FirstWord(line, colon + 1);
+    std::string* out = name == "public" ? &public_key : name == "secret" ? &secret_key : nullptr;
+    if (!out || !IsZ85Key(value)) {
+      return Status::InvalidArgument("key file " + path + " line " + std::to_string(n) +
+                                     ": expected 'public: KEY' or 'secret: KEY' with a 40-character Z85 key");
+    }
+    *out = value;
+  }
+  if (secret_key.empty()) return Status::InvalidArgument("key file " + path + " has no 'secret:' line");
+  char derived[41];
+  if (zmq_curve_public(derived, secret_key.c_str()) != 0) {
+    return Status::InvalidArgument("key file " + path + ": cannot derive the public key (libzmq without CURVE?)");
+  }
+  if (public_key.empty()) public_key = derived;
+  if (public_key != derived) {
+    return Status::InvalidArgument("key file " + path + ": the public key does not belong to the secret key");
+  }
+  options->curve_public_key = public_key;
+  options->curve_secret_key = secret_key;
+  return Status::OK();
+}
+
+Result<std::string> WriteNewKeyFile(const std::string& path, bool overwrite) {
+  char public_key[41], secret_key[41];
+  if (zmq_curve_keypair(public_key, secret_key) != 0) {
+    return Status::Internal(std::string("cannot make a CURVE key pair: ") + zmq_strerror(zmq_errno()));
+  }
+  const int flags = O_WRONLY | O_CREAT | (overwrite ? O_TRUNC : O_EXCL);
+  const int fd = open(path.c_str(), flags, 0600);
+  if (fd < 0) {
+    if (errno == EEXIST) return Status::InvalidArgument(path + " exists; keep it or pass --force to replace it");
+    return Status::IOError("cannot create " + path + ": " + std::strerror(errno));
+  }
+  // An overwritten file keeps its mode; make it private before writing.
+  if (fchmod(fd, 0600) != 0) {
+    const int e = errno;
+    close(fd);
+    return Status::IOError("cannot chmod " + path + ": " + std::strerror(e));
+  }
+  const std::string text = std::string("# robocse CURVE key pair (Z85). Keep this file private;\n") +
+                           "# share only the public key.\npublic: " + public_key + "\nsecret: " + secret_key + "\n";
+  size_t done = 0;
+  while (done < text.size()) {
+    const ssize_t w = write(fd, text.data() + done, text.size() - done);
+    if (w < 0 && errno == EINTR) continue;
+    if (w <= 0) {
+      const int e = errno;
+      close(fd);
+      return Status::IOError("cannot write " + path + ": " + std::strerror(e));
+    }
+    done += static_cast<size_t>(w);
+  }
+  if (fsync(fd) != 0 || close(fd) != 0) return Status::IOError("cannot write " + path + ": " + std::strerror(errno));
+  return std::string(public_key);
+}
 
 struct Client::Impl {
   zmq::context_t context{1};
@@ -88,10 +180,15 @@ struct Client::Impl {
   std::string batch_prefix;
   uint64_t next_batch = 1;
 
-  void Connect(const std::string& endpoint) {
+  void Connect(const ClientOptions& o) {
     socket = std::make_unique<zmq::socket_t>(context, zmq::socket_type::req);
     socket->set(zmq::sockopt::linger, 0);
-    socket->connect(endpoint);
+    if (!o.curve_server_key.empty()) {
+      socket->set(zmq::sockopt::curve_serverkey, o.curve_server_key);
+      socket->set(zmq::sockopt::curve_publickey, o.curve_public_key);
+      socket->set(zmq::sockopt::curve_secretkey, o.curve_secret_key);
+    }
+    socket->connect(o.endpoint);
   }
 };
 
@@ -99,6 +196,14 @@ Result<std::unique_ptr<Client>> Client::Create(const ClientOptions& options) {
   if (options.endpoint.empty()) return Status::InvalidArgument("the endpoint is empty");
   if (options.timeout_ms <= 0) return Status::InvalidArgument("the timeout must be positive");
   if (options.retries < 0) return Status::InvalidArgument("retries must not be negative");
+  if (!options.curve_server_key.empty()) {
+    if (!IsZ85Key(options.curve_server_key)) {
+      return Status::InvalidArgument("the server key must be a 40-character Z85 CURVE public key");
+    }
+    if (!IsZ85Key(options.curve_public_key) || !IsZ85Key(options.curve_secret_key)) {
+      return Status::InvalidArgument("a CURVE connection needs this client's key pair (robocse keygen; --key-file)");
+    }
+  }
   return std::unique_ptr<Client>(new Client(options));
 }
 
@@ -125,7 +230,7 @@ Result<RawReply> Client::Call(const protocol::Request& request_in) {
   const int attempts = options_.retries + 1;
   try {
     for (int attempt = 0; attempt < attempts; ++attempt) {
-      if (!impl_->socket) impl_->Connect(options_.endpoint);
+      if (!impl_->socket) impl_->Connect(options_);
       impl_->socket->send(zmq::buffer(payload), zmq::send_flags::none);
       zmq::pollitem_t item{impl_->socket->handle(), 0, ZMQ_POLLIN, 0};
       zmq::poll(&item, 1, std::chrono::milliseconds(options_.timeout_ms));
@@ -170,7 +275,10 @@ Result<RawReply> Client::Call(const protocol::Request& request_in) {
   }
   return Status::Unavailable("no reply from " + options_.endpoint + " after " + std::to_string(attempts) +
                              (attempts == 1 ? " attempt" : " attempts") + " of " +
-                             std::to_string(options_.timeout_ms) + " ms (is robocsed running?)");
+                             std::to_string(options_.timeout_ms) + " ms (is robocsed running?" +
+                             (options_.curve_server_key.empty()
+                                  ? std::string(")")
+                                  : std::string(" Does it admit this client's key and is the server key right?)")));
 }
 
 namespace {

@@ -17,6 +17,7 @@
 #include <fstream>
 #include <mutex>
 #include <nlohmann/json.hpp>
+#include <optional>
 #include <string>
 #include <thread>
 #include <vector>
@@ -65,6 +66,10 @@ struct DaemonOptions {
   size_t backoff_queue_depth = 4;
   uint32_t max_backoff_ms = 250;
   std::string log_level = "info";
+  // CurveZMQ (schemas/config.md, "Security").
+  std::string curve_secret_key_file;
+  std::string allow_keys;
+  std::string admin_keys;
 };
 
 // Exit codes.
@@ -252,6 +257,42 @@ class TrainerLink {
   bool restoring_ = false;
 };
 
+// Whether the endpoint can be reached only from this machine.
+bool IsLocalEndpoint(const std::string& endpoint) {
+  for (const char* prefix : {"tcp://127.", "tcp://localhost:", "tcp://[::1]:", "ipc://", "inproc://"}) {
+    if (endpoint.rfind(prefix, 0) == 0) return true;
+  }
+  return false;
+}
+
+// The CURVE options from the key files, or nullopt with CURVE off. Sets
+// *exit_code when the files are unusable.
+std::optional<CurveServerOptions> CurveOptions(const DaemonOptions& o, int* exit_code) {
+  *exit_code = kExitOk;
+  if (o.curve_secret_key_file.empty()) return std::nullopt;
+  auto fail = [exit_code](const Status& s) {
+    spdlog::error("{}", s.message());
+    *exit_code = s.code() == StatusCode::kIOError ? kExitFailure : kExitUsage;
+    return std::nullopt;
+  };
+  CurveServerOptions c;
+  Result<CurveKeyPair> keys = ReadCurveKeyPairFile(o.curve_secret_key_file);
+  if (!keys.ok()) return fail(keys.status());
+  c.keys = *keys;
+  Result<std::vector<std::string>> allowed = ReadCurveKeyList(o.allow_keys);
+  if (!allowed.ok()) return fail(allowed.status());
+  c.allowed_keys = *allowed;
+  if (!o.admin_keys.empty()) {
+    Result<std::vector<std::string>> admins = ReadCurveKeyList(o.admin_keys);
+    if (!admins.ok()) return fail(admins.status());
+    c.admin_keys = *admins;
+  }
+  if (c.allowed_keys.empty() && c.admin_keys.empty()) {
+    return fail(Status::InvalidArgument("the allowlist " + o.allow_keys + " holds no key: the daemon would admit nobody"));
+  }
+  return c;
+}
+
 int Run(const DaemonOptions& o) {
   auto level = spdlog::level::from_str(o.log_level);
   spdlog::set_level(level);
@@ -263,6 +304,14 @@ int Run(const DaemonOptions& o) {
   sigaddset(&signals, SIGINT);
   sigaddset(&signals, SIGTERM);
   pthread_sigmask(SIG_BLOCK, &signals, nullptr);
+
+  int curve_exit = kExitOk;
+  std::optional<CurveServerOptions> curve = CurveOptions(o, &curve_exit);
+  if (curve_exit != kExitOk) return curve_exit;
+  if (!curve && !IsLocalEndpoint(o.bind)) {
+    spdlog::warn("serving {} without CURVE: anyone who can reach it may observe and restore; see the README, "
+                 "\"Security\"", o.bind);
+  }
 
   StoreOptions so;
   so.max_batch_triples = o.max_batch;
@@ -284,6 +333,7 @@ int Run(const DaemonOptions& o) {
   opts.limits.max_k = o.max_k;
   opts.retain_snapshots = o.retain;
   opts.drain_timeout_ms = o.drain_timeout_ms;
+  opts.curve = std::move(curve);
   Result<std::unique_ptr<Server>> server = Server::Start(opts, store->get());
   if (!server.ok()) {
     spdlog::error("cannot start the server: {}", server.status().ToString());
@@ -420,6 +470,13 @@ int main(int argc, char** argv) {
       ->capture_default_str()
       ->check(CLI::IsMember({"trace", "debug", "info", "warn", "error", "critical", "off"}));
 
+  app.add_option("--curve-secret-key-file", o.curve_secret_key_file,
+                 "Turn on CurveZMQ with the server key pair in this file (robocse keygen; mode 600)");
+  app.add_option("--allow-keys", o.allow_keys,
+                 "With CURVE: file of client public keys (Z85, one a line, '#' comments) admitted; required");
+  app.add_option("--admin-keys", o.admin_keys,
+                 "With CURVE: file of client public keys that may also run restore (admin ops)");
+
   std::vector<std::string> args;
   for (int i = 1; i < argc; ++i) args.emplace_back(argv[i]);
   // The config file, if named, is read first; its values go before the
@@ -443,6 +500,16 @@ int main(int argc, char** argv) {
   } catch (const CLI::ParseError& e) {
     int code = app.exit(e);
     return code == 0 ? kExitOk : kExitUsage;
+  }
+  if (o.curve_secret_key_file.empty() && !(o.allow_keys.empty() && o.admin_keys.empty())) {
+    std::fprintf(stderr, "robocsed: --allow-keys and --admin-keys need --curve-secret-key-file (CURVE)\n");
+    return kExitUsage;
+  }
+  if (!o.curve_secret_key_file.empty() && o.allow_keys.empty()) {
+    std::fprintf(stderr,
+                 "robocsed: CURVE is on (--curve-secret-key-file) but there is no allowlist: give --allow-keys FILE "
+                 "with the client public keys to admit\n");
+    return kExitUsage;
   }
   try {
     return Run(o);

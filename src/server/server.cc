@@ -1,12 +1,16 @@
 #include "robocse/server.h"
 
 #include <spdlog/spdlog.h>
+#include <sys/stat.h>
 
+#include <algorithm>
 #include <array>
 #include <atomic>
 #include <chrono>
 #include <cmath>
 #include <deque>
+#include <fstream>
+#include <set>
 #include <thread>
 #include <vector>
 #include <zmq.hpp>
@@ -89,8 +93,10 @@ std::string Dispatch(Handler& h, const protocol::Request& req, bool* failed) {
 
 }  // namespace
 
+bool IsAdminOp(protocol::Op op) { return op == protocol::Op::kRestore; }
+
 std::string HandleRequest(Handler& handler, const char* data, size_t size, const protocol::DecodeLimits& limits,
-                          std::optional<protocol::Op>* op, bool* failed) {
+                          std::optional<protocol::Op>* op, bool* failed, const Caller& caller) {
   protocol::Request req;
   Status s = protocol::DecodeRequest(data, size, limits, &req);
   if (!s.ok()) {
@@ -98,6 +104,13 @@ std::string HandleRequest(Handler& handler, const char* data, size_t size, const
     return protocol::EncodeError(req.id, s);
   }
   *op = req.op();
+  if (IsAdminOp(req.op()) && !caller.admin) {
+    spdlog::warn("refused {} from key {}: not an admin key", protocol::OpName(req.op()), caller.key);
+    *failed = true;
+    return protocol::EncodeError(req.id, Status::Unauthorized(std::string(protocol::OpName(req.op())) +
+                                                                 " needs an admin key; this client's key " +
+                                                                 caller.key + " is not in the admin allowlist"));
+  }
   try {
     return Dispatch(handler, req, failed);
   } catch (const std::bad_alloc&) {
@@ -110,6 +123,84 @@ std::string HandleRequest(Handler& handler, const char* data, size_t size, const
   }
 }
 
+// ---- Keys --------------------------------------------------------------------
+
+bool IsZ85Key(const std::string& key) {
+  uint8_t bin[32];
+  return key.size() == 40 && zmq_z85_decode(bin, key.c_str()) != nullptr;
+}
+
+namespace {
+
+// The line without its comment and surrounding blanks.
+// A line's first word, or "" for a blank or comment line. Z85 keys hold
+// '#', so a comment starts only a line or a word: "KEY  # robot 7".
+std::string FirstWord(const std::string& line, size_t from = 0) {
+  const char* blanks = " \t\r\n";
+  const size_t b = line.find_first_not_of(blanks, from);
+  if (b == std::string::npos || line[b] == '#') return {};
+  const size_t e = line.find_first_of(blanks, b);
+  return line.substr(b, e == std::string::npos ? std::string::npos : e - b);
+}
+
+}  // namespace
+
+Result<CurveKeyPair> ReadCurveKeyPairFile(const std::string& path) {
+  struct stat st;
+  if (stat(path.c_str(), &st) != 0) return Status::IOError("cannot read key file " + path);
+  if (st.st_mode & S_IRWXO) {
+    return Status::InvalidArgument("key file " + path +
+                                   " holds a secret key but others may access it; run: chmod 600 " + path);
+  }
+  std::ifstream in(path);
+  if (!in) return Status::IOError("cannot read key file " + path);
+  CurveKeyPair keys;
+  std::string line;
+  size_t n = 0;
+  while (std::getline(in, line)) {
+    ++n;
+    if (FirstWord(line).empty()) continue;
+    const size_t colon = line.find(':');
+    const std::string name = colon == std::string::npos ? "" : FirstWord(line.substr(0, colon));
+    const std::string value = colon == std::string::npos ? "" : FirstWord(line, colon + 1);
+    std::string* out = name == "public" ? &keys.public_key : name == "secret" ? &keys.secret_key : nullptr;
+    if (!out || !IsZ85Key(value)) {
+      return Status::InvalidArgument("key file " + path + " line " + std::to_string(n) +
+                                     ": expected 'public: KEY' or 'secret: KEY' with a 40-character Z85 key");
+    }
+    *out = value;
+  }
+  if (keys.secret_key.empty()) return Status::InvalidArgument("key file " + path + " has no 'secret:' line");
+  char derived[41];
+  if (zmq_curve_public(derived, keys.secret_key.c_str()) != 0) {
+    return Status::InvalidArgument("key file " + path + ": cannot derive the public key (libzmq without CURVE?)");
+  }
+  if (keys.public_key.empty()) keys.public_key = derived;
+  if (keys.public_key != derived) {
+    return Status::InvalidArgument("key file " + path + ": the public key does not belong to the secret key");
+  }
+  return keys;
+}
+
+Result<std::vector<std::string>> ReadCurveKeyList(const std::string& path) {
+  std::ifstream in(path);
+  if (!in) return Status::IOError("cannot read key list " + path);
+  std::vector<std::string> keys;
+  std::string line;
+  size_t n = 0;
+  while (std::getline(in, line)) {
+    ++n;
+    line = FirstWord(line);
+    if (line.empty()) continue;
+    if (!IsZ85Key(line)) {
+      return Status::InvalidArgument("key list " + path + " line " + std::to_string(n) +
+                                     ": not a 40-character Z85 public key");
+    }
+    keys.push_back(line);
+  }
+  return keys;
+}
+
 // ---- Server ------------------------------------------------------------------
 
 struct Server::Impl : public Handler {
@@ -120,12 +211,19 @@ struct Server::Impl : public Handler {
   Handler* handler = nullptr;
   std::string endpoint;
   const std::string backend_endpoint = "inproc://robocse-workers";
+  // With CURVE: the admitted client keys and the admin keys, in Z85.
+  std::set<std::string> allowed_keys;
+  std::set<std::string> admin_keys;
   const Clock::time_point started = Clock::now();
 
   zmq::context_t ctx;
   // Owned by the front thread while it runs, then closed by Stop().
   zmq::socket_t frontend;
   zmq::socket_t backend;
+  // With CURVE: the ZAP handler's socket, owned by the zap thread.
+  zmq::socket_t zap;
+  std::thread zap_thread;
+  std::atomic<bool> zap_stop{false};
   std::thread front;
   std::vector<std::thread> workers;
 
@@ -141,6 +239,7 @@ struct Server::Impl : public Handler {
   std::atomic<uint64_t> undecoded_errors{0};
 
   void FrontLoop();
+  void ZapLoop();
   void WorkerLoop(uint32_t index);
   void Reject(std::vector<zmq::message_t>& frames);
 
@@ -261,10 +360,21 @@ void Server::Impl::FrontLoop() {
           Reject(frames);
           continue;
         }
+        // The worker gets [worker, caller key, client frames...]; the key is
+        // the ZAP User-Id of the connection (empty without CURVE).
+        std::string user;
+        if (options.curve) {
+          try {
+            user = frames.back().gets("User-Id");
+          } catch (const zmq::error_t&) {
+            user.clear();
+          }
+        }
         std::vector<zmq::message_t> out;
-        out.reserve(frames.size() + 1);
+        out.reserve(frames.size() + 2);
         out.emplace_back(idle.front().data(), idle.front().size());
         idle.pop_front();
+        out.emplace_back(user.data(), user.size());
         for (auto& f : frames) out.push_back(std::move(f));
         in_flight.fetch_add(1);
         (void)zmq::send_multipart(backend, out);
@@ -273,6 +383,55 @@ void Server::Impl::FrontLoop() {
   } catch (const zmq::error_t& e) {
     spdlog::error("server front loop stopped: {}", e.what());
   }
+}
+
+void Server::Impl::ZapLoop() {
+  // ZAP 1.0 (RFC 27): a request is [version, request id, domain, address,
+  // routing id, mechanism, credentials...], the reply [version, request id,
+  // status code, status text, user id, metadata].
+  std::vector<zmq::message_t> frames;
+  try {
+    while (!zap_stop.load()) {
+      zmq::pollitem_t item{zap.handle(), 0, ZMQ_POLLIN, 0};
+      zmq::poll(&item, 1, std::chrono::milliseconds(100));
+      if (!(item.revents & ZMQ_POLLIN)) continue;
+      frames.clear();
+      if (!zmq::recv_multipart(zap, std::back_inserter(frames))) continue;
+      std::string version = frames.size() > 0 ? frames[0].to_string() : "";
+      std::string request_id = frames.size() > 1 ? frames[1].to_string() : "";
+      std::string address = frames.size() > 3 ? frames[3].to_string() : "";
+      std::string mechanism = frames.size() > 5 ? frames[5].to_string() : "";
+      std::string code = "400", text, user;
+      if (version != "1.0" || frames.size() < 6) {
+        text = "malformed ZAP request";
+      } else if (mechanism != "CURVE" || frames.size() != 7 || frames[6].size() != 32) {
+        text = "only CURVE clients are admitted";
+      } else {
+        char z85[41];
+        zmq_z85_encode(z85, static_cast<const uint8_t*>(frames[6].data()), 32);
+        const std::string key = z85;
+        if (allowed_keys.count(key) || admin_keys.count(key)) {
+          code = "200";
+          text = "OK";
+          user = key;
+        } else {
+          text = "unknown client key";
+          spdlog::warn("denied a CURVE client from {} with a key not in the allowlist: {}", address, key);
+        }
+      }
+      std::array<zmq::message_t, 6> reply;
+      reply[0] = zmq::message_t(std::string("1.0"));
+      reply[1] = zmq::message_t(request_id);
+      reply[2] = zmq::message_t(code);
+      reply[3] = zmq::message_t(text);
+      reply[4] = zmq::message_t(user);
+      reply[5] = zmq::message_t();
+      (void)zmq::send_multipart(zap, reply);
+    }
+  } catch (const zmq::error_t& e) {
+    if (e.num() != ETERM) spdlog::error("server ZAP handler stopped: {}", e.what());
+  }
+  zap.close();
 }
 
 void Server::Impl::WorkerLoop(uint32_t index) {
@@ -288,8 +447,12 @@ void Server::Impl::WorkerLoop(uint32_t index) {
       if (!(item.revents & ZMQ_POLLIN)) continue;
       frames.clear();
       if (!zmq::recv_multipart(sock, std::back_inserter(frames))) continue;
-      if (frames.empty()) continue;
+      if (frames.size() < 2) continue;
       const auto t0 = Clock::now();
+      Caller caller;
+      caller.key = frames[0].to_string();
+      caller.admin = !options.curve || admin_keys.count(caller.key) > 0;
+      frames.erase(frames.begin());
       size_t payload = 0;
       const size_t env_end = EnvelopeEnd(frames, &payload);
       std::string reply;
@@ -297,7 +460,7 @@ void Server::Impl::WorkerLoop(uint32_t index) {
       std::optional<Op> op;
       if (payload < frames.size()) {
         reply = HandleRequest(*this, static_cast<const char*>(frames[payload].data()), frames[payload].size(),
-                              limits, &op, &failed);
+                              limits, &op, &failed, caller);
       } else {
         reply = protocol::EncodeError(
             {}, Status::InvalidArgument("a request is exactly one frame holding one msgpack map; got " +
@@ -365,6 +528,8 @@ void Server::Stop() {
   impl_->frontend.set(zmq::sockopt::linger, impl_->options.linger_ms);
   impl_->frontend.close();
   impl_->backend.close();
+  impl_->zap_stop.store(true);
+  if (impl_->zap_thread.joinable()) impl_->zap_thread.join();
   impl_->ctx.close();
 }
 
@@ -389,14 +554,49 @@ Result<std::unique_ptr<Server>> Server::StartWithHandler(const ServerOptions& op
   if (options.max_message_bytes < 1024 || options.max_message_bytes > (size_t{1} << 32)) {
     return Status::InvalidArgument("max_message_bytes must be between 1 KiB and 4 GiB");
   }
+  if (options.curve) {
+    const CurveServerOptions& c = *options.curve;
+    if (!IsZ85Key(c.keys.secret_key) || !IsZ85Key(c.keys.public_key)) {
+      return Status::InvalidArgument("the server's CURVE key pair must be two 40-character Z85 keys");
+    }
+    char derived[41];
+    if (zmq_curve_public(derived, c.keys.secret_key.c_str()) != 0 || c.keys.public_key != derived) {
+      return Status::InvalidArgument("the server's CURVE public key does not belong to its secret key");
+    }
+    if (c.allowed_keys.empty() && c.admin_keys.empty()) {
+      return Status::InvalidArgument("CURVE is on but no client key is allowed: the server would admit nobody");
+    }
+    for (const auto* list : {&c.allowed_keys, &c.admin_keys}) {
+      for (const auto& k : *list) {
+        if (!IsZ85Key(k)) return Status::InvalidArgument("not a 40-character Z85 client key: '" + k + "'");
+      }
+    }
+    if (!zmq_has("curve")) return Status::InvalidArgument("this libzmq was built without CURVE support");
+  }
   auto impl = std::make_unique<Impl>();
   impl->options = options;
+  if (options.curve) {
+    impl->allowed_keys.insert(options.curve->allowed_keys.begin(), options.curve->allowed_keys.end());
+    impl->admin_keys.insert(options.curve->admin_keys.begin(), options.curve->admin_keys.end());
+  }
   impl->limits = options.limits;
   impl->limits.max_message_bytes = options.max_message_bytes;
   impl->handler = handler;
   try {
+    if (options.curve) {
+      // The ZAP handler is bound before the front end, so no connection is
+      // ever accepted without it.
+      impl->zap = zmq::socket_t(impl->ctx, zmq::socket_type::rep);
+      impl->zap.set(zmq::sockopt::linger, 0);
+      impl->zap.bind("inproc://zeromq.zap.01");
+    }
     impl->frontend = zmq::socket_t(impl->ctx, zmq::socket_type::router);
     SetCommon(impl->frontend, options);
+    if (options.curve) {
+      impl->frontend.set(zmq::sockopt::zap_domain, "robocse");
+      impl->frontend.set(zmq::sockopt::curve_server, true);
+      impl->frontend.set(zmq::sockopt::curve_secretkey, options.curve->keys.secret_key);
+    }
     impl->frontend.set(zmq::sockopt::maxmsgsize, static_cast<int64_t>(options.max_message_bytes));
     impl->frontend.bind(options.bind);
     impl->endpoint = impl->frontend.get(zmq::sockopt::last_endpoint);
@@ -407,9 +607,13 @@ Result<std::unique_ptr<Server>> Server::StartWithHandler(const ServerOptions& op
     return Status::IOError("cannot bind " + options.bind + ": " + e.what());
   }
   Impl* p = impl.get();
+  if (options.curve) p->zap_thread = std::thread([p] { p->ZapLoop(); });
   for (uint32_t i = 0; i < options.workers; ++i) p->workers.emplace_back([p, i] { p->WorkerLoop(i); });
   p->front = std::thread([p] { p->FrontLoop(); });
-  spdlog::info("serving protocol v1 on {} with {} workers", p->endpoint, options.workers);
+  spdlog::info("serving protocol v1 on {} with {} workers{}", p->endpoint, options.workers,
+               options.curve ? fmt::format(" (CURVE: {} client keys, {} admin keys)", p->allowed_keys.size(),
+                                           p->admin_keys.size())
+                             : std::string(" (plaintext, no authentication)"));
   return std::unique_ptr<Server>(new Server(std::move(impl)));
 }
 

@@ -1,6 +1,7 @@
 // The subcommands that talk to a running robocsed: ping, observe, query,
 // score, snapshots, export, restore, stats. All share --connect, --timeout,
-// --retries and --json, and the exit codes of command.h.
+// --retries, --json, the CURVE options --server-key and --key-file, and the
+// exit codes of command.h.
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -22,6 +23,8 @@ struct Connection {
   double timeout_s = 5.0;
   int retries = 2;
   bool json = false;
+  std::string server_key;
+  std::string key_file;
 };
 
 void AddConnectionOptions(CLI::App& app, Connection* c) {
@@ -33,6 +36,12 @@ void AddConnectionOptions(CLI::App& app, Connection* c) {
       ->capture_default_str()
       ->check(CLI::NonNegativeNumber);
   app.add_flag("--json", c->json, "print the reply as one JSON object");
+  auto* server_key =
+      app.add_option("--server-key", c->server_key, "the daemon's CURVE public key (Z85): connect with CurveZMQ");
+  auto* key_file = app.add_option("--key-file", c->key_file, "with --server-key: this client's key pair file "
+                                                             "(robocse keygen)");
+  server_key->needs(key_file);
+  key_file->needs(server_key);
 }
 
 std::unique_ptr<Client> Connect(const Connection& c) {
@@ -40,6 +49,11 @@ std::unique_ptr<Client> Connect(const Connection& c) {
   o.endpoint = c.endpoint;
   o.timeout_ms = static_cast<int>(std::lround(c.timeout_s * 1000));
   o.retries = c.retries;
+  if (!c.server_key.empty()) {
+    o.curve_server_key = c.server_key;
+    Status s = LoadClientKeyFile(c.key_file, &o);
+    if (!s.ok()) throw std::runtime_error(s.ToString());
+  }
   auto client = Client::Create(o);
   if (!client.ok()) throw std::runtime_error(client.status().ToString());
   return std::move(client).value();

@@ -64,6 +64,8 @@ struct EmbeddingsArgs {
   std::string connect;
   std::optional<uint64_t> version;
   double timeout_s = 30;
+  std::string server_key;
+  std::string key_file;
   std::string out;
   std::string format = "npy";
 };
@@ -76,6 +78,12 @@ Command reg("embeddings", "Write a model's entity and relation vectors as .npy (
   model->excludes(connect);
   app.add_option("--version", a->version, "with --connect: a retained snapshot version (default: the latest)");
   app.add_option("--timeout", a->timeout_s, "with --connect: seconds to wait for the export")->capture_default_str();
+  auto* server_key = app.add_option("--server-key", a->server_key,
+                                    "with --connect: the daemon's CURVE public key (Z85): connect with CurveZMQ");
+  auto* key_file =
+      app.add_option("--key-file", a->key_file, "with --server-key: this client's key pair file (robocse keygen)");
+  server_key->needs(key_file);
+  key_file->needs(server_key);
   app.add_option("--out", a->out, "the folder to write")->required();
   app.add_option("--format", a->format, "npy or tsv")->capture_default_str()->check(CLI::IsMember({"npy", "tsv"}));
   return [a] {
@@ -95,8 +103,19 @@ Command reg("embeddings", "Write a model's entity and relation vectors as .npy (
       ClientOptions o;
       o.endpoint = a->connect;
       o.timeout_ms = static_cast<int>(a->timeout_s * 1000);
+      if (!a->server_key.empty()) {
+        o.curve_server_key = a->server_key;
+        Status k = LoadClientKeyFile(a->key_file, &o);
+        if (!k.ok()) {
+          std::fprintf(stderr, "robocse embeddings: %s\n", k.ToString().c_str());
+          return kExitFailure;
+        }
+      }
       auto client = Client::Create(o);
-      if (!client.ok()) return kExitUsage;
+      if (!client.ok()) {
+        std::fprintf(stderr, "robocse embeddings: %s\n", client.status().ToString().c_str());
+        return kExitUsage;
+      }
       auto r = (*client)->Export(a->version);
       if (!r.ok()) {
         std::fprintf(stderr, "robocse embeddings: %s\n", r.status().ToString().c_str());
