@@ -90,7 +90,15 @@ struct RankingReport {
   RankMetrics relation;
   std::vector<RankMetrics> per_relation;  // indexed by RelationId, head + tail queries
   size_t triples = 0;    // test triples ranked
+  size_t entities = 0;   // candidates of a head or tail query
 };
+
+// `overall` with `skipped` more test triples, each of whose head and tail
+// queries counts as a miss ranked last (rank = entities): the figure over
+// the whole test file, comparable with evaluations that keep triples
+// naming entities the model never trained on (published WN18RR and
+// FB15k-237 results do).
+RankMetrics OverallWithSkipped(const RankingReport& report, size_t skipped);
 
 // The filtered rank of `answer` among scores[0..n) after removing the ids in
 // `known` other than `answer` (ties: 1 + greater + equal/2).

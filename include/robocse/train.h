@@ -106,8 +106,20 @@ struct SgdOptions {
   float learning_rate = 0.1f;
   // L2 weight on the rows a triple touches. Default: 1e-3.
   float l2 = 1e-3f;
+  // 1-vs-all only: weight of the N3 regularizer (Lacroix et al. 2018), the
+  // sum of |x|^3 over the rows each positive touches, mean over the batch.
+  // Default: 0. On the large graphs it is what keeps 1-vs-all from
+  // overfitting (0.05-0.1 with l2 = 0).
+  float n3 = 0.0f;
   // AdaGrad's epsilon in x -= lr g / sqrt(G + eps). Default: 1e-8.
   float adagrad_eps = 1e-8f;
+  // 1-vs-all only: score each query against the batch's own entities and
+  // this many more drawn uniformly per batch (a sampled softmax whose
+  // candidates the batch shares), instead of against every entity. 0 or
+  // >= |E|: all entities. Default: 0. An epoch costs about
+  // (candidates + 2 x batch) / |E| of a full one; the batch's own entities
+  // make frequent entities frequent negatives, as in the full softmax.
+  uint32_t candidates = 0;
 };
 
 // What one call to SgdStep did.
@@ -146,6 +158,8 @@ class SgdWorker {
   double UpdateTriple(const SgdOptions& o, const Triple& x, float y, Model* m, AdaGradState* g);
   StepStats StepOneVsAll(const SgdOptions& o, const Triple* positives, size_t n, Model* m,
                          AdaGradState* g);
+  StepStats StepSampledSoftmax(const SgdOptions& o, const Triple* positives, size_t n, Model* m,
+                               AdaGradState* g);
 
   Rng rng_;
   uint32_t dim_ = 0;
@@ -156,6 +170,10 @@ class SgdWorker {
   // 1-vs-all: queries (2n x d), scores (2n x |E|), query gradients, entity
   // gradient (|E| x d).
   std::vector<float> queries_, scores_, dqueries_, dentities_;
+  // Sampled softmax: the candidates' entity ids, each entity's slot among
+  // them (kNoSlot when not a candidate), their rows gathered (c x d).
+  std::vector<uint32_t> candidates_, slot_of_;
+  std::vector<float> candidate_rows_;
 };
 
 // Progress of offline training, reported after each epoch.

@@ -141,7 +141,15 @@ RankingReport EvaluateRanking(const Model& model, const std::vector<Triple>& tes
     out.triples += p.triples;
   }
   if (out.per_relation.empty()) out.per_relation.resize(model.num_relations());
+  out.entities = model.num_entities();
   return out;
+}
+
+RankMetrics OverallWithSkipped(const RankingReport& report, size_t skipped) {
+  RankMetrics m = report.overall;
+  const double last = static_cast<double>(std::max<size_t>(report.entities, 1));
+  for (size_t i = 0; i < 2 * skipped; ++i) m.AddRank(last);
+  return m;
 }
 
 namespace {
@@ -172,6 +180,8 @@ std::string RankingReportJson(const RankingReport& report,
   j["per_relation"] = std::move(per);
   j["triples"] = report.triples;
   j["skipped"] = skipped;
+  // Skipped triples' queries as misses ranked last (see OverallWithSkipped).
+  j["overall_all"] = MetricsJson(OverallWithSkipped(report, skipped));
   j["filtered"] = true;
   j["ties"] = "mean of optimistic and pessimistic rank";
   return j.dump();
@@ -196,6 +206,7 @@ std::string RankingReportText(const RankingReport& report,
     out += line;
   };
   row("overall (head+tail)", report.overall);
+  if (skipped > 0) row("all (skipped = last rank)", OverallWithSkipped(report, skipped));
   row("head", report.head);
   row("tail", report.tail);
   row("relation", report.relation);

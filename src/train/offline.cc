@@ -58,6 +58,9 @@ Status ValidateTrainOptions(const TrainOptions& o) {
   if (!(o.sgd.l2 >= 0) || !std::isfinite(o.sgd.l2)) {
     return Status::InvalidArgument("l2 must be finite and >= 0");
   }
+  if (!(o.sgd.n3 >= 0) || !std::isfinite(o.sgd.n3)) {
+    return Status::InvalidArgument("n3 must be finite and >= 0");
+  }
   if (!(o.sgd.adagrad_eps > 0)) return Status::InvalidArgument("adagrad_eps must be > 0");
   if (o.sgd.negatives > 1000) return Status::InvalidArgument("negatives must be <= 1000");
   if (o.sgd.mode == TrainMode::kNegativeSampling && o.sgd.negatives == 0) {

@@ -3,6 +3,8 @@
 #include <cmath>
 #include <limits>
 
+#include <Eigen/Core>
+
 #include "robocse/train.h"
 
 namespace robocse {
@@ -199,6 +201,10 @@ Triple SgdWorker::SampleNegative(const SgdOptions& o, const TripleFilter* known,
 StepStats SgdWorker::Step(const SgdOptions& o, const TripleFilter* known, const Triple* positives,
                           size_t n, Model* m, AdaGradState* g) {
   if (o.mode == TrainMode::kOneVsAll) {
+    if (o.candidates > 0 && o.candidates < m->num_entities()) {
+      EnsureScratch(*m, 0);
+      return StepSampledSoftmax(o, positives, n, m, g);
+    }
     EnsureScratch(*m, n);
     return StepOneVsAll(o, positives, n, m, g);
   }
@@ -226,6 +232,33 @@ StepStats SgdWorker::Step(const SgdOptions& o, const TripleFilter* known, const 
   return stats;
 }
 
+namespace {
+constexpr uint32_t kNoSlot = UINT32_MAX;
+
+// dx += d/dx (2 l2 ||x||^2 + 2 n3 ||x||_3^3): the batch's regularizers
+// for one row, counted once per query (two queries per positive).
+inline void AddRegularizerGradient(const float* x, uint32_t d, float l2, float n3, float* dx) {
+  for (uint32_t j = 0; j < d; ++j) dx[j] += 2 * l2 * x[j] + 6 * n3 * x[j] * std::fabs(x[j]);
+}
+
+// Softmax cross-entropy of row i of the (q x c) scores `S` whose answer is
+// column `answer`, mean over q queries: the row becomes dL/dS; returns the
+// row's loss. Vectorized (Eigen's packet exp): these loops touch as many
+// scores as the GEMMs produce.
+double SoftmaxRow(float* row, size_t c, uint32_t answer, float inv_q) {
+  Eigen::Map<Eigen::ArrayXf> s(row, static_cast<Eigen::Index>(c));
+  const float mx = s.maxCoeff();
+  const float answer_logit = s[answer] - mx;
+  s = (s - mx).exp();
+  const double sum = static_cast<double>(s.sum());
+  s *= static_cast<float>(inv_q / sum);
+  s[answer] -= inv_q;
+  // -log softmax(answer), from the logit so that a vanishing probability
+  // stays finite.
+  return std::log(sum) - static_cast<double>(answer_logit);
+}
+}  // namespace
+
 StepStats SgdWorker::StepOneVsAll(const SgdOptions& o, const Triple* positives, size_t n, Model* m,
                                   AdaGradState* g) {
   StepStats stats;
@@ -248,25 +281,13 @@ StepStats SgdWorker::StepOneVsAll(const SgdOptions& o, const Triple* positives, 
   // Softmax cross-entropy per query, mean over the batch: S becomes dL/dS.
   const float inv_q = 1.0f / static_cast<float>(q);
   for (size_t i = 0; i < q; ++i) {
-    float* s = S + i * ne;
     const uint32_t answer = i < n ? positives[i].t : positives[i - n].h;
-    float mx = -std::numeric_limits<float>::infinity();
-    for (size_t e = 0; e < ne; ++e) mx = std::max(mx, s[e]);
-    double sum = 0;
-    for (size_t e = 0; e < ne; ++e) {
-      s[e] = std::exp(s[e] - mx);
-      sum += s[e];
-    }
-    const float target = s[answer];
-    stats.loss += std::log(sum) - std::log(static_cast<double>(target));
-    const float norm = static_cast<float>(inv_q / sum);
-    for (size_t e = 0; e < ne; ++e) s[e] *= norm;
-    s[answer] -= inv_q;
+    stats.loss += SoftmaxRow(S + i * ne, ne, answer, inv_q);
   }
   kernels::GemmTN(S, Q, ne, d, q, dE);                 // dL/dE through the candidates
   kernels::GemmNN(S, m->entity_table(), q, d, ne, dQ);  // dL/dQ
   std::fill(dR, dR + nr * d, 0.0f);
-  const float l2 = o.l2 * inv_q;
+  const float l2 = o.l2 * inv_q, n3 = o.n3 * inv_q;
   for (size_t i = 0; i < n; ++i) {
     const Triple& x = positives[i];
     const float* h = m->entity(x.h);
@@ -275,16 +296,93 @@ StepStats SgdWorker::StepOneVsAll(const SgdOptions& o, const Triple* positives, 
     kernels::TailQueryBackward(h, r, dQ + i * d, d, rd, dE + size_t{x.h} * d, dR + size_t{x.r} * d);
     kernels::HeadQueryBackward(r, t, dQ + (n + i) * d, d, rd, dR + size_t{x.r} * d,
                                dE + size_t{x.t} * d);
-    // L2 on the rows this positive touches (twice: one per query).
-    for (uint32_t j = 0; j < d; ++j) {
-      dE[size_t{x.h} * d + j] += 2 * l2 * h[j];
-      dE[size_t{x.t} * d + j] += 2 * l2 * t[j];
-      dR[size_t{x.r} * d + j] += 2 * l2 * r[j];
-    }
+    // The regularizers on the rows this positive touches (twice: one per query).
+    AddRegularizerGradient(h, d, l2, n3, dE + size_t{x.h} * d);
+    AddRegularizerGradient(t, d, l2, n3, dE + size_t{x.t} * d);
+    AddRegularizerGradient(r, d, l2, n3, dR + size_t{x.r} * d);
   }
   // Hogwild: the dense update races with other workers' updates.
   kernels::AdaGradUpdate(m->entity_table(), g->entity_table(), dE, 1.0f, 0.0f, o.learning_rate,
                          o.adagrad_eps, ne * d);
+  if (nr > 0) {
+    kernels::AdaGradUpdate(m->relation_table(), g->relation(0), dR, 1.0f, 0.0f, o.learning_rate,
+                           o.adagrad_eps, nr * d);
+  }
+  stats.updates = q;
+  stats.positives = n;
+  return stats;
+}
+
+
+StepStats SgdWorker::StepSampledSoftmax(const SgdOptions& o, const Triple* positives, size_t n,
+                                        Model* m, AdaGradState* g) {
+  StepStats stats;
+  if (n == 0) return stats;
+  const uint32_t d = m->dim(), rd = m->real_dims();
+  const size_t ne = m->num_entities(), nr = m->num_relations();
+  if (slot_of_.size() < ne) slot_of_.resize(ne, kNoSlot);
+  candidates_.clear();
+  auto add = [&](uint32_t e) {
+    if (slot_of_[e] == kNoSlot) {
+      slot_of_[e] = static_cast<uint32_t>(candidates_.size());
+      candidates_.push_back(e);
+    }
+  };
+  // Every head and tail of the batch is some query's answer.
+  for (size_t i = 0; i < n; ++i) {
+    add(positives[i].h);
+    add(positives[i].t);
+  }
+  for (uint32_t k = 0; k < o.candidates; ++k) add(rng_.Uniform(static_cast<uint32_t>(ne)));
+  const size_t c = candidates_.size(), q = 2 * n;
+  if (candidate_rows_.size() < 2 * c * d) candidate_rows_.resize(2 * c * d);
+  if (queries_.size() < q * d) queries_.resize(q * d);
+  if (dqueries_.size() < q * d) dqueries_.resize(q * d);
+  if (scores_.size() < q * c) scores_.resize(q * c);
+  if (dentities_.size() < nr * d) dentities_.resize(nr * d);
+  float* C = candidate_rows_.data();
+  float* dC = C + c * d;
+  float* Q = queries_.data();
+  float* S = scores_.data();
+  float* dQ = dqueries_.data();
+  float* dR = dentities_.data();
+  for (size_t j = 0; j < c; ++j) std::copy_n(m->entity(candidates_[j]), d, C + j * d);
+  for (size_t i = 0; i < n; ++i) {
+    const Triple& x = positives[i];
+    kernels::TailQuery(m->entity(x.h), m->relation(x.r), d, rd, Q + i * d);
+    kernels::HeadQuery(m->relation(x.r), m->entity(x.t), d, rd, Q + (n + i) * d);
+  }
+  kernels::GemmNT(Q, C, q, c, d, S);
+  const float inv_q = 1.0f / static_cast<float>(q);
+  for (size_t i = 0; i < q; ++i) {
+    const uint32_t answer = slot_of_[i < n ? positives[i].t : positives[i - n].h];
+    stats.loss += SoftmaxRow(S + i * c, c, answer, inv_q);
+  }
+  kernels::GemmTN(S, Q, c, d, q, dC);  // dL/dC
+  kernels::GemmNN(S, C, q, d, c, dQ);  // dL/dQ
+  std::fill(dR, dR + nr * d, 0.0f);
+  const float l2 = o.l2 * inv_q, n3 = o.n3 * inv_q;
+  for (size_t i = 0; i < n; ++i) {
+    const Triple& x = positives[i];
+    float* dh = dC + size_t{slot_of_[x.h]} * d;
+    float* dt = dC + size_t{slot_of_[x.t]} * d;
+    float* dr = dR + size_t{x.r} * d;
+    const float* h = C + size_t{slot_of_[x.h]} * d;
+    const float* t = C + size_t{slot_of_[x.t]} * d;
+    const float* r = m->relation(x.r);
+    kernels::TailQueryBackward(h, r, dQ + i * d, d, rd, dh, dr);
+    kernels::HeadQueryBackward(r, t, dQ + (n + i) * d, d, rd, dr, dt);
+    AddRegularizerGradient(h, d, l2, n3, dh);
+    AddRegularizerGradient(t, d, l2, n3, dt);
+    AddRegularizerGradient(r, d, l2, n3, dr);
+  }
+  // Hogwild: these row updates race with other workers' updates.
+  for (size_t j = 0; j < c; ++j) {
+    const uint32_t e = candidates_[j];
+    kernels::AdaGradUpdate(m->entity(e), g->entity(e), dC + j * d, 1.0f, 0.0f, o.learning_rate,
+                           o.adagrad_eps, d);
+    slot_of_[e] = kNoSlot;
+  }
   if (nr > 0) {
     kernels::AdaGradUpdate(m->relation_table(), g->relation(0), dR, 1.0f, 0.0f, o.learning_rate,
                            o.adagrad_eps, nr * d);

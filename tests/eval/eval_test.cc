@@ -69,6 +69,14 @@ TEST_CASE("filtered ranking on a hand-made graph", "[eval]") {
   CHECK(rep.per_relation[0].count == 2);
   CHECK(rep.per_relation[1].count == 0);
 
+  // Two skipped test triples: four more queries, each a miss at rank 4.
+  CHECK(rep.entities == 4);
+  RankMetrics all = OverallWithSkipped(rep, 2);
+  CHECK(all.count == 6);
+  CHECK(all.mrr() == Approx((1 / 1.5 + 1 / 2.5 + 4 * 0.25) / 6));
+  CHECK(all.hits_at3() == Approx(2.0 / 6));
+  CHECK(OverallWithSkipped(rep, 0).mrr() == Approx(rep.overall.mrr()));
+
   // Threads give the same figures.
   RankingOptions ro;
   ro.threads = 3;

@@ -1,4 +1,5 @@
 #include <catch2/catch.hpp>
+#include <algorithm>
 #include <cmath>
 
 #include "robocse/train.h"
@@ -183,4 +184,68 @@ TEST_CASE("smoke: 1-vs-all training on UMLS", "[train][smoke]") {
   double mrr = EvaluateRanking(r->model, d.test, d.known, ro).overall.mrr();
   INFO("test filtered MRR " << mrr);
   CHECK(mrr > 0.5);
+}
+
+TEST_CASE("sampled softmax: one step scores the batch's entities and a sample", "[train]") {
+  ModelOptions mo;
+  mo.dim = 16;
+  auto m = Model::Create(mo, 50, 2, 3);
+  REQUIRE(m.ok());
+  const Model before = *m;
+  AdaGradState g(*m);
+  SgdOptions o;
+  o.mode = TrainMode::kOneVsAll;
+  o.candidates = 5;
+  o.l2 = 0.0f;
+  o.learning_rate = 0.05f;
+  SgdWorker w(1);
+  Triple pos[2] = {{1, 0, 2}, {3, 1, 4}};
+  StepStats first = w.Step(o, nullptr, pos, 2, &*m, &g);
+  CHECK(first.updates == 4u);
+  CHECK(first.positives == 2u);
+  // At most 4 batch entities + 5 samples move; the others keep their rows.
+  size_t moved = 0;
+  for (EntityId e = 0; e < 50; ++e) {
+    if (!std::equal(m->entity(e), m->entity(e) + 16, before.entity(e))) ++moved;
+  }
+  CHECK(moved >= 4);
+  CHECK(moved <= 9);
+  for (EntityId e : {1u, 2u, 3u, 4u}) {
+    CHECK(!std::equal(m->entity(e), m->entity(e) + 16, before.entity(e)));
+  }
+  // The loss of a query is -log softmax over <= 9 candidates: below log(50)
+  // once trained, and it falls.
+  StepStats last;
+  for (int i = 0; i < 40; ++i) last = w.Step(o, nullptr, pos, 2, &*m, &g);
+  CHECK(last.loss < first.loss);
+  CHECK(m->Score(pos[0]) > before.Score(pos[0]));
+}
+
+TEST_CASE("smoke: sampled-softmax 1-vs-all with N3 on UMLS", "[train][smoke]") {
+  const Data& d = Umls();
+  TrainOptions o = SmallOptions();
+  o.sgd.mode = TrainMode::kOneVsAll;
+  o.sgd.learning_rate = 0.1f;
+  o.sgd.l2 = 0.0f;
+  o.sgd.candidates = 40;  // of 135 entities
+  o.batch_size = 64;
+  o.epochs = 20;
+  o.model.init_scale = 0.05f;
+  auto plain = TrainOffline(d.train, {}, nullptr, d.entities.size(), d.relations.size(), o);
+  o.sgd.n3 = 0.05f;
+  auto reg = TrainOffline(d.train, {}, nullptr, d.entities.size(), d.relations.size(), o);
+  REQUIRE(plain.ok());
+  REQUIRE(reg.ok());
+  RankingOptions ro;
+  ro.relations = false;
+  const double mrr = EvaluateRanking(reg->model, d.test, d.known, ro).overall.mrr();
+  INFO("test filtered MRR " << mrr);
+  CHECK(mrr > 0.5);
+  // N3 shrinks the entity table.
+  auto norm = [](const Model& m) {
+    double s = 0;
+    for (size_t i = 0; i < m.num_entities() * m.dim(); ++i) s += std::fabs(m.entity_table()[i]);
+    return s;
+  };
+  CHECK(norm(reg->model) < norm(plain->model));
 }

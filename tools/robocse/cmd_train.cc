@@ -82,6 +82,7 @@ int RunTrain(TrainArgs& a) {
   hp["mode"] = std::string(TrainModeName(o.sgd.mode));
   hp["lr"] = o.sgd.learning_rate;
   hp["l2"] = o.sgd.l2;
+  hp["n3"] = o.sgd.n3;
   hp["negatives"] = static_cast<double>(o.sgd.negatives);
   hp["corrupt_relations"] = o.sgd.corrupt_relations ? 1.0 : 0.0;
   hp["filter_negatives"] = o.sgd.filter_negatives ? 1.0 : 0.0;
@@ -89,6 +90,7 @@ int RunTrain(TrainArgs& a) {
   hp["epochs_run"] = static_cast<double>(result->epochs_run);
   hp["best_epoch"] = static_cast<double>(result->best_epoch);
   hp["batch_size"] = static_cast<double>(o.batch_size);
+  hp["candidates"] = static_cast<double>(o.sgd.candidates);
   hp["threads"] = static_cast<double>(o.threads);
   hp["seed"] = static_cast<double>(o.seed);
   hp["init_scale"] = o.model.init_scale;
@@ -128,6 +130,11 @@ cli::Command reg("train", "Train a model offline from triple files", [](CLI::App
   app.add_flag("--no-filter", a->no_filter, "Do not filter known triples out of the negatives");
   app.add_option("--lr", o.sgd.learning_rate, "AdaGrad learning rate")->capture_default_str();
   app.add_option("--l2", o.sgd.l2, "L2 weight")->capture_default_str();
+  app.add_option("--n3", o.sgd.n3, "1vsall: N3 regularizer weight")->capture_default_str();
+  app.add_option("--candidates", o.sgd.candidates,
+                 "1vsall: score against the batch's entities and this many sampled ones instead "
+                 "of all (0: all)")
+      ->capture_default_str();
   app.add_option("--batch", o.batch_size, "Positives per step (1vsall batch)")
       ->capture_default_str();
   app.add_option("--threads", o.threads, "Hogwild worker threads")->capture_default_str();
