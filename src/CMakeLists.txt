@@ -21,7 +21,7 @@ robocse_part(snapshot DEPS robocse_common robocse_model msgpackc-cxx)
 robocse_part(store    DEPS robocse_common RocksDB::rocksdb-shared msgpackc-cxx)
 robocse_part(eval     DEPS robocse_common robocse_model nlohmann_json::nlohmann_json)
 robocse_part(train    DEPS robocse_common robocse_model robocse_eval robocse_snapshot robocse_store spdlog::spdlog)
-robocse_part(protocol DEPS robocse_common msgpackc-cxx)
+robocse_part(protocol DEPS robocse_common msgpackc-cxx cppzmq)
 robocse_part(server   DEPS robocse_common robocse_protocol robocse_snapshot robocse_store robocse_train cppzmq spdlog::spdlog)
 robocse_part(client   DEPS robocse_common robocse_protocol cppzmq)
 

@@ -21,6 +21,7 @@
 #include <string>
 #include <vector>
 
+#include "robocse/curve_keys.h"
 #include "robocse/protocol.h"
 #include "robocse/status.h"
 

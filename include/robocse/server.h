@@ -44,6 +44,7 @@
 #include <string>
 #include <vector>
 
+#include "robocse/curve_keys.h"
 #include "robocse/protocol.h"
 #include "robocse/status.h"
 #include "robocse/triples.h"
@@ -98,12 +99,6 @@ bool IsAdminOp(protocol::Op op);
 std::string HandleRequest(Handler& handler, const char* data, size_t size,
                           const protocol::DecodeLimits& limits, std::optional<protocol::Op>* op,
                           bool* failed, const Caller& caller = {});
-
-// A CurveZMQ key pair, each key in Z85 (40 characters).
-struct CurveKeyPair {
-  std::string public_key;
-  std::string secret_key;
-};
 
 // CurveZMQ on the front end (ServerOptions::curve).
 struct CurveServerOptions {
@@ -283,21 +278,5 @@ class Server {
   explicit Server(std::unique_ptr<Impl> impl);
   std::unique_ptr<Impl> impl_;
 };
-
-// Whether `key` is a well-formed Z85 CurveZMQ key (40 characters that
-// decode to 32 bytes).
-bool IsZ85Key(const std::string& key);
-
-// Reads a key pair file written by `robocse keygen`: lines "public: KEY"
-// and "secret: KEY", '#' comments. IOError when it cannot be read,
-// InvalidArgument when it is malformed, the keys do not belong together,
-// or the file is readable or writable by others (its mode must not grant
-// any permission to "other"; chmod 600 it).
-Result<CurveKeyPair> ReadCurveKeyPairFile(const std::string& path);
-
-// Reads an allowlist: one Z85 public key per line; '#' starts a comment,
-// blank lines are skipped. IOError when it cannot be read,
-// InvalidArgument naming the line of a malformed key.
-Result<std::vector<std::string>> ReadCurveKeyList(const std::string& path);
 
 }  // namespace robocse
