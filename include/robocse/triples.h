@@ -65,12 +65,13 @@ class Vocabulary {
   friend bool operator==(const Vocabulary& a, const Vocabulary& b) { return a.names_ == b.names_; }
 
  private:
-  struct StringHash {
-    using is_transparent = void;
-    size_t operator()(std::string_view s) const noexcept { return std::hash<std::string_view>{}(s); }
-  };
+  static constexpr uint32_t kEmptySlot = UINT32_MAX;
+  void Rehash(size_t slots);
   std::vector<std::string> names_;
-  std::unordered_map<std::string, uint32_t, StringHash, std::equal_to<>> ids_;
+  // The index: an open-addressing table of ids (linear probing, a power of
+  // two in size, at most half full) hashed by their names, so that each
+  // name is held once, in names_.
+  std::vector<uint32_t> slots_;
 };
 
 // What ReadTripleFile does with a name not yet in a vocabulary.

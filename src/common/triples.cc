@@ -49,16 +49,35 @@ Status ValidateName(std::string_view name) {
 }
 
 uint32_t Vocabulary::Add(std::string_view name) {
-  if (auto it = ids_.find(name); it != ids_.end()) return it->second;
-  auto id = static_cast<uint32_t>(names_.size());
+  if (auto id = Find(name)) return *id;
+  if (2 * (names_.size() + 1) > slots_.size()) Rehash(slots_.empty() ? 16 : 2 * slots_.size());
+  const auto id = static_cast<uint32_t>(names_.size());
   names_.emplace_back(name);
-  ids_.emplace(names_.back(), id);
+  const size_t mask = slots_.size() - 1;
+  size_t i = std::hash<std::string_view>{}(name) & mask;
+  while (slots_[i] != kEmptySlot) i = (i + 1) & mask;
+  slots_[i] = id;
   return id;
 }
 
 std::optional<uint32_t> Vocabulary::Find(std::string_view name) const {
-  if (auto it = ids_.find(name); it != ids_.end()) return it->second;
-  return std::nullopt;
+  if (slots_.empty()) return std::nullopt;
+  const size_t mask = slots_.size() - 1;
+  for (size_t i = std::hash<std::string_view>{}(name) & mask;; i = (i + 1) & mask) {
+    const uint32_t id = slots_[i];
+    if (id == kEmptySlot) return std::nullopt;
+    if (names_[id] == name) return id;
+  }
+}
+
+void Vocabulary::Rehash(size_t slots) {
+  slots_.assign(slots, kEmptySlot);
+  const size_t mask = slots - 1;
+  for (uint32_t id = 0; id < names_.size(); ++id) {
+    size_t i = std::hash<std::string_view>{}(names_[id]) & mask;
+    while (slots_[i] != kEmptySlot) i = (i + 1) & mask;
+    slots_[i] = id;
+  }
 }
 
 namespace {

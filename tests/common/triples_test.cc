@@ -100,3 +100,21 @@ TEST_CASE("ReadTripleFile skips or refuses unknown names in test data") {
   auto fail = ReadTripleFile(path, &e, &r, UnknownNames::kFail);
   CHECK(fail.status().code() == StatusCode::kUnknownEntity);
 }
+
+TEST_CASE("Vocabulary finds every name through rehashes, and copies keep the index") {
+  Vocabulary v;
+  for (int i = 0; i < 20000; ++i) CHECK(v.Add("name_" + std::to_string(i)) == static_cast<uint32_t>(i));
+  CHECK(v.size() == 20000);
+  CHECK(v.Add("name_123") == 123u);  // not added twice
+  CHECK(v.size() == 20000);
+  const Vocabulary copy = v;
+  for (int i = 0; i < 20000; i += 7) {
+    const std::string name = "name_" + std::to_string(i);
+    REQUIRE(v.Find(name).has_value());
+    CHECK(*v.Find(name) == static_cast<uint32_t>(i));
+    CHECK(*copy.Find(name) == static_cast<uint32_t>(i));
+  }
+  CHECK(!v.Find("name_20000").has_value());
+  CHECK(!v.Find("").has_value());
+  CHECK(copy == v);
+}
