@@ -15,8 +15,18 @@ option(ROBOCSE_SANITIZE "Build with AddressSanitizer and UndefinedBehaviorSaniti
 option(ROBOCSE_BUILD_TESTS "Build the test suite" ON)
 option(ROBOCSE_BUILD_BENCHMARKS "Build the benchmarks in tools/bench" ON)
 option(ROBOCSE_BUILD_FUZZERS "Build libFuzzer targets (needs clang)" OFF)
+# Sanitizer builds check the portable code: GCC 12 reports false
+# uninitialized-use errors inside its AVX-512 intrinsics under the sanitizers.
+if(ROBOCSE_SANITIZE)
+  set(robocse_native_default OFF)
+else()
+  set(robocse_native_default ON)
+endif()
+option(ROBOCSE_NATIVE "Tune for this machine's CPU (-march=native); turn off for binaries that must run on other CPUs" ${robocse_native_default})
 
 set(CMAKE_RUNTIME_OUTPUT_DIRECTORY ${CMAKE_BINARY_DIR}/bin)
+set(ROBOCSE_DATA_DIR "${PROJECT_SOURCE_DIR}/../shared/data" CACHE PATH
+    "Folder holding the shared datasets (umls, wn18rr, robocse-thor-icra2019, ...), read by tests and benchmarks")
 
 find_package(Threads REQUIRED)
 find_package(Eigen3 3.3 REQUIRED NO_MODULE)
@@ -36,6 +46,17 @@ target_compile_options(robocse_build_flags INTERFACE -Wall -Wextra)
 # at -O2 and above, a false positive (GCC bug 105651, fixed in GCC 13).
 if(CMAKE_CXX_COMPILER_ID STREQUAL "GNU" AND CMAKE_CXX_COMPILER_VERSION VERSION_LESS 13)
   target_compile_options(robocse_build_flags INTERFACE -Wno-restrict)
+endif()
+# The scoring and training kernels are Eigen expressions and GEMMs: built for
+# the CPU at hand they use its widest vector units (AVX2/AVX-512, FMA).
+if(ROBOCSE_NATIVE)
+  target_compile_options(robocse_build_flags INTERFACE -march=native)
+  # GCC 12 reports -Wmaybe-uninitialized inside its own AVX-512 intrinsics
+  # (avx512fintrin.h) as Eigen instantiates them, a false positive (GCC bug
+  # 105593, fixed in GCC 13).
+  if(CMAKE_CXX_COMPILER_ID STREQUAL "GNU" AND CMAKE_CXX_COMPILER_VERSION VERSION_LESS 13)
+    target_compile_options(robocse_build_flags INTERFACE -Wno-maybe-uninitialized)
+  endif()
 endif()
 if(ROBOCSE_WERROR)
   target_compile_options(robocse_build_flags INTERFACE -Werror)
@@ -57,4 +78,8 @@ add_subdirectory(tools)
 if(ROBOCSE_BUILD_TESTS)
   enable_testing()
   add_subdirectory(tests)
+endif()
+# libFuzzer targets, and the replay of their corpora as tests.
+if((ROBOCSE_BUILD_TESTS OR ROBOCSE_BUILD_FUZZERS) AND EXISTS ${PROJECT_SOURCE_DIR}/tests/fuzz/CMakeLists.txt)
+  add_subdirectory(tests/fuzz)
 endif()

@@ -1,7 +1,5 @@
 include(Catch)
 
-set(ROBOCSE_DATA_DIR "${PROJECT_SOURCE_DIR}/../shared/data" CACHE PATH
-    "Folder holding the shared datasets (umls, wn18rr, robocse-thor-icra2019, ...)")
 
 add_library(robocse_test_main STATIC test_main.cc)
 target_link_libraries(robocse_test_main PUBLIC Catch2::Catch2 PRIVATE robocse_build_flags)
@@ -61,6 +59,14 @@ endforeach()
 if(TARGET robocse_server_tests AND TARGET robocsed)
   add_dependencies(robocse_server_tests robocsed)
 endif()
+# The fault tests (kill -9, vanishing clients, snapshot swaps under load)
+# run the robocsed binary as a process.
+if(TARGET robocse_server)
+  robocse_tests(fault LIBS robocse_server)
+endif()
+if(TARGET robocse_fault_tests AND TARGET robocsed)
+  add_dependencies(robocse_fault_tests robocsed)
+endif()
 
 # The Python client and the robocse tool against a real daemon, run with
 # Debian's /usr/bin/python3 (python3-zmq, python3-msgpack, python3-numpy).
@@ -72,4 +78,12 @@ if(ROBOCSE_DEBIAN_PYTHON AND TARGET robocsed)
               ${CMAKE_RUNTIME_OUTPUT_DIRECTORY} ${PROJECT_SOURCE_DIR})
     set_tests_properties(python/${pytest} PROPERTIES TIMEOUT 300)
   endforeach()
+endif()
+
+# robocse_load: its echo floor, and a short mixed load on a real robocsed.
+if(ROBOCSE_DEBIAN_PYTHON AND TARGET robocsed AND TARGET robocse_load)
+  add_test(NAME python/load
+    COMMAND ${ROBOCSE_DEBIAN_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/python/load_test.py
+            ${CMAKE_RUNTIME_OUTPUT_DIRECTORY} ${PROJECT_SOURCE_DIR})
+  set_tests_properties(python/load PROPERTIES TIMEOUT 120)
 endif()

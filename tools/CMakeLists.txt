@@ -11,6 +11,7 @@ foreach(part model snapshot store eval train protocol client)
   endif()
 endforeach()
 
+add_subdirectory(loadgen)
 if(ROBOCSE_BUILD_BENCHMARKS AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/bench/CMakeLists.txt)
   add_subdirectory(bench)
 endif()

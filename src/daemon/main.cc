@@ -61,7 +61,7 @@ struct DaemonOptions {
   double idle_epochs = 5.0;
   double catch_up_lag = 0.5;
   uint64_t publish_every_steps = 0;
-  double publish_every_seconds = 1.0;
+  double publish_every_seconds = 0.5;
   double cpu_share = 0.5;
   size_t backoff_queue_depth = 4;
   uint32_t max_backoff_ms = 250;
@@ -177,7 +177,9 @@ class TrainerLink {
     h.before_restore = [this] {
       std::lock_guard<std::mutex> lock(mu_);
       if (!trainer_) return;
-      // Stop without publishing: the restored model replaces this one.
+      // Stop without publishing: the restored model replaces this one (the
+      // trainer would publish on stop, as it does at shutdown).
+      discard_publishes_->store(true);
       paused_stats_ = trainer_->Stats();
       trainer_.reset();
       restoring_ = true;
@@ -230,7 +232,11 @@ class TrainerLink {
     // The first publication of each trainer, and one a minute after it, go to
     // the log at info level; the rest (every --publish-every-seconds) at debug.
     auto last_logged = std::make_shared<std::chrono::steady_clock::time_point>();
-    auto publish = [server, last_logged](std::shared_ptr<const Snapshot> snap) {
+    // Set when this trainer is stopped for a restore.
+    discard_publishes_ = std::make_shared<std::atomic<bool>>(false);
+    auto discard = discard_publishes_;
+    auto publish = [server, last_logged, discard](std::shared_ptr<const Snapshot> snap) -> Result<uint64_t> {
+      if (discard->load()) return Status::NotReady("the trainer stopped for a restore; its model is not published");
       const size_t entities = snap->entities().size(), relations = snap->relations().size();
       const Seq through = snap->meta().trained_through_seq;
       Result<uint64_t> v = server->Publish(std::move(snap));
@@ -255,6 +261,7 @@ class TrainerLink {
   std::unique_ptr<OnlineTrainer> trainer_;
   OnlineStats paused_stats_;
   bool restoring_ = false;
+  std::shared_ptr<std::atomic<bool>> discard_publishes_ = std::make_shared<std::atomic<bool>>(false);
 };
 
 // Whether the endpoint can be reached only from this machine.

@@ -13,3 +13,28 @@ foreach(src ${bench_sources})
     endif()
   endforeach()
 endforeach()
+
+# bench_freshness and bench_restart run build/bin/robocsed; bench_freshness
+# reads its base graph from the shared data folder.
+foreach(name freshness restart)
+  if(TARGET bench_${name} AND TARGET robocsed)
+    add_dependencies(bench_${name} robocsed)
+  endif()
+endforeach()
+if(TARGET bench_freshness)
+  target_compile_definitions(bench_freshness PRIVATE ROBOCSE_DATA_DIR="${ROBOCSE_DATA_DIR}")
+endif()
+# bench_query drives robocsed with the load generator's client code.
+if(TARGET bench_query AND TARGET robocse_loadgen)
+  target_link_libraries(bench_query PRIVATE robocse_loadgen)
+  if(TARGET robocsed)
+    add_dependencies(bench_query robocsed)
+  endif()
+endif()
+# bench_stream_mrr runs build/bin/robocsed on a dataset of the shared data folder.
+if(TARGET bench_stream_mrr AND TARGET robocsed)
+  add_dependencies(bench_stream_mrr robocsed)
+endif()
+if(TARGET bench_stream_mrr)
+  target_compile_definitions(bench_stream_mrr PRIVATE ROBOCSE_DATA_DIR="${ROBOCSE_DATA_DIR}")
+endif()

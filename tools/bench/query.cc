@@ -1,0 +1,568 @@
+// bench_query: query latency and throughput of robocsed, beside the bare
+// ZeroMQ echo floor of the same machine, in one run.
+//
+//   bench_query [--sizes 117,15000,100000] [--relations 10,100,200] [--clients 1,16,64]
+//               [--dim 200] [--seconds 4] [--warmup 0.5] [--workers 4]
+//               [--robocsed build/bin/robocsed] [--json]
+//
+// For each size a model of random ANALOGY parameters (latency does not
+// depend on their values) is written to a snapshot file, a robocsed process
+// is started on an empty store with the trainer off, and the file is
+// restored into it through the restore op. Then the load generator's client
+// code (tools/loadgen) runs closed-loop REQ clients with queries (h, r, ?)
+// of k = 10 only. The same client code measures, in the same run, the bare
+// echo floor (tools/loadgen EchoServer, replies of a query reply's size)
+// and the daemon's own floor (ping, which goes through every hop of the
+// daemon but computes nothing). A single-thread, in-process breakdown of one
+// query's handling (decode, score every candidate, top-k, encode) says
+// where a query's time goes. It ends with the two ratios the targets are
+// about: query p50 / echo p50 at 15,000 entities (target <= 1.5) and
+// 16-client query throughput / 16-client echo throughput (target >= 0.7).
+#include <fcntl.h>
+#include <poll.h>
+#include <signal.h>
+#include <spawn.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <CLI/CLI.hpp>
+#include <algorithm>
+#include <chrono>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <map>
+#include <msgpack.hpp>
+#include <nlohmann/json.hpp>
+#include <optional>
+#include <random>
+#include <sstream>
+#include <string>
+#include <vector>
+
+#include <Eigen/Core>
+
+#include "loadgen/loadgen.h"
+#include "robocse/client.h"
+#include "robocse/model.h"
+#include "robocse/protocol.h"
+#include "robocse/snapshot.h"
+
+extern char** environ;
+
+namespace {
+
+using namespace robocse;
+using Clock = std::chrono::steady_clock;
+
+const char* kMethod =
+    "Serving path: the robocsed binary in its own process (front thread, 4 workers by default, as users run it), "
+    "with the online trainer off (--train false) so that no training competes for the CPU, on a fresh store into "
+    "which the model was restored from a snapshot file through the restore op. This is the path a robot's query "
+    "takes; an in-process Service would share the benchmark's process, allocator and ZeroMQ context with the "
+    "clients. Clients: closed-loop REQ sockets over loopback TCP, one request at a time each, on one driver "
+    "thread. Echo floor: a bare ROUTER socket on its own context and thread in this process, answering every "
+    "request at once with a frame the size of a k=10 query reply.";
+
+[[noreturn]] void Die(const std::string& what) {
+  std::fprintf(stderr, "bench_query: %s\n", what.c_str());
+  std::exit(1);
+}
+
+template <typename T>
+T Check(Result<T> r, const std::string& what) {
+  if (!r.ok()) Die(what + ": " + r.status().ToString());
+  return std::move(r).value();
+}
+
+std::vector<long> ParseList(const std::string& s) {
+  std::vector<long> v;
+  size_t pos = 0;
+  while (pos < s.size()) {
+    size_t c = s.find(',', pos);
+    if (c == std::string::npos) c = s.size();
+    v.push_back(std::stol(s.substr(pos, c - pos)));
+    pos = c + 1;
+  }
+  return v;
+}
+
+// CPU seconds (user + system) of process `pid` so far, from /proc.
+double ProcessCpuSeconds(pid_t pid) {
+  std::ifstream in("/proc/" + std::to_string(pid) + "/stat");
+  std::string stat((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+  const size_t paren = stat.rfind(')');
+  if (paren == std::string::npos) return 0;
+  std::istringstream fields(stat.substr(paren + 2));
+  std::string f;
+  double utime = 0, stime = 0;
+  // Fields 3.. of proc(5): state is field 3; utime and stime are 14 and 15.
+  for (int i = 3; i <= 15 && fields >> f; ++i) {
+    if (i == 14) utime = std::stod(f);
+    if (i == 15) stime = std::stod(f);
+  }
+  return (utime + stime) / static_cast<double>(sysconf(_SC_CLK_TCK));
+}
+
+// A robocsed process on a store in `dir`, serving on a free loopback port.
+class Daemon {
+ public:
+  Daemon(const std::string& binary, const std::string& dir, uint32_t workers) {
+    std::filesystem::create_directories(dir);
+    int out[2];
+    if (pipe(out) != 0) Die("pipe failed");
+    posix_spawn_file_actions_t actions;
+    posix_spawn_file_actions_init(&actions);
+    posix_spawn_file_actions_adddup2(&actions, out[1], STDOUT_FILENO);
+    posix_spawn_file_actions_addclose(&actions, out[0]);
+    const std::string log = dir + "/robocsed.log";
+    posix_spawn_file_actions_addopen(&actions, STDERR_FILENO, log.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+    std::vector<std::string> args = {binary,        "--db",          dir + "/db",
+                                     "--bind",      "tcp://127.0.0.1:*", "--train",
+                                     "false",       "--workers",     std::to_string(workers),
+                                     "--max-message-mb", "1024",     "--log-level",
+                                     "warn"};
+    std::vector<char*> argv;
+    for (auto& a : args) argv.push_back(a.data());
+    argv.push_back(nullptr);
+    if (posix_spawn(&pid_, binary.c_str(), &actions, nullptr, argv.data(), environ) != 0) {
+      Die("cannot start " + binary);
+    }
+    posix_spawn_file_actions_destroy(&actions);
+    close(out[1]);
+    stdout_ = out[0];
+    // The daemon prints "robocsed listening on ENDPOINT" once it is bound.
+    std::string line;
+    const auto deadline = Clock::now() + std::chrono::seconds(30);
+    while (line.find('\n') == std::string::npos) {
+      pollfd p{stdout_, POLLIN, 0};
+      if (Clock::now() > deadline || poll(&p, 1, 1000) < 0) Die("robocsed did not start; see " + log);
+      if (!(p.revents & (POLLIN | POLLHUP))) continue;
+      char buf[256];
+      const ssize_t n = read(stdout_, buf, sizeof(buf));
+      if (n <= 0) Die("robocsed exited at start; see " + log);
+      line.append(buf, static_cast<size_t>(n));
+    }
+    const std::string prefix = "robocsed listening on ";
+    if (line.rfind(prefix, 0) != 0) Die("unexpected first line from robocsed: " + line);
+    endpoint_ = line.substr(prefix.size(), line.find('\n') - prefix.size());
+  }
+
+  ~Daemon() {
+    kill(pid_, SIGTERM);
+    int status = 0;
+    waitpid(pid_, &status, 0);
+    close(stdout_);
+  }
+
+  const std::string& endpoint() const { return endpoint_; }
+  pid_t pid() const { return pid_; }
+
+ private:
+  pid_t pid_ = -1;
+  int stdout_ = -1;
+  std::string endpoint_;
+};
+
+struct Run {
+  std::string kind;  // "echo", "ping" or "query"
+  size_t entities = 0, relations = 0;
+  uint32_t clients = 0;
+  loadgen::LoadReport report;
+  double server_cpu_s = -1;  // the daemon's CPU time in the measured phase; -1: not measured
+  // robocsed's own p50 of the op (worker receipt to reply, from its stats),
+  // for the first run of the op on a daemon, when it covers that run alone
+  // (and its warm-up); -1 otherwise.
+  double server_p50_us = -1;
+};
+
+// The p50 robocsed's stats report for `op`, in microseconds, or -1.
+double ServerP50Us(const std::string& endpoint, const std::string& op) {
+  ClientOptions co;
+  co.endpoint = endpoint;
+  auto client = Client::Create(co);
+  if (!client.ok()) return -1;
+  Result<RawReply> raw = (*client)->Stats();
+  if (!raw.ok()) return -1;
+  try {
+    msgpack::object_handle oh = msgpack::unpack(raw->bytes.data(), raw->bytes.size());
+    const auto stats = oh.get().as<std::map<std::string, msgpack::object>>();
+    const auto ops = stats.at("ops").as<std::map<std::string, msgpack::object>>();
+    const auto entry = ops.at(op).as<std::map<std::string, msgpack::object>>();
+    return entry.at("p50_ms").as<double>() * 1000.0;
+  } catch (const std::exception&) {
+    return -1;
+  }
+}
+
+nlohmann::json RunJson(const Run& r) {
+  const auto& o = r.report.overall;
+  nlohmann::json j = {{"kind", r.kind},
+                      {"clients", r.clients},
+                      {"throughput_rps", o.throughput_rps},
+                      {"p50_us", o.latency.p50_us},
+                      {"p90_us", o.latency.p90_us},
+                      {"p99_us", o.latency.p99_us},
+                      {"max_us", o.latency.max_us},
+                      {"mean_us", o.latency.mean_us},
+                      {"requests", o.requests},
+                      {"errors", o.errors},
+                      {"error_codes", o.error_codes},
+                      {"reply_bytes_mean", o.reply_bytes_mean},
+                      {"elapsed_s", r.report.elapsed_s},
+                      {"client_cpu_us_per_request", o.ok ? r.report.process_cpu_s * 1e6 / o.ok : 0}};
+  if (r.kind != "echo") {
+    j["entities"] = r.entities;
+    j["relations"] = r.relations;
+  }
+  if (r.server_cpu_s >= 0) j["server_cpu_us_per_request"] = o.ok ? r.server_cpu_s * 1e6 / o.ok : 0;
+  if (r.server_p50_us >= 0) j["server_handling_p50_us"] = r.server_p50_us;
+  return j;
+}
+
+void PrintRun(const Run& r) {
+  const auto& o = r.report.overall;
+  char entities[32] = "-";
+  if (r.kind != "echo") std::snprintf(entities, sizeof(entities), "%zu", r.entities);
+  char server_cpu[32] = "-";
+  if (r.server_cpu_s >= 0 && o.ok) std::snprintf(server_cpu, sizeof(server_cpu), "%.1f", r.server_cpu_s * 1e6 / o.ok);
+  std::printf("%-6s %8s %7u %11.0f %9.1f %9.1f %9.1f %9.1f %8.1f %8s %7llu\n", r.kind.c_str(), entities, r.clients,
+              o.throughput_rps, o.latency.p50_us, o.latency.p90_us, o.latency.p99_us, o.latency.max_us,
+              o.ok ? r.report.process_cpu_s * 1e6 / o.ok : 0.0, server_cpu,
+              static_cast<unsigned long long>(o.errors));
+  for (const auto& [code, n] : o.error_codes) std::printf("         errors %s: %llu\n", code.c_str(), (unsigned long long)n);
+  std::fflush(stdout);
+}
+
+// One query's handling in this process, one thread, no sockets: the best
+// microseconds of each step over `iterations` queries.
+struct Breakdown {
+  size_t entities = 0;
+  double decode_us = 0, score_us = 0, topk_us = 0, encode_us = 0, total_us = 0;
+  size_t iterations = 0;
+  // What other ways of scoring would cost, per query: 16 queries scored in
+  // one matrix product (the entity table read once for all of them), and
+  // half the table (one query split over the 2 cores).
+  double batch16_score_us = 0, half_table_score_us = 0;
+};
+
+Breakdown MeasureBreakdown(const Snapshot& snap, uint32_t k, double budget_s) {
+  const Model& model = snap.model();
+  const loadgen::Names names = loadgen::SyntheticNames(snap.entities().size(), snap.relations().size());
+  std::mt19937_64 rng(7);
+  std::vector<std::string> requests;
+  for (int i = 0; i < 64; ++i) {
+    protocol::QueryRequest q;
+    q.h = names.entities[rng() % names.entities.size()];
+    q.r = names.relations[rng() % names.relations.size()];
+    q.missing = protocol::Slot::kTail;
+    q.k = k;
+    requests.push_back(protocol::EncodeRequest({"\x01", q}));
+  }
+  std::vector<float> scores(model.num_entities());
+  std::vector<double> decode, score, topk, encode;
+  const auto deadline = Clock::now() + std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(budget_s));
+  size_t i = 0;
+  while (i < 20 || (Clock::now() < deadline && i < 20000)) {
+    const std::string& bytes = requests[i++ % requests.size()];
+    const auto t0 = Clock::now();
+    protocol::Request req;
+    if (!protocol::DecodeRequest(bytes.data(), bytes.size(), protocol::DecodeLimits{}, &req).ok()) Die("decode");
+    const auto& q = std::get<protocol::QueryRequest>(req.body);
+    const uint32_t h = *snap.entities().Find(*q.h);
+    const uint32_t r = *snap.relations().Find(*q.r);
+    const auto t1 = Clock::now();
+    model.ScoreTails(h, r, scores.data());
+    const auto t2 = Clock::now();
+    std::vector<ScoredId> top = TopK(scores.data(), scores.size(), q.k);
+    const auto t3 = Clock::now();
+    protocol::QueryReply reply;
+    reply.version = 1;
+    for (const ScoredId& s : top) reply.results.push_back({snap.entities().Name(s.id), s.score, protocol::Confidence(s.score)});
+    const std::string out = protocol::EncodeQueryReply(req.id, reply);
+    const auto t4 = Clock::now();
+    auto us = [](auto a, auto b) { return std::chrono::duration<double, std::micro>(b - a).count(); };
+    decode.push_back(us(t0, t1));
+    score.push_back(us(t1, t2));
+    topk.push_back(us(t2, t3));
+    encode.push_back(us(t3, t4));
+    if (out.empty()) Die("encode");
+  }
+  // The fastest of many runs: the step's own cost, with as little as can be
+  // of the preemptions and cache evictions other processes cause.
+  auto best = [](std::vector<double>& v) { return *std::min_element(v.begin(), v.end()); };
+  // The alternatives, on the same table, with Eigen as the model uses it.
+  using RowMajor = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
+  const Eigen::Index n = static_cast<Eigen::Index>(model.num_entities()), d = model.dim();
+  Eigen::Map<const RowMajor> table(model.entity_table(), n, d);
+  Eigen::MatrixXf queries = Eigen::MatrixXf::Random(d, 16), batch_scores(n, 16);
+  Eigen::VectorXf q = queries.col(0), half_scores(n / 2);
+  std::vector<double> batch, half;
+  const auto deadline2 = Clock::now() + std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(budget_s));
+  for (size_t j = 0; j < 5 || (Clock::now() < deadline2 && j < 2000); ++j) {
+    const auto t0 = Clock::now();
+    batch_scores.noalias() = table * queries;
+    const auto t1 = Clock::now();
+    half_scores.noalias() = table.topRows(n / 2) * q;
+    const auto t2 = Clock::now();
+    batch.push_back(std::chrono::duration<double, std::micro>(t1 - t0).count() / 16);
+    half.push_back(std::chrono::duration<double, std::micro>(t2 - t1).count());
+  }
+  Breakdown b;
+  b.batch16_score_us = best(batch);
+  b.half_table_score_us = best(half);
+  b.entities = model.num_entities();
+  b.iterations = i;
+  b.decode_us = best(decode);
+  b.score_us = best(score);
+  b.topk_us = best(topk);
+  b.encode_us = best(encode);
+  b.total_us = b.decode_us + b.score_us + b.topk_us + b.encode_us;
+  return b;
+}
+
+std::string DefaultRobocsed() {
+  std::error_code ec;
+  const auto self = std::filesystem::read_symlink("/proc/self/exe", ec);
+  if (ec) return "robocsed";
+  return (self.parent_path() / "robocsed").string();
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  CLI::App app("Query latency and throughput of robocsed beside the bare ZeroMQ echo floor");
+  std::string sizes_s = "117,15000,100000", relations_s = "10,100,200", clients_s = "1,16,64";
+  std::string robocsed = DefaultRobocsed(), scratch;
+  uint32_t dim = 200, workers = 4, k = 10, threads = 1;
+  double seconds = 4, warmup = 0.5;
+  bool json = false, no_ping = false;
+  app.add_option("--sizes", sizes_s, "Entity counts, comma separated")->capture_default_str();
+  app.add_option("--relations", relations_s, "Relation counts, one per size")->capture_default_str();
+  app.add_option("--clients", clients_s, "Concurrent REQ clients, comma separated")->capture_default_str();
+  app.add_option("--dim", dim, "Embedding dimension")->capture_default_str()->check(CLI::Range(2, 8192));
+  app.add_option("--seconds", seconds, "Measured seconds per configuration")
+      ->capture_default_str()
+      ->check(CLI::PositiveNumber);
+  app.add_option("--warmup", warmup, "Warm-up seconds per configuration")
+      ->capture_default_str()
+      ->check(CLI::NonNegativeNumber);
+  app.add_option("--workers", workers, "robocsed --workers")->capture_default_str()->check(CLI::Range(1, 256));
+  app.add_option("--k", k, "k of every query")->capture_default_str()->check(CLI::Range(1, 1000));
+  app.add_option("--threads", threads, "Client driver threads")->capture_default_str()->check(CLI::Range(1, 64));
+  app.add_option("--robocsed", robocsed, "The robocsed binary")->capture_default_str();
+  app.add_option("--dir", scratch, "Scratch folder (default: a new one in the temp folder)");
+  app.add_flag("--no-ping", no_ping, "Skip the daemon floor (ping) runs");
+  app.add_flag("--json", json, "Print JSON");
+  CLI11_PARSE(app, argc, argv);
+
+  const std::vector<long> sizes = ParseList(sizes_s), relations = ParseList(relations_s),
+                          clients = ParseList(clients_s);
+  if (sizes.empty() || sizes.size() != relations.size()) Die("--relations needs one count per --sizes entry");
+  for (long c : clients) {
+    if (c < 1) Die("client counts must be positive");
+  }
+  for (size_t i = 0; i < sizes.size(); ++i) {
+    if (sizes[i] < static_cast<long>(k) || relations[i] < 1) Die("every size needs at least k entities and 1 relation");
+  }
+  if (!std::filesystem::exists(robocsed)) Die("no robocsed at " + robocsed + " (give --robocsed)");
+  const bool own_scratch = scratch.empty();
+  if (own_scratch) {
+    std::string tmpl = (std::filesystem::temp_directory_path() / "bench_query-XXXXXX").string();
+    if (!mkdtemp(tmpl.data())) Die("cannot make a scratch folder");
+    scratch = tmpl;
+  }
+  const auto bench_start = Clock::now();
+
+  const std::vector<loadgen::OpWeight> query_mix = {{protocol::Op::kQuery, 1}};
+  const std::vector<loadgen::OpWeight> ping_mix = {{protocol::Op::kPing, 1}};
+  loadgen::RequestOptions ro;
+  ro.k = k;
+  auto load_options = [&](const std::string& endpoint, uint32_t c) {
+    loadgen::LoadOptions lo;
+    lo.endpoint = endpoint;
+    lo.clients = c;
+    lo.socket = loadgen::SocketKind::kReq;
+    lo.seconds = seconds;
+    lo.warmup_seconds = warmup;
+    lo.threads = threads;
+    lo.timeout_ms = 30000;
+    return lo;
+  };
+
+  if (!json) {
+    std::printf("bench_query: %u-dim ANALOGY models, k=%u, %g s measured (+%g s warm-up) per row, %u workers\n", dim,
+                k, seconds, warmup, workers);
+    std::printf("%s\n\n", kMethod);
+    std::printf("%-6s %8s %7s %11s %9s %9s %9s %9s %8s %8s %7s\n", "kind", "entities", "clients", "ok/s", "p50_us",
+                "p90_us", "p99_us", "max_us", "cli_cpu", "srv_cpu", "errors");
+    std::printf("(cli_cpu, srv_cpu: CPU microseconds per request of this process and of robocsed)\n");
+  }
+
+  std::vector<Run> runs;
+  // The echo floor, with replies the size of this benchmark's query replies.
+  {
+    const loadgen::Names names = loadgen::SyntheticNames(15000, 100);
+    loadgen::EchoOptions eo;
+    eo.reply = loadgen::TypicalQueryReply(names, k);
+    const loadgen::RequestPool pool = Check(loadgen::BuildRequestPool(names, query_mix, ro), "echo requests");
+    for (long c : clients) {
+      auto server = Check(loadgen::EchoServer::Start(eo), "echo server");
+      Run r;
+      r.kind = "echo";
+      r.clients = static_cast<uint32_t>(c);
+      r.report = Check(loadgen::RunLoad(load_options(server->endpoint(), r.clients), pool), "echo load");
+      if (!json) PrintRun(r);
+      runs.push_back(std::move(r));
+    }
+  }
+
+  std::vector<Breakdown> breakdowns;
+  std::vector<double> restore_seconds;
+  for (size_t si = 0; si < sizes.size(); ++si) {
+    const size_t n_entities = static_cast<size_t>(sizes[si]), n_relations = static_cast<size_t>(relations[si]);
+    const loadgen::Names names = loadgen::SyntheticNames(n_entities, n_relations);
+    std::shared_ptr<const Snapshot> snap;
+    {
+      ModelOptions mo;
+      mo.dim = dim;
+      Model model = Check(Model::Create(mo, n_entities, n_relations, 42 + si), "model");
+      Vocabulary ev, rv;
+      for (const auto& n : names.entities) ev.Add(n);
+      for (const auto& n : names.relations) rv.Add(n);
+      SnapshotMeta meta;
+      meta.created_unix_ms = std::chrono::duration_cast<std::chrono::milliseconds>(
+                                 std::chrono::system_clock::now().time_since_epoch())
+                                 .count();
+      meta.hyperparameters["origin"] = std::string("bench_query random parameters");
+      snap = std::make_shared<const Snapshot>(meta, std::move(ev), std::move(rv), std::move(model));
+    }
+    const std::string dir = scratch + "/" + std::to_string(n_entities);
+    std::filesystem::create_directories(dir);
+    const std::string file = dir + "/model.snapshot";
+    if (Status s = WriteSnapshotFile(file, *snap); !s.ok()) Die(s.ToString());
+    {
+      Daemon daemon(robocsed, dir, workers);
+      {
+        std::ifstream in(file, std::ios::binary);
+        std::string bytes((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+        ClientOptions co;
+        co.endpoint = daemon.endpoint();
+        co.timeout_ms = 600000;
+        co.retries = 0;
+        auto client = Check(Client::Create(co), "client");
+        const auto t0 = Clock::now();
+        Check(client->Restore(std::move(bytes)), "restoring " + file);
+        restore_seconds.push_back(std::chrono::duration<double>(Clock::now() - t0).count());
+      }
+      auto measure = [&](const std::string& kind, const loadgen::RequestPool& pool, uint32_t c) {
+        Run r;
+        r.kind = kind;
+        r.entities = n_entities;
+        r.relations = n_relations;
+        r.clients = c;
+        loadgen::LoadOptions lo = load_options(daemon.endpoint(), c);
+        double cpu0 = 0, cpu1 = 0;
+        lo.measure_started = [&] { cpu0 = ProcessCpuSeconds(daemon.pid()); };
+        lo.measure_ended = [&] { cpu1 = ProcessCpuSeconds(daemon.pid()); };
+        r.report = Check(loadgen::RunLoad(lo, pool), kind + " load");
+        r.server_cpu_s = cpu1 - cpu0;
+        if (c == clients.front()) r.server_p50_us = ServerP50Us(daemon.endpoint(), kind);
+        if (!json) PrintRun(r);
+        runs.push_back(std::move(r));
+      };
+      if (si == 0 && !no_ping) {
+        const loadgen::RequestPool pool = Check(loadgen::BuildRequestPool(names, ping_mix, ro), "ping requests");
+        for (long c : clients) measure("ping", pool, static_cast<uint32_t>(c));
+      }
+      const loadgen::RequestPool pool = Check(loadgen::BuildRequestPool(names, query_mix, ro), "query requests");
+      for (long c : clients) measure("query", pool, static_cast<uint32_t>(c));
+    }
+    breakdowns.push_back(MeasureBreakdown(*snap, k, 0.5));
+  }
+  if (own_scratch) std::filesystem::remove_all(scratch);
+
+  // The ratios of the targets.
+  auto find = [&](const std::string& kind, size_t entities, uint32_t c) -> const Run* {
+    for (const Run& r : runs) {
+      if (r.kind == kind && r.clients == c && (kind == "echo" || r.entities == entities)) return &r;
+    }
+    return nullptr;
+  };
+  nlohmann::json ratios = nlohmann::json::object();
+  std::vector<std::string> ratio_lines;
+  for (long c : clients) {
+    const Run* q = find("query", 15000, static_cast<uint32_t>(c));
+    const Run* e = find("echo", 0, static_cast<uint32_t>(c));
+    if (!q || !e || e->report.overall.latency.p50_us <= 0) continue;
+    const double ratio = q->report.overall.latency.p50_us / e->report.overall.latency.p50_us;
+    ratios["p50_query_15k_over_echo"][std::to_string(c)] = ratio;
+    char line[160];
+    std::snprintf(line, sizeof(line), "query p50 / echo p50 at 15000 entities, %ld client%s: %.2f (target <= 1.5)%s", c,
+                  c == 1 ? "" : "s", ratio, ratio <= 1.5 ? "" : "  MISSED");
+    ratio_lines.push_back(line);
+  }
+  for (size_t entities : {size_t{15000}}) {
+    const Run* q = find("query", entities, 16);
+    const Run* e = find("echo", 0, 16);
+    if (!q || !e || e->report.overall.throughput_rps <= 0) continue;
+    const double ratio = q->report.overall.throughput_rps / e->report.overall.throughput_rps;
+    ratios["throughput_query_15k_over_echo_16_clients"] = ratio;
+    char line[160];
+    std::snprintf(line, sizeof(line), "16-client query throughput (15000 entities) / echo throughput: %.2f (target >= 0.7)%s",
+                  ratio, ratio >= 0.7 ? "" : "  MISSED");
+    ratio_lines.push_back(line);
+  }
+  const double total_s = std::chrono::duration<double>(Clock::now() - bench_start).count();
+
+  if (json) {
+    nlohmann::json j;
+    j["method"] = kMethod;
+    j["dim"] = dim;
+    j["k"] = k;
+    j["workers"] = workers;
+    j["seconds"] = seconds;
+    j["warmup_seconds"] = warmup;
+    j["runs"] = nlohmann::json::array();
+    for (const Run& r : runs) j["runs"].push_back(RunJson(r));
+    j["breakdown"] = nlohmann::json::array();
+    for (size_t i = 0; i < breakdowns.size(); ++i) {
+      const Breakdown& b = breakdowns[i];
+      j["breakdown"].push_back({{"entities", b.entities},
+                                {"decode_us", b.decode_us},
+                                {"score_us", b.score_us},
+                                {"topk_us", b.topk_us},
+                                {"encode_us", b.encode_us},
+                                {"total_us", b.total_us},
+                                {"batch16_score_us_per_query", b.batch16_score_us},
+                                {"half_table_score_us", b.half_table_score_us},
+                                {"iterations", b.iterations},
+                                {"restore_s", restore_seconds[i]}});
+    }
+    j["ratios"] = ratios;
+    j["targets"] = {{"p50_query_15k_over_echo", "<= 1.5"}, {"throughput_query_15k_over_echo_16_clients", ">= 0.7"}};
+    j["total_s"] = total_s;
+    std::printf("%s\n", j.dump(2).c_str());
+  } else {
+    std::printf("\none query handled in this process, one thread, no sockets (us, best of many):\n");
+    std::printf("%8s %9s %9s %9s %9s %9s %10s %12s %11s\n", "entities", "decode", "score", "top-k", "encode", "total",
+                "restore_s", "score/16q", "score/2");
+    for (size_t i = 0; i < breakdowns.size(); ++i) {
+      const Breakdown& b = breakdowns[i];
+      std::printf("%8zu %9.1f %9.1f %9.1f %9.1f %9.1f %10.2f %12.1f %11.1f\n", b.entities, b.decode_us, b.score_us,
+                  b.topk_us, b.encode_us, b.total_us, restore_seconds[i], b.batch16_score_us, b.half_table_score_us);
+    }
+    std::printf("(score/16q: per query when 16 queries are scored in one matrix product; score/2: half the entity\n"
+                " table, i.e. one query split over 2 cores)\n\n");
+    std::printf("robocsed's own p50 (worker receipt to reply, its stats; log buckets, +-19%%) beside the clients':\n");
+    for (const Run& r : runs) {
+      if (r.server_p50_us < 0) continue;
+      std::printf("  %-5s %6zu entities, %2u client%s: daemon %8.1f us, client %8.1f us\n", r.kind.c_str(), r.entities,
+                  r.clients, r.clients == 1 ? " " : "s", r.server_p50_us, r.report.overall.latency.p50_us);
+    }
+    std::printf("\n");
+    for (const auto& l : ratio_lines) std::printf("%s\n", l.c_str());
+    std::printf("total %.1f s\n", total_s);
+  }
+  return 0;
+}
