@@ -4,8 +4,10 @@
 #include <sys/stat.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <cerrno>
 #include <chrono>
+#include <cmath>
 #include <cstring>
 #include <fstream>
 #include <msgpack.hpp>
@@ -19,11 +21,15 @@ namespace type = msgpack::type;
 
 namespace {
 
-// Limits on what a reply may hold: generous (an export carries a whole
-// snapshot file), but bounded so a hostile peer cannot make us allocate
-// without end.
-msgpack::unpack_limit ReplyLimits() {
-  return msgpack::unpack_limit(/*array=*/1u << 26, /*map=*/1u << 16, /*str=*/1u << 20,
+// Limits on what a reply of `bytes` bytes may hold: generous (an export
+// carries a whole snapshot file), but bounded so a hostile peer cannot make
+// us allocate without end. Every element of an array or map takes at least
+// one byte, so a count above the bytes of the reply is a lie; capping the
+// limits there keeps what the unpacker allocates up front proportional to
+// the reply.
+msgpack::unpack_limit ReplyLimits(size_t bytes) {
+  return msgpack::unpack_limit(/*array=*/std::min<size_t>(size_t{1} << 26, bytes),
+                               /*map=*/std::min<size_t>(size_t{1} << 16, bytes / 2), /*str=*/1u << 20,
                                /*bin=*/0xffffffffu, /*ext=*/0, /*depth=*/16);
 }
 
@@ -82,6 +88,24 @@ std::string DefaultSource() {
   char host[256] = {};
   if (gethostname(host, sizeof(host) - 1) != 0) host[0] = '\0';
   return std::string(host[0] ? host : "client") + "-" + std::to_string(getpid());
+}
+
+// Waits up to `timeout_ms` for `item`'s socket to become readable. A signal
+// delivered while waiting (EINTR) does not end the wait early: it goes on
+// until the deadline, so a caller's signal handler never reads as a daemon
+// that did not answer.
+void PollFor(zmq::pollitem_t* item, int timeout_ms) {
+  const auto deadline = std::chrono::steady_clock::now() + std::chrono::milliseconds(timeout_ms);
+  while (true) {
+    const auto left =
+        std::chrono::duration_cast<std::chrono::milliseconds>(deadline - std::chrono::steady_clock::now());
+    try {
+      zmq::poll(item, 1, std::max(left, std::chrono::milliseconds(0)));
+      return;
+    } catch (const zmq::error_t& e) {
+      if (e.num() != EINTR) throw;
+    }
+  }
 }
 
 }  // namespace
@@ -187,7 +211,7 @@ Result<RawReply> Client::Call(const protocol::Request& request_in) {
       if (!impl_->socket) impl_->Connect(options_);
       impl_->socket->send(zmq::buffer(payload), zmq::send_flags::none);
       zmq::pollitem_t item{impl_->socket->handle(), 0, ZMQ_POLLIN, 0};
-      zmq::poll(&item, 1, std::chrono::milliseconds(options_.timeout_ms));
+      PollFor(&item, options_.timeout_ms);
       if (!(item.revents & ZMQ_POLLIN)) {
         // Lazy Pirate: a REQ socket that lost its reply is stuck; start over.
         impl_->socket.reset();
@@ -201,7 +225,7 @@ Result<RawReply> Client::Call(const protocol::Request& request_in) {
       RawReply raw{std::string(static_cast<const char*>(msg.data()), msg.size())};
       msgpack::object_handle oh;
       try {
-        oh = msgpack::unpack(raw.bytes.data(), raw.bytes.size(), nullptr, nullptr, ReplyLimits());
+        oh = msgpack::unpack(raw.bytes.data(), raw.bytes.size(), nullptr, nullptr, ReplyLimits(raw.bytes.size()));
       } catch (const std::exception& e) {
         return Malformed(std::string("not msgpack: ") + e.what());
       }
@@ -239,7 +263,7 @@ namespace {
 
 // Unpacks a reply Call() already checked.
 msgpack::object_handle Unpack(const RawReply& raw) {
-  return msgpack::unpack(raw.bytes.data(), raw.bytes.size(), nullptr, nullptr, ReplyLimits());
+  return msgpack::unpack(raw.bytes.data(), raw.bytes.size(), nullptr, nullptr, ReplyLimits(raw.bytes.size()));
 }
 
 }  // namespace
@@ -328,7 +352,10 @@ Result<protocol::SnapshotsReply> Client::Snapshots() {
     s.dim = static_cast<uint32_t>(dim);
     ROBOCSE_RETURN_IF_ERROR(GetUint(x, "steps", &s.steps));
     double d;
-    if (const object* c = Field(x, "created_unix_ms"); c && AsDouble(*c, &d)) s.created_unix_ms = static_cast<int64_t>(d);
+    // (Out of the range of int64, or NaN, the conversion would be undefined.)
+    if (const object* c = Field(x, "created_unix_ms"); c && AsDouble(*c, &d) && std::fabs(d) < 9.2e18) {
+      s.created_unix_ms = static_cast<int64_t>(d);
+    }
     if (const object* l = Field(x, "loss"); l && AsDouble(*l, &d)) s.loss = d;
     r.snapshots.push_back(s);
   }

@@ -41,10 +41,23 @@ std::string_view TypeName(const object& o) {
 
 std::string Quoted(std::string_view s) {
   std::string out = "'";
-  // Names in messages are already validated or short; still, never echo a
-  // control byte back into a log line.
-  for (char c : s.substr(0, 64)) out += (static_cast<unsigned char>(c) < 0x20) ? '?' : c;
-  if (s.size() > 64) out += "...";
+  // A field or op name echoed from a request may hold any bytes, and the
+  // message goes back as a msgpack str (and into log lines): a byte that
+  // starts no valid UTF-8 character, or starts a control character, becomes
+  // '?'. Cut after 64 bytes, at a character boundary.
+  size_t i = 0;
+  while (i < s.size() && i < 64) {
+    const auto lead = static_cast<unsigned char>(s[i]);
+    const size_t len = lead < 0x80 ? 1 : (lead & 0xE0) == 0xC0 ? 2 : (lead & 0xF0) == 0xE0 ? 3 : 4;
+    if (ValidateName(s.substr(i, len)).ok()) {
+      out += s.substr(i, len);
+      i += len;
+    } else {
+      out += '?';
+      ++i;
+    }
+  }
+  if (i < s.size()) out += "...";
   out += "'";
   return out;
 }

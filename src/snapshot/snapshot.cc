@@ -45,6 +45,7 @@ void PutFloats(std::string* out, const float* data, size_t n) {
 }
 
 void GetFloats(const char* p, size_t n, float* out) {
+  if (n == 0) return;  // an empty table may have no storage: memcpy must not get its null pointer
   if constexpr (std::endian::native == std::endian::little) {
     std::memcpy(out, p, n * sizeof(float));
   } else {

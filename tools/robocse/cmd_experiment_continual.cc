@@ -290,7 +290,7 @@ int RunContinual(ContinualArgs& a) {
               static_cast<unsigned long long>(a.trainer.seed),
               static_cast<unsigned long long>(a.trainer.seed + a.repeats - 1));
   for (auto& [name, sm] : summary.items()) {
-    auto f = [&](const char* key) {
+    auto f = [&sm = sm](const char* key) {
       return sm.contains(key) ? std::pair{sm[key]["mean"].get<double>(), sm[key]["sd"].get<double>()}
                               : std::pair{0.0, 0.0};
     };
