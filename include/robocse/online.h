@@ -144,6 +144,14 @@ struct OnlineTrainerOptions {
   // RunUntilCaughtUp. Default: 0.5 (one of two cores, at most).
   double cpu_share = 0.5;
 
+  // Trainer thread (and the threads of its initial pass): the nice value
+  // it runs at, 0..19 (Linux: per thread). The scheduler then gives a query
+  // worker that becomes runnable the core at once instead of after the
+  // trainer's time slice, which keeps query tail latency while training;
+  // the trainer still gets the cores serving leaves idle. 0 keeps the
+  // process's own priority. Ignored by RunUntilCaughtUp. Default: 10.
+  int nice = 10;
+
   // Trainer thread: no step starts while queue_depth() >= this (0: never
   // back off); it sleeps backoff_sleep_ms and asks again, for at most
   // max_backoff_ms in a row, then does one step anyway so training never

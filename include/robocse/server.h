@@ -35,6 +35,7 @@
 // implementations are called from every worker thread at once.
 #pragma once
 
+#include <condition_variable>
 #include <cstddef>
 #include <cstdint>
 #include <functional>
@@ -42,6 +43,7 @@
 #include <mutex>
 #include <optional>
 #include <string>
+#include <thread>
 #include <vector>
 
 #include "robocse/curve_keys.h"
@@ -157,6 +159,29 @@ class Service : public Handler {
   // REQUIRES: snapshot != nullptr.
   Result<uint64_t> Publish(std::shared_ptr<const Snapshot> snapshot);
 
+  // Serves `snapshot` at once as version latest + 1, as Publish does, and
+  // persists it afterwards on the Service's persister thread, so that the
+  // caller (the online trainer) neither waits for the synced write nor
+  // delays the newest model behind it. Persisting coalesces: when several
+  // served versions wait, only the newest is written (the others are
+  // served from memory while retained, and are not in the store). A
+  // restart serves the newest persisted version. Before a version beyond
+  // the store's snapshot_version_floor() is served the floor is raised
+  // (one small synced write every kVersionReserve versions), so that a
+  // version served and lost in a crash is never given to another snapshot.
+  // Fails, serving nothing, only when raising the floor fails (IOError).
+  // A failed persist is logged and counted (persist_failures()); the
+  // version stays served. REQUIRES: snapshot != nullptr.
+  Result<uint64_t> PublishServeFirst(std::shared_ptr<const Snapshot> snapshot);
+  static constexpr uint64_t kVersionReserve = 16;
+
+  // Blocks until every snapshot handed to PublishServeFirst before the call
+  // was persisted (or superseded by a newer one that was). Returns the
+  // first persist error since the previous Flush, OK if none.
+  Status FlushPersists();
+  // Persists that failed since Open.
+  uint64_t persist_failures() const;
+
   // Replaces the hooks. Thread-safe; a request in progress finishes with
   // the hooks it started with.
   void SetHooks(ServiceHooks hooks);
@@ -192,9 +217,30 @@ class Service : public Handler {
   std::shared_ptr<const ServiceHooks> hooks_;  // guarded by hooks_mu_; never null
   std::mutex restore_mu_;                      // serialises Restore
 
+  // Writes `snapshot` (version v = meta().version) into the store and
+  // deletes persisted versions beyond the retained window. A version older
+  // than one already persisted is skipped. Takes persist_mu_.
+  Status Persist(const std::shared_ptr<const Snapshot>& snapshot);
+  void PersisterLoop();
+
   std::mutex publish_mu_;
-  // Guarded by publish_mu_: the highest version ever persisted or published.
+  // Guarded by publish_mu_: the highest version ever persisted or published,
+  // and the store's version floor as last written.
   uint64_t max_version_ = 0;
+  uint64_t version_floor_ = 0;
+
+  std::mutex persist_mu_;           // serialises snapshot writes and pruning
+  uint64_t max_persisted_ = 0;      // guarded by persist_mu_
+
+  // The persister (started by the first PublishServeFirst).
+  mutable std::mutex queue_mu_;
+  std::condition_variable queue_cv_;
+  std::shared_ptr<const Snapshot> pending_;  // guarded by queue_mu_: newest not yet written
+  bool writing_ = false;                     // guarded by queue_mu_
+  bool stop_persister_ = false;              // guarded by queue_mu_
+  uint64_t persist_failures_ = 0;            // guarded by queue_mu_
+  Status first_persist_error_;               // guarded by queue_mu_; since the last Flush
+  std::thread persister_;
 };
 
 struct ServerOptions {

@@ -219,6 +219,15 @@ class Store {
   // Removes snapshot `version` (synced); UnknownVersion when absent.
   virtual Status DeleteSnapshot(uint64_t version) = 0;
 
+  // The version floor: no version at or below it may be given to a new
+  // snapshot, stored or not. A publisher that serves versions before they
+  // are persisted records the highest version it may serve here first, so
+  // that a version served and then lost in a crash is never reused. 0 at
+  // first. SetSnapshotVersionFloor writes it (synced; IOError on a write
+  // error).
+  virtual uint64_t snapshot_version_floor() const = 0;
+  virtual Status SetSnapshotVersionFloor(uint64_t version) = 0;
+
   // The newest seq a persisted model was trained through; 0 at first.
   virtual Seq trained_through_seq() const = 0;
   // Sets it (synced). Fails with InvalidArgument when seq > last_seq().

@@ -63,6 +63,7 @@ struct DaemonOptions {
   uint64_t publish_every_steps = 0;
   double publish_every_seconds = 0.5;
   double cpu_share = 0.5;
+  int trainer_nice = 10;
   size_t backoff_queue_depth = 4;
   uint32_t max_backoff_ms = 250;
   std::string log_level = "info";
@@ -143,6 +144,7 @@ OnlineTrainerOptions TrainerOptions(const DaemonOptions& o) {
   t.publish_every_steps = o.publish_every_steps;
   t.publish_every_seconds = o.publish_every_seconds;
   t.cpu_share = o.cpu_share;
+  t.nice = o.trainer_nice;
   t.backoff_queue_depth = o.backoff_queue_depth;
   t.max_backoff_ms = o.max_backoff_ms;
   t.seed = o.seed;
@@ -239,7 +241,7 @@ class TrainerLink {
       if (discard->load()) return Status::NotReady("the trainer stopped for a restore; its model is not published");
       const size_t entities = snap->entities().size(), relations = snap->relations().size();
       const Seq through = snap->meta().trained_through_seq;
-      Result<uint64_t> v = server->Publish(std::move(snap));
+      Result<uint64_t> v = server->service()->PublishServeFirst(std::move(snap));
       const auto now = std::chrono::steady_clock::now();
       if (v.ok() && (last_logged->time_since_epoch().count() == 0 || now - *last_logged > std::chrono::minutes(1))) {
         *last_logged = now;
@@ -371,6 +373,9 @@ int Run(const DaemonOptions& o) {
     (*server)->service()->SetHooks({});
     trainer->Stop();
   }
+  if (Status s = (*server)->service()->FlushPersists(); !s.ok()) {
+    spdlog::warn("a snapshot was served without being persisted: {}", s.ToString());
+  }
   if (auto latest = (*server)->service()->Latest()) {
     const uint64_t v = latest->meta().version;
     std::vector<uint64_t> stored = (*store)->SnapshotVersions();
@@ -468,6 +473,10 @@ int main(int argc, char** argv) {
   app.add_option("--cpu-share", o.cpu_share, "Share of one core the trainer may use, in (0, 1]")
       ->capture_default_str()
       ->check(CLI::Range(0.01, 1.0));
+  app.add_option("--trainer-nice", o.trainer_nice,
+                 "Nice value of the trainer's threads, 0..19 (0: the daemon's own priority)")
+      ->capture_default_str()
+      ->check(CLI::Range(0, 19));
   app.add_option("--backoff-queue-depth", o.backoff_queue_depth,
                  "The trainer waits while this many requests are in flight (0: never)")
       ->capture_default_str();

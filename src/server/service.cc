@@ -1,6 +1,7 @@
 #include <spdlog/spdlog.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -54,13 +55,29 @@ Service::Service(Store* store, const ServiceOptions& options)
       started_unix_ms_(NowUnixMs()),
       hooks_(std::make_shared<const ServiceHooks>()) {}
 
-Service::~Service() = default;
+Service::~Service() {
+  {
+    std::unique_lock<std::mutex> lock(queue_mu_);
+    stop_persister_ = true;
+  }
+  queue_cv_.notify_all();
+  if (persister_.joinable()) persister_.join();
+  // A clean stop gives back the versions reserved and never served.
+  std::lock_guard<std::mutex> lock(publish_mu_);
+  if (version_floor_ > max_version_) {
+    Status s = store_->SetSnapshotVersionFloor(max_version_);
+    if (!s.ok()) spdlog::warn("could not lower the snapshot version floor: {}", s.ToString());
+  }
+}
 
 Result<std::unique_ptr<Service>> Service::Open(Store* store, const ServiceOptions& options) {
   std::unique_ptr<Service> svc(new Service(store, options));
   std::vector<uint64_t> versions = store->SnapshotVersions();
+  svc->version_floor_ = store->snapshot_version_floor();
+  svc->max_version_ = svc->version_floor_;
   if (versions.empty()) return svc;
-  svc->max_version_ = versions.back();
+  svc->max_version_ = std::max(versions.back(), svc->version_floor_);
+  svc->max_persisted_ = versions.back();
   const size_t retain = svc->registry_->retain();
   const size_t first = versions.size() > retain ? versions.size() - retain : 0;
   for (size_t i = first; i < versions.size(); ++i) {
@@ -95,12 +112,50 @@ Result<uint64_t> Service::Publish(std::shared_ptr<const Snapshot> snapshot) {
   std::lock_guard<std::mutex> lock(publish_mu_);
   const uint64_t version = max_version_ + 1;
   if (snapshot->meta().version != version) snapshot = WithVersion(*snapshot, version);
+  ROBOCSE_RETURN_IF_ERROR(Persist(snapshot));
+  max_version_ = version;
+  registry_->Publish(snapshot);
+  spdlog::debug("published snapshot {} ({} entities, {} relations, trained through seq {})", version,
+                snapshot->meta().num_entities, snapshot->meta().num_relations, snapshot->meta().trained_through_seq);
+  return version;
+}
+
+Result<uint64_t> Service::PublishServeFirst(std::shared_ptr<const Snapshot> snapshot) {
+  assert(snapshot != nullptr);
+  {
+    std::lock_guard<std::mutex> lock(publish_mu_);
+    const uint64_t version = max_version_ + 1;
+    if (version > version_floor_) {
+      const uint64_t floor = version + kVersionReserve - 1;
+      ROBOCSE_RETURN_IF_ERROR(
+          store_->SetSnapshotVersionFloor(floor).WithContext("reserving snapshot version " + std::to_string(version)));
+      version_floor_ = floor;
+    }
+    if (snapshot->meta().version != version) snapshot = WithVersion(*snapshot, version);
+    max_version_ = version;
+    registry_->Publish(snapshot);
+  }
+  {
+    std::lock_guard<std::mutex> lock(queue_mu_);
+    pending_ = snapshot;
+    if (!persister_.joinable()) persister_ = std::thread([this] { PersisterLoop(); });
+  }
+  queue_cv_.notify_all();
+  spdlog::debug("serving snapshot {} ({} entities, {} relations, trained through seq {}); persisting it",
+                snapshot->meta().version, snapshot->meta().num_entities, snapshot->meta().num_relations,
+                snapshot->meta().trained_through_seq);
+  return snapshot->meta().version;
+}
+
+Status Service::Persist(const std::shared_ptr<const Snapshot>& snapshot) {
+  std::lock_guard<std::mutex> lock(persist_mu_);
+  const uint64_t version = snapshot->meta().version;
+  if (version <= max_persisted_) return Status::OK();  // a newer one is in the store
   const std::string bytes = EncodeSnapshot(*snapshot);
   const Seq through = std::min(snapshot->meta().trained_through_seq, store_->last_seq());
   ROBOCSE_RETURN_IF_ERROR(store_->PutSnapshot(version, bytes, through).WithContext(
       "persisting snapshot " + std::to_string(version)));
-  max_version_ = version;
-  registry_->Publish(snapshot);
+  max_persisted_ = version;
   // The store keeps the same window as the registry.
   std::vector<uint64_t> versions = store_->SnapshotVersions();
   const size_t retain = registry_->retain();
@@ -108,9 +163,44 @@ Result<uint64_t> Service::Publish(std::shared_ptr<const Snapshot> snapshot) {
     Status s = store_->DeleteSnapshot(versions[i]);
     if (!s.ok()) spdlog::warn("could not delete old snapshot {}: {}", versions[i], s.ToString());
   }
-  spdlog::debug("published snapshot {} ({} entities, {} relations, trained through seq {})", version,
-               snapshot->meta().num_entities, snapshot->meta().num_relations, through);
-  return version;
+  return Status::OK();
+}
+
+void Service::PersisterLoop() {
+  std::unique_lock<std::mutex> lock(queue_mu_);
+  for (;;) {
+    queue_cv_.wait(lock, [this] { return pending_ != nullptr || stop_persister_; });
+    if (pending_ == nullptr) return;  // stopping, nothing left to write
+    std::shared_ptr<const Snapshot> snap = std::move(pending_);
+    pending_.reset();
+    writing_ = true;
+    lock.unlock();
+    Status s = Persist(snap);
+    if (!s.ok()) {
+      spdlog::error("snapshot {} is served but was not persisted: {}", snap->meta().version, s.ToString());
+    }
+    snap.reset();
+    lock.lock();
+    writing_ = false;
+    if (!s.ok()) {
+      ++persist_failures_;
+      if (first_persist_error_.ok()) first_persist_error_ = s;
+    }
+    queue_cv_.notify_all();
+  }
+}
+
+Status Service::FlushPersists() {
+  std::unique_lock<std::mutex> lock(queue_mu_);
+  queue_cv_.wait(lock, [this] { return pending_ == nullptr && !writing_; });
+  Status s = first_persist_error_;
+  first_persist_error_ = Status::OK();
+  return s;
+}
+
+uint64_t Service::persist_failures() const {
+  std::lock_guard<std::mutex> lock(queue_mu_);
+  return persist_failures_;
 }
 
 std::shared_ptr<const Snapshot> Service::Latest() const { return registry_->Latest(); }

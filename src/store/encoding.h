@@ -35,6 +35,7 @@ inline constexpr char kEnvTripleCountPrefix = 'v';
 inline constexpr std::string_view kMetaSchemaVersion = "schema_version";
 inline constexpr std::string_view kMetaNextSeq = "next_seq";
 inline constexpr std::string_view kMetaTrainedThrough = "trained_through_seq";
+inline constexpr std::string_view kMetaVersionFloor = "snapshot_version_floor";
 inline constexpr std::string_view kMetaSnapshotPrefix = "snapshot:";
 
 // Size of a log record value.

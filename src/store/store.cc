@@ -184,6 +184,11 @@ class StoreImpl final : public Store {
     return trained_through_;
   }
   Status SetTrainedThroughSeq(Seq seq) override;
+  uint64_t snapshot_version_floor() const override {
+    std::shared_lock l(state_mu_);
+    return version_floor_;
+  }
+  Status SetSnapshotVersionFloor(uint64_t version) override;
 
   StoreStats Stats() const override;
   Status Verify() const override;
@@ -233,6 +238,7 @@ class StoreImpl final : public Store {
   store::WeightedSampler sampler_;  // weights: unique_[i].second
   Seq last_seq_ = 0;
   Seq trained_through_ = 0;
+  uint64_t version_floor_ = 0;
   std::set<uint64_t> snapshots_;
   Status latched_;
   // Stats since open.
@@ -413,6 +419,13 @@ Status StoreImpl::Load() {
   auto tt = store::DecodeLE64(v);
   if (!tt || *tt > last_seq_) return Status::Corruption("trained-through seq record damaged");
   trained_through_ = *tt;
+  s = db_->Get(ro, meta_cf_, store::kMetaVersionFloor, &v);
+  if (!s.IsNotFound()) {
+    ROBOCSE_RETURN_IF_ERROR(FromRocks(s, "read snapshot version floor"));
+    auto floor = store::DecodeLE64(v);
+    if (!floor) return Status::Corruption("snapshot version floor record damaged");
+    version_floor_ = *floor;
+  }
 
   {
     std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(ro, meta_cf_));
@@ -799,6 +812,16 @@ Status StoreImpl::SetTrainedThroughSeq(Seq seq) {
   ROBOCSE_RETURN_IF_ERROR(WriteSynced(&wb, "set trained-through seq"));
   std::unique_lock l(state_mu_);
   trained_through_ = seq;
+  return Status::OK();
+}
+
+Status StoreImpl::SetSnapshotVersionFloor(uint64_t version) {
+  std::lock_guard commit(commit_mu_);
+  rocksdb::WriteBatch wb;
+  wb.Put(meta_cf_, store::kMetaVersionFloor, store::EncodeLE64(version));
+  ROBOCSE_RETURN_IF_ERROR(WriteSynced(&wb, "set snapshot version floor"));
+  std::unique_lock l(state_mu_);
+  version_floor_ = version;
   return Status::OK();
 }
 

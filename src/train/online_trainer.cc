@@ -1,5 +1,9 @@
 // The online trainer: follows the store's log, mixes fresh and replayed
 // positives, grows the tables for new names and publishes snapshots.
+#include <sys/resource.h>
+#include <sys/syscall.h>
+#include <unistd.h>
+
 #include <algorithm>
 #include <cassert>
 #include <chrono>
@@ -114,6 +118,7 @@ Status ValidateOnlineTrainerOptions(const OnlineTrainerOptions& o) {
   if (!(o.publish_every_seconds >= 0)) {
     return Status::InvalidArgument("publish_every_seconds must be >= 0");
   }
+  if (o.nice < 0 || o.nice > 19) return Status::InvalidArgument("nice must be in 0..19");
   if (!(o.cpu_share > 0) || !(o.cpu_share <= 1)) {
     return Status::InvalidArgument("cpu_share must be in (0, 1]");
   }
@@ -755,6 +760,11 @@ Status OnlineTrainer::Start() {
   std::lock_guard<std::mutex> l(thread_mu_);
   if (thread_.joinable()) return Status::NotReady("the online trainer is already running");
   stop_ = false;
+  // An empty store is decided here, not when the thread gets to it: what is
+  // observed after Start() is streamed, never trained in an initial pass.
+  if (!state_->prepared && !state_->resume_from && store_->last_seq() == 0) {
+    ROBOCSE_RETURN_IF_ERROR(state_->Prepare(nullptr));
+  }
   {
     std::lock_guard<std::mutex> sl(state_->stats_mu);
     state_->stats.running = true;
@@ -835,6 +845,14 @@ Status OnlineTrainer::RunUntilCaughtUp(uint64_t max_steps) {
 
 void OnlineTrainer::ThreadMain() {
   State& st = *state_;
+  if (options_.nice > 0) {
+    // On Linux the nice value is per thread: this one and those it starts.
+    const pid_t tid = static_cast<pid_t>(syscall(SYS_gettid));
+    const int base = getpriority(PRIO_PROCESS, static_cast<id_t>(tid));
+    // Lowering one's own priority is always permitted; a failure only
+    // leaves the thread at the process's priority.
+    (void)setpriority(PRIO_PROCESS, static_cast<id_t>(tid), std::min(19, base + options_.nice));
+  }
   const double share = options_.cpu_share;
   // Pacing sleeps end only at Stop(); idle waits also at NoteAcknowledged().
   auto sleep_for = [this](double seconds) {

@@ -8,9 +8,12 @@
 // killed with SIGKILL at random moments (seeded): while it streams, while it
 // starts, or while it stops after SIGTERM. After each kill the store
 // is opened in this process and checked: Verify() holds, every batch in the
-// log is whole, every acknowledged batch is there at its acknowledged seqs,
-// the newest persisted snapshot is at least the newest version any client
-// was served and trained through at least as far. Then the daemon restarts
+// log is whole, every acknowledged batch is there at its acknowledged seqs;
+// after a clean stop the newest persisted snapshot is at least the newest
+// version any client was served and trained through at least as far (after
+// a kill it may be older: snapshots are served before they are persisted,
+// Service::PublishServeFirst), and no version served before a kill is ever
+// given to another snapshot after it. Then the daemon restarts
 // on the same store and must serve that snapshot at once (ping and query,
 // no training pass first), resume its trainer from it (its log says so),
 // report every stored observation, and answer a batch that was in flight at
@@ -682,6 +685,9 @@ inline KillReport RunKills(const KillOptions& o) {
   auto expected = [&](const std::string& src, uint64_t n) { return BatchFor(src, n, o.max_batch); };
   Persisted persisted;
   std::atomic<uint64_t> max_version_seen{0};  // newest version in any reply, over every daemon
+  // Versions in (persisted.version, no_reuse_through] were served before a
+  // kill and lost with it: no later reply may name one.
+  uint64_t no_reuse_through = 0;
   std::atomic<uint64_t> max_through_seen{0};  // trained-through seq of the newest version `snapshots` named
   std::atomic<uint64_t> queries_answered{0}, query_errors{0};
 
@@ -797,6 +803,7 @@ inline KillReport RunKills(const KillOptions& o) {
     uint64_t acks_this_epoch = 0;
     std::atomic<uint64_t> resent{0}, resent_dup{0};
     std::string what;
+    bool clean_stop = false;  // the daemon exited 0 on SIGTERM (it flushed its snapshot)
     if (early) {
       std::this_thread::sleep_for(std::chrono::milliseconds(early_ms));
       if (!d.Kill()) {
@@ -928,6 +935,10 @@ inline KillReport RunKills(const KillOptions& o) {
                 return errors.Set("versions went backwards: " + std::to_string(mine) + " then " +
                                   std::to_string(a.version));
               }
+              if (a.version > persisted.version && a.version <= no_reuse_through) {
+                return errors.Set("version " + std::to_string(a.version) +
+                                  " was served before the kill and is given to another snapshot after it");
+              }
               mine = a.version;
               RaiseTo(&max_version_seen, a.version);
               queries_answered.fetch_add(1);
@@ -948,6 +959,7 @@ inline KillReport RunKills(const KillOptions& o) {
                       "):\n" + Tail(log));
         }
         what = "stopped with SIGTERM after " + std::to_string(run_ms) + " ms";
+        clean_stop = true;
       } else {
         // Kill while the streams run; the deadline sleep also watches for errors.
         const auto kill_at = Clock::now() + std::chrono::milliseconds(run_ms);
@@ -971,6 +983,7 @@ inline KillReport RunKills(const KillOptions& o) {
                         Tail(log));
           }
           if (!was_running) ++rep.term_clean_exits;
+          clean_stop = !was_running;
           what = "after " + std::to_string(run_ms) + " ms of streaming, " + std::to_string(term_ms) +
                  " ms after SIGTERM" + (was_running ? "" : " (it had already exited 0)");
         } else {
@@ -1044,17 +1057,18 @@ inline KillReport RunKills(const KillOptions& o) {
       p.probe_h = (*snap)->entities().Name(0);
       p.probe_r = (*snap)->relations().Name(0);
     }
-    if (p.version < max_version_seen.load()) {
+    if (clean_stop && p.version < max_version_seen.load()) {
       return fail("after epoch " + std::to_string(epoch) + ": version " + std::to_string(max_version_seen.load()) +
                   " was served but the newest persisted is " + std::to_string(p.version));
     }
-    if (p.trained_through < max_through_seen.load()) {
+    if (clean_stop && p.trained_through < max_through_seen.load()) {
       return fail("after epoch " + std::to_string(epoch) + ": a served snapshot was trained through seq " +
                   std::to_string(max_through_seen.load()) + " but the newest persisted only through " +
                   std::to_string(p.trained_through));
     }
     if (p.version < persisted.version) return fail("the newest persisted version went backwards");
     persisted = p;
+    no_reuse_through = std::max(no_reuse_through, max_version_seen.load());
     rep.final_last_seq = s->last_seq();
     s.reset();
     if (o.progress) {

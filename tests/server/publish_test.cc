@@ -1,0 +1,130 @@
+// Service::PublishServeFirst: a version is served before it is persisted,
+// the persister writes the newest one, a version served and lost in a crash
+// is never given to another snapshot, and a failed persist leaves the served
+// version in place.
+#include <catch2/catch.hpp>
+
+#include "server/test_util.h"
+#include "store/fault_fs.h"
+
+using namespace robocse;
+using namespace robocse::testing;
+
+namespace {
+
+std::unique_ptr<Store> OpenStore(const std::string& path, const StoreOptions& o = {}) {
+  auto s = Store::Open(path, o);
+  REQUIRE(s.ok());
+  return std::move(s).value();
+}
+
+std::unique_ptr<Service> OpenService(Store* store) {
+  auto s = Service::Open(store, ServiceOptions{});
+  REQUIRE(s.ok());
+  return std::move(s).value();
+}
+
+void ObserveHousehold(Store* store) {
+  ObserveBatch b;
+  b.source = "robot";
+  for (const auto& t : Household()) b.triples.push_back({t.h, t.r, t.t});
+  REQUIRE(store->Observe(b).ok());
+}
+
+}  // namespace
+
+TEST_CASE("a snapshot published serve-first is served at once and persisted by the flush") {
+  TempDir dir;
+  auto store = OpenStore(dir.path() + "/db");
+  ObserveHousehold(store.get());
+  {
+    auto svc = OpenService(store.get());
+    Result<uint64_t> v = svc->PublishServeFirst(MakeSnapshot(*store, 1));
+    REQUIRE(v.ok());
+    CHECK(*v == 1);
+    REQUIRE(svc->Latest() != nullptr);
+    CHECK(svc->Latest()->meta().version == 1);
+    // The versions ahead are reserved in the store before any is served.
+    CHECK(store->snapshot_version_floor() >= 1);
+    REQUIRE(svc->FlushPersists().ok());
+    CHECK(store->SnapshotVersions() == std::vector<uint64_t>{1});
+
+    // Many publishes in a row: every one is served in turn, the newest is
+    // persisted, and the store keeps the retained window only.
+    for (uint64_t i = 2; i <= 40; ++i) {
+      Result<uint64_t> vi = svc->PublishServeFirst(MakeSnapshot(*store, i));
+      REQUIRE(vi.ok());
+      CHECK(*vi == i);
+      CHECK(svc->Latest()->meta().version == i);
+    }
+    REQUIRE(svc->FlushPersists().ok());
+    const std::vector<uint64_t> stored = store->SnapshotVersions();
+    REQUIRE_FALSE(stored.empty());
+    CHECK(stored.back() == 40);
+    CHECK(stored.size() <= 5);
+    CHECK(store->snapshot_version_floor() >= 40);
+    CHECK(svc->persist_failures() == 0);
+  }
+  // A clean stop gives the unused reservation back: the next version is 41.
+  CHECK(store->snapshot_version_floor() == 40);
+  auto svc = OpenService(store.get());
+  REQUIRE(svc->Latest() != nullptr);
+  CHECK(svc->Latest()->meta().version == 40);
+  Result<uint64_t> next = svc->Publish(MakeSnapshot(*store, 41));
+  REQUIRE(next.ok());
+  CHECK(*next == 41);
+}
+
+TEST_CASE("after a crash, versions that were served but not persisted are not reused") {
+  TempDir dir;
+  {
+    auto store = OpenStore(dir.path() + "/db");
+    ObserveHousehold(store.get());
+    auto svc = OpenService(store.get());
+    REQUIRE(svc->Publish(MakeSnapshot(*store, 1)).ok());
+    // What a crashed daemon leaves: versions up to 9 reserved (and maybe
+    // served), only version 1 persisted.
+    REQUIRE(store->SetSnapshotVersionFloor(9).ok());
+  }
+  auto store = OpenStore(dir.path() + "/db");
+  CHECK(store->snapshot_version_floor() == 9);
+  {
+    auto svc = OpenService(store.get());
+    REQUIRE(svc->Latest() != nullptr);
+    CHECK(svc->Latest()->meta().version == 1);  // the newest persisted
+    Result<uint64_t> v = svc->PublishServeFirst(MakeSnapshot(*store, 2));
+    REQUIRE(v.ok());
+    CHECK(*v == 10);
+    REQUIRE(svc->FlushPersists().ok());
+    CHECK(store->SnapshotVersions() == std::vector<uint64_t>{1, 10});
+    Result<uint64_t> r = svc->Publish(MakeSnapshot(*store, 3));
+    REQUIRE(r.ok());
+    CHECK(*r == 11);
+  }
+}
+
+TEST_CASE("a serve-first snapshot whose persist fails stays served, and the failure is reported") {
+  TempDir dir;
+  auto fs = std::make_shared<FaultFileSystem>(rocksdb::FileSystem::Default());
+  std::unique_ptr<rocksdb::Env> env = rocksdb::NewCompositeEnv(fs);
+  StoreOptions so;
+  so.env = env.get();
+  auto store = OpenStore(dir.path() + "/db", so);
+  ObserveHousehold(store.get());
+  auto svc = OpenService(store.get());
+  // Version 1 reserves the floor through 16, so version 2 needs no write
+  // before it is served.
+  REQUIRE(svc->PublishServeFirst(MakeSnapshot(*store, 1)).ok());
+  REQUIRE(svc->FlushPersists().ok());
+  fs->Arm(Fault::kNoSpace);
+  Result<uint64_t> v = svc->PublishServeFirst(MakeSnapshot(*store, 2));
+  REQUIRE(v.ok());
+  CHECK(*v == 2);
+  CHECK(svc->Latest()->meta().version == 2);
+  Status flushed = svc->FlushPersists();
+  CHECK(flushed.code() == StatusCode::kIOError);
+  CHECK(svc->persist_failures() == 1);
+  CHECK(store->SnapshotVersions() == std::vector<uint64_t>{1});
+  CHECK(svc->FlushPersists().ok());  // reported once
+  fs->Arm(Fault::kNone);
+}
