@@ -171,7 +171,8 @@ class Service : public Handler {
   // version served and lost in a crash is never given to another snapshot.
   // Fails, serving nothing, only when raising the floor fails (IOError).
   // A failed persist is logged and counted (persist_failures()); the
-  // version stays served. REQUIRES: snapshot != nullptr.
+  // version stays served. The persister thread runs at nice + 10, below
+  // the query workers. REQUIRES: snapshot != nullptr.
   Result<uint64_t> PublishServeFirst(std::shared_ptr<const Snapshot> snapshot);
   static constexpr uint64_t kVersionReserve = 16;
 

@@ -8,6 +8,7 @@
 #include <spdlog/spdlog.h>
 
 #include <CLI/CLI.hpp>
+#include <rocksdb/env.h>
 #include <algorithm>
 #include <atomic>
 #include <chrono>
@@ -322,6 +323,11 @@ int Run(const DaemonOptions& o) {
                  "\"Security\"", o.bind);
   }
 
+  // RocksDB's flushes and compactions (snapshots are large writes) yield to
+  // the query workers, as the trainer does.
+  for (auto pool : {rocksdb::Env::Priority::LOW, rocksdb::Env::Priority::HIGH}) {
+    (void)rocksdb::Env::Default()->LowerThreadPoolCPUPriority(pool, rocksdb::CpuPriority::kLow);
+  }
   StoreOptions so;
   so.max_batch_triples = o.max_batch;
   Result<std::unique_ptr<Store>> store = Store::Open(o.db, so);

@@ -363,21 +363,36 @@ std::vector<ScoredId> TopK(const float* scores, size_t n, size_t k,
   if (k == 0 || n == 0) return heap;
   k = std::min(k, n);
   heap.reserve(k);
-  // A bounded heap whose top is the worst kept candidate: O(n log k).
-  for (size_t i = 0; i < n; ++i) {
+  // A bounded heap whose top is the worst kept candidate: O(n log k). Once
+  // it is full, a block of scores is skipped whole when its maximum cannot
+  // beat the worst kept one: a candidate of a later block has a larger id,
+  // so it needs a strictly higher score. The maximum is a plain loop that
+  // vectorizes, and ignores NaN as Key does (std::max keeps its first
+  // argument when the second is NaN).
+  constexpr size_t kBlock = 16;
+  auto offer = [&](size_t i) {
     const uint32_t id = static_cast<uint32_t>(i);
     ScoredId c{id, scores[i]};
     if (heap.size() == k) {
-      if (!Better(c, heap.front())) continue;
-      if (exclude && exclude(id)) continue;
+      if (!Better(c, heap.front())) return;
+      if (exclude && exclude(id)) return;
       std::pop_heap(heap.begin(), heap.end(), Better);
       heap.back() = c;
       std::push_heap(heap.begin(), heap.end(), Better);
     } else {
-      if (exclude && exclude(id)) continue;
+      if (exclude && exclude(id)) return;
       heap.push_back(c);
       std::push_heap(heap.begin(), heap.end(), Better);
     }
+  };
+  size_t i = 0;
+  for (; i < n && heap.size() < k; ++i) offer(i);
+  for (; i < n; i += kBlock) {
+    const size_t end = std::min(n, i + kBlock);
+    float block_max = -std::numeric_limits<float>::infinity();
+    for (size_t j = i; j < end; ++j) block_max = std::max(block_max, scores[j]);
+    if (heap.size() == k && !(block_max > Key(heap.front().score))) continue;
+    for (size_t j = i; j < end; ++j) offer(j);
   }
   std::sort_heap(heap.begin(), heap.end(), Better);
   return heap;

@@ -1,4 +1,6 @@
 #include <spdlog/spdlog.h>
+#include <sys/resource.h>
+#include <sys/syscall.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -167,6 +169,10 @@ Status Service::Persist(const std::shared_ptr<const Snapshot>& snapshot) {
 }
 
 void Service::PersisterLoop() {
+  // Encoding and writing a snapshot is a burst of CPU that no reply waits
+  // for: the thread yields to the query workers (Linux: nice is per thread).
+  const auto tid = static_cast<id_t>(syscall(SYS_gettid));
+  (void)setpriority(PRIO_PROCESS, tid, std::min(19, getpriority(PRIO_PROCESS, tid) + 10));
   std::unique_lock<std::mutex> lock(queue_mu_);
   for (;;) {
     queue_cv_.wait(lock, [this] { return pending_ != nullptr || stop_persister_; });

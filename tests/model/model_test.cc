@@ -271,6 +271,30 @@ TEST_CASE("top-k equals a full sort", "[model]") {
     }
     CHECK(top == want);
   }
+  // Long inputs, where whole blocks are skipped: continuous scores with NaN
+  // and -inf among them, k small and k beyond the finite scores.
+  for (size_t n : {64u, 65u, 5000u, 20011u}) {
+    std::vector<float> s(n);
+    for (size_t i = 0; i < n; ++i) {
+      const uint32_t u = rng.Uniform(100);
+      s[i] = u < 8 ? NAN : u < 10 ? -INFINITY : rng.Normal() + static_cast<float>(i % 7) * 0.01f;
+    }
+    auto key = [](float v) { return std::isnan(v) ? -INFINITY : v; };
+    std::vector<ScoredId> all;
+    for (size_t i = 0; i < n; ++i) all.push_back({static_cast<uint32_t>(i), s[i]});
+    std::sort(all.begin(), all.end(), [&](const ScoredId& a, const ScoredId& b) {
+      return key(a.score) > key(b.score) || (key(a.score) == key(b.score) && a.id < b.id);
+    });
+    for (size_t k : {size_t{1}, size_t{10}, size_t{100}, n - n / 20, n}) {
+      auto top = TopK(s.data(), n, k);
+      REQUIRE(top.size() == std::min(k, n));
+      size_t mismatches = 0;
+      for (size_t i = 0; i < top.size(); ++i) {
+        mismatches += top[i].id != all[i].id;
+      }
+      CHECK(mismatches == 0);
+    }
+  }
   float with_nan[3] = {NAN, 1.0f, 2.0f};
   auto top = TopK(with_nan, 3, 3);
   REQUIRE(top.size() == 3);

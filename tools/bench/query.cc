@@ -244,6 +244,9 @@ struct Breakdown {
   // one matrix product (the entity table read once for all of them), and
   // half the table (one query split over the 2 cores).
   double batch16_score_us = 0, half_table_score_us = 0;
+  // Reading the entity table once (a vectorized sum, one add per float):
+  // the memory floor of any exact scan of the float32 table.
+  double read_table_us = 0;
 };
 
 Breakdown MeasureBreakdown(const Snapshot& snap, uint32_t k, double budget_s) {
@@ -297,7 +300,9 @@ Breakdown MeasureBreakdown(const Snapshot& snap, uint32_t k, double budget_s) {
   Eigen::Map<const RowMajor> table(model.entity_table(), n, d);
   Eigen::MatrixXf queries = Eigen::MatrixXf::Random(d, 16), batch_scores(n, 16);
   Eigen::VectorXf q = queries.col(0), half_scores(n / 2);
-  std::vector<double> batch, half;
+  std::vector<double> batch, half, read;
+  const float* raw = model.entity_table();
+  const size_t floats = model.num_entities() * model.dim();
   const auto deadline2 = Clock::now() + std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(budget_s));
   for (size_t j = 0; j < 5 || (Clock::now() < deadline2 && j < 2000); ++j) {
     const auto t0 = Clock::now();
@@ -305,12 +310,17 @@ Breakdown MeasureBreakdown(const Snapshot& snap, uint32_t k, double budget_s) {
     const auto t1 = Clock::now();
     half_scores.noalias() = table.topRows(n / 2) * q;
     const auto t2 = Clock::now();
+    const float sum = Eigen::Map<const Eigen::ArrayXf>(raw, static_cast<Eigen::Index>(floats)).sum();
+    const auto t3 = Clock::now();
+    if (sum == 1.2345f) std::printf(" ");  // keeps the sum
     batch.push_back(std::chrono::duration<double, std::micro>(t1 - t0).count() / 16);
     half.push_back(std::chrono::duration<double, std::micro>(t2 - t1).count());
+    read.push_back(std::chrono::duration<double, std::micro>(t3 - t2).count());
   }
   Breakdown b;
   b.batch16_score_us = best(batch);
   b.half_table_score_us = best(half);
+  b.read_table_us = best(read);
   b.entities = model.num_entities();
   b.iterations = i;
   b.decode_us = best(decode);
@@ -536,6 +546,7 @@ int main(int argc, char** argv) {
                                 {"total_us", b.total_us},
                                 {"batch16_score_us_per_query", b.batch16_score_us},
                                 {"half_table_score_us", b.half_table_score_us},
+                                {"read_table_us", b.read_table_us},
                                 {"iterations", b.iterations},
                                 {"restore_s", restore_seconds[i]}});
     }
@@ -545,15 +556,17 @@ int main(int argc, char** argv) {
     std::printf("%s\n", j.dump(2).c_str());
   } else {
     std::printf("\none query handled in this process, one thread, no sockets (us, best of many):\n");
-    std::printf("%8s %9s %9s %9s %9s %9s %10s %12s %11s\n", "entities", "decode", "score", "top-k", "encode", "total",
-                "restore_s", "score/16q", "score/2");
+    std::printf("%8s %9s %9s %9s %9s %9s %10s %12s %11s %11s\n", "entities", "decode", "score", "top-k", "encode",
+                "total", "restore_s", "score/16q", "score/2", "read_table");
     for (size_t i = 0; i < breakdowns.size(); ++i) {
       const Breakdown& b = breakdowns[i];
-      std::printf("%8zu %9.1f %9.1f %9.1f %9.1f %9.1f %10.2f %12.1f %11.1f\n", b.entities, b.decode_us, b.score_us,
-                  b.topk_us, b.encode_us, b.total_us, restore_seconds[i], b.batch16_score_us, b.half_table_score_us);
+      std::printf("%8zu %9.1f %9.1f %9.1f %9.1f %9.1f %10.2f %12.1f %11.1f %11.1f\n", b.entities, b.decode_us,
+                  b.score_us, b.topk_us, b.encode_us, b.total_us, restore_seconds[i], b.batch16_score_us,
+                  b.half_table_score_us, b.read_table_us);
     }
     std::printf("(score/16q: per query when 16 queries are scored in one matrix product; score/2: half the entity\n"
-                " table, i.e. one query split over 2 cores)\n\n");
+                " table, i.e. one query split over 2 cores; read_table: summing the entity table once, the memory\n"
+                " floor of any exact scan of the float32 table)\n\n");
     std::printf("robocsed's own p50 (worker receipt to reply, its stats; log buckets, +-19%%) beside the clients':\n");
     for (const Run& r : runs) {
       if (r.server_p50_us < 0) continue;
