@@ -4,11 +4,16 @@
 // observations going in through Store::Observe, an OnlineTrainer consuming
 // them and publishing snapshots that are persisted in the store.
 //
-// The training triples arrive in S sessions (disjoint random fifths for
-// S = 5). After each session every method is evaluated (filtered MRR and
+// The training triples arrive in S sessions: disjoint random fifths for
+// S = 5 (--split random), or disjoint groups of relations (--split
+// relation: every relation's triples arrive in one session, the groups
+// balanced by triple count), where later sessions teach other relations
+// over the same entities, so a method that forgets loses the earlier
+// relations. After each session every method is evaluated (filtered MRR and
 // Hits@10, head and tail queries, filtered by train + valid + test) on the
 // test triples of every session so far. The test triples of session j are
-// the j-th of S disjoint random parts of test.txt, keeping those whose
+// the j-th of S disjoint random parts of test.txt (--split relation: the
+// test triples of session j's relations), keeping those whose
 // entities and relation all occur in the training triples of sessions
 // 1..j. Methods:
 //   replay    one store and one trainer for all sessions, replay on;
@@ -53,6 +58,7 @@ using Clock = std::chrono::steady_clock;
 struct ContinualArgs {
   std::string data, out;
   uint32_t sessions = 5;
+  std::string split = "random";  // or "relation"
   bool json_out = false;
   std::string methods = "replay,finetune,retrain";
   std::string weighting = "observation";
@@ -223,6 +229,9 @@ void PrintRepeat(const json& j);
 int RunContinual(ContinualArgs& a) {
   if (a.repeats < 1) return Fail(Status::InvalidArgument("repeats must be >= 1"));
   if (a.sessions < 1 || a.sessions > 100) return Fail(Status::InvalidArgument("sessions must be in [1, 100]"));
+  if (a.split != "random" && a.split != "relation") {
+    return Fail(Status::InvalidArgument("--split must be random or relation, not '" + a.split + "'"));
+  }
   auto w = ParseReplayWeighting(a.weighting);
   if (!w.ok()) return Fail(w.status());
   a.trainer.replay_weighting = *w;
@@ -314,11 +323,45 @@ Status RunRepeat(const ContinualArgs& a, const Dataset& ds, uint64_t seed, json*
   std::shuffle(order.begin(), order.end(), rng);
   std::vector<size_t> bounds(S + 1);
   for (uint32_t i = 0; i <= S; ++i) bounds[i] = order.size() * i / S;
-
-  // Test triples per session.
   std::vector<uint32_t> test_order(ds.test.size());
   std::iota(test_order.begin(), test_order.end(), 0u);
   std::shuffle(test_order.begin(), test_order.end(), rng);
+  std::vector<size_t> test_bounds(S + 1);
+  for (uint32_t i = 0; i <= S; ++i) test_bounds[i] = test_order.size() * i / S;
+  if (a.split == "relation") {
+    if (ds.relations.size() < S) {
+      return Status::InvalidArgument("--split relation needs at least as many relations as sessions (" +
+                                     std::to_string(ds.relations.size()) + " < " + std::to_string(S) + ")");
+    }
+    // Relations in random order, each to the session with the fewest
+    // training triples so far (largest first), then the triples grouped by
+    // their relation's session.
+    std::vector<size_t> per_relation(ds.relations.size(), 0);
+    for (const Triple& x : ds.train) ++per_relation[x.r];
+    std::vector<uint32_t> rels(ds.relations.size());
+    std::iota(rels.begin(), rels.end(), 0u);
+    std::shuffle(rels.begin(), rels.end(), rng);
+    std::stable_sort(rels.begin(), rels.end(),
+                     [&](uint32_t x, uint32_t y) { return per_relation[x] > per_relation[y]; });
+    std::vector<uint32_t> session_of(ds.relations.size(), 0);
+    std::vector<size_t> load(S, 0);
+    for (uint32_t r : rels) {
+      const uint32_t s = static_cast<uint32_t>(std::min_element(load.begin(), load.end()) - load.begin());
+      session_of[r] = s;
+      load[s] += per_relation[r];
+    }
+    auto by_session = [&](const std::vector<Triple>& xs, std::vector<uint32_t>* ord, std::vector<size_t>* b) {
+      std::stable_sort(ord->begin(), ord->end(),
+                       [&](uint32_t x, uint32_t y) { return session_of[xs[x].r] < session_of[xs[y].r]; });
+      std::fill(b->begin(), b->end(), 0);
+      for (uint32_t k : *ord) ++(*b)[session_of[xs[k].r] + 1];
+      for (uint32_t i = 0; i < S; ++i) (*b)[i + 1] += (*b)[i];
+    };
+    by_session(ds.train, &order, &bounds);
+    by_session(ds.test, &test_order, &test_bounds);
+  }
+
+  // Test triples per session.
   std::vector<uint8_t> seen_e(ds.entities.size(), 0), seen_r(ds.relations.size(), 0);
   std::vector<std::vector<Triple>> tests(S);
   std::vector<size_t> test_dropped(S, 0);
@@ -327,7 +370,7 @@ Status RunRepeat(const ContinualArgs& a, const Dataset& ds, uint64_t seed, json*
       const Triple& x = ds.train[order[j]];
       seen_e[x.h] = seen_e[x.t] = seen_r[x.r] = 1;
     }
-    const size_t tb = test_order.size() * i / S, te = test_order.size() * (i + 1) / S;
+    const size_t tb = test_bounds[i], te = test_bounds[i + 1];
     for (size_t j = tb; j < te; ++j) {
       const Triple& x = ds.test[test_order[j]];
       if (seen_e[x.h] && seen_e[x.t] && seen_r[x.r]) {
@@ -429,7 +472,9 @@ Status RunRepeat(const ContinualArgs& a, const Dataset& ds, uint64_t seed, json*
 
   json j;
   j["experiment"] = "continual";
-  j["protocol"] = "Daruna et al. RA-L 2021: training triples in disjoint random sessions; "
+  j["split"] = a.split;
+  j["protocol"] = std::string("Daruna et al. RA-L 2021: training triples in disjoint ") +
+                  (a.split == "relation" ? "sessions of disjoint relation groups; " : "random sessions; ") +
                   "after each session filtered MRR / Hits@10 (head + tail, filtered by "
                   "train+valid+test, ties: mean of optimistic and pessimistic rank) on every "
                   "session's test triples so far";
@@ -535,6 +580,9 @@ cli::RegisterExperiment reg(
   c->add_option("--data", a->data, "Dataset folder with train.txt, valid.txt, test.txt")->required();
   c->add_option("--out", a->out, "Folder for continual.json")->required();
   c->add_option("--sessions", a->sessions, "Sessions the training data arrives in")->capture_default_str();
+  c->add_option("--split", a->split,
+                "random: disjoint random parts; relation: disjoint groups of relations, one session each")
+      ->capture_default_str();
   c->add_flag("--json", a->json_out, "Print the results as JSON on stdout");
   c->add_option("--methods", a->methods, "Comma-separated: replay, finetune, retrain")->capture_default_str();
   c->add_option("--dim", o.initial.model.dim, "Embedding dimension")->capture_default_str();
