@@ -187,5 +187,39 @@ class CliWithoutDaemon(unittest.TestCase):
                 d.proc.send_signal(18)  # SIGCONT
 
 
+class ContinualExperiment(unittest.TestCase):
+    """`robocse experiment continual` on robocse-thor-u, small: sessions of
+    disjoint relations, where fine-tuning forgets and replay does not."""
+
+    def test_relation_sessions_show_forgetting_without_replay(self):
+        data = os.path.join(SOURCE_DIR, "..", "shared", "data", "robocse-thor-u")
+        if not os.path.isdir(data):
+            self.skipTest("no ../shared/data/robocse-thor-u")
+        with tempfile.TemporaryDirectory() as out:
+            code, stdout, err = run("experiment", "continual", "--data", data, "--sessions", "3", "--split", "relation",
+                                    "--dim", "32", "--epochs", "30", "--fresh-passes", "10", "--out", out, "--json",
+                                    timeout=600)
+            self.assertEqual(code, 0, err)
+            j = json.loads(stdout)
+            with open(os.path.join(out, "continual.json")) as f:
+                self.assertEqual(json.load(f), j)
+        run1 = j["repeats"][0]
+        self.assertEqual(run1["split"], "relation")
+        self.assertEqual(sum(run1["train_per_session"]), 1580)  # thor-u's train.txt, all of it
+        for method in ("replay", "finetune", "retrain"):
+            m = run1["methods"][method]["mrr"]
+            self.assertEqual([len(row) for row in m], [1, 2, 3])
+            self.assertTrue(all(0 < x <= 1 for row in m for x in row), m)
+        s = j["summary"]
+        # Fine-tuning loses the earlier relations; replay keeps them.
+        self.assertLess(s["finetune"]["bwt_mrr"]["mean"], s["replay"]["bwt_mrr"]["mean"] - 0.05)
+        self.assertGreater(s["replay"]["acc_mrr"]["mean"], s["finetune"]["acc_mrr"]["mean"])
+        self.assertLess(s["replay"]["updates_vs_retrain"]["mean"], 1.0)
+        # A bad split is refused with a clear error.
+        code, _, err = run("experiment", "continual", "--data", data, "--split", "rooms", "--out", "/tmp/unused")
+        self.assertNotEqual(code, 0)
+        self.assertIn("--split must be random or relation", err)
+
+
 if __name__ == "__main__":
     unittest.main(argv=[sys.argv[0], "-v"])
