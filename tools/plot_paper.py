@@ -99,6 +99,36 @@ def triple_generalization(j: dict, out: Path) -> None:
     plt.close(fig)
 
 
+def selection(j: dict, out: Path) -> None:
+    """Validation score of every setting tried per fold (--grid); the kept one hatched."""
+    folds = j["selection"]
+    names = [s["setting"] for s in folds[0]["settings"]]
+    fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(folds) * len(names) / 2 + 2), 3.2))
+    width = 0.8 / len(names)
+    cmap = plt.get_cmap("tab10")
+    for k, name in enumerate(names):
+        xs = [i + (k - (len(names) - 1) / 2) * width for i in range(len(folds))]
+        ys = [f["settings"][k]["score"] for f in folds]
+        bars_ = ax.bar(xs, ys, width, label=name, color=cmap(k % 10))
+        for f, b in zip(folds, bars_):
+            if f["chosen"] == k:
+                b.set_hatch("//")
+                b.set_edgecolor("black")
+    lo = min(s["score"] for f in folds for s in f["settings"])
+    hi = max(s["score"] for f in folds for s in f["settings"])
+    ax.set_ylim(max(0.0, lo - 0.05), min(1.0, hi + 0.03))
+    ax.set_xticks(range(len(folds)))
+    ax.set_xticklabels([f"fold {f['fold']}" for f in folds])
+    ax.set_ylabel("validation score\n(mean MRR* of 3 sides)")
+    ax.set_title(f"Settings selected on validation triples, {j['data']['name']} (hatched: kept)",
+                 fontsize=10)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=8, ncol=min(3, len(names)))
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
 def environment_generalization(j: dict, out: Path) -> None:
     trend = j["trend"]
     rooms = [p["rooms"] for p in trend]
@@ -172,6 +202,10 @@ def main(argv=None) -> int:
         png = out / f"{path.parent.name}.png"
         draw[kind](j, png)
         print(f"plot_paper: wrote {png}")
+        if kind == "triple-generalization" and len(j.get("selection", [])) > 1:
+            png = out / f"{path.parent.name}-selection.png"
+            selection(j, png)
+            print(f"plot_paper: wrote {png}")
     return 0
 
 

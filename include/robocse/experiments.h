@@ -282,6 +282,27 @@ struct TripleGeneralizationOptions {
   uint32_t max_folds = 0;
 };
 
+// The starred metrics of a model on a fold's validation triples, blind to
+// the fold's test triples: candidates exclude the fold's training triples;
+// G comes from the training observations plus the validation triples'
+// counts in `counts` (so every test triple counts 0); the relations are
+// pooled per side. `score` is the mean of the three sides' MRR*, what the
+// selection below maximises.
+struct ValidationStar {
+  double mrr[3] = {0, 0, 0};    // indexed by QuerySide
+  double hits5[3] = {0, 0, 0};
+  size_t queries = 0;           // per side
+  double score = 0;
+};
+ValidationStar EvaluateValidationStar(const Model& model, const Fold& fold,
+                                      const TripleCounts& counts);
+
+// One training setting of a selection on validation data.
+struct NamedTrainer {
+  std::string name;  // how the report names it, e.g. "mode=1vsall l2=0.01"
+  ModelTrainer trainer;
+};
+
 // Runs triple generalization: per fold, trains with `trainer` and scores
 // the fold's test triples (candidates exclude the fold's training triples;
 // G from the whole data's counts). Returns the results as JSON text (the
@@ -289,6 +310,17 @@ struct TripleGeneralizationOptions {
 Result<std::string> RunTripleGeneralization(const ExperimentData& data,
                                             const TripleGeneralizationOptions& options,
                                             const ModelTrainer& trainer);
+
+// The same with a selection on validation data: per fold, every setting is
+// trained (run index = the fold's, so settings share seeds) and scored by
+// EvaluateValidationStar; the model with the highest score (the first on a
+// tie) is the one scored on the fold's test triples. The test triples play
+// no part in the choice. The JSON adds "selection" (per fold, every
+// setting's validation metrics and the chosen one). InvalidArgument when
+// `settings` is empty.
+Result<std::string> RunTripleGeneralization(const ExperimentData& data,
+                                            const TripleGeneralizationOptions& options,
+                                            const std::vector<NamedTrainer>& settings);
 
 struct EnvironmentGeneralizationOptions {
   // Training rooms per room type (values above the available are dropped).

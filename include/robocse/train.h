@@ -14,7 +14,9 @@
 // 1-vs-all: each positive gives a tail query (h, r, ?) and a head query
 // (?, r, t) scored against every entity; softmax cross-entropy on the true
 // answer, mean over a batch, with the same L2 on the batch's rows; the whole
-// entity table gets the dense gradient of the batch.
+// entity table gets the dense gradient of the batch. With relation_softmax
+// > 0, each positive also gives a relation query (h, ?, t) scored against
+// every relation, weighted by relation_softmax.
 //
 // Thread-safety: an SgdWorker belongs to one thread. Several workers may run
 // SgdStep on the same Model and AdaGradState at once: rows are then read and
@@ -111,6 +113,11 @@ struct SgdOptions {
   // Default: 0. On the large graphs it is what keeps 1-vs-all from
   // overfitting (0.05-0.1 with l2 = 0).
   float n3 = 0.0f;
+  // 1-vs-all only: weight of a third query per positive, (h, ?, t) scored
+  // against every relation (softmax cross-entropy on the true relation),
+  // next to the tail and head queries of weight 1. 0 (or less): no relation
+  // query, the head and tail queries only. Default: 0.
+  float relation_softmax = 0.0f;
   // AdaGrad's epsilon in x -= lr g / sqrt(G + eps). Default: 1e-8.
   float adagrad_eps = 1e-8f;
   // 1-vs-all only: score each query against the batch's own entities and
@@ -160,6 +167,14 @@ class SgdWorker {
                          AdaGradState* g);
   StepStats StepSampledSoftmax(const SgdOptions& o, const Triple* positives, size_t n, Model* m,
                                AdaGradState* g);
+  // The relation queries of a 1-vs-all batch: entity rows are read from
+  // `rows` (row slot[e], or e when slot is nullptr) and their gradients
+  // added to `drows` at the same slots; the relations' gradient is added to
+  // dR. Each query's softmax gradient is scaled by o.relation_softmax *
+  // inv_q. Returns the queries' summed loss times o.relation_softmax.
+  double RelationQueries(const SgdOptions& o, const Triple* positives, size_t n, const Model& m,
+                         const float* rows, const uint32_t* slot, float inv_q, float* drows,
+                         float* dR);
 
   Rng rng_;
   uint32_t dim_ = 0;
@@ -174,6 +189,9 @@ class SgdWorker {
   // them (kNoSlot when not a candidate), their rows gathered (c x d).
   std::vector<uint32_t> candidates_, slot_of_;
   std::vector<float> candidate_rows_;
+  // Relation queries: queries (n x d), scores (n x |R|), query gradients
+  // (n x d), the relations' gradient (|R| x d) and one row of scratch.
+  std::vector<float> rel_queries_, rel_scores_, rel_dqueries_, rel_grad_, rel_row_;
 };
 
 // Progress of offline training, reported after each epoch.

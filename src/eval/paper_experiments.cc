@@ -7,6 +7,7 @@
 #include <cstdio>
 #include <fstream>
 #include <map>
+#include <optional>
 #include <nlohmann/json.hpp>
 #include <unordered_set>
 
@@ -241,9 +242,57 @@ StarRun EvaluateStar(const Model& model, const std::vector<Triple>& test,
   return run;
 }
 
+ValidationStar EvaluateValidationStar(const Model& model, const Fold& fold,
+                                      const TripleCounts& counts) {
+  ValidationStar out;
+  TripleCounts train_counts;
+  train_counts.Add(fold.train);
+  KnownTriples exclude;
+  std::vector<Triple> known = train_counts.Distinct();
+  for (const Triple& x : known) exclude.Add(x);
+  // The reference: what validation data knows (training observations and
+  // the validation triples' own counts); test triples are not in it.
+  TripleCounts reference = train_counts;
+  for (const Triple& x : fold.valid) {
+    if (reference.Count(x) > 0) continue;
+    const uint64_t c = counts.Count(x);
+    reference.Add(x, c > 0 ? c : 1);
+  }
+  known.insert(known.end(), fold.valid.begin(), fold.valid.end());
+  const AnswerTypes types(known, model.num_entities(), model.num_relations());
+  const StarRun run = EvaluateStar(model, fold.valid, exclude, reference, train_counts, types);
+  for (size_t s = 0; s < 3; ++s) {
+    StarValues all;
+    for (const auto& g : run.groups) all.Append(g[s]);
+    out.mrr[s] = Mean(all.mrr[0]);
+    out.hits5[s] = Mean(all.hits5[0]);
+    out.queries = all.size();
+    out.score += out.mrr[s] / 3.0;
+  }
+  return out;
+}
+
+namespace {
+json ValidationJson(const ValidationStar& v) {
+  json mrr, hits;
+  for (QuerySide side : kQuerySides) {
+    mrr[std::string(QuerySideKey(side))] = v.mrr[static_cast<size_t>(side)];
+    hits[std::string(QuerySideKey(side))] = v.hits5[static_cast<size_t>(side)];
+  }
+  return {{"mrr", mrr}, {"hits5", hits}, {"queries", v.queries}, {"score", v.score}};
+}
+}  // namespace
+
 Result<std::string> RunTripleGeneralization(const ExperimentData& data,
                                             const TripleGeneralizationOptions& options,
                                             const ModelTrainer& trainer) {
+  return RunTripleGeneralization(data, options, std::vector<NamedTrainer>{{"", trainer}});
+}
+
+Result<std::string> RunTripleGeneralization(const ExperimentData& data,
+                                            const TripleGeneralizationOptions& options,
+                                            const std::vector<NamedTrainer>& settings) {
+  if (settings.empty()) return Status::InvalidArgument("no training setting");
   std::vector<Fold> generated;
   const std::vector<Fold>* folds = &data.folds;
   std::string protocol = "published folds";
@@ -269,12 +318,32 @@ Result<std::string> RunTripleGeneralization(const ExperimentData& data,
   // [relation][side] -> per-fold values; relation nr = all relations.
   std::vector<std::array<std::vector<StarValues>, 3>> groups(nr + 1);
   json fold_info = json::array();
+  json selection = json::array();
   for (size_t f = 0; f < nfolds; ++f) {
     const Fold& fold = (*folds)[f];
-    ROBOCSE_ASSIGN_OR_RETURN(Model model, trainer(fold.train, fold.valid, ne, nr, static_cast<uint32_t>(f)));
-    if (model.num_entities() != ne || model.num_relations() != nr) {
-      return Status::Internal("the trainer returned a model of the wrong size");
+    std::optional<Model> best;
+    ValidationStar best_valid;
+    size_t chosen = 0;
+    json tried = json::array();
+    for (size_t s = 0; s < settings.size(); ++s) {
+      ROBOCSE_ASSIGN_OR_RETURN(Model m, settings[s].trainer(fold.train, fold.valid, ne, nr,
+                                                            static_cast<uint32_t>(f)));
+      if (m.num_entities() != ne || m.num_relations() != nr) {
+        return Status::Internal("the trainer returned a model of the wrong size");
+      }
+      const ValidationStar v = EvaluateValidationStar(m, fold, data.counts);
+      json jv = ValidationJson(v);
+      jv["setting"] = settings[s].name;
+      tried.push_back(std::move(jv));
+      if (!best || v.score > best_valid.score) {
+        best.emplace(std::move(m));
+        best_valid = v;
+        chosen = s;
+      }
     }
+    const Model& model = *best;
+    selection.push_back({{"fold", f}, {"settings", tried}, {"chosen", chosen},
+                         {"chosen_setting", settings[chosen].name}});
     KnownTriples exclude;
     TripleCounts train_counts;
     train_counts.Add(fold.train);
@@ -299,13 +368,15 @@ Result<std::string> RunTripleGeneralization(const ExperimentData& data,
                          {"train_distinct", train_counts.distinct()},
                          {"valid", fold.valid.size()},
                          {"test", fold.test.size()},
-                         {"test_with_entity_unseen_in_train", unseen}});
+                         {"test_with_entity_unseen_in_train", unseen},
+                         {"validation", ValidationJson(best_valid)}});
   }
   json j;
   j["experiment"] = "triple-generalization";
   j["data"] = DataJson(data);
   j["protocol"] = protocol;
   j["folds"] = fold_info;
+  if (settings.size() > 1) j["selection"] = selection;
   j["methods"] = kMethodNames;
   j["relations"] = RelationNames(data);
   j["definitions"] = MetricDefinitions();

@@ -68,6 +68,39 @@ std::string TripleReport(const json& j, const std::string& command) {
   Definitions(j, &out);
   out += "The paper's Word2Vec baseline is not run: it needs Google's pre-trained News vectors, "
          "which are not available here.\n\n";
+  // Validation metrics (blind to the test triples), and the selection.
+  out += "## Validation triples (the model scored on the test triples; blind to them)\n\n";
+  if (j.contains("selection")) {
+    out += "Per fold every setting was trained and scored on the fold's validation triples (G from "
+           "the training observations and the validation triples' counts; the test triples play "
+           "no part); the best mean MRR* over the three sides was kept.\n\n";
+  }
+  out += "| fold | setting | valid MRR* (?,r,t) | (h,?,t) | (h,r,?) | Hits@5* (?,r,t) | (h,r,?) | "
+         "score | kept |\n| ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |\n";
+  auto vrow = [&out](size_t fold, const std::string& name, const json& v, bool kept) {
+    out += "| " + std::to_string(fold) + " | " + (name.empty() ? "-" : name) + " |";
+    for (const char* side : {"head", "relation", "tail"}) {
+      Add(&out, " ", Fmt("%.3f", v["mrr"][side].get<double>()), " |");
+    }
+    for (const char* side : {"head", "tail"}) {
+      Add(&out, " ", Fmt("%.3f", v["hits5"][side].get<double>()), " |");
+    }
+    Add(&out, " ", Fmt("%.3f", v["score"].get<double>()), " | ", kept ? "yes" : "", " |\n");
+  };
+  if (j.contains("selection")) {
+    for (const json& f : j["selection"]) {
+      const size_t chosen = f["chosen"].get<size_t>();
+      for (size_t s = 0; s < f["settings"].size(); ++s) {
+        vrow(f["fold"].get<size_t>(), f["settings"][s]["setting"].get<std::string>(),
+             f["settings"][s], s == chosen);
+      }
+    }
+  } else {
+    for (size_t f = 0; f < j["folds"].size(); ++f) {
+      if (j["folds"][f].contains("validation")) vrow(f, "", j["folds"][f]["validation"], true);
+    }
+  }
+  out += "\n";
   for (int metric = 0; metric < 2; ++metric) {
     const char* key = metric == 0 ? "mrr" : "hits5";
     out += std::string("## ") + (metric == 0 ? "MRR*" : "Hits@5*") +

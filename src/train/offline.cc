@@ -58,6 +58,9 @@ Status ValidateTrainOptions(const TrainOptions& o) {
   if (!(o.sgd.l2 >= 0) || !std::isfinite(o.sgd.l2)) {
     return Status::InvalidArgument("l2 must be finite and >= 0");
   }
+  if (!(o.sgd.relation_softmax >= 0) || !std::isfinite(o.sgd.relation_softmax)) {
+    return Status::InvalidArgument("relation_softmax must be finite and >= 0");
+  }
   if (!(o.sgd.n3 >= 0) || !std::isfinite(o.sgd.n3)) {
     return Status::InvalidArgument("n3 must be finite and >= 0");
   }

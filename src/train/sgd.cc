@@ -301,6 +301,9 @@ StepStats SgdWorker::StepOneVsAll(const SgdOptions& o, const Triple* positives, 
     AddRegularizerGradient(t, d, l2, n3, dE + size_t{x.t} * d);
     AddRegularizerGradient(r, d, l2, n3, dR + size_t{x.r} * d);
   }
+  if (o.relation_softmax > 0 && nr > 0) {
+    stats.loss += RelationQueries(o, positives, n, *m, m->entity_table(), nullptr, inv_q, dE, dR);
+  }
   // Hogwild: the dense update races with other workers' updates.
   kernels::AdaGradUpdate(m->entity_table(), g->entity_table(), dE, 1.0f, 0.0f, o.learning_rate,
                          o.adagrad_eps, ne * d);
@@ -313,6 +316,50 @@ StepStats SgdWorker::StepOneVsAll(const SgdOptions& o, const Triple* positives, 
   return stats;
 }
 
+
+double SgdWorker::RelationQueries(const SgdOptions& o, const Triple* positives, size_t n,
+                                  const Model& m, const float* rows, const uint32_t* slot,
+                                  float inv_q, float* drows, float* dR) {
+  const uint32_t d = m.dim(), rd = m.real_dims();
+  const size_t nr = m.num_relations();
+  if (rel_queries_.size() < n * d) rel_queries_.resize(n * d);
+  if (rel_dqueries_.size() < n * d) rel_dqueries_.resize(n * d);
+  if (rel_scores_.size() < n * nr) rel_scores_.resize(n * nr);
+  if (rel_grad_.size() < nr * d) rel_grad_.resize(nr * d);
+  if (rel_row_.size() < d) rel_row_.resize(d);
+  auto row = [slot](EntityId e) { return size_t{slot ? slot[e] : e}; };
+  float* Q = rel_queries_.data();
+  float* S = rel_scores_.data();
+  float* dQ = rel_dqueries_.data();
+  // f(h, r', t) = <r', g(h, t)> for every relation r' (f is linear in W_r).
+  for (size_t i = 0; i < n; ++i) {
+    const Triple& x = positives[i];
+    kernels::RelationQuery(rows + row(x.h) * d, rows + row(x.t) * d, d, rd, Q + i * d);
+  }
+  kernels::GemmNT(Q, m.relation_table(), n, nr, d, S);
+  const float w = o.relation_softmax * inv_q;
+  double loss = 0;
+  for (size_t i = 0; i < n; ++i) loss += SoftmaxRow(S + i * nr, nr, positives[i].r, w);
+  kernels::GemmTN(S, Q, nr, d, n, rel_grad_.data());  // dL/dR through the candidates
+  for (size_t j = 0; j < nr * d; ++j) dR[j] += rel_grad_[j];
+  kernels::GemmNN(S, m.relation_table(), n, d, nr, dQ);  // dL/dg
+  // dL/dg = u is a relation-space vector and <u, g(h, t)> = f(h, u, t), so
+  // dL/dh = HeadQuery(u, t) and dL/dt = TailQuery(h, u).
+  float* tmp = rel_row_.data();
+  for (size_t i = 0; i < n; ++i) {
+    const Triple& x = positives[i];
+    const float* h = rows + row(x.h) * d;
+    const float* t = rows + row(x.t) * d;
+    const float* u = dQ + i * d;
+    kernels::HeadQuery(u, t, d, rd, tmp);
+    float* dh = drows + row(x.h) * d;
+    for (uint32_t j = 0; j < d; ++j) dh[j] += tmp[j];
+    kernels::TailQuery(h, u, d, rd, tmp);
+    float* dt = drows + row(x.t) * d;
+    for (uint32_t j = 0; j < d; ++j) dt[j] += tmp[j];
+  }
+  return loss * o.relation_softmax;
+}
 
 StepStats SgdWorker::StepSampledSoftmax(const SgdOptions& o, const Triple* positives, size_t n,
                                         Model* m, AdaGradState* g) {
@@ -375,6 +422,9 @@ StepStats SgdWorker::StepSampledSoftmax(const SgdOptions& o, const Triple* posit
     AddRegularizerGradient(h, d, l2, n3, dh);
     AddRegularizerGradient(t, d, l2, n3, dt);
     AddRegularizerGradient(r, d, l2, n3, dr);
+  }
+  if (o.relation_softmax > 0 && nr > 0) {
+    stats.loss += RelationQueries(o, positives, n, *m, C, slot_of_.data(), inv_q, dC, dR);
   }
   // Hogwild: these row updates race with other workers' updates.
   for (size_t j = 0; j < c; ++j) {

@@ -43,8 +43,11 @@ struct PaperArgs {
   bool json_out = false;
   bool quiet = false;
   TrainOptions train;
+  std::string mode = "negative";
   // triple-generalization
   TripleGeneralizationOptions tg;
+  // --grid KEY=V1,V2,...: settings selected per fold on validation data.
+  std::vector<std::string> grid;
   // environment-generalization
   EnvironmentGeneralizationOptions eg;
   // memory
@@ -90,6 +93,8 @@ json SettingsJson(const PaperArgs& a) {
           {"filter_negatives", o.sgd.filter_negatives},
           {"lr", o.sgd.learning_rate},
           {"l2", o.sgd.l2},
+          {"n3", o.sgd.n3},
+          {"relation_softmax", o.sgd.relation_softmax},
           {"epochs", o.epochs},
           {"batch", o.batch_size},
           {"eval_every", o.eval_every},
@@ -100,17 +105,21 @@ json SettingsJson(const PaperArgs& a) {
 
 // Trains with TrainOffline, early stopping on `valid` filtered by train +
 // valid; seed = base seed + run. Records each run's facts in `runs`.
-ModelTrainer MakeTrainer(const PaperArgs& a, json* runs) {
-  return [&a, runs](const std::vector<Triple>& train, const std::vector<Triple>& valid, size_t ne,
-                    size_t nr, uint32_t run) -> Result<Model> {
-    TrainOptions o = a.train;
-    o.seed = a.train.seed + run;
+ModelTrainer MakeTrainer(const PaperArgs& a, json* runs, const TrainOptions& base = {},
+                         const std::string& setting = "") {
+  const bool own = !setting.empty();
+  return [&a, runs, base, own, setting](const std::vector<Triple>& train,
+                                        const std::vector<Triple>& valid, size_t ne, size_t nr,
+                                        uint32_t run) -> Result<Model> {
+    TrainOptions o = own ? base : a.train;
+    o.seed = o.seed + run;
     KnownTriples known;
     known.Add(train);
     known.Add(valid);
     ROBOCSE_ASSIGN_OR_RETURN(TrainResult r, TrainOffline(train, valid, valid.empty() ? nullptr : &known,
                                                          ne, nr, o));
     runs->push_back({{"run", run},
+                     {"setting", setting},
                      {"train_observations", train.size()},
                      {"epochs_run", r.epochs_run},
                      {"best_epoch", r.best_epoch},
@@ -118,13 +127,70 @@ ModelTrainer MakeTrainer(const PaperArgs& a, json* runs) {
                      {"seconds", r.seconds}});
     if (!a.quiet) {
       std::fprintf(stderr,
-                   "robocse experiment %s: run %u: %zu observations, %u epochs (best %u, valid "
-                   "MRR %.3f) in %.1fs\n",
-                   a.name.c_str(), run, train.size(), r.epochs_run, r.best_epoch, r.best_valid_mrr,
-                   r.seconds);
+                   "robocse experiment %s: run %u%s%s: %zu observations, %u epochs (best %u, "
+                   "valid MRR %.3f) in %.1fs\n",
+                   a.name.c_str(), run, own ? " " : "", setting.c_str(), train.size(), r.epochs_run,
+                   r.best_epoch, r.best_valid_mrr, r.seconds);
     }
     return std::move(r.model);
   };
+}
+
+// The settings of --select-on-valid: the product of every --grid
+// KEY=V1,V2,... over the base options, each named "KEY=V ..." in the order
+// the grids were given.
+Result<std::vector<std::pair<std::string, TrainOptions>>> ExpandGrid(
+    const TrainOptions& base, const std::vector<std::string>& grids) {
+  std::vector<std::pair<std::string, TrainOptions>> out = {{"", base}};
+  for (const std::string& g : grids) {
+    const size_t eq = g.find('=');
+    if (eq == std::string::npos || eq == 0 || eq + 1 == g.size()) {
+      return Status::InvalidArgument("--grid wants KEY=V1,V2,... (got '" + g + "')");
+    }
+    const std::string key = g.substr(0, eq);
+    std::vector<std::string> values;
+    std::stringstream ss(g.substr(eq + 1));
+    for (std::string v; std::getline(ss, v, ',');) {
+      if (!v.empty()) values.push_back(v);
+    }
+    std::vector<std::pair<std::string, TrainOptions>> next;
+    for (const auto& [name, o] : out) {
+      for (const std::string& v : values) {
+        TrainOptions x = o;
+        try {
+          if (key == "mode") {
+            ROBOCSE_ASSIGN_OR_RETURN(x.sgd.mode, ParseTrainMode(v));
+          } else if (key == "l2") {
+            x.sgd.l2 = std::stof(v);
+          } else if (key == "n3") {
+            x.sgd.n3 = std::stof(v);
+          } else if (key == "lr") {
+            x.sgd.learning_rate = std::stof(v);
+          } else if (key == "relation-softmax") {
+            x.sgd.relation_softmax = std::stof(v);
+          } else if (key == "dim") {
+            x.model.dim = static_cast<uint32_t>(std::stoul(v));
+          } else if (key == "epochs") {
+            x.epochs = static_cast<uint32_t>(std::stoul(v));
+          } else if (key == "negatives") {
+            x.sgd.negatives = static_cast<uint32_t>(std::stoul(v));
+          } else if (key == "init-scale") {
+            x.model.init_scale = std::stof(v);
+          } else {
+            return Status::InvalidArgument("--grid: unknown key '" + key +
+                                           "' (mode, l2, n3, lr, relation-softmax, dim, epochs, "
+                                           "negatives, init-scale)");
+          }
+        } catch (const std::exception&) {
+          return Status::InvalidArgument("--grid " + key + ": bad value '" + v + "'");
+        }
+        next.emplace_back(name + (name.empty() ? "" : " ") + key + "=" + v, x);
+      }
+    }
+    if (next.empty()) return Status::InvalidArgument("--grid " + key + ": no value");
+    out = std::move(next);
+  }
+  return out;
 }
 
 int Finish(const PaperArgs& a, const std::string& results, const json& runs, double seconds) {
@@ -154,6 +220,11 @@ int Finish(const PaperArgs& a, const std::string& results, const json& runs, dou
 
 int RunPaper(PaperArgs& a) {
   const auto t0 = std::chrono::steady_clock::now();
+  if (a.name != "memory") {
+    auto mode = ParseTrainMode(a.mode);
+    if (!mode.ok()) return Fail(a.name, mode.status());
+    a.train.sgd.mode = *mode;
+  }
   if (Status s = ValidateTrainOptions(a.train); !s.ok()) return Fail(a.name, s);
   auto data = LoadExperimentData(a.data);
   if (!data.ok()) return Fail(a.name, data.status());
@@ -163,7 +234,20 @@ int RunPaper(PaperArgs& a) {
     if (data->layout == "env") {
       return Fail(a.name, Status::InvalidArgument(a.data + " is env data; give a dataset folder"));
     }
-    results = RunTripleGeneralization(*data, a.tg, MakeTrainer(a, &runs));
+    if (a.grid.empty()) {
+      results = RunTripleGeneralization(*data, a.tg, MakeTrainer(a, &runs));
+    } else {
+      auto grid = ExpandGrid(a.train, a.grid);
+      if (!grid.ok()) return Fail(a.name, grid.status());
+      std::vector<NamedTrainer> settings;
+      for (const auto& [name, options] : *grid) {
+        if (Status s = ValidateTrainOptions(options); !s.ok()) {
+          return Fail(a.name, Status::InvalidArgument(name + ": " + s.ToString()));
+        }
+        settings.push_back({name, MakeTrainer(a, &runs, options, name)});
+      }
+      results = RunTripleGeneralization(*data, a.tg, settings);
+    }
   } else if (a.name == "environment-generalization") {
     if (data->layout != "env") {
       return Fail(a.name, Status::InvalidArgument(
@@ -211,6 +295,14 @@ cli::Runner SetupPaper(const std::string& name, CLI::App& app) {
   } else {
     app.add_option("--dim", o.model.dim, "Embedding dimension (the paper: 100)")->capture_default_str();
     app.add_option("--epochs", o.epochs, "Maximum epochs per run")->capture_default_str();
+    app.add_option("--mode", a->mode,
+                   "negative (sampling, RoboCSE) or 1vsall (softmax over every entity per query)")
+        ->capture_default_str();
+    app.add_option("--n3", o.sgd.n3, "1vsall: N3 regularizer weight")->capture_default_str();
+    app.add_option("--relation-softmax", o.sgd.relation_softmax,
+                   "1vsall: weight of a third, (h,?,t) query per positive scored against every "
+                   "relation (0: off)")
+        ->capture_default_str();
     app.add_option("--negatives", o.sgd.negatives, "Filtered negatives per positive")->capture_default_str();
     app.add_option("--lr", o.sgd.learning_rate, "AdaGrad learning rate")->capture_default_str();
     app.add_flag("--corrupt-relations", o.sgd.corrupt_relations,
@@ -230,6 +322,11 @@ cli::Runner SetupPaper(const std::string& name, CLI::App& app) {
     app.add_option("--folds", a->tg.folds, "'published' or a number k of folds made from the whole data")
         ->capture_default_str();
     app.add_option("--fold-seed", a->tg.fold_seed, "Seed of the made folds")->capture_default_str();
+    app.add_option("--grid", a->grid,
+                   "KEY=V1,V2,... (repeatable; keys: mode, l2, n3, lr, relation-softmax, dim, "
+                   "epochs, negatives, init-scale): train every combination over the other flags "
+                   "per fold and keep the one with the best mean MRR* on the fold's validation "
+                   "triples (the test triples play no part in the choice)");
   }
   if (name == "environment-generalization") {
     app.add_option("--rooms", a->eg.rooms, "Training rooms per type, the trend's x values")

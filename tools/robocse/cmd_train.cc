@@ -83,6 +83,7 @@ int RunTrain(TrainArgs& a) {
   hp["lr"] = o.sgd.learning_rate;
   hp["l2"] = o.sgd.l2;
   hp["n3"] = o.sgd.n3;
+  hp["relation_softmax"] = o.sgd.relation_softmax;
   hp["negatives"] = static_cast<double>(o.sgd.negatives);
   hp["corrupt_relations"] = o.sgd.corrupt_relations ? 1.0 : 0.0;
   hp["filter_negatives"] = o.sgd.filter_negatives ? 1.0 : 0.0;
@@ -131,6 +132,9 @@ cli::Command reg("train", "Train a model offline from triple files", [](CLI::App
   app.add_option("--lr", o.sgd.learning_rate, "AdaGrad learning rate")->capture_default_str();
   app.add_option("--l2", o.sgd.l2, "L2 weight")->capture_default_str();
   app.add_option("--n3", o.sgd.n3, "1vsall: N3 regularizer weight")->capture_default_str();
+  app.add_option("--relation-softmax", o.sgd.relation_softmax,
+                 "1vsall: weight of a relation query (h, ?, t) per positive beside the tail and head queries")
+      ->capture_default_str();
   app.add_option("--candidates", o.sgd.candidates,
                  "1vsall: score against the batch's entities and this many sampled ones instead "
                  "of all (0: all)")
