@@ -141,8 +141,15 @@ struct OnlineTrainerOptions {
 
   // Trainer thread: fraction of wall time spent stepping, in (0, 1]; after
   // a step of t seconds it sleeps t (1 - cpu_share) / cpu_share. Ignored by
-  // RunUntilCaughtUp. Default: 0.5 (one of two cores, at most).
-  double cpu_share = 0.5;
+  // RunUntilCaughtUp. Default: 1 (no pacing sleeps). At `nice` 10 the
+  // scheduler already hands a core to a query worker the moment it wakes;
+  // a duty cycle below 1 makes the trainer sleep and wake thousands of
+  // times a second, and a thread waking from a sleep is credited by the
+  // scheduler and preempts the workers: bench_freshness measured query p99
+  // under streaming at 4 ms with 0.5 against 1.6 ms with 1 (idle: 2 ms).
+  // Below 1 it caps the trainer's CPU use on a machine shared with other
+  // work.
+  double cpu_share = 1.0;
 
   // Trainer thread (and the threads of its initial pass): the nice value
   // it runs at, 0..19 (Linux: per thread). The scheduler then gives a query

@@ -63,7 +63,7 @@ struct DaemonOptions {
   double catch_up_lag = 0.5;
   uint64_t publish_every_steps = 0;
   double publish_every_seconds = 0.5;
-  double cpu_share = 0.5;
+  double cpu_share = 1.0;
   int trainer_nice = 10;
   size_t backoff_queue_depth = 4;
   uint32_t max_backoff_ms = 250;

@@ -5,7 +5,7 @@
 //   bench_freshness [--seconds 30] [--rate 10000] [--batch 500] [--observers 2]
 //                   [--query-rate 200] [--query-clients 2] [--idle-seconds 10]
 //                   [--poll-ms 10] [--base FILE] [--stream FILE]
-//                   [--publish-every-seconds 0.5] [--cpu-share 0.5] ...
+//                   [--publish-every-seconds 0.5] [--cpu-share 1] ...
 //                   [--daemon PATH] [--daemon-arg ARG]... [--json]
 //
 // 1. A base graph (default: robocse-thor-u/train.txt) is written into a
@@ -71,7 +71,7 @@ struct Options {
   std::string daemon;
   // Daemon flags passed explicitly (printed with the results).
   double publish_every_seconds = 0.5;  // the daemon's default
-  double cpu_share = 0.5;
+  double cpu_share = 1.0;
   uint32_t train_batch = 256;
   uint32_t fresh_passes = 20;
   double catch_up_lag = 0.5;
