@@ -111,28 +111,17 @@ double RunDbBench(const std::string& bin, const std::string& dir, size_t batch, 
   return std::stod(m[1].str());
 }
 
-std::vector<long> ParseList(const std::string& s) {
-  std::vector<long> v;
-  size_t pos = 0;
-  while (pos < s.size()) {
-    size_t c = s.find(',', pos);
-    if (c == std::string::npos) c = s.size();
-    v.push_back(std::stol(s.substr(pos, c - pos)));
-    pos = c + 1;
-  }
-  return v;
-}
-
 }  // namespace
 
 int main(int argc, char** argv) {
   CLI::App app("Acknowledged (synced) observations per second through the store, beside db_bench --sync=1");
   double seconds = 3;
-  std::string batches_s = "1,100,1000", writers_s = "1,8", dir, db_bench = "/usr/bin/db_bench";
+  std::vector<long> batches = {1, 100, 1000}, writers = {1, 8};
+  std::string dir, db_bench = "/usr/bin/db_bench";
   bool no_db_bench = false, json = false;
   app.add_option("--seconds", seconds, "Seconds per configuration")->check(CLI::PositiveNumber);
-  app.add_option("--batches", batches_s, "Batch sizes, comma separated");
-  app.add_option("--writers", writers_s, "Concurrent writers, comma separated");
+  app.add_option("--batches", batches, "Batch sizes, comma separated")->delimiter(',')->capture_default_str();
+  app.add_option("--writers", writers, "Concurrent writers, comma separated")->delimiter(',')->capture_default_str();
   app.add_option("--dir", dir, "Scratch directory on the disk to measure (default: the temp folder)");
   app.add_option("--db-bench", db_bench, "The db_bench binary (Debian rocksdb-tools)");
   app.add_flag("--no-db-bench", no_db_bench, "Skip db_bench");
@@ -147,8 +136,8 @@ int main(int argc, char** argv) {
     return 1;
   }
   std::vector<Row> rows;
-  for (long w : ParseList(writers_s)) {
-    for (long b : ParseList(batches_s)) {
+  for (long w : writers) {
+    for (long b : batches) {
       Row r;
       r.batch = static_cast<size_t>(b);
       r.writers = static_cast<int>(w);

@@ -75,18 +75,6 @@ T Check(Result<T> r, const std::string& what) {
   return std::move(r).value();
 }
 
-std::vector<long> ParseList(const std::string& s) {
-  std::vector<long> v;
-  size_t pos = 0;
-  while (pos < s.size()) {
-    size_t c = s.find(',', pos);
-    if (c == std::string::npos) c = s.size();
-    v.push_back(std::stol(s.substr(pos, c - pos)));
-    pos = c + 1;
-  }
-  return v;
-}
-
 // CPU seconds (user + system) of process `pid` so far, from /proc.
 double ProcessCpuSeconds(pid_t pid) {
   std::ifstream in("/proc/" + std::to_string(pid) + "/stat");
@@ -342,14 +330,14 @@ std::string DefaultRobocsed() {
 
 int main(int argc, char** argv) {
   CLI::App app("Query latency and throughput of robocsed beside the bare ZeroMQ echo floor");
-  std::string sizes_s = "117,15000,100000", relations_s = "10,100,200", clients_s = "1,16,64";
+  std::vector<long> sizes = {117, 15000, 100000}, relations = {10, 100, 200}, clients = {1, 16, 64};
   std::string robocsed = DefaultRobocsed(), scratch;
   uint32_t dim = 200, workers = 4, k = 10, threads = 1;
   double seconds = 4, warmup = 0.5;
   bool json = false, no_ping = false;
-  app.add_option("--sizes", sizes_s, "Entity counts, comma separated")->capture_default_str();
-  app.add_option("--relations", relations_s, "Relation counts, one per size")->capture_default_str();
-  app.add_option("--clients", clients_s, "Concurrent REQ clients, comma separated")->capture_default_str();
+  app.add_option("--sizes", sizes, "Entity counts, comma separated")->delimiter(',')->capture_default_str();
+  app.add_option("--relations", relations, "Relation counts, one per size")->delimiter(',')->capture_default_str();
+  app.add_option("--clients", clients, "Concurrent REQ clients, comma separated")->delimiter(',')->capture_default_str();
   app.add_option("--dim", dim, "Embedding dimension")->capture_default_str()->check(CLI::Range(2, 8192));
   app.add_option("--seconds", seconds, "Measured seconds per configuration")
       ->capture_default_str()
@@ -366,8 +354,6 @@ int main(int argc, char** argv) {
   app.add_flag("--json", json, "Print JSON");
   CLI11_PARSE(app, argc, argv);
 
-  const std::vector<long> sizes = ParseList(sizes_s), relations = ParseList(relations_s),
-                          clients = ParseList(clients_s);
   if (sizes.empty() || sizes.size() != relations.size()) Die("--relations needs one count per --sizes entry");
   for (long c : clients) {
     if (c < 1) Die("client counts must be positive");

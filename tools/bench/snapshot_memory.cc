@@ -105,18 +105,6 @@ std::string Name(const char* prefix, size_t i, size_t bytes) {
   return s;
 }
 
-std::vector<long> ParseList(const std::string& s) {
-  std::vector<long> v;
-  size_t pos = 0;
-  while (pos < s.size()) {
-    size_t c = s.find(',', pos);
-    if (c == std::string::npos) c = s.size();
-    v.push_back(std::stol(s.substr(pos, c - pos)));
-    pos = c + 1;
-  }
-  return v;
-}
-
 struct Row {
   size_t entities = 0, relations = 0;
   uint32_t dim = 0;
@@ -244,17 +232,18 @@ double Ratio(int64_t a, int64_t b) { return b > 0 ? static_cast<double>(a) / sta
 
 int main(int argc, char** argv) {
   CLI::App app("Measured memory of a served snapshot against (|E|+|R|) x d x 4 bytes");
-  std::string entities_s = "117,15000,100000", dir;
-  std::string name_bytes_s = "12,24";
+  std::vector<long> entity_counts = {117, 15000, 100000}, name_lengths = {12, 24};
+  std::string dir;
   size_t relations = 15, retain = 5;
   uint32_t dim = 200;
   bool json = false;
-  app.add_option("--entities", entities_s, "Entity counts, comma separated")->capture_default_str();
+  app.add_option("--entities", entity_counts, "Entity counts, comma separated")->delimiter(',')->capture_default_str();
   app.add_option("--relations", relations, "Relations")->check(CLI::Range(1, 100000))->capture_default_str();
   app.add_option("--dim", dim, "Embedding dimension d")->check(CLI::Range(2, 8192))->capture_default_str();
-  app.add_option("--name-bytes", name_bytes_s,
+  app.add_option("--name-bytes", name_lengths,
                  "Lengths of the entity and relation names, comma separated, one table row each (names of 15 bytes "
                  "or less live inside std::string; the shared datasets' entity names average 8-18 bytes)")
+      ->delimiter(',')
       ->capture_default_str();
   app.add_option("--retain", retain, "Versions the Service retains (the daemon's --retain)")
       ->check(CLI::Range(1, 100))
@@ -272,9 +261,9 @@ int main(int argc, char** argv) {
   }
 
   std::vector<Row> rows;
-  for (long nb : ParseList(name_bytes_s)) {
+  for (long nb : name_lengths) {
     if (nb <= 0 || nb > 1024) Fail("name lengths must be in 1..1024");
-    for (long n : ParseList(entities_s)) {
+    for (long n : entity_counts) {
       if (n <= 0) Fail("entity counts must be positive");
       std::fprintf(stderr, "measuring %ld entities, %zu relations, d = %u, names of %ld bytes\n", n, relations, dim, nb);
       rows.push_back(Measure(static_cast<size_t>(n), relations, dim, static_cast<size_t>(nb), retain, dir));
