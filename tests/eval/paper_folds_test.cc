@@ -10,6 +10,7 @@
 #include <unordered_set>
 
 #include "robocse/experiments.h"
+#include "temp_dir.h"
 
 using namespace robocse;
 
@@ -102,9 +103,8 @@ TEST_CASE("robocse-thor-u and robocse-vhplus layouts", "[paper]") {
 }
 
 TEST_CASE("environment folds keep rooms whole and balanced", "[paper]") {
-  char tmpl[] = "/tmp/robocse-paper-env-XXXXXX";
-  REQUIRE(mkdtemp(tmpl) != nullptr);
-  const std::string path = std::string(tmpl) + "/obs.tsv";
+  const robocse::testing::TempDir tmp("paper-env");
+  const std::string path = tmp.path() + "/obs.tsv";
   {
     std::ofstream f(path);
     // 12 kitchens and 10 bathrooms; each room sees its own object.
@@ -143,5 +143,4 @@ TEST_CASE("environment folds keep rooms whole and balanced", "[paper]") {
     for (uint32_t e : f.valid) CHECK(train.count(e) == 0);
   }
   CHECK_FALSE(MakeEnvFolds(*d, 6, 3).ok());  // 10 rooms cannot make 6 folds of >= 2
-  std::filesystem::remove_all(tmpl);
 }

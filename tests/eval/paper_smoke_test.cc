@@ -10,6 +10,7 @@
 
 #include "robocse/experiments.h"
 #include "robocse/train.h"
+#include "temp_dir.h"
 
 using namespace robocse;
 using json = nlohmann::json;
@@ -67,9 +68,8 @@ TEST_CASE("triple generalization: one fold of robocse-thor-icra2019", "[paper][s
 }
 
 TEST_CASE("environment generalization: one fold on a small room stream", "[paper][smoke]") {
-  char tmpl[] = "/tmp/robocse-paper-eg-XXXXXX";
-  REQUIRE(mkdtemp(tmpl) != nullptr);
-  const std::string path = std::string(tmpl) + "/obs.tsv";
+  const robocse::testing::TempDir tmp("paper-eg");
+  const std::string path = tmp.path() + "/obs.tsv";
   {
     std::ofstream f(path);
     const char* types[] = {"kitchen", "bathroom"};
@@ -100,7 +100,6 @@ TEST_CASE("environment generalization: one fold on a small room stream", "[paper
   const double unseen4 = j["trend"][1]["test_triples_unseen_in_training"]["mean"].get<double>();
   CHECK(unseen4 <= unseen1);
   CHECK(ExperimentReportMarkdown(*text, "x").find("rooms/type") != std::string::npos);
-  std::filesystem::remove_all(tmpl);
 }
 
 TEST_CASE("memory: the measured heap of a model is its parameter bytes", "[paper]") {

@@ -15,6 +15,7 @@
 
 #include "robocse/experiments.h"
 #include "robocse/train.h"
+#include "temp_dir.h"
 
 using namespace robocse;
 using json = nlohmann::json;
@@ -229,9 +230,8 @@ TEST_CASE("validation metrics are blind to the test triples", "[paper][train]") 
 }
 
 TEST_CASE("robocse experiment triple-generalization --grid selects on validation", "[paper][train]") {
-  char tmpl[] = "/tmp/robocse-paper-grid-XXXXXX";
-  REQUIRE(mkdtemp(tmpl) != nullptr);
-  const std::string out = tmpl;
+  const robocse::testing::TempDir tmp("paper-grid");
+  const std::string& out = tmp.path();
   const std::string cmd = std::string(ROBOCSE_BIN_DIR) +
                           "/robocse experiment triple-generalization --data " + ROBOCSE_DATA_DIR +
                           "/robocse-thor-icra2019 --out " + out +
@@ -251,5 +251,4 @@ TEST_CASE("robocse experiment triple-generalization --grid selects on validation
                           "/robocse experiment triple-generalization --data " + ROBOCSE_DATA_DIR +
                           "/robocse-thor-icra2019 --out " + out + " --grid bogus=1 --quiet 2>/dev/null";
   CHECK(std::system(bad.c_str()) != 0);
-  std::filesystem::remove_all(out);
 }

@@ -10,24 +10,9 @@
 #include <filesystem>
 #include <string>
 
+#include "temp_dir.h"
+
 namespace robocse::testing {
-
-class TempDir {
- public:
-  TempDir() {
-    std::string tmpl = (std::filesystem::temp_directory_path() / "robocse-fault-XXXXXX").string();
-    REQUIRE(mkdtemp(tmpl.data()) != nullptr);
-    path_ = tmpl;
-  }
-  ~TempDir() {
-    std::error_code ec;
-    std::filesystem::remove_all(path_, ec);
-  }
-  const std::string& path() const { return path_; }
-
- private:
-  std::string path_;
-};
 
 inline const std::string kDaemon = std::string(ROBOCSE_BIN_DIR) + "/robocsed";
 

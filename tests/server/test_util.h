@@ -21,24 +21,9 @@
 #include "robocse/snapshot.h"
 #include "robocse/store.h"
 
+#include "temp_dir.h"
+
 namespace robocse::testing {
-
-class TempDir {
- public:
-  TempDir() {
-    std::string tmpl = (std::filesystem::temp_directory_path() / "robocse-server-XXXXXX").string();
-    REQUIRE(mkdtemp(tmpl.data()) != nullptr);
-    path_ = tmpl;
-  }
-  ~TempDir() {
-    std::error_code ec;
-    std::filesystem::remove_all(path_, ec);
-  }
-  const std::string& path() const { return path_; }
-
- private:
-  std::string path_;
-};
 
 // A msgpack message built with a packer, the way any client builds one.
 struct Msg {

@@ -10,6 +10,7 @@
 
 #include "robocse/snapshot.h"
 #include "snapshot/crc32c.h"
+#include "temp_dir.h"
 
 using namespace robocse;
 
@@ -37,12 +38,6 @@ std::shared_ptr<const Snapshot> MakeSnapshot(uint64_t version = 3, ModelKind kin
 void Rechecksum(std::string* bytes) {
   uint32_t c = Crc32c(bytes->data(), bytes->size() - 4);
   for (int i = 0; i < 4; ++i) (*bytes)[bytes->size() - 4 + i] = static_cast<char>((c >> (8 * i)) & 0xff);
-}
-
-std::string TempDir() {
-  char tmpl[] = "/tmp/robocse_snapshot_test_XXXXXX";
-  REQUIRE(mkdtemp(tmpl) != nullptr);
-  return tmpl;
 }
 
 }  // namespace
@@ -149,7 +144,8 @@ TEST_CASE("bad magic, format version and forged sizes are refused", "[snapshot]"
 }
 
 TEST_CASE("snapshot files are written atomically and read back", "[snapshot]") {
-  const std::string dir = TempDir();
+  const robocse::testing::TempDir tmp("snapshot");
+  const std::string& dir = tmp.path();
   const std::string path = dir + "/model.rcse";
   auto s = MakeSnapshot();
   REQUIRE(WriteSnapshotFile(path, *s).ok());
@@ -176,7 +172,6 @@ TEST_CASE("snapshot files are written atomically and read back", "[snapshot]") {
   CHECK(r.status().message().find(path) != std::string::npos);
   CHECK(ReadSnapshotFile(dir + "/missing").status().code() == StatusCode::kIOError);
   CHECK(WriteSnapshotFile(dir + "/no/such/dir/x", *s).code() == StatusCode::kIOError);
-  std::filesystem::remove_all(dir);
 }
 
 TEST_CASE("the registry retains the last versions", "[snapshot]") {

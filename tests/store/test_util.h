@@ -13,29 +13,9 @@
 #include "robocse/store.h"
 #include "store/fault_fs.h"
 
+#include "temp_dir.h"
+
 namespace robocse::testing {
-
-// A fresh directory under the system temp folder, removed on destruction.
-class TempDir {
- public:
-  explicit TempDir(const std::string& tag) {
-    std::random_device rd;
-    path_ = (std::filesystem::temp_directory_path() /
-             ("robocse_" + tag + "_" + std::to_string(::getpid()) + "_" + std::to_string(rd())))
-                .string();
-    std::filesystem::remove_all(path_);
-    std::filesystem::create_directories(path_);
-  }
-  ~TempDir() {
-    std::error_code ec;
-    std::filesystem::remove_all(path_, ec);
-  }
-  const std::string& path() const { return path_; }
-  std::string db() const { return path_ + "/db"; }
-
- private:
-  std::string path_;
-};
 
 // prefix followed by the decimal digits of n ("e" + std::to_string(n) trips
 // a false -Wrestrict in g++ 12).

@@ -20,29 +20,13 @@
 #include "robocse/store.h"
 #include "robocse/train.h"
 
+#include "temp_dir.h"
+
 namespace {
 
 using namespace robocse;
+using robocse::testing::TempDir;
 using Names = std::array<std::string, 3>;
-
-class TempDir {
- public:
-  TempDir() {
-    std::random_device rd;
-    std::string name = "robocse_online_";
-    name.append(std::to_string(::getpid())).append("_").append(std::to_string(rd()));
-    path_ = (std::filesystem::temp_directory_path() / name).string();
-    std::filesystem::create_directories(path_);
-  }
-  ~TempDir() {
-    std::error_code ec;
-    std::filesystem::remove_all(path_, ec);
-  }
-  std::string db() const { return path_ + "/db"; }
-
- private:
-  std::string path_;
-};
 
 std::unique_ptr<Store> OpenStore(const TempDir& dir) {
   auto s = Store::Open(dir.db(), StoreOptions{});
