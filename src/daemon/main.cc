@@ -33,6 +33,8 @@ namespace {
 
 using namespace robocse;
 
+const OnlineTrainerOptions kTrainer{};
+
 struct DaemonOptions {
   std::string db = "./robocse-data";
   std::string bind = "tcp://127.0.0.1:5555";
@@ -44,29 +46,30 @@ struct DaemonOptions {
   uint32_t max_k = 1000;
   size_t retain = 5;
   int drain_timeout_ms = 5000;
-  // The online trainer (robocse/online.h).
+  // The online trainer (robocse/online.h): its defaults, except where the
+  // daemon chooses its own (publish_every_seconds).
   bool train = true;
-  std::string model = "analogy";
-  uint32_t dim = 200;
-  uint32_t epochs = 100;
-  uint32_t train_threads = 1;
-  float learning_rate = 0.1f;
-  float l2 = 1e-3f;
-  uint32_t negatives = 9;
-  uint64_t seed = 1;
-  double train_time_limit = 0;
-  uint32_t train_batch = 256;
-  double replay_ratio = 2.0;
-  std::string replay_weighting = "observation";
-  uint32_t fresh_passes = 20;
-  double idle_epochs = 5.0;
-  double catch_up_lag = 0.5;
-  uint64_t publish_every_steps = 0;
+  std::string model{ModelKindName(kTrainer.initial.model.kind)};
+  uint32_t dim = kTrainer.initial.model.dim;
+  uint32_t epochs = kTrainer.initial.epochs;
+  uint32_t train_threads = kTrainer.initial.threads;
+  float learning_rate = kTrainer.sgd.learning_rate;
+  float l2 = kTrainer.sgd.l2;
+  uint32_t negatives = kTrainer.sgd.negatives;
+  uint64_t seed = kTrainer.seed;
+  double train_time_limit = kTrainer.initial.time_limit_seconds;
+  uint32_t train_batch = kTrainer.batch_size;
+  double replay_ratio = kTrainer.replay_ratio;
+  std::string replay_weighting{ReplayWeightingName(kTrainer.replay_weighting)};
+  uint32_t fresh_passes = kTrainer.fresh_passes;
+  double idle_epochs = kTrainer.idle_epochs;
+  double catch_up_lag = kTrainer.catch_up_lag_seconds;
+  uint64_t publish_every_steps = kTrainer.publish_every_steps;
   double publish_every_seconds = 0.5;
-  double cpu_share = 1.0;
-  int trainer_nice = 10;
-  size_t backoff_queue_depth = 4;
-  uint32_t max_backoff_ms = 250;
+  double cpu_share = kTrainer.cpu_share;
+  int trainer_nice = kTrainer.nice;
+  size_t backoff_queue_depth = kTrainer.backoff_queue_depth;
+  uint32_t max_backoff_ms = kTrainer.max_backoff_ms;
   std::string log_level = "info";
   // CurveZMQ (schemas/config.md, "Security").
   std::string curve_secret_key_file;
