@@ -34,18 +34,20 @@ namespace {
 using namespace robocse;
 
 const OnlineTrainerOptions kTrainer{};
+const ServerOptions kServer{};
 
 struct DaemonOptions {
   std::string db = "./robocse-data";
-  std::string bind = "tcp://127.0.0.1:5555";
   std::string config;
-  uint32_t workers = 4;
-  int hwm = 1000;
-  size_t max_message_mb = 64;
-  size_t max_batch = 10000;
-  uint32_t max_k = 1000;
-  size_t retain = 5;
-  int drain_timeout_ms = 5000;
+  // The server (robocse/server.h) and its decoding bounds: their defaults.
+  std::string bind = kServer.bind;
+  uint32_t workers = kServer.workers;
+  int hwm = kServer.send_hwm;
+  size_t max_message_mb = kServer.max_message_bytes >> 20;
+  size_t max_batch = kServer.limits.max_batch_triples;
+  uint32_t max_k = kServer.limits.max_k;
+  size_t retain = kServer.retain_snapshots;
+  int drain_timeout_ms = kServer.drain_timeout_ms;
   // The online trainer (robocse/online.h): its defaults, except where the
   // daemon chooses its own (publish_every_seconds).
   bool train = true;

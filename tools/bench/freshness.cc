@@ -42,6 +42,7 @@
 
 #include "bench/bench_daemon.h"
 #include "robocse/client.h"
+#include "robocse/online.h"
 #include "robocse/protocol.h"
 #include "robocse/store.h"
 #include "robocse/triples.h"
@@ -71,7 +72,7 @@ struct Options {
   std::string daemon;
   // Daemon flags passed explicitly (printed with the results).
   double publish_every_seconds = 0.5;  // the daemon's default
-  double cpu_share = 1.0;
+  double cpu_share = OnlineTrainerOptions{}.cpu_share;  // the daemon's default
   uint32_t train_batch = 256;
   uint32_t fresh_passes = 20;
   double catch_up_lag = 0.5;

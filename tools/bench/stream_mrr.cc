@@ -52,6 +52,7 @@
 #include "bench_daemon.h"
 #include "robocse/client.h"
 #include "robocse/eval.h"
+#include "robocse/online.h"
 #include "robocse/protocol.h"
 #include "robocse/train.h"
 #include "robocse/triples.h"
@@ -245,7 +246,7 @@ struct Args {
   uint32_t negatives = 9;
   uint64_t seed = 1;
   uint32_t repeats = 1;
-  double cpu_share = 1.0;
+  double cpu_share = OnlineTrainerOptions{}.cpu_share;  // the daemon's default
   double publish_every_seconds = 0.1;
   double time_limit = 600;
   double offline_time_limit = 0;
