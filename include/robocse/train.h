@@ -260,6 +260,16 @@ Result<TrainResult> TrainOffline(const std::vector<Triple>& train, const std::ve
                                  size_t num_relations, const TrainOptions& options,
                                  const ProgressFn& progress = {});
 
+// As TrainOffline, but continues from `start` (a trained model, grown to
+// the given counts) instead of fresh parameters: its kind and dimension
+// stand, options.model's are not used. The AdaGrad state starts afresh.
+// InvalidArgument as TrainOffline, or when `start` holds more entities or
+// relations than the counts.
+Result<TrainResult> TrainOfflineFrom(Model start, const std::vector<Triple>& train,
+                                     const std::vector<Triple>& valid, const KnownTriples* known,
+                                     size_t num_entities, size_t num_relations,
+                                     const TrainOptions& options, const ProgressFn& progress = {});
+
 // A ProgressFn printing "epoch 3/100 loss 0.2134 1.23M upd/s 123k triples/s
 // valid_mrr 0.512* ETA 1m20s" lines to stderr.
 ProgressFn StderrProgress();

@@ -78,7 +78,24 @@ Result<TrainResult> TrainOffline(const std::vector<Triple>& train, const std::ve
                                  size_t num_relations, const TrainOptions& options,
                                  const ProgressFn& progress) {
   ROBOCSE_RETURN_IF_ERROR(ValidateTrainOptions(options));
+  ROBOCSE_ASSIGN_OR_RETURN(Model model,
+                           Model::Create(options.model, num_entities, num_relations, options.seed));
+  return TrainOfflineFrom(std::move(model), train, valid, known, num_entities, num_relations,
+                          options, progress);
+}
+
+Result<TrainResult> TrainOfflineFrom(Model model, const std::vector<Triple>& train,
+                                     const std::vector<Triple>& valid, const KnownTriples* known,
+                                     size_t num_entities, size_t num_relations,
+                                     const TrainOptions& options, const ProgressFn& progress) {
+  ROBOCSE_RETURN_IF_ERROR(ValidateTrainOptions(options));
   if (train.empty()) return Status::InvalidArgument("no training triples");
+  if (model.num_entities() > num_entities || model.num_relations() > num_relations) {
+    return Status::InvalidArgument("the starting model has " + std::to_string(model.num_entities()) +
+                                   " entities and " + std::to_string(model.num_relations()) +
+                                   " relations, more than the " + std::to_string(num_entities) +
+                                   " and " + std::to_string(num_relations) + " trained");
+  }
   for (const auto* set : {&train, &valid}) {
     for (const Triple& x : *set) {
       if (x.h >= num_entities || x.t >= num_entities || x.r >= num_relations) {
@@ -86,8 +103,7 @@ Result<TrainResult> TrainOffline(const std::vector<Triple>& train, const std::ve
       }
     }
   }
-  ROBOCSE_ASSIGN_OR_RETURN(Model model,
-                           Model::Create(options.model, num_entities, num_relations, options.seed));
+  model.Resize(num_entities, num_relations, options.seed);
   AdaGradState adagrad(model);
   TripleSetFilter filter;
   filter.Add(train);

@@ -187,6 +187,53 @@ class CliWithoutDaemon(unittest.TestCase):
                 d.proc.send_signal(18)  # SIGCONT
 
 
+class TrainFromAModel(unittest.TestCase):
+    """`robocse train --init`: continues from a model file, keeping its names' ids."""
+
+    def test_init_keeps_ids_adds_new_names_and_refuses_a_mismatch(self):
+        with tempfile.TemporaryDirectory() as tmp:
+            first, second = os.path.join(tmp, "first.tsv"), os.path.join(tmp, "second.tsv")
+            with open(first, "w") as f:
+                for i in range(0, len(TRIPLES), 3):
+                    f.write("\t".join(TRIPLES[i:i + 3]) + "\n")
+            with open(second, "w") as f:
+                f.write("cup\tatLocation\tkitchen\ncup\tusedFor\tdrinking\nmug\tatLocation\tkitchen\n")
+            a, b = os.path.join(tmp, "a.model"), os.path.join(tmp, "b.model")
+            common = ["--mode", "1vsall", "--epochs", "5", "--quiet"]
+            code, _, err = run("train", "--train", first, "--out", a, "--dim", "16", *common)
+            self.assertEqual(code, 0, err)
+            # A tiny step from the first model: its vectors barely move.
+            code, _, err = run("train", "--train", second, "--init", a, "--out", b, "--mode", "1vsall",
+                               "--epochs", "1", "--lr", "0.0001", "--quiet")
+            self.assertEqual(code, 0, err)
+            dumps = []
+            for m in (a, b):
+                out = os.path.join(tmp, os.path.basename(m) + ".emb")
+                code, _, err = run("embeddings", "--model", m, "--out", out)
+                self.assertEqual(code, 0, err)
+                dumps.append((names(os.path.join(out, "entities.tsv")), names(os.path.join(out, "relations.tsv")),
+                              np.load(os.path.join(out, "entities.npy"))))
+            (ea, ra, va), (eb, rb, vb) = dumps
+            self.assertEqual({n: eb[n] for n in ea}, ea)  # every old name keeps its id
+            self.assertEqual({n: rb[n] for n in ra}, ra)
+            self.assertEqual(set(eb) - set(ea), {"cup", "drinking"})
+            self.assertEqual(set(rb) - set(ra), {"usedFor"})
+            self.assertEqual(vb.shape, (len(eb), 16))  # the file's dimension, not the default
+            old_ids = [eb[n] for n in sorted(ea, key=ea.get)]
+            moved = np.abs(vb[old_ids] - va).max()
+            self.assertLess(moved, 0.01)
+            self.assertGreater(np.abs(va).max(), 0.1)  # ...and they are no longer near zero
+            code, _, err = run("train", "--train", second, "--init", a, "--out", b, "--dim", "32", *common)
+            self.assertEqual(code, 1)
+            self.assertIn("--dim 32 disagrees with", err)
+            bad = os.path.join(tmp, "truncated.model")
+            with open(a, "rb") as f, open(bad, "wb") as g:
+                g.write(f.read()[:-5])
+            code, _, err = run("train", "--train", second, "--init", bad, "--out", b, *common)
+            self.assertEqual(code, 1)
+            self.assertIn("corruption", err)
+
+
 class ContinualExperiment(unittest.TestCase):
     """`robocse experiment continual` on robocse-thor-u, small: sessions of
     disjoint relations, where fine-tuning forgets and replay does not."""

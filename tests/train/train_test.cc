@@ -249,3 +249,44 @@ TEST_CASE("smoke: sampled-softmax 1-vs-all with N3 on UMLS", "[train][smoke]") {
   };
   CHECK(norm(reg->model) < norm(plain->model));
 }
+
+TEST_CASE("continuing from a trained model keeps what it learned and grows it", "[train]") {
+  const Data& d = Umls();
+  TrainOptions o = SmallOptions();
+  o.sgd.mode = TrainMode::kOneVsAll;
+  o.sgd.l2 = 0.0f;
+  o.batch_size = 128;
+  o.epochs = 20;
+  RankingOptions ro;
+  ro.relations = false;
+  auto trained = TrainOffline(d.train, {}, nullptr, d.entities.size(), d.relations.size(), o);
+  REQUIRE(trained.ok());
+  const double trained_mrr = EvaluateRanking(trained->model, d.test, d.known, ro).overall.mrr();
+
+  // One more epoch from the trained model against one epoch from scratch.
+  o.epochs = 1;
+  auto fresh = TrainOffline(d.train, {}, nullptr, d.entities.size(), d.relations.size(), o);
+  REQUIRE(fresh.ok());
+  const double fresh_mrr = EvaluateRanking(fresh->model, d.test, d.known, ro).overall.mrr();
+  o.sgd.learning_rate = 0.01f;
+  auto more = TrainOfflineFrom(trained->model, d.train, {}, nullptr, d.entities.size(),
+                               d.relations.size(), o);
+  REQUIRE(more.ok());
+  const double more_mrr = EvaluateRanking(more->model, d.test, d.known, ro).overall.mrr();
+  INFO("trained " << trained_mrr << ", one epoch fresh " << fresh_mrr << ", one more " << more_mrr);
+  CHECK(trained_mrr > 0.5);
+  CHECK(more_mrr > trained_mrr - 0.05);
+  CHECK(more_mrr > fresh_mrr + 0.1);
+  CHECK(!(more->model == trained->model));
+
+  // A model over fewer names grows to the counts; a larger one is refused.
+  Model small = trained->model;
+  auto grown = TrainOfflineFrom(small, d.train, {}, nullptr, d.entities.size() + 3,
+                                d.relations.size() + 1, o);
+  REQUIRE(grown.ok());
+  CHECK(grown->model.num_entities() == d.entities.size() + 3);
+  CHECK(grown->model.num_relations() == d.relations.size() + 1);
+  auto refused = TrainOfflineFrom(grown->model, d.train, {}, nullptr, d.entities.size(),
+                                  d.relations.size(), o);
+  CHECK(refused.status().code() == StatusCode::kInvalidArgument);
+}

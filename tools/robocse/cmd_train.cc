@@ -16,7 +16,7 @@ namespace {
 using namespace robocse;
 
 struct TrainArgs {
-  std::string train, valid, out;
+  std::string train, valid, out, init;
   std::vector<std::string> known;
   std::string kind = "analogy";
   std::string mode = "negative";
@@ -24,6 +24,8 @@ struct TrainArgs {
   bool quiet = false;
   bool no_filter = false;
   TrainOptions options;
+  CLI::Option* kind_option = nullptr;
+  CLI::Option* dim_option = nullptr;
 };
 
 int Fail(const Status& s) {
@@ -42,7 +44,30 @@ int RunTrain(TrainArgs& a) {
   o.sgd.filter_negatives = !a.no_filter;
   if (Status s = ValidateTrainOptions(o); !s.ok()) return Fail(s);
 
+  // --init: the file's names keep their ids, and its model's kind and
+  // dimension stand; names it lacks are added with fresh rows.
   Vocabulary entities, relations;
+  std::shared_ptr<const Snapshot> start;
+  if (!a.init.empty()) {
+    auto snap = ReadSnapshotFile(a.init);
+    if (!snap.ok()) return Fail(snap.status());
+    start = *snap;
+    const ModelOptions& m = start->model().options();
+    if (a.kind_option->count() > 0 && *kind != m.kind) {
+      return Fail(Status::InvalidArgument("--kind " + a.kind + " disagrees with " + a.init +
+                                          ", a " + std::string(ModelKindName(m.kind)) + " model"));
+    }
+    if (a.dim_option->count() > 0 && o.model.dim != m.dim) {
+      return Fail(Status::InvalidArgument("--dim " + std::to_string(o.model.dim) +
+                                          " disagrees with " + a.init + ", d = " +
+                                          std::to_string(m.dim)));
+    }
+    o.model.kind = m.kind;
+    o.model.dim = m.dim;
+    a.kind = std::string(ModelKindName(m.kind));
+    entities = start->entities();
+    relations = start->relations();
+  }
   auto train = ReadTripleFile(a.train, &entities, &relations, UnknownNames::kAdd, a.counts);
   if (!train.ok()) return Fail(train.status());
   std::vector<Triple> valid;
@@ -69,8 +94,11 @@ int RunTrain(TrainArgs& a) {
     if (!k.ok()) return Fail(k.status());
     known.Add(k->triples);
   }
-  auto result = TrainOffline(train->triples, valid, &known, entities.size(), relations.size(), o,
-                             a.quiet ? ProgressFn{} : StderrProgress());
+  const ProgressFn progress = a.quiet ? ProgressFn{} : StderrProgress();
+  auto result = start ? TrainOfflineFrom(start->model(), train->triples, valid, &known,
+                                         entities.size(), relations.size(), o, progress)
+                      : TrainOffline(train->triples, valid, &known, entities.size(),
+                                     relations.size(), o, progress);
   if (!result.ok()) return Fail(result.status());
 
   SnapshotMeta meta;
@@ -97,6 +125,7 @@ int RunTrain(TrainArgs& a) {
   hp["init_scale"] = o.model.init_scale;
   if (result->best_valid_mrr >= 0) hp["valid_mrr"] = result->best_valid_mrr;
   hp["train_file"] = a.train;
+  if (!a.init.empty()) hp["init_file"] = a.init;
   Snapshot snap(std::move(meta), std::move(entities), std::move(relations),
                 std::move(result->model));
   if (Status s = WriteSnapshotFile(a.out, snap); !s.ok()) return Fail(s);
@@ -119,9 +148,12 @@ cli::Command reg("train", "Train a model offline from triple files", [](CLI::App
                  "More known triples to filter validation ranks with (repeatable; train and "
                  "valid always are)");
   app.add_option("--out", a->out, "Model (snapshot) file to write")->required();
-  app.add_option("--kind", a->kind, "analogy, distmult or complex")->capture_default_str();
+  app.add_option("--init", a->init,
+                 "Continue from this model (snapshot) file: its names, kind and dimension");
+  a->kind_option =
+      app.add_option("--kind", a->kind, "analogy, distmult or complex")->capture_default_str();
   app.add_option("--mode", a->mode, "negative (sampling) or 1vsall")->capture_default_str();
-  app.add_option("--dim", o.model.dim, "Embedding dimension")->capture_default_str();
+  a->dim_option = app.add_option("--dim", o.model.dim, "Embedding dimension")->capture_default_str();
   app.add_option("--init-scale", o.model.init_scale, "Stddev of initial parameters")
       ->capture_default_str();
   app.add_option("--epochs", o.epochs, "Maximum passes over the training triples")
