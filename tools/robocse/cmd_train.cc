@@ -3,6 +3,7 @@
 #include <chrono>
 #include <cstdio>
 #include <memory>
+#include <optional>
 #include <string>
 
 #include "robocse/command.h"
@@ -47,12 +48,12 @@ int RunTrain(TrainArgs& a) {
   // --init: the file's names keep their ids, and its model's kind and
   // dimension stand; names it lacks are added with fresh rows.
   Vocabulary entities, relations;
-  std::shared_ptr<const Snapshot> start;
+  std::optional<Model> start;  // the file's model; the rest of the file is not kept
   if (!a.init.empty()) {
     auto snap = ReadSnapshotFile(a.init);
     if (!snap.ok()) return Fail(snap.status());
-    start = *snap;
-    const ModelOptions& m = start->model().options();
+    const Snapshot& file = **snap;
+    const ModelOptions& m = file.model().options();
     if (a.kind_option->count() > 0 && *kind != m.kind) {
       return Fail(Status::InvalidArgument("--kind " + a.kind + " disagrees with " + a.init +
                                           ", a " + std::string(ModelKindName(m.kind)) + " model"));
@@ -65,8 +66,9 @@ int RunTrain(TrainArgs& a) {
     o.model.kind = m.kind;
     o.model.dim = m.dim;
     a.kind = std::string(ModelKindName(m.kind));
-    entities = start->entities();
-    relations = start->relations();
+    entities = file.entities();
+    relations = file.relations();
+    start = file.model();
   }
   auto train = ReadTripleFile(a.train, &entities, &relations, UnknownNames::kAdd, a.counts);
   if (!train.ok()) return Fail(train.status());
@@ -95,7 +97,7 @@ int RunTrain(TrainArgs& a) {
     known.Add(k->triples);
   }
   const ProgressFn progress = a.quiet ? ProgressFn{} : StderrProgress();
-  auto result = start ? TrainOfflineFrom(start->model(), train->triples, valid, &known,
+  auto result = start ? TrainOfflineFrom(std::move(*start), train->triples, valid, &known,
                                          entities.size(), relations.size(), o, progress)
                       : TrainOffline(train->triples, valid, &known, entities.size(),
                                      relations.size(), o, progress);
