@@ -45,8 +45,8 @@ int RunTrain(TrainArgs& a) {
   o.sgd.filter_negatives = !a.no_filter;
   if (Status s = ValidateTrainOptions(o); !s.ok()) return Fail(s);
 
-  // --init: the file's names keep their ids, and its model's kind and
-  // dimension stand; names it lacks are added with fresh rows.
+  // --init: the file's names keep their ids, and its model's kind,
+  // dimension and init scale stand; names it lacks are added with fresh rows.
   Vocabulary entities, relations;
   std::optional<Model> start;  // the file's model; the rest of the file is not kept
   if (!a.init.empty()) {
@@ -63,8 +63,7 @@ int RunTrain(TrainArgs& a) {
                                           " disagrees with " + a.init + ", d = " +
                                           std::to_string(m.dim)));
     }
-    o.model.kind = m.kind;
-    o.model.dim = m.dim;
+    o.model = m;  // new names' rows are drawn with the file's init scale, recorded as such
     a.kind = std::string(ModelKindName(m.kind));
     entities = file.entities();
     relations = file.relations();
@@ -151,7 +150,7 @@ cli::Command reg("train", "Train a model offline from triple files", [](CLI::App
                  "valid always are)");
   app.add_option("--out", a->out, "Model (snapshot) file to write")->required();
   app.add_option("--init", a->init,
-                 "Continue from this model (snapshot) file: its names, kind and dimension");
+                 "Continue from this model (snapshot) file: its names, kind, dimension and init scale");
   a->kind_option =
       app.add_option("--kind", a->kind, "analogy, distmult or complex")->capture_default_str();
   app.add_option("--mode", a->mode, "negative (sampling) or 1vsall")->capture_default_str();
