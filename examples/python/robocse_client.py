@@ -55,7 +55,8 @@ class Unavailable(RobocseError):
 class Completion:
     name: str
     score: float
-    confidence: float
+    confidence: float          # sigmoid(score), kept for v1 clients
+    probability: float = 0.0   # P(this answer | query) among every candidate (calibrated)
 
 
 @dataclass(frozen=True)
@@ -187,7 +188,8 @@ class Client:
               k: int = 10, version: Optional[int] = None, exclude_known: bool = False) -> QueryResult:
         reply = self.call("query", h=h, r=r, t=t, k=k, version=version, exclude_known=exclude_known)
         return QueryResult(int(reply["version"]),
-                           [Completion(x["name"], float(x["score"]), float(x["confidence"]))
+                           [Completion(x["name"], float(x["score"]), float(x["confidence"]),
+                                       float(x.get("probability", 0.0)))
                             for x in reply["results"]])
 
     def score(self, triples: Iterable[Sequence[str]], version: Optional[int] = None) -> tuple[int, list[float]]:

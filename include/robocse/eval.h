@@ -123,4 +123,96 @@ std::string RankingReportJson(const RankingReport& report,
 std::string RankingReportText(const RankingReport& report,
                               const std::vector<std::string>& relation_names, size_t skipped);
 
+// ---- Calibration (src/eval/calibration.cc) ----
+//
+// A completion query's answers carry softmax(score / T) over every entity
+// (Calibration::temperature; relation queries their own temperature), and
+// the score op sigmoid(a score + b) (Platt scaling). Both are fitted on
+// held-out triples, never on what the model was trained on:
+//   - T minimises the log loss of the top-1 answer's probability against
+//     whether that answer is true (a triple of `known`), over the head and
+//     tail queries of the held-out triples; a one-dimensional search over
+//     log T on a grid, then refined;
+//   - a and b are the logistic regression of the held-out triples (label 1)
+//     and as many corruptions of them (head or tail replaced by a uniformly
+//     drawn entity, the corruption not in `known`; label 0), by Newton's
+//     method. So the score op's probability is that of a triple drawn half
+//     from true triples and half from random corruptions of them.
+
+struct CalibrationFitOptions {
+  // Held-out triples used at most (a uniform sample beyond). Default: 2000.
+  size_t max_triples = 2000;
+  // Seeds the sample and the corruptions. Default: 1.
+  uint64_t seed = 1;
+};
+
+// Held-out evidence for a calibration, gathered query by query and fitted
+// at once: the online trainer feeds it each fresh observation before
+// training on it (prequential: the model has not seen it yet), offline
+// training its validation triples. Keeps the most recent `capacity`
+// queries of each kind. Not thread-safe.
+class CalibrationSamples {
+ public:
+  explicit CalibrationSamples(size_t capacity = 4096) : capacity_(capacity) {}
+  // One entity (or relation) query: every candidate's score (reordered in
+  // place), the top-1 candidate's score, and whether that answer is true.
+  // scores: size >= 1.
+  void AddEntityQuery(std::vector<float>* scores, float top, bool correct);
+  void AddRelationQuery(std::vector<float>* scores, float top, bool correct);
+  // The score op's evidence: a held-out triple's score (true = 1) or a
+  // corruption's (0).
+  void AddTriple(float score, bool holds);
+  size_t entity_queries() const { return entity_.size(); }
+  // The fit (see above); unfitted parts keep the defaults of `start`.
+  Calibration Fit(const Calibration& start = {}) const;
+
+  struct Query {
+    float top = 0;
+    bool correct = false;
+    std::vector<float> best;         // the highest scores, exactly
+    std::vector<float> rest_centre;  // the others as a histogram: bin centres
+    std::vector<float> rest_count;   // and counts
+  };
+
+ private:
+  void Push(std::vector<Query>* ring, size_t* next, Query q);
+  size_t capacity_;
+  std::vector<Query> entity_, relation_;
+  size_t entity_next_ = 0, relation_next_ = 0;
+  std::vector<float> triple_scores_;
+  std::vector<int> triple_labels_;
+  size_t triple_next_ = 0;
+};
+
+// Fits the calibration of `model` on `held_out` (ids within the model),
+// with `known` the triples known to be true (held-out ones included).
+// An empty `held_out` gives the unfitted Calibration{}.
+Calibration FitCalibration(const Model& model, const std::vector<Triple>& held_out,
+                           const KnownTriples& known, const CalibrationFitOptions& options = {});
+
+// Expected calibration error of the top-1 answer of every head and tail
+// query of `test`, in 15 equal-width bins of [0, 1], two ways:
+//   - "served": the top-1 over every entity with the probability a query
+//     reply gives it; correct when the completed triple is in `known`;
+//   - "filtered": the top-1 among the entities left after removing every
+//     other known answer (the filtered ranking setting), its probability
+//     renormalised over those; correct when it is the test triple's answer.
+struct CalibrationBin {
+  uint64_t count = 0;
+  double mean_probability = 0;  // of the answers in the bin
+  double accuracy = 0;          // fraction of them that are true
+};
+struct CalibrationReport {
+  uint64_t queries = 0;
+  double ece = 0;           // served
+  double filtered_ece = 0;  // filtered
+  double mean_probability = 0, accuracy = 0;                    // served, overall
+  double filtered_mean_probability = 0, filtered_accuracy = 0;  // filtered, overall
+  std::vector<CalibrationBin> bins, filtered_bins;              // 15 each
+};
+// Internal if a worker thread failed.
+Result<CalibrationReport> EvaluateCalibration(const Model& model, const Calibration& calibration,
+                                              const std::vector<Triple>& test,
+                                              const KnownTriples& known, uint32_t threads = 1);
+
 }  // namespace robocse

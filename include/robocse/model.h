@@ -14,6 +14,13 @@
 // d), row i at offset i * d. Entity and relation vectors use the same layout
 // (real part first, then interleaved (re, im) pairs).
 //
+// Reciprocal relations (Lacroix et al. 2018; Dettmers et al. 2018): with
+// ModelOptions::reciprocal every relation r also has an inverse r^-1 with
+// its own d numbers (a third table, relations x d), and a head query
+// (?, r, t) is answered as the tail query (t, r^-1, ?):
+//   score of head e = f(t, r^-1, e) = v_t^T W_{r^-1} v_e.
+// Tail queries, Score() and relation queries use W_r.
+//
 // Thread-safety: a Model is a value. Concurrent const use is safe. Writers
 // (training) must be coordinated by the caller; the trainer's Hogwild
 // workers write rows without locks by design (see robocse/train.h) and
@@ -60,6 +67,12 @@ struct ModelOptions {
   // New parameters are drawn from N(0, init_scale^2).
   // Default: 0.1. Smaller (1e-3) suits 1-vs-all training.
   float init_scale = 0.1f;
+
+  // Each relation also gets an inverse relation with its own parameters,
+  // used for head queries (see the top of this file). Doubles the relation
+  // parameters (|R| x d more floats). Default: false (the plain model; the
+  // training recipes turn it on, see robocse/train.h).
+  bool reciprocal = false;
 };
 
 // OK when `options` is usable, else InvalidArgument saying why.
@@ -114,9 +127,18 @@ class Model {
   // REQUIRES: h < num_entities(), r < num_relations().
   // out: size num_entities().
   void ScoreTails(EntityId h, RelationId r, float* out) const;
-  // out[e] = f(e, r, t) for every entity (q = W_r v_t, then E q).
-  // out: size num_entities().
+  // The score of head e in the query (?, r, t): f(e, r, t) = <v_e, W_r v_t>,
+  // or, with reciprocal relations, f(t, r^-1, e). REQUIRES: ids in range.
+  float ScoreHead(const Triple& x) const;
+  // out[e] = ScoreHead({e, r, t}) for every entity (one query vector p, then
+  // E p). out: size num_entities().
   void ScoreHeads(RelationId r, EntityId t, float* out) const;
+  // The head query vector p of (?, r, t), so that ScoreHead({e, r, t}) =
+  // <v_e, p> up to float rounding: W_r v_t, or v_t^T W_{r^-1} with
+  // reciprocal relations. p: out, size dim().
+  void HeadQueryVector(RelationId r, EntityId t, float* p) const;
+  // The tail query vector q = v_h^T W_r of (h, r, ?). q: out, size dim().
+  void TailQueryVector(EntityId h, RelationId r, float* q) const;
   // out[r] = f(h, r, t) for every relation (R (v_h o v_t) in the real
   // part, the complex analogue in the block part).
   // out: size num_relations().
@@ -125,9 +147,12 @@ class Model {
   // A model over existing tables (a decoded snapshot file): `entities` is
   // num_entities x dim, `relations` num_relations x dim, row-major.
   // InvalidArgument when the options are invalid or a size disagrees.
+  // `inverse_relations` is num_relations x dim when options.reciprocal,
+  // empty otherwise.
   static Result<Model> FromTables(const ModelOptions& options, size_t num_entities,
                                   size_t num_relations, std::vector<float> entities,
-                                  std::vector<float> relations);
+                                  std::vector<float> relations,
+                                  std::vector<float> inverse_relations = {});
 
   // Grows the tables to at least the given counts (never shrinks); new rows
   // are drawn as in Create with `seed`. Invalidates row pointers.
@@ -139,15 +164,26 @@ class Model {
   const float* entity(EntityId e) const { return entities_.data() + size_t{e} * options_.dim; }
   float* relation(RelationId r) { return relations_.data() + size_t{r} * options_.dim; }
   const float* relation(RelationId r) const { return relations_.data() + size_t{r} * options_.dim; }
+  // The inverse relation's row. REQUIRES: reciprocal(), r in range.
+  float* inverse_relation(RelationId r) { return inverse_relations_.data() + size_t{r} * options_.dim; }
+  const float* inverse_relation(RelationId r) const {
+    return inverse_relations_.data() + size_t{r} * options_.dim;
+  }
+  bool reciprocal() const { return options_.reciprocal; }
 
   // Whole tables, row-major: num_entities() x dim() and num_relations() x dim().
   float* entity_table() { return entities_.data(); }
   const float* entity_table() const { return entities_.data(); }
   float* relation_table() { return relations_.data(); }
   const float* relation_table() const { return relations_.data(); }
+  // num_relations() x dim(), row-major; empty unless reciprocal().
+  float* inverse_relation_table() { return inverse_relations_.data(); }
+  const float* inverse_relation_table() const { return inverse_relations_.data(); }
 
-  // (|E| + |R|) * dim * 4.
-  size_t ParameterBytes() const { return (entities_.size() + relations_.size()) * sizeof(float); }
+  // (|E| + |R|) * dim * 4, plus |R| * dim * 4 with reciprocal relations.
+  size_t ParameterBytes() const {
+    return (entities_.size() + relations_.size() + inverse_relations_.size()) * sizeof(float);
+  }
 
   // Same kind, dim and bit-identical parameters.
   friend bool operator==(const Model& a, const Model& b);
@@ -159,6 +195,7 @@ class Model {
   size_t num_relations_ = 0;
   std::vector<float> entities_;   // num_entities_ x dim, row-major
   std::vector<float> relations_;  // num_relations_ x dim, row-major
+  std::vector<float> inverse_relations_;  // num_relations_ x dim when reciprocal, else empty
 };
 
 // The vector math of one triple, on raw rows of size d with the layout
@@ -196,6 +233,36 @@ void GemmTN(const float* a, const float* b, size_t m, size_t n, size_t k, float*
 // out (m x n) = A (m x k) * B (k x n).
 void GemmNN(const float* a, const float* b, size_t m, size_t n, size_t k, float* out);
 }  // namespace kernels
+
+// How a model's raw scores become probabilities, fitted on observations
+// held back from training (robocse/eval.h FitCalibration). Stored in the
+// snapshot file; the defaults are the unfitted map.
+struct Calibration {
+  // Completion queries (h, r, ?) and (?, r, t): the probability of entity e
+  // is softmax(score / temperature) over every entity of the model.
+  // Default: 1 (the training loss's own softmax).
+  float temperature = 1.0f;
+  // Relation queries (h, ?, t): softmax(score / relation_temperature) over
+  // every relation. Default: 1.
+  float relation_temperature = 1.0f;
+  // The score op: the probability that a triple holds is
+  // sigmoid(score_scale * score + score_bias) (Platt scaling). Default: 1, 0.
+  float score_scale = 1.0f;
+  float score_bias = 0.0f;
+  // Held-out queries the temperatures were fitted on; 0: unfitted.
+  uint64_t fitted_queries = 0;
+  friend bool operator==(const Calibration&, const Calibration&) = default;
+};
+
+// log sum_i exp(scores[i] / temperature), computed stably (the maximum is
+// subtracted first); -inf for n = 0. The probability of candidate i is then
+// exp(scores[i] / temperature - LogSumExp(...)). scores: size n.
+// REQUIRES: temperature > 0.
+double LogSumExp(const float* scores, size_t n, float temperature);
+// exp(score / temperature - log_normalizer), in [0, 1].
+float SoftmaxProbability(float score, float temperature, double log_normalizer);
+// sigmoid(scale * score + bias), in [0, 1].
+float PlattProbability(float score, const Calibration& c);
 
 struct ScoredId {
   uint32_t id;

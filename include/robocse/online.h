@@ -59,6 +59,7 @@
 #include <string_view>
 #include <thread>
 
+#include "robocse/eval.h"
 #include "robocse/model.h"
 #include "robocse/status.h"
 #include "robocse/train.h"
@@ -77,19 +78,31 @@ enum class ReplayWeighting : uint8_t {
 std::string_view ReplayWeightingName(ReplayWeighting w);  // "observation", "unique"
 Result<ReplayWeighting> ParseReplayWeighting(std::string_view name);
 
+// Epochs of the daemon's first pass over a store that has observations but
+// no model (no validation set to stop it early).
+inline constexpr uint32_t kInitialPassEpochs = 50;
+TrainOptions DefaultInitialPass();
+SgdOptions DefaultOnlineSgd();
+
 struct OnlineTrainerOptions {
   // The first full pass (no model yet, data in the store) and the model
   // created for it: initial.model (kind, dim, init_scale), initial.sgd,
   // initial.epochs, initial.batch_size, initial.threads (Hogwild) and
   // initial.seed are used; its validation fields are not (the daemon has
   // no validation set: the pass runs all its epochs, or stops at
-  // initial.time_limit_seconds). Default: TrainOptions defaults (ANALOGY,
-  // d = 200, 100 epochs, 1 thread).
-  TrainOptions initial;
+  // initial.time_limit_seconds). Default: the default recipe
+  // (TrainOptions defaults: ANALOGY, d = 200, reciprocal relations,
+  // 1-vs-all + N3 + relation prediction) for kInitialPassEpochs epochs,
+  // 1 thread.
+  TrainOptions initial = DefaultInitialPass();
 
-  // Hyperparameters of the online steps (learning rate, negatives, filter).
-  // Default: SgdOptions defaults (lr 0.1, 9 filtered negatives).
-  SgdOptions sgd;
+  // Hyperparameters of the online steps. Default: the default recipe's
+  // loss (SgdOptions defaults: 1-vs-all, N3 0.05, relation prediction
+  // 0.25, lr 0.1) with a sampled softmax over kAutoSampledCandidates
+  // shared candidates (every entity on graphs that small), so a step costs
+  // the same whatever the graph's size. TrainMode::kNegativeSampling is the
+  // 2019 recipe's step.
+  SgdOptions sgd = DefaultOnlineSgd();
 
   // Fresh positives per step (at most; fewer when fewer are pending).
   // Default: 256. Larger steps amortise sampling; smaller ones publish
@@ -173,6 +186,18 @@ struct OnlineTrainerOptions {
 
   // Log records read per ReadLog call. Default: 65536.
   size_t read_chunk = 65536;
+
+  // Calibration of the published probabilities (robocse/eval.h
+  // CalibrationSamples): at most this many fresh observations a second are
+  // scored before their first pass (a head, a tail and a relation query,
+  // and the triple against one corruption), the most recent 1,024 kept, and
+  // the temperatures and the score op's Platt map refitted from them every
+  // 10 s once 64 have come in; the initial pass's model and a model that
+  // has seen none keep the calibration they had (unfitted at first). A
+  // probe is a triple's first observation between entities the model
+  // already knew. Each costs two scans of the entity table. 0 turns
+  // probing off. Default: 20.
+  double calibration_probes_per_second = 20.0;
 
   // Neighbours averaged to initialise a new entity. Default: 32.
   uint32_t max_init_neighbours = 32;

@@ -158,7 +158,8 @@ struct ObserveReply {
 struct Completion {
   std::string name;
   float score = 0;                      // f(h, r, t) of the completed triple
-  float confidence = 0;                 // sigmoid(score), see schemas/query.reply.json
+  float confidence = 0;                 // sigmoid(score), kept for v1 clients
+  float probability = 0;                // P(this answer | query), see schemas/query.reply.json
 };
 
 struct QueryReply {
@@ -170,7 +171,8 @@ struct QueryReply {
 struct ScoreReply {
   uint64_t version = 0;
   std::vector<float> scores;            // one per requested triple, in order
-  std::vector<float> confidences;       // sigmoid(scores[i])
+  std::vector<float> confidences;       // sigmoid(scores[i]), kept for v1 clients
+  std::vector<float> probabilities;     // calibrated P(triple i holds), see schemas/score.reply.json
 };
 
 struct SnapshotInfo {
@@ -181,7 +183,10 @@ struct SnapshotInfo {
   uint64_t relations = 0;
   uint32_t dim = 0;
   uint64_t steps = 0;
-  std::optional<double> loss;
+  std::optional<double> loss;           // recent mean loss per update (online trainer)
+  std::optional<double> passes;         // passes over the observations trained so far
+  bool reciprocal = false;              // the model has inverse relations
+  uint64_t calibration_queries = 0;     // held-out queries its probabilities were fitted on
 };
 
 struct SnapshotsReply {

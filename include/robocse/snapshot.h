@@ -40,6 +40,13 @@ struct SnapshotMeta {
   // Must equal the model's kind and dim (checked by the Snapshot constructor).
   ModelKind kind = ModelKind::kAnalogy;
   uint32_t dim = 0;
+  // Whether the model has reciprocal relations; set from the model by the
+  // Snapshot constructor.
+  bool reciprocal = false;
+  // How raw scores become probabilities (robocse/model.h Calibration);
+  // unfitted (temperature 1, identity Platt map) unless a trainer fitted it
+  // on held-out observations.
+  Calibration calibration;
   // The hyperparameters that produced the model ("lr", "l2", "negatives",
   // "mode", ...). Informational; at most kMaxHyperparameters entries.
   std::map<std::string, HyperValue> hyperparameters;
@@ -81,8 +88,11 @@ class Snapshot {
   Model model_;
 };
 
-// The current (and only) snapshot file format version.
-inline constexpr uint32_t kSnapshotFormatVersion = 1;
+// The snapshot file format version written. Version 1 files (no inverse
+// relation table, no calibration) are still read: their models are not
+// reciprocal and their calibration is unfitted.
+inline constexpr uint32_t kSnapshotFormatVersion = 2;
+inline constexpr uint32_t kOldestSnapshotFormatVersion = 1;
 
 // The whole snapshot file as bytes (schemas/snapshot.md).
 std::string EncodeSnapshot(const Snapshot& snapshot);

@@ -7,6 +7,8 @@
 #pragma once
 
 #include <cassert>
+#include <cstdint>
+#include <functional>
 #include <optional>
 #include <string>
 #include <string_view>
@@ -100,6 +102,12 @@ class [[nodiscard]] Result {
  private:
   std::variant<T, Status> v_;
 };
+
+// Runs fn(0) .. fn(threads - 1), each on its own thread (on the calling
+// thread when threads is 1), and joins them. An exception thrown by a
+// worker never ends the process: the first one is kept, with its message,
+// and returned as Internal after the join ("<what>: a worker failed: ...").
+Status RunWorkers(uint32_t threads, const std::function<void(uint32_t)>& fn, std::string_view what);
 
 }  // namespace robocse
 

@@ -11,8 +11,12 @@
 // |v_t|^2) / 2 for the rows the triple touches. Every triple's gradient step
 // is applied at once (one "SGD update"), with AdaGrad:
 //   G += g*g;  x -= lr * g / sqrt(G + eps).
+// With reciprocal relations (ModelOptions::reciprocal) a head corruption
+// (h', r, t) is scored as f(t, r^-1, h') and the positive is stepped in both
+// directions, f(h, r, t) and f(t, r^-1, h).
 // 1-vs-all: each positive gives a tail query (h, r, ?) and a head query
-// (?, r, t) scored against every entity; softmax cross-entropy on the true
+// (?, r, t) scored against every entity (with reciprocal relations the head
+// query is the tail query (t, r^-1, ?)); softmax cross-entropy on the true
 // answer, mean over a batch, with the same L2 on the batch's rows; the whole
 // entity table gets the dense gradient of the batch. With relation_softmax
 // > 0, each positive also gives a relation query (h, ?, t) scored against
@@ -29,10 +33,12 @@
 #include <cstdint>
 #include <functional>
 #include <string>
+#include <string_view>
 #include <vector>
 
 #include "robocse/eval.h"
 #include "robocse/model.h"
+#include "robocse/snapshot.h"
 #include "robocse/status.h"
 #include "robocse/triples.h"
 
@@ -74,6 +80,8 @@ class AdaGradState {
   void Resize(const Model& model);
   float* entity(EntityId e) { return entities_.data() + size_t{e} * dim_; }
   float* relation(RelationId r) { return relations_.data() + size_t{r} * dim_; }
+  // REQUIRES: the model has reciprocal relations.
+  float* inverse_relation(RelationId r) { return inverse_relations_.data() + size_t{r} * dim_; }
   float* entity_table() { return entities_.data(); }
   size_t num_entities() const { return dim_ ? entities_.size() / dim_ : 0; }
   size_t num_relations() const { return dim_ ? relations_.size() / dim_ : 0; }
@@ -82,6 +90,7 @@ class AdaGradState {
   uint32_t dim_ = 0;
   std::vector<float> entities_;
   std::vector<float> relations_;
+  std::vector<float> inverse_relations_;  // empty unless the model is reciprocal
 };
 
 enum class TrainMode : uint8_t {
@@ -91,10 +100,26 @@ enum class TrainMode : uint8_t {
 std::string_view TrainModeName(TrainMode mode);  // "negative", "1vsall"
 Result<TrainMode> ParseTrainMode(std::string_view name);
 
+// SgdOptions::candidates: choose from the graph's size (ResolveCandidates).
+inline constexpr uint32_t kAutoCandidates = UINT32_MAX;
+// With kAutoCandidates, graphs of at most this many entities score every
+// entity; larger ones a sampled softmax over kAutoSampledCandidates.
+inline constexpr size_t kAutoFullSoftmaxEntities = 16384;
+inline constexpr uint32_t kAutoSampledCandidates = 2048;
+// SgdOptions::n3: choose from the graph's size (ResolveN3): kAutoN3Weight
+// x min(1, |E| / kAutoFullSoftmaxEntities). Small dense graphs (UMLS,
+// Kinship) learn best with almost none, large sparse ones need it.
+inline constexpr float kAutoN3 = -1.0f;
+inline constexpr float kAutoN3Weight = 0.05f;
+
 // Hyperparameters of one SGD step (shared by offline and online training).
+// The defaults are the default recipe (see TrainRecipe below): 1-vs-all,
+// N3, the relation-prediction term; the model's reciprocal relations are
+// in TrainOptions::model.
 struct SgdOptions {
-  // Loss and candidate scheme. Default: kNegativeSampling (RoboCSE).
-  TrainMode mode = TrainMode::kNegativeSampling;
+  // Loss and candidate scheme. Default: kOneVsAll (the 2019 recipe,
+  // TrainRecipe::kRoboCSE2019, uses kNegativeSampling).
+  TrainMode mode = TrainMode::kOneVsAll;
   // Negatives per positive (negative sampling). Default: 9 (RoboCSE).
   // More negatives: better ranking, proportionally slower epochs.
   uint32_t negatives = 9;
@@ -106,28 +131,38 @@ struct SgdOptions {
   bool filter_negatives = true;
   // AdaGrad base learning rate. Default: 0.1 (Liu et al. 2017).
   float learning_rate = 0.1f;
-  // L2 weight on the rows a triple touches. Default: 1e-3.
-  float l2 = 1e-3f;
+  // L2 weight on the rows a triple touches. Default: 0 (the 2019 recipe:
+  // 1e-3; with 1-vs-all, N3 takes its place).
+  float l2 = 0.0f;
   // 1-vs-all only: weight of the N3 regularizer (Lacroix et al. 2018), the
   // sum of |x|^3 over the rows each positive touches, mean over the batch.
-  // Default: 0. On the large graphs it is what keeps 1-vs-all from
+  // kAutoN3 (any negative value): chosen from the graph's size. Default:
+  // kAutoN3. On the large graphs it is what keeps 1-vs-all from
   // overfitting (0.05-0.1 with l2 = 0).
-  float n3 = 0.0f;
+  float n3 = kAutoN3;
   // 1-vs-all only: weight of a third query per positive, (h, ?, t) scored
   // against every relation (softmax cross-entropy on the true relation),
   // next to the tail and head queries of weight 1. 0 (or less): no relation
-  // query, the head and tail queries only. Default: 0.
-  float relation_softmax = 0.0f;
+  // query, the head and tail queries only. Default: 0.25.
+  float relation_softmax = 0.25f;
   // AdaGrad's epsilon in x -= lr g / sqrt(G + eps). Default: 1e-8.
   float adagrad_eps = 1e-8f;
   // 1-vs-all only: score each query against the batch's own entities and
   // this many more drawn uniformly per batch (a sampled softmax whose
   // candidates the batch shares), instead of against every entity. 0 or
-  // >= |E|: all entities. Default: 0. An epoch costs about
-  // (candidates + 2 x batch) / |E| of a full one; the batch's own entities
-  // make frequent entities frequent negatives, as in the full softmax.
-  uint32_t candidates = 0;
+  // >= |E|: all entities; kAutoCandidates: all entities up to
+  // kAutoFullSoftmaxEntities, else kAutoSampledCandidates. Default:
+  // kAutoCandidates. An epoch costs about (candidates + 2 x batch) / |E| of
+  // a full one; the batch's own entities make frequent entities frequent
+  // negatives, as in the full softmax.
+  uint32_t candidates = kAutoCandidates;
 };
+
+// The sampled candidates a 1-vs-all step over `num_entities` entities uses:
+// 0 for every entity, else the count (see SgdOptions::candidates).
+uint32_t ResolveCandidates(uint32_t candidates, size_t num_entities);
+// The N3 weight a step over `num_entities` entities uses (see SgdOptions::n3).
+float ResolveN3(float n3, size_t num_entities);
 
 // What one call to SgdStep did.
 struct StepStats {
@@ -162,11 +197,15 @@ class SgdWorker {
  private:
   void EnsureScratch(const Model& model, size_t batch);
   void Prefetch(const Triple& x, const Model& m, AdaGradState* g);
-  double UpdateTriple(const SgdOptions& o, const Triple& x, float y, Model* m, AdaGradState* g);
+  double UpdateTriple(const SgdOptions& o, const Triple& x, float y, bool inverse, Model* m,
+                      AdaGradState* g);
   StepStats StepOneVsAll(const SgdOptions& o, const Triple* positives, size_t n, Model* m,
                          AdaGradState* g);
   StepStats StepSampledSoftmax(const SgdOptions& o, const Triple* positives, size_t n, Model* m,
                                AdaGradState* g);
+  // AdaGrad on the relation table with gradient dR (|R| x d) and, with
+  // reciprocal relations, on the inverse table with dR + |R| x d.
+  void UpdateRelationTables(const SgdOptions& o, const float* dR, Model* m, AdaGradState* g);
   // The relation queries of a 1-vs-all batch: entity rows are read from
   // `rows` (row slot[e], or e when slot is nullptr) and their gradients
   // added to `drows` at the same slots; the relations' gradient is added to
@@ -207,15 +246,33 @@ struct EpochProgress {
   bool improved = false;
 };
 
+// The default recipe's model: ANALOGY, d = 200, reciprocal relations,
+// parameters drawn from N(0, 0.05^2).
+ModelOptions DefaultRecipeModel();
+
+// The defaults of TrainOptions are the default recipe (kDefault):
+// 1-vs-all with every entity as a candidate on graphs of up to
+// kAutoFullSoftmaxEntities entities and a sampled softmax above, N3 0.05,
+// reciprocal relations, the relation-prediction term (0.25), AdaGrad lr
+// 0.1, up to 1000 epochs with early stopping on validation (every 2
+// epochs, patience 4) when a validation set is given. kRoboCSE2019 is the
+// RoboCSE paper's recipe (Liu et al. 2017's settings): negative sampling
+// with 9 filtered negatives, L2 1e-3, init 0.1, no reciprocal relations,
+// 100 epochs, validation every 5 with patience 3.
+enum class TrainRecipe : uint8_t { kDefault = 0, kRoboCSE2019 = 1 };
+std::string_view TrainRecipeName(TrainRecipe recipe);  // "default", "robocse2019"
+Result<TrainRecipe> ParseTrainRecipe(std::string_view name);
+
 struct TrainOptions {
-  // Model kind, dimension and initialisation. Default: ANALOGY, d = 200.
-  ModelOptions model;
-  // The step's hyperparameters.
+  // Model kind, dimension and initialisation. Default: DefaultRecipeModel().
+  ModelOptions model = DefaultRecipeModel();
+  // The step's hyperparameters. Default: SgdOptions defaults.
   SgdOptions sgd;
-  // Passes over the training triples. Default: 100.
-  uint32_t epochs = 100;
-  // Positives per SgdStep call (and per 1-vs-all batch). Default: 256.
-  uint32_t batch_size = 256;
+  // Passes over the training triples (an upper bound when validating).
+  // Default: 1000.
+  uint32_t epochs = 1000;
+  // Positives per SgdStep call (and per 1-vs-all batch). Default: 128.
+  uint32_t batch_size = 128;
   // Hogwild worker threads. 1 is bit-identical across runs with a fixed
   // seed; more are faster and, by design, not bit-reproducible.
   // Default: 1.
@@ -223,16 +280,19 @@ struct TrainOptions {
   // Seeds the initial parameters, the shuffles and the workers. Default: 1.
   uint64_t seed = 1;
   // Evaluate filtered MRR (head + tail) on the validation triples every this
-  // many epochs (0: never); the best model seen is returned. Default: 5.
-  uint32_t eval_every = 5;
+  // many epochs (0: never); the best model seen is returned. Default: 2.
+  uint32_t eval_every = 2;
   // Stop after this many evaluations without improvement (0: never stop
-  // early). Default: 3.
-  uint32_t patience = 3;
+  // early). Default: 4.
+  uint32_t patience = 4;
   // Validation triples used for early stopping (0: all). Default: 0.
   size_t valid_max = 0;
   // Stop after this many seconds of training (0: no limit). Default: 0.
   double time_limit_seconds = 0;
 };
+
+// The options of a recipe (every other field at its TrainOptions default).
+TrainOptions RecipeOptions(TrainRecipe recipe);
 
 // OK when the options are usable, else InvalidArgument saying why.
 Status ValidateTrainOptions(const TrainOptions& options);
@@ -269,6 +329,17 @@ Result<TrainResult> TrainOfflineFrom(Model start, const std::vector<Triple>& tra
                                      const std::vector<Triple>& valid, const KnownTriples* known,
                                      size_t num_entities, size_t num_relations,
                                      const TrainOptions& options, const ProgressFn& progress = {});
+
+// Writes the settings of `options` into a snapshot's hyperparameter record
+// (the model's kind and dimension are in the snapshot itself): "mode", "lr",
+// "l2", "n3", "relation_softmax", "negatives", "candidates", "reciprocal",
+// "epochs", "batch_size", ... and, when `result` is given, "epochs_run",
+// "best_epoch" and "valid_mrr". One home for the record that `robocse
+// train`, the experiments and the online trainer write.
+void RecordTrainOptions(const TrainOptions& options, const TrainResult* result,
+                        std::map<std::string, HyperValue>* record);
+// The step's settings alone (the online trainer's steps).
+void RecordSgdOptions(const SgdOptions& sgd, std::map<std::string, HyperValue>* record);
 
 // A ProgressFn printing "epoch 3/100 loss 0.2134 1.23M upd/s 123k triples/s
 // valid_mrr 0.512* ETA 1m20s" lines to stderr.

@@ -308,6 +308,12 @@ Result<protocol::QueryReply> Client::Query(const protocol::QueryRequest& query) 
     if (!s || !AsDouble(*s, &score) || !p || !AsDouble(*p, &confidence)) return Malformed("a result's score");
     c.score = static_cast<float>(score);
     c.confidence = static_cast<float>(confidence);
+    // Daemons before calibrated probabilities did not send one.
+    if (const object* q = Field(x, "probability")) {
+      double probability = 0;
+      if (!AsDouble(*q, &probability)) return Malformed("a result's probability");
+      c.probability = static_cast<float>(probability);
+    }
     r.results.push_back(std::move(c));
   }
   return r;
@@ -319,7 +325,8 @@ Result<protocol::ScoreReply> Client::Score(const protocol::ScoreRequest& request
   const object& m = oh.get();
   protocol::ScoreReply r;
   ROBOCSE_RETURN_IF_ERROR(GetUint(m, "version", &r.version));
-  for (auto [key, out] : {std::pair{"scores", &r.scores}, std::pair{"confidences", &r.confidences}}) {
+  for (auto [key, out] : {std::pair{"scores", &r.scores}, std::pair{"confidences", &r.confidences},
+                          std::pair{"probabilities", &r.probabilities}}) {
     const object* a = Field(m, key);
     if (!a) continue;
     if (a->type != type::ARRAY) return Malformed(std::string(key) + " is not an array");
@@ -357,6 +364,11 @@ Result<protocol::SnapshotsReply> Client::Snapshots() {
       s.created_unix_ms = static_cast<int64_t>(d);
     }
     if (const object* l = Field(x, "loss"); l && AsDouble(*l, &d)) s.loss = d;
+    if (const object* p = Field(x, "passes"); p && AsDouble(*p, &d)) s.passes = d;
+    if (const object* b = Field(x, "reciprocal"); b && b->type == type::BOOLEAN) s.reciprocal = b->via.boolean;
+    if (const object* q = Field(x, "calibration_queries"); q && AsDouble(*q, &d) && d >= 0 && d < 1.8e19) {
+      s.calibration_queries = static_cast<uint64_t>(d);
+    }
     r.snapshots.push_back(s);
   }
   return r;

@@ -1,6 +1,11 @@
 #include "robocse/status.h"
 
+#include <algorithm>
 #include <array>
+#include <exception>
+#include <mutex>
+#include <thread>
+#include <vector>
 
 namespace robocse {
 namespace {
@@ -40,6 +45,33 @@ Status Status::WithContext(std::string_view context) const {
   m += ": ";
   m += message_;
   return Status(code_, std::move(m));
+}
+
+Status RunWorkers(uint32_t threads, const std::function<void(uint32_t)>& fn, std::string_view what) {
+  threads = std::max<uint32_t>(threads, 1);
+  std::string error;
+  std::mutex error_mu;
+  auto run = [&](uint32_t w) {
+    try {
+      fn(w);
+    } catch (const std::exception& e) {
+      std::lock_guard<std::mutex> l(error_mu);
+      if (error.empty()) error = e.what()[0] ? e.what() : "unknown error";
+    } catch (...) {
+      std::lock_guard<std::mutex> l(error_mu);
+      if (error.empty()) error = "unknown error";
+    }
+  };
+  if (threads == 1) {
+    run(0);
+  } else {
+    std::vector<std::thread> pool;
+    pool.reserve(threads);
+    for (uint32_t w = 0; w < threads; ++w) pool.emplace_back(run, w);
+    for (auto& t : pool) t.join();
+  }
+  if (!error.empty()) return Status::Internal(std::string(what) + ": a worker failed: " + error);
+  return Status::OK();
 }
 
 }  // namespace robocse

@@ -276,14 +276,16 @@ Result<Model> Model::Create(const ModelOptions& options, size_t num_entities,
 
 Result<Model> Model::FromTables(const ModelOptions& options, size_t num_entities,
                                 size_t num_relations, std::vector<float> entities,
-                                std::vector<float> relations) {
+                                std::vector<float> relations,
+                                std::vector<float> inverse_relations) {
   ROBOCSE_RETURN_IF_ERROR(ValidateModelOptions(options));
   if (num_entities > std::numeric_limits<uint32_t>::max() ||
       num_relations > std::numeric_limits<uint32_t>::max()) {
     return Status::InvalidArgument("a model holds at most 2^32 - 1 entities and relations");
   }
   if (entities.size() != num_entities * options.dim ||
-      relations.size() != num_relations * options.dim) {
+      relations.size() != num_relations * options.dim ||
+      inverse_relations.size() != (options.reciprocal ? num_relations * options.dim : 0)) {
     return Status::InvalidArgument("parameter tables do not match the entity/relation counts");
   }
   Model m;
@@ -293,6 +295,7 @@ Result<Model> Model::FromTables(const ModelOptions& options, size_t num_entities
   m.num_relations_ = num_relations;
   m.entities_ = std::move(entities);
   m.relations_ = std::move(relations);
+  m.inverse_relations_ = std::move(inverse_relations);
   return m;
 }
 
@@ -304,6 +307,10 @@ void Model::Resize(size_t num_entities, size_t num_relations, uint64_t seed) {
   if (num_relations > num_relations_) {
     InitRows(&relations_, num_relations_, num_relations, options_.dim, options_.init_scale, seed,
              2);
+    if (options_.reciprocal) {
+      InitRows(&inverse_relations_, num_relations_, num_relations, options_.dim,
+               options_.init_scale, seed, 3);
+    }
     num_relations_ = num_relations;
   }
 }
@@ -321,10 +328,33 @@ void Model::ScoreTails(EntityId h, RelationId r, float* out) const {
       ConstRowMajor(entities_.data(), num_entities_, options_.dim) * q;
 }
 
+float Model::ScoreHead(const Triple& x) const {
+  assert(x.h < num_entities_ && x.t < num_entities_ && x.r < num_relations_);
+  if (options_.reciprocal) {
+    return kernels::Score(entity(x.t), inverse_relation(x.r), entity(x.h), options_.dim,
+                          real_dims_);
+  }
+  return kernels::Score(entity(x.h), relation(x.r), entity(x.t), options_.dim, real_dims_);
+}
+
+void Model::HeadQueryVector(RelationId r, EntityId t, float* p) const {
+  assert(t < num_entities_ && r < num_relations_);
+  if (options_.reciprocal) {
+    kernels::TailQuery(entity(t), inverse_relation(r), options_.dim, real_dims_, p);
+  } else {
+    kernels::HeadQuery(relation(r), entity(t), options_.dim, real_dims_, p);
+  }
+}
+
+void Model::TailQueryVector(EntityId h, RelationId r, float* q) const {
+  assert(h < num_entities_ && r < num_relations_);
+  kernels::TailQuery(entity(h), relation(r), options_.dim, real_dims_, q);
+}
+
 void Model::ScoreHeads(RelationId r, EntityId t, float* out) const {
   assert(t < num_entities_ && r < num_relations_);
   Eigen::VectorXf p(options_.dim);
-  kernels::HeadQuery(relation(r), entity(t), options_.dim, real_dims_, p.data());
+  HeadQueryVector(r, t, p.data());
   VecMap(out, num_entities_).noalias() =
       ConstRowMajor(entities_.data(), num_entities_, options_.dim) * p;
 }
@@ -339,11 +369,36 @@ void Model::ScoreRelations(EntityId h, EntityId t, float* out) const {
 
 bool operator==(const Model& a, const Model& b) {
   return a.options_.kind == b.options_.kind && a.options_.dim == b.options_.dim &&
+         a.options_.reciprocal == b.options_.reciprocal &&
          a.num_entities_ == b.num_entities_ && a.num_relations_ == b.num_relations_ &&
+         (a.inverse_relations_.empty() ||
+          std::memcmp(a.inverse_relations_.data(), b.inverse_relations_.data(),
+                      a.inverse_relations_.size() * sizeof(float)) == 0) &&
          std::memcmp(a.entities_.data(), b.entities_.data(), a.entities_.size() * sizeof(float)) ==
              0 &&
          std::memcmp(a.relations_.data(), b.relations_.data(),
                      a.relations_.size() * sizeof(float)) == 0;
+}
+
+// ---- Probabilities ----
+
+double LogSumExp(const float* scores, size_t n, float temperature) {
+  if (n == 0) return -std::numeric_limits<double>::infinity();
+  Eigen::Map<const Eigen::ArrayXf> s(scores, static_cast<Eigen::Index>(n));
+  const float inv_t = 1.0f / temperature;
+  const float mx = s.maxCoeff() * inv_t;
+  const double sum = static_cast<double>((s * inv_t - mx).exp().sum());
+  return static_cast<double>(mx) + std::log(sum);
+}
+
+float SoftmaxProbability(float score, float temperature, double log_normalizer) {
+  const double p = std::exp(static_cast<double>(score) / temperature - log_normalizer);
+  return static_cast<float>(std::min(1.0, p));
+}
+
+float PlattProbability(float score, const Calibration& c) {
+  const double z = static_cast<double>(c.score_scale) * score + c.score_bias;
+  return static_cast<float>(1.0 / (1.0 + std::exp(-z)));
 }
 
 // ---- TopK ----

@@ -607,19 +607,22 @@ std::string EncodeQueryReply(std::string_view id, const QueryReply& reply) {
   w.Str("missing").Str(SlotName(reply.missing));
   w.Str("results").Array(reply.results.size());
   for (const auto& c : reply.results) {
-    w.Map(3).Str("name").Str(c.name).Str("score").Float(c.score).Str("confidence").Float(c.confidence);
+    w.Map(4).Str("name").Str(c.name).Str("score").Float(c.score).Str("confidence").Float(c.confidence);
+    w.Str("probability").Float(c.probability);
   }
   return w.Take();
 }
 
 std::string EncodeScoreReply(std::string_view id, const ScoreReply& reply) {
   Writer w;
-  w.ReplyHead(id, 3);
+  w.ReplyHead(id, 4);
   w.Str("version").Uint(reply.version);
   w.Str("scores").Array(reply.scores.size());
   for (float s : reply.scores) w.Float(s);
   w.Str("confidences").Array(reply.confidences.size());
   for (float c : reply.confidences) w.Float(c);
+  w.Str("probabilities").Array(reply.probabilities.size());
+  for (float p : reply.probabilities) w.Float(p);
   return w.Take();
 }
 
@@ -629,7 +632,7 @@ std::string EncodeSnapshotsReply(std::string_view id, const SnapshotsReply& repl
   w.Str("latest").OptUint(reply.latest);
   w.Str("snapshots").Array(reply.snapshots.size());
   for (const auto& s : reply.snapshots) {
-    w.Map(8);
+    w.Map(11);
     w.Str("version").Uint(s.version);
     w.Str("created_unix_ms").Int(s.created_unix_ms);
     w.Str("trained_through_seq").Uint(s.trained_through_seq);
@@ -638,6 +641,9 @@ std::string EncodeSnapshotsReply(std::string_view id, const SnapshotsReply& repl
     w.Str("dim").Uint(s.dim);
     w.Str("steps").Uint(s.steps);
     w.Str("loss").OptDouble(s.loss);
+    w.Str("passes").OptDouble(s.passes);
+    w.Str("reciprocal").Bool(s.reciprocal);
+    w.Str("calibration_queries").Uint(s.calibration_queries);
   }
   return w.Take();
 }

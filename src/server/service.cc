@@ -349,8 +349,15 @@ Result<protocol::QueryReply> Service::Query(const protocol::QueryRequest& q) {
   reply.missing = q.missing;
   reply.results.reserve(top.size());
   const Vocabulary& names = q.missing == Slot::kRelation ? relations : entities;
+  // Probabilities among every candidate of the snapshot, known answers
+  // included (schemas/query.reply.json).
+  const Calibration& cal = snap->meta().calibration;
+  const float temperature =
+      q.missing == Slot::kRelation ? cal.relation_temperature : cal.temperature;
+  const double log_normalizer = top.empty() ? 0.0 : LogSumExp(scores.data(), n, temperature);
   for (const ScoredId& s : top) {
-    reply.results.push_back({names.Name(s.id), s.score, protocol::Confidence(s.score)});
+    reply.results.push_back({names.Name(s.id), s.score, protocol::Confidence(s.score),
+                             SoftmaxProbability(s.score, temperature, log_normalizer)});
   }
   return reply;
 }
@@ -361,6 +368,7 @@ Result<protocol::ScoreReply> Service::Score(const protocol::ScoreRequest& req) {
   reply.version = snap->meta().version;
   reply.scores.reserve(req.triples.size());
   reply.confidences.reserve(req.triples.size());
+  reply.probabilities.reserve(req.triples.size());
   for (size_t i = 0; i < req.triples.size(); ++i) {
     const auto& t = req.triples[i];
     const std::string where = "score.triples[" + std::to_string(i) + "]";
@@ -370,6 +378,7 @@ Result<protocol::ScoreReply> Service::Score(const protocol::ScoreRequest& req) {
     const float s = snap->model().Score(Triple{h, r, tt});
     reply.scores.push_back(s);
     reply.confidences.push_back(protocol::Confidence(s));
+    reply.probabilities.push_back(PlattProbability(s, snap->meta().calibration));
   }
   return reply;
 }
@@ -389,6 +398,11 @@ Result<protocol::SnapshotsReply> Service::Snapshots(const protocol::SnapshotsReq
     if (auto it = m.hyperparameters.find("loss"); it != m.hyperparameters.end()) {
       if (const double* d = std::get_if<double>(&it->second)) info.loss = *d;
     }
+    if (auto it = m.hyperparameters.find("passes"); it != m.hyperparameters.end()) {
+      if (const double* d = std::get_if<double>(&it->second)) info.passes = *d;
+    }
+    info.reciprocal = m.reciprocal;
+    info.calibration_queries = m.calibration.fitted_queries;
     reply.snapshots.push_back(info);
   }
   return reply;

@@ -184,6 +184,33 @@ Result<DecodedMeta> ParseMeta(const char* data, size_t len) {
       ROBOCSE_ASSIGN_OR_RETURN(double s, AsNumber(v, "init_scale"));
       if (!(s >= 0.0) || !std::isfinite(s)) return Status::Corruption("init_scale is invalid");
       d.init_scale = static_cast<float>(s);
+    } else if (key == "reciprocal") {
+      if (v.type != msgpack::type::BOOLEAN) return Status::Corruption("metadata 'reciprocal' is not a bool");
+      m.reciprocal = v.via.boolean;
+    } else if (key == "calibration") {
+      if (v.type != msgpack::type::MAP) return Status::Corruption("metadata 'calibration' is not a map");
+      Calibration& c = m.calibration;
+      for (uint32_t j = 0; j < v.via.map.size; ++j) {
+        const auto& ck = v.via.map.ptr[j];
+        if (ck.key.type != msgpack::type::STR) {
+          return Status::Corruption("calibration key is not a string");
+        }
+        std::string name(ck.key.via.str.ptr, ck.key.via.str.size);
+        if (name == "fitted_queries") {
+          ROBOCSE_ASSIGN_OR_RETURN(c.fitted_queries, AsU64(ck.val, "calibration.fitted_queries"));
+          continue;
+        }
+        ROBOCSE_ASSIGN_OR_RETURN(double x, AsNumber(ck.val, "calibration"));
+        if (!std::isfinite(x)) return Status::Corruption("calibration '" + name + "' is not finite");
+        const bool temperature = name == "temperature" || name == "relation_temperature";
+        if (temperature && !(x > 0)) {
+          return Status::Corruption("calibration '" + name + "' is not positive");
+        }
+        if (name == "temperature") c.temperature = static_cast<float>(x);
+        if (name == "relation_temperature") c.relation_temperature = static_cast<float>(x);
+        if (name == "score_scale") c.score_scale = static_cast<float>(x);
+        if (name == "score_bias") c.score_bias = static_cast<float>(x);
+      }
     } else if (key == "hyperparameters") {
       if (v.type != msgpack::type::MAP) {
         return Status::Corruption("metadata 'hyperparameters' is not a map");
@@ -225,6 +252,7 @@ Snapshot::Snapshot(SnapshotMeta meta, Vocabulary entities, Vocabulary relations,
     meta_.dim = model_.dim();
     meta_.kind = model_.kind();
   }
+  meta_.reciprocal = model_.reciprocal();
   if (model_.num_entities() != entities_.size() || model_.num_relations() != relations_.size() ||
       meta_.dim != model_.dim() || meta_.kind != model_.kind()) {
     std::fprintf(stderr,
@@ -255,7 +283,7 @@ std::string EncodeSnapshot(const Snapshot& snap) {
   const Model& model = snap.model();
   msgpack::sbuffer meta;
   msgpack::packer<msgpack::sbuffer> pk(&meta);
-  pk.pack_map(10);
+  pk.pack_map(12);
   pk.pack(std::string("version"));
   pk.pack(uint64_t{m.version});
   pk.pack(std::string("created_unix_ms"));
@@ -274,6 +302,20 @@ std::string EncodeSnapshot(const Snapshot& snap) {
   pk.pack(uint64_t{m.num_entities});
   pk.pack(std::string("num_relations"));
   pk.pack(uint64_t{m.num_relations});
+  pk.pack(std::string("reciprocal"));
+  pk.pack(model.reciprocal());
+  pk.pack(std::string("calibration"));
+  pk.pack_map(5);
+  pk.pack(std::string("temperature"));
+  pk.pack_double(m.calibration.temperature);
+  pk.pack(std::string("relation_temperature"));
+  pk.pack_double(m.calibration.relation_temperature);
+  pk.pack(std::string("score_scale"));
+  pk.pack_double(m.calibration.score_scale);
+  pk.pack(std::string("score_bias"));
+  pk.pack_double(m.calibration.score_bias);
+  pk.pack(std::string("fitted_queries"));
+  pk.pack(uint64_t{m.calibration.fitted_queries});
   pk.pack(std::string("hyperparameters"));
   pk.pack_map(static_cast<uint32_t>(m.hyperparameters.size()));
   for (const auto& [k, v] : m.hyperparameters) {
@@ -292,6 +334,9 @@ std::string EncodeSnapshot(const Snapshot& snap) {
   PutVocabulary(&out, snap.relations());
   PutFloats(&out, model.entity_table(), model.num_entities() * model.dim());
   PutFloats(&out, model.relation_table(), model.num_relations() * model.dim());
+  if (model.reciprocal()) {
+    PutFloats(&out, model.inverse_relation_table(), model.num_relations() * model.dim());
+  }
   PutU32(&out, Crc32c(out.data(), out.size()));
   return out;
 }
@@ -308,12 +353,8 @@ Result<std::shared_ptr<const Snapshot>> DecodeSnapshot(std::string_view bytes) {
   if (std::memcmp(bytes.data(), kMagic, sizeof(kMagic)) != 0) {
     return Status::Corruption("not a robocse snapshot (bad magic)");
   }
-  uint32_t format = GetU32(bytes.data() + 8);
-  if (format != kSnapshotFormatVersion) {
-    return Status::InvalidArgument("unsupported snapshot format version " + std::to_string(format) +
-                                   " (this build reads " +
-                                   std::to_string(kSnapshotFormatVersion) + ")");
-  }
+  // The checksum first: an altered byte anywhere, the format version
+  // included, is corruption, not a different format.
   const size_t body_end = bytes.size() - kChecksumBytes;
   uint32_t stored = GetU32(bytes.data() + body_end);
   uint32_t actual = Crc32c(bytes.data(), body_end);
@@ -323,19 +364,29 @@ Result<std::shared_ptr<const Snapshot>> DecodeSnapshot(std::string_view bytes) {
                   stored, actual);
     return Status::Corruption(std::string(buf) + ": the file is truncated or altered");
   }
+  uint32_t format = GetU32(bytes.data() + 8);
+  if (format < kOldestSnapshotFormatVersion || format > kSnapshotFormatVersion) {
+    return Status::InvalidArgument("unsupported snapshot format version " + std::to_string(format) +
+                                   " (this build reads " +
+                                   std::to_string(kOldestSnapshotFormatVersion) + " to " +
+                                   std::to_string(kSnapshotFormatVersion) + ")");
+  }
   uint32_t meta_len = GetU32(bytes.data() + 12);
   if (meta_len > kMaxMetaBytes || meta_len > body_end - kFixedHeaderBytes) {
     return Status::Corruption("metadata length " + std::to_string(meta_len) + " is out of range");
   }
   ROBOCSE_ASSIGN_OR_RETURN(DecodedMeta dm, ParseMeta(bytes.data() + kFixedHeaderBytes, meta_len));
   SnapshotMeta& meta = dm.meta;
+  if (format == 1 && (meta.reciprocal || meta.calibration.fitted_queries != 0)) {
+    return Status::Corruption("a format 1 snapshot cannot hold reciprocal relations or a calibration");
+  }
   if (meta.num_entities > kMaxSnapshotRows || meta.num_relations > kMaxSnapshotRows) {
     return Status::TooLarge("snapshot has too many entities or relations");
   }
   size_t pos = kFixedHeaderBytes + meta_len;
   // Each name takes at least 5 bytes (length + one byte) and each row dim * 4:
   // check that the counts fit in what is left before allocating anything.
-  const uint64_t rows = meta.num_entities + meta.num_relations;
+  const uint64_t rows = meta.num_entities + meta.num_relations * (meta.reciprocal ? 2 : 1);
   const uint64_t param_bytes = rows * meta.dim * sizeof(float);
   if (rows * 5 + param_bytes > body_end - pos) {
     return Status::Corruption("snapshot truncated: " + std::to_string(meta.num_entities) +
@@ -357,18 +408,24 @@ Result<std::shared_ptr<const Snapshot>> DecodeSnapshot(std::string_view bytes) {
   GetFloats(bytes.data() + pos, et.size(), et.data());
   pos += et.size() * sizeof(float);
   GetFloats(bytes.data() + pos, rt.size(), rt.data());
+  pos += rt.size() * sizeof(float);
+  std::vector<float> it(meta.reciprocal ? rt.size() : 0);
+  GetFloats(bytes.data() + pos, it.size(), it.data());
   for (float x : et) {
     if (!std::isfinite(x)) return Status::Corruption("entity parameters hold a non-finite value");
   }
-  for (float x : rt) {
-    if (!std::isfinite(x)) return Status::Corruption("relation parameters hold a non-finite value");
+  for (const auto* table : {&rt, &it}) {
+    for (float x : *table) {
+      if (!std::isfinite(x)) return Status::Corruption("relation parameters hold a non-finite value");
+    }
   }
   ModelOptions options;
   options.kind = meta.kind;
   options.dim = meta.dim;
   options.init_scale = dm.init_scale;
+  options.reciprocal = meta.reciprocal;
   auto model = Model::FromTables(options, meta.num_entities, meta.num_relations, std::move(et),
-                                 std::move(rt));
+                                 std::move(rt), std::move(it));
   if (!model.ok()) return Status::InvalidArgument(model.status().message());
   return std::shared_ptr<const Snapshot>(std::make_shared<Snapshot>(
       std::move(meta), std::move(entities), std::move(relations), std::move(model).value()));

@@ -47,6 +47,76 @@ std::string Rate(double x) {
 
 }  // namespace
 
+ModelOptions DefaultRecipeModel() {
+  ModelOptions m;
+  m.kind = ModelKind::kAnalogy;
+  m.dim = 200;
+  m.init_scale = 0.05f;
+  m.reciprocal = true;
+  return m;
+}
+
+std::string_view TrainRecipeName(TrainRecipe recipe) {
+  return recipe == TrainRecipe::kRoboCSE2019 ? "robocse2019" : "default";
+}
+
+Result<TrainRecipe> ParseTrainRecipe(std::string_view name) {
+  if (name == "default") return TrainRecipe::kDefault;
+  if (name == "robocse2019") return TrainRecipe::kRoboCSE2019;
+  return Status::InvalidArgument("unknown recipe '" + std::string(name) +
+                                 "' (expected default or robocse2019)");
+}
+
+TrainOptions RecipeOptions(TrainRecipe recipe) {
+  TrainOptions o;
+  if (recipe == TrainRecipe::kRoboCSE2019) {
+    o.model = ModelOptions{};
+    o.model.init_scale = 0.1f;
+    o.model.reciprocal = false;
+    o.sgd.mode = TrainMode::kNegativeSampling;
+    o.sgd.negatives = 9;
+    o.sgd.l2 = 1e-3f;
+    o.sgd.n3 = 0;
+    o.sgd.relation_softmax = 0;
+    o.sgd.candidates = 0;
+    o.epochs = 100;
+    o.eval_every = 5;
+    o.patience = 3;
+  }
+  return o;
+}
+
+void RecordSgdOptions(const SgdOptions& o, std::map<std::string, HyperValue>* record) {
+  auto& hp = *record;
+  hp["mode"] = std::string(TrainModeName(o.mode));
+  hp["lr"] = o.learning_rate;
+  hp["l2"] = o.l2;
+  hp["n3"] = o.n3 < 0 ? -1.0 : o.n3;  // -1: chosen from the graph's size
+  hp["relation_softmax"] = o.relation_softmax;
+  hp["negatives"] = static_cast<double>(o.negatives);
+  hp["corrupt_relations"] = o.corrupt_relations ? 1.0 : 0.0;
+  hp["filter_negatives"] = o.filter_negatives ? 1.0 : 0.0;
+  // -1: chosen from the graph's size.
+  hp["candidates"] = o.candidates == kAutoCandidates ? -1.0 : static_cast<double>(o.candidates);
+}
+
+void RecordTrainOptions(const TrainOptions& o, const TrainResult* result,
+                        std::map<std::string, HyperValue>* record) {
+  RecordSgdOptions(o.sgd, record);
+  auto& hp = *record;
+  hp["reciprocal"] = o.model.reciprocal ? 1.0 : 0.0;
+  hp["epochs"] = static_cast<double>(o.epochs);
+  hp["batch_size"] = static_cast<double>(o.batch_size);
+  hp["threads"] = static_cast<double>(o.threads);
+  hp["seed"] = static_cast<double>(o.seed);
+  hp["init_scale"] = o.model.init_scale;
+  if (result) {
+    hp["epochs_run"] = static_cast<double>(result->epochs_run);
+    hp["best_epoch"] = static_cast<double>(result->best_epoch);
+    if (result->best_valid_mrr >= 0) hp["valid_mrr"] = result->best_valid_mrr;
+  }
+}
+
 Status ValidateTrainOptions(const TrainOptions& o) {
   ROBOCSE_RETURN_IF_ERROR(ValidateModelOptions(o.model));
   if (o.epochs == 0) return Status::InvalidArgument("epochs must be >= 1");
@@ -61,8 +131,8 @@ Status ValidateTrainOptions(const TrainOptions& o) {
   if (!(o.sgd.relation_softmax >= 0) || !std::isfinite(o.sgd.relation_softmax)) {
     return Status::InvalidArgument("relation_softmax must be finite and >= 0");
   }
-  if (!(o.sgd.n3 >= 0) || !std::isfinite(o.sgd.n3)) {
-    return Status::InvalidArgument("n3 must be finite and >= 0");
+  if (!std::isfinite(o.sgd.n3)) {
+    return Status::InvalidArgument("n3 must be finite (negative: chosen from the graph's size)");
   }
   if (!(o.sgd.adagrad_eps > 0)) return Status::InvalidArgument("adagrad_eps must be > 0");
   if (o.sgd.negatives > 1000) return Status::InvalidArgument("negatives must be <= 1000");

@@ -101,6 +101,19 @@ Result<ReplayWeighting> ParseReplayWeighting(std::string_view name) {
                                  "' (expected observation or unique)");
 }
 
+TrainOptions DefaultInitialPass() {
+  TrainOptions o;
+  o.epochs = kInitialPassEpochs;
+  o.eval_every = 0;
+  return o;
+}
+
+SgdOptions DefaultOnlineSgd() {
+  SgdOptions o;
+  o.candidates = kAutoSampledCandidates;
+  return o;
+}
+
 Status ValidateOnlineTrainerOptions(const OnlineTrainerOptions& o) {
   ROBOCSE_RETURN_IF_ERROR(ValidateTrainOptions(o.initial).WithContext("initial pass"));
   TrainOptions online = o.initial;
@@ -119,6 +132,9 @@ Status ValidateOnlineTrainerOptions(const OnlineTrainerOptions& o) {
     return Status::InvalidArgument("publish_every_seconds must be >= 0");
   }
   if (o.nice < 0 || o.nice > 19) return Status::InvalidArgument("nice must be in 0..19");
+  if (!(o.calibration_probes_per_second >= 0) || !std::isfinite(o.calibration_probes_per_second)) {
+    return Status::InvalidArgument("calibration_probes_per_second must be finite and >= 0");
+  }
   if (!(o.cpu_share > 0) || !(o.cpu_share <= 1)) {
     return Status::InvalidArgument("cpu_share must be in (0, 1]");
   }
@@ -127,12 +143,22 @@ Status ValidateOnlineTrainerOptions(const OnlineTrainerOptions& o) {
   return Status::OK();
 }
 
+// Prequential calibration: the probes kept, the fewest that give a fit,
+// and how often it is refitted.
+constexpr size_t kCalibrationWindow = 1024;
+constexpr uint64_t kMinCalibrationProbes = 64;
+constexpr double kCalibrationRefitSeconds = 10.0;
+
 // ---- State: everything the training thread owns ----
 
 struct OnlineTrainer::State {
   struct Pending {
     Seq seq;
     Triple x;
+    // A held-out probe for the calibration: the triple's first observation,
+    // between entities the model already knew (so not shaped by the new
+    // rows' initialisation).
+    bool probe = false;
   };
   struct Owed {
     Triple x;
@@ -178,12 +204,23 @@ struct OnlineTrainer::State {
   uint64_t resize_count = 0;
   uint64_t consolidated = 0;  // replay-only positives since the last fresh observation
   uint64_t base_training_steps = 0;  // carried from the resumed snapshot
+  double base_passes = 0;            // likewise (its "passes")
+  double initial_epochs_run = 0;     // epochs of this process's initial pass
   uint64_t updates_total = 0;        // this process, initial pass included
   bool changed = false;
   bool changed_since_data = false;  // an online step ran since the model was prepared
   uint64_t steps_since_publish = 0;
   Clock::time_point last_publish = Clock::now();
   uint64_t next_version = 0;
+
+  // Prequential calibration (online.h): fresh observations scored before
+  // their first pass.
+  CalibrationSamples calibration_samples{kCalibrationWindow};
+  Calibration calibration;
+  size_t probes_at_fit = 0;
+  uint64_t probes = 0;
+  std::vector<float> probe_scores;
+  Clock::time_point last_probe{}, last_fit{};
 
   // Rate window.
   Clock::time_point window_start = Clock::now();
@@ -267,7 +304,7 @@ struct OnlineTrainer::State {
       if (!entity_trained[x.t] && x.t != x.h) fresh[x.t].push_back(x);
     }
     if (fresh.empty()) return;
-    const uint32_t d = model.dim(), rd = model.real_dims();
+    const uint32_t d = model.dim();
     std::vector<float> acc(d), dir(d), q(d);
     double mean_norm = -1;
     uint64_t from_neighbours = 0;
@@ -287,9 +324,9 @@ struct OnlineTrainer::State {
         const EntityId partner = as_head ? x.t : x.h;
         if (partner != e && entity_trained[partner]) {
           if (as_head) {
-            kernels::HeadQuery(model.relation(x.r), model.entity(partner), d, rd, q.data());
+            model.HeadQueryVector(x.r, partner, q.data());
           } else {
-            kernels::TailQuery(model.entity(partner), model.relation(x.r), d, rd, q.data());
+            model.TailQueryVector(partner, x.r, q.data());
           }
           const float norm = std::sqrt(kernels::Dot(q.data(), q.data(), d));
           if (norm > 0) {
@@ -339,6 +376,12 @@ struct OnlineTrainer::State {
     trained_through = std::min<Seq>(snap.meta().trained_through_seq, last);
     next_read = trained_through + 1;
     base_training_steps = snap.meta().training_steps;
+    if (auto it = snap.meta().hyperparameters.find("passes"); it != snap.meta().hyperparameters.end()) {
+      if (const double* p = std::get_if<double>(&it->second); p && std::isfinite(*p) && *p >= 0) {
+        base_passes = *p;
+      }
+    }
+    calibration = snap.meta().calibration;
     next_version = snap.meta().version + 1;
     // Rows follow the store's ids; a snapshot row is carried over by name.
     entities = store->Entities();
@@ -355,7 +398,11 @@ struct OnlineTrainer::State {
     }
     for (size_t i = 0; i < relations.size(); ++i) {
       auto id = snap.relations().Find(relations.Name(static_cast<uint32_t>(i)));
-      if (id) std::copy_n(sm.relation(*id), d, model.relation(static_cast<RelationId>(i)));
+      if (!id) continue;
+      std::copy_n(sm.relation(*id), d, model.relation(static_cast<RelationId>(i)));
+      if (sm.reciprocal()) {
+        std::copy_n(sm.inverse_relation(*id), d, model.inverse_relation(static_cast<RelationId>(i)));
+      }
     }
     adagrad.Resize(model);
     auto fill = [&](const char* key, float* x, size_t n) {
@@ -370,6 +417,9 @@ struct OnlineTrainer::State {
     fill("adagrad_entity_mean", adagrad.entity_table(), adagrad.num_entities() * d);
     if (adagrad.num_relations() > 0) {
       fill("adagrad_relation_mean", adagrad.relation(0), adagrad.num_relations() * d);
+      if (model.reciprocal()) {
+        fill("adagrad_relation_mean", adagrad.inverse_relation(0), adagrad.num_relations() * d);
+      }
     }
     // The neighbour index covers the history the snapshot was trained on.
     ROBOCSE_RETURN_IF_ERROR(ScanLog(1, trained_through, nullptr));
@@ -453,6 +503,7 @@ struct OnlineTrainer::State {
         total.updates += s.updates;
       }
       updates += total.updates;
+      ++initial_epochs_run;
       last_loss = total.updates ? total.loss / static_cast<double>(total.updates) : 0;
       if (!std::isfinite(last_loss)) {
         return Status::Internal("initial training pass diverged (loss is not finite)");
@@ -519,9 +570,11 @@ struct OnlineTrainer::State {
     }
     batch.clear();
     for (const auto& rec : records) {
-      index.Add(rec.triple);
-      backlog.push_back({rec.seq, rec.triple});
-      batch.push_back(rec.triple);
+      const Triple& x = rec.triple;
+      const bool probe = entity_trained[x.h] && entity_trained[x.t] && store->Count(x) == 1;
+      index.Add(x);
+      backlog.push_back({rec.seq, x, probe});
+      batch.push_back(x);
     }
     InitNewEntities(batch);
     next_read = records.back().seq + 1;
@@ -565,11 +618,22 @@ struct OnlineTrainer::State {
     batch.clear();
     size_t first = 0;
     Seq first_through = 0;
+    const Triple* probe = nullptr;
+    Triple probe_triple;
     while (!backlog.empty() && batch.size() < opt.batch_size) {
+      if (backlog.front().probe && probe == nullptr) {
+        probe_triple = backlog.front().x;
+        probe = &probe_triple;
+      }
       batch.push_back(backlog.front().x);
       first_through = backlog.front().seq;
       backlog.pop_front();
       ++first;
+    }
+    if (probe && opt.calibration_probes_per_second > 0 &&
+        Seconds(last_probe, start) >= 1.0 / opt.calibration_probes_per_second) {
+      last_probe = start;
+      Probe(*probe);
     }
     if (!catch_up) {
       while (!pool.empty() && batch.size() < opt.batch_size) {
@@ -667,19 +731,68 @@ struct OnlineTrainer::State {
     return Status::OK();
   }
 
+  // Scores a fresh observation the model has not trained on yet: its head
+  // and tail queries, its relation query, it and one corruption of it.
+  void Probe(const Triple& x) {
+    const size_t ne = model.num_entities(), nr = model.num_relations();
+    auto top = [&](size_t n) {
+      uint32_t best = 0;
+      for (size_t i = 1; i < n; ++i) {
+        if (probe_scores[i] > probe_scores[best]) best = static_cast<uint32_t>(i);
+      }
+      return best;
+    };
+    probe_scores.resize(ne);
+    model.ScoreTails(x.h, x.r, probe_scores.data());
+    uint32_t t = top(ne);
+    calibration_samples.AddEntityQuery(&probe_scores, probe_scores[t], store->IsKnown({x.h, x.r, t}));
+    probe_scores.resize(ne);
+    model.ScoreHeads(x.r, x.t, probe_scores.data());
+    t = top(ne);
+    calibration_samples.AddEntityQuery(&probe_scores, probe_scores[t], store->IsKnown({t, x.r, x.t}));
+    probe_scores.resize(nr);
+    model.ScoreRelations(x.h, x.t, probe_scores.data());
+    t = top(nr);
+    calibration_samples.AddRelationQuery(&probe_scores, probe_scores[t], store->IsKnown({x.h, t, x.t}));
+    calibration_samples.AddTriple(model.Score(x), true);
+    Triple neg = x;
+    (rng.Next() & 1 ? neg.h : neg.t) = rng.Uniform(static_cast<uint32_t>(ne));
+    if (!store->IsKnown(neg)) calibration_samples.AddTriple(model.Score(neg), false);
+    ++probes;
+  }
+
+  // Refits the calibration when enough new probes came in (at most every
+  // kCalibrationRefitSeconds).
+  void MaybeRefitCalibration() {
+    if (probes < kMinCalibrationProbes || probes == probes_at_fit) return;
+    const auto now = Clock::now();
+    if (probes_at_fit > 0 && Seconds(last_fit, now) < kCalibrationRefitSeconds) return;
+    calibration = calibration_samples.Fit(calibration);
+    probes_at_fit = probes;
+    last_fit = now;
+  }
+
   std::shared_ptr<const Snapshot> BuildSnapshot() {
     SnapshotMeta meta;
     meta.version = next_version;
     meta.created_unix_ms = NowUnixMs();
     meta.trained_through_seq = trained_through;
     meta.training_steps = base_training_steps + updates_total;
+    MaybeRefitCalibration();
+    meta.calibration = calibration;
     auto& hp = meta.hyperparameters;
     hp["trainer"] = std::string("online");
-    hp["mode"] = std::string(TrainModeName(opt.sgd.mode));
-    hp["lr"] = opt.sgd.learning_rate;
-    hp["l2"] = opt.sgd.l2;
-    hp["negatives"] = static_cast<double>(opt.sgd.negatives);
-    hp["filter_negatives"] = opt.sgd.filter_negatives ? 1.0 : 0.0;
+    {
+      std::lock_guard<std::mutex> l(stats_mu);
+      if (stats.steps > 0) hp["loss"] = stats.loss;
+      // Passes over the observations: the initial pass's epochs, then every
+      // online positive (fresh or replayed) as a fraction of the history.
+      const double history = static_cast<double>(std::max<Seq>(trained_through, 1));
+      hp["passes"] = base_passes + initial_epochs_run +
+                     static_cast<double>(stats.fresh_positives + stats.replay_positives) / history;
+    }
+    RecordSgdOptions(opt.sgd, &hp);
+    hp["reciprocal"] = model.reciprocal() ? 1.0 : 0.0;
     hp["batch_size"] = static_cast<double>(opt.batch_size);
     hp["replay_ratio"] = opt.replay_ratio;
     hp["replay_weighting"] = std::string(ReplayWeightingName(opt.replay_weighting));

@@ -108,6 +108,7 @@ void AdaGradState::Resize(const Model& model) {
   dim_ = model.dim();
   entities_.resize(model.num_entities() * dim_, 0.0f);
   relations_.resize(model.num_relations() * dim_, 0.0f);
+  if (model.reciprocal()) inverse_relations_.resize(model.num_relations() * dim_, 0.0f);
 }
 
 void SgdWorker::EnsureScratch(const Model& model, size_t batch) {
@@ -123,7 +124,7 @@ void SgdWorker::EnsureScratch(const Model& model, size_t batch) {
     if (queries_.size() < q * d) queries_.resize(q * d);
     if (dqueries_.size() < q * d) dqueries_.resize(q * d);
     if (scores_.size() < q * model.num_entities()) scores_.resize(q * model.num_entities());
-    const size_t dense = (model.num_entities() + model.num_relations()) * d;
+    const size_t dense = (model.num_entities() + 2 * model.num_relations()) * d;
     if (dentities_.size() < dense) dentities_.resize(dense);
   }
 }
@@ -143,14 +144,18 @@ void SgdWorker::Prefetch(const Triple& x, const Model& m, AdaGradState* g) {
   PrefetchRow(g->entity(x.t), d);
 }
 
-double SgdWorker::UpdateTriple(const SgdOptions& o, const Triple& x, float y, Model* m,
-                               AdaGradState* g) {
+double SgdWorker::UpdateTriple(const SgdOptions& o, const Triple& x, float y, bool inverse,
+                               Model* m, AdaGradState* g) {
   static const SigmoidTables& tables = Tables();
   const uint32_t d = m->dim(), rd = m->real_dims();
   // Hogwild: these rows may be written by other workers at the same time.
-  float* h = m->entity(x.h);
-  float* r = m->relation(x.r);
-  float* t = m->entity(x.t);
+  // The inverse direction scores f(t, r^-1, h): the same math with the
+  // entities swapped and the inverse relation's row.
+  const EntityId head = inverse ? x.t : x.h, tail = inverse ? x.h : x.t;
+  float* h = m->entity(head);
+  float* r = inverse ? m->inverse_relation(x.r) : m->relation(x.r);
+  float* gr = inverse ? g->inverse_relation(x.r) : g->relation(x.r);
+  float* t = m->entity(tail);
   kernels::HeadQuery(r, t, d, rd, dh_.data());      // df/dh
   kernels::TailQuery(h, r, d, rd, dt_.data());      // df/dt
   kernels::RelationQuery(h, t, d, rd, dr_.data());  // df/dr
@@ -158,12 +163,11 @@ double SgdWorker::UpdateTriple(const SgdOptions& o, const Triple& x, float y, Mo
   const float z = y * f;
   // d(-log sigma(z))/df = -y sigma(-z).
   const float scale = -y * Sigmoid(tables, -z);
-  kernels::AdaGradUpdate(h, g->entity(x.h), dh_.data(), scale, o.l2, o.learning_rate,
+  kernels::AdaGradUpdate(h, g->entity(head), dh_.data(), scale, o.l2, o.learning_rate,
                          o.adagrad_eps, d);
-  kernels::AdaGradUpdate(t, g->entity(x.t), dt_.data(), scale, o.l2, o.learning_rate,
+  kernels::AdaGradUpdate(t, g->entity(tail), dt_.data(), scale, o.l2, o.learning_rate,
                          o.adagrad_eps, d);
-  kernels::AdaGradUpdate(r, g->relation(x.r), dr_.data(), scale, o.l2, o.learning_rate,
-                         o.adagrad_eps, d);
+  kernels::AdaGradUpdate(r, gr, dr_.data(), scale, o.l2, o.learning_rate, o.adagrad_eps, d);
   return -static_cast<double>(LogSigmoid(tables, z));
 }
 
@@ -198,10 +202,23 @@ Triple SgdWorker::SampleNegative(const SgdOptions& o, const TripleFilter* known,
   return neg;  // every corruption is known: the last draw
 }
 
+uint32_t ResolveCandidates(uint32_t candidates, size_t num_entities) {
+  if (candidates == kAutoCandidates) {
+    candidates = num_entities <= kAutoFullSoftmaxEntities ? 0 : kAutoSampledCandidates;
+  }
+  return candidates >= num_entities ? 0 : candidates;
+}
+
+float ResolveN3(float n3, size_t num_entities) {
+  if (n3 >= 0) return n3;
+  return kAutoN3Weight *
+         static_cast<float>(std::min(1.0, static_cast<double>(num_entities) / kAutoFullSoftmaxEntities));
+}
+
 StepStats SgdWorker::Step(const SgdOptions& o, const TripleFilter* known, const Triple* positives,
                           size_t n, Model* m, AdaGradState* g) {
   if (o.mode == TrainMode::kOneVsAll) {
-    if (o.candidates > 0 && o.candidates < m->num_entities()) {
+    if (ResolveCandidates(o.candidates, m->num_entities()) > 0) {
       EnsureScratch(*m, 0);
       return StepSampledSoftmax(o, positives, n, m, g);
     }
@@ -213,6 +230,7 @@ StepStats SgdWorker::Step(const SgdOptions& o, const TripleFilter* known, const 
   const uint32_t ne = static_cast<uint32_t>(m->num_entities());
   const uint32_t nr = static_cast<uint32_t>(m->num_relations());
   const bool filter = o.filter_negatives && known != nullptr;
+  const bool reciprocal = m->reciprocal();
   group_.resize(size_t{o.negatives} + 1);
   for (size_t i = 0; i < n; ++i) {
     const Triple& pos = positives[i];
@@ -224,7 +242,15 @@ StepStats SgdWorker::Step(const SgdOptions& o, const TripleFilter* known, const 
       // The next triple's new rows are likely out of cache: fetch them while
       // this one computes.
       if (k + 1 < group_.size()) Prefetch(group_[k + 1], *m, g);
-      stats.loss += UpdateTriple(o, group_[k], k == 0 ? 1.0f : -1.0f, m, g);
+      const Triple& x = group_[k];
+      if (k == 0 && reciprocal) {
+        stats.loss += UpdateTriple(o, x, 1.0f, /*inverse=*/true, m, g);
+        ++stats.updates;
+      }
+      // A corrupted head is a wrong answer of the head query, which the
+      // inverse relation answers.
+      const bool inverse = reciprocal && k > 0 && x.h != pos.h;
+      stats.loss += UpdateTriple(o, x, k == 0 ? 1.0f : -1.0f, inverse, m, g);
     }
     stats.updates += 1 + o.negatives;
     ++stats.positives;
@@ -271,11 +297,14 @@ StepStats SgdWorker::StepOneVsAll(const SgdOptions& o, const Triple* positives, 
   float* dQ = dqueries_.data();
   float* dE = dentities_.data();
   float* dR = dE + ne * d;
-  // Rows 0..n-1: tail queries q = v_h^T W_r; rows n..2n-1: head queries W_r v_t.
+  float* dRinv = dR + nr * d;  // the inverse relations' gradient (reciprocal only)
+  const bool reciprocal = m->reciprocal();
+  // Rows 0..n-1: tail queries q = v_h^T W_r; rows n..2n-1: head queries
+  // W_r v_t (reciprocal: v_t^T W_{r^-1}).
   for (size_t i = 0; i < n; ++i) {
     const Triple& x = positives[i];
-    kernels::TailQuery(m->entity(x.h), m->relation(x.r), d, rd, Q + i * d);
-    kernels::HeadQuery(m->relation(x.r), m->entity(x.t), d, rd, Q + (n + i) * d);
+    m->TailQueryVector(x.h, x.r, Q + i * d);
+    m->HeadQueryVector(x.r, x.t, Q + (n + i) * d);
   }
   kernels::GemmNT(Q, m->entity_table(), q, ne, d, S);
   // Softmax cross-entropy per query, mean over the batch: S becomes dL/dS.
@@ -286,20 +315,29 @@ StepStats SgdWorker::StepOneVsAll(const SgdOptions& o, const Triple* positives, 
   }
   kernels::GemmTN(S, Q, ne, d, q, dE);                 // dL/dE through the candidates
   kernels::GemmNN(S, m->entity_table(), q, d, ne, dQ);  // dL/dQ
-  std::fill(dR, dR + nr * d, 0.0f);
-  const float l2 = o.l2 * inv_q, n3 = o.n3 * inv_q;
+  std::fill(dR, dR + (reciprocal ? 2 : 1) * nr * d, 0.0f);
+  const float l2 = o.l2 * inv_q, n3 = ResolveN3(o.n3, ne) * inv_q;
   for (size_t i = 0; i < n; ++i) {
     const Triple& x = positives[i];
     const float* h = m->entity(x.h);
     const float* r = m->relation(x.r);
     const float* t = m->entity(x.t);
     kernels::TailQueryBackward(h, r, dQ + i * d, d, rd, dE + size_t{x.h} * d, dR + size_t{x.r} * d);
-    kernels::HeadQueryBackward(r, t, dQ + (n + i) * d, d, rd, dR + size_t{x.r} * d,
-                               dE + size_t{x.t} * d);
     // The regularizers on the rows this positive touches (twice: one per query).
     AddRegularizerGradient(h, d, l2, n3, dE + size_t{x.h} * d);
     AddRegularizerGradient(t, d, l2, n3, dE + size_t{x.t} * d);
-    AddRegularizerGradient(r, d, l2, n3, dR + size_t{x.r} * d);
+    if (reciprocal) {
+      const float* ri = m->inverse_relation(x.r);
+      kernels::TailQueryBackward(t, ri, dQ + (n + i) * d, d, rd, dE + size_t{x.t} * d,
+                                 dRinv + size_t{x.r} * d);
+      // One query each: the relation and its inverse get half the weight.
+      AddRegularizerGradient(r, d, l2 / 2, n3 / 2, dR + size_t{x.r} * d);
+      AddRegularizerGradient(ri, d, l2 / 2, n3 / 2, dRinv + size_t{x.r} * d);
+    } else {
+      kernels::HeadQueryBackward(r, t, dQ + (n + i) * d, d, rd, dR + size_t{x.r} * d,
+                                 dE + size_t{x.t} * d);
+      AddRegularizerGradient(r, d, l2, n3, dR + size_t{x.r} * d);
+    }
   }
   if (o.relation_softmax > 0 && nr > 0) {
     stats.loss += RelationQueries(o, positives, n, *m, m->entity_table(), nullptr, inv_q, dE, dR);
@@ -307,15 +345,24 @@ StepStats SgdWorker::StepOneVsAll(const SgdOptions& o, const Triple* positives, 
   // Hogwild: the dense update races with other workers' updates.
   kernels::AdaGradUpdate(m->entity_table(), g->entity_table(), dE, 1.0f, 0.0f, o.learning_rate,
                          o.adagrad_eps, ne * d);
-  if (nr > 0) {
-    kernels::AdaGradUpdate(m->relation_table(), g->relation(0), dR, 1.0f, 0.0f, o.learning_rate,
-                           o.adagrad_eps, nr * d);
-  }
+  UpdateRelationTables(o, dR, m, g);
   stats.updates = q;
   stats.positives = n;
   return stats;
 }
 
+void SgdWorker::UpdateRelationTables(const SgdOptions& o, const float* dR, Model* m,
+                                     AdaGradState* g) {
+  const size_t nr = m->num_relations(), d = m->dim();
+  if (nr == 0) return;
+  // Hogwild: the dense updates race with other workers' updates.
+  kernels::AdaGradUpdate(m->relation_table(), g->relation(0), dR, 1.0f, 0.0f, o.learning_rate,
+                         o.adagrad_eps, nr * d);
+  if (m->reciprocal()) {
+    kernels::AdaGradUpdate(m->inverse_relation_table(), g->inverse_relation(0), dR + nr * d, 1.0f,
+                           0.0f, o.learning_rate, o.adagrad_eps, nr * d);
+  }
+}
 
 double SgdWorker::RelationQueries(const SgdOptions& o, const Triple* positives, size_t n,
                                   const Model& m, const float* rows, const uint32_t* slot,
@@ -380,13 +427,15 @@ StepStats SgdWorker::StepSampledSoftmax(const SgdOptions& o, const Triple* posit
     add(positives[i].h);
     add(positives[i].t);
   }
-  for (uint32_t k = 0; k < o.candidates; ++k) add(rng_.Uniform(static_cast<uint32_t>(ne)));
+  const uint32_t sampled = ResolveCandidates(o.candidates, ne);
+  for (uint32_t k = 0; k < sampled; ++k) add(rng_.Uniform(static_cast<uint32_t>(ne)));
   const size_t c = candidates_.size(), q = 2 * n;
   if (candidate_rows_.size() < 2 * c * d) candidate_rows_.resize(2 * c * d);
   if (queries_.size() < q * d) queries_.resize(q * d);
   if (dqueries_.size() < q * d) dqueries_.resize(q * d);
   if (scores_.size() < q * c) scores_.resize(q * c);
-  if (dentities_.size() < nr * d) dentities_.resize(nr * d);
+  const bool reciprocal = m->reciprocal();
+  if (dentities_.size() < 2 * nr * d) dentities_.resize(2 * nr * d);
   float* C = candidate_rows_.data();
   float* dC = C + c * d;
   float* Q = queries_.data();
@@ -394,10 +443,11 @@ StepStats SgdWorker::StepSampledSoftmax(const SgdOptions& o, const Triple* posit
   float* dQ = dqueries_.data();
   float* dR = dentities_.data();
   for (size_t j = 0; j < c; ++j) std::copy_n(m->entity(candidates_[j]), d, C + j * d);
+  float* dRinv = dR + nr * d;
   for (size_t i = 0; i < n; ++i) {
     const Triple& x = positives[i];
-    kernels::TailQuery(m->entity(x.h), m->relation(x.r), d, rd, Q + i * d);
-    kernels::HeadQuery(m->relation(x.r), m->entity(x.t), d, rd, Q + (n + i) * d);
+    m->TailQueryVector(x.h, x.r, Q + i * d);
+    m->HeadQueryVector(x.r, x.t, Q + (n + i) * d);
   }
   kernels::GemmNT(Q, C, q, c, d, S);
   const float inv_q = 1.0f / static_cast<float>(q);
@@ -407,8 +457,8 @@ StepStats SgdWorker::StepSampledSoftmax(const SgdOptions& o, const Triple* posit
   }
   kernels::GemmTN(S, Q, c, d, q, dC);  // dL/dC
   kernels::GemmNN(S, C, q, d, c, dQ);  // dL/dQ
-  std::fill(dR, dR + nr * d, 0.0f);
-  const float l2 = o.l2 * inv_q, n3 = o.n3 * inv_q;
+  std::fill(dR, dR + (reciprocal ? 2 : 1) * nr * d, 0.0f);
+  const float l2 = o.l2 * inv_q, n3 = ResolveN3(o.n3, ne) * inv_q;
   for (size_t i = 0; i < n; ++i) {
     const Triple& x = positives[i];
     float* dh = dC + size_t{slot_of_[x.h]} * d;
@@ -418,10 +468,18 @@ StepStats SgdWorker::StepSampledSoftmax(const SgdOptions& o, const Triple* posit
     const float* t = C + size_t{slot_of_[x.t]} * d;
     const float* r = m->relation(x.r);
     kernels::TailQueryBackward(h, r, dQ + i * d, d, rd, dh, dr);
-    kernels::HeadQueryBackward(r, t, dQ + (n + i) * d, d, rd, dr, dt);
     AddRegularizerGradient(h, d, l2, n3, dh);
     AddRegularizerGradient(t, d, l2, n3, dt);
-    AddRegularizerGradient(r, d, l2, n3, dr);
+    if (reciprocal) {
+      const float* ri = m->inverse_relation(x.r);
+      float* dri = dRinv + size_t{x.r} * d;
+      kernels::TailQueryBackward(t, ri, dQ + (n + i) * d, d, rd, dt, dri);
+      AddRegularizerGradient(r, d, l2 / 2, n3 / 2, dr);
+      AddRegularizerGradient(ri, d, l2 / 2, n3 / 2, dri);
+    } else {
+      kernels::HeadQueryBackward(r, t, dQ + (n + i) * d, d, rd, dr, dt);
+      AddRegularizerGradient(r, d, l2, n3, dr);
+    }
   }
   if (o.relation_softmax > 0 && nr > 0) {
     stats.loss += RelationQueries(o, positives, n, *m, C, slot_of_.data(), inv_q, dC, dR);
@@ -433,10 +491,7 @@ StepStats SgdWorker::StepSampledSoftmax(const SgdOptions& o, const Triple* posit
                            o.adagrad_eps, d);
     slot_of_[e] = kNoSlot;
   }
-  if (nr > 0) {
-    kernels::AdaGradUpdate(m->relation_table(), g->relation(0), dR, 1.0f, 0.0f, o.learning_rate,
-                           o.adagrad_eps, nr * d);
-  }
+  UpdateRelationTables(o, dR, m, g);
   stats.updates = q;
   stats.positives = n;
   return stats;

@@ -1,4 +1,7 @@
 #include <catch2/catch.hpp>
+#include <algorithm>
+#include <cmath>
+#include <vector>
 #include <nlohmann/json.hpp>
 
 #include "robocse/eval.h"
@@ -99,4 +102,32 @@ TEST_CASE("filtered ranking on a hand-made graph", "[eval]") {
   CHECK(j["skipped"] == 5);
   CHECK(j["overall"]["mrr"].get<double>() == Approx(rep.overall.mrr()));
   CHECK(RankingReportText(rep, {"r0", "r1"}, 5).find("5 skipped") != std::string::npos);
+}
+
+TEST_CASE("calibration: the fitted temperature recovers the one the answers were drawn with", "[eval]") {
+  // Queries whose top answer is true with exactly its softmax(score / T*)
+  // probability: the fit must find T* again, and the Platt map of triples
+  // drawn with sigmoid(2 s - 1) its a = 2, b = -1.
+  for (float truth : {0.5f, 2.0f}) {
+    CalibrationSamples samples(4000);
+    Rng rng(3);
+    for (int q = 0; q < 4000; ++q) {
+      std::vector<float> s(50);
+      for (float& x : s) x = 3.0f * rng.Normal();
+      const float top = *std::max_element(s.begin(), s.end());
+      const double p = SoftmaxProbability(top, truth, LogSumExp(s.data(), s.size(), truth));
+      samples.AddEntityQuery(&s, top, rng.UniformFloat() < p);
+      const float t = 2.0f * rng.Normal();
+      samples.AddTriple(t, rng.UniformFloat() < 1 / (1 + std::exp(-(2 * t - 1))));
+    }
+    const Calibration c = samples.Fit();
+    CHECK(c.temperature == Approx(truth).epsilon(0.15));
+    CHECK(c.fitted_queries == 4000);
+    if (truth == 2.0f) {
+      CHECK(c.score_scale == Approx(2.0).epsilon(0.15));
+      CHECK(c.score_bias == Approx(-1.0).margin(0.15));
+    }
+  }
+  // Without evidence the calibration stays unfitted.
+  CHECK(CalibrationSamples().Fit() == Calibration{});
 }

@@ -51,7 +51,7 @@ class EchoHandler : public Handler {
     reply.version = r.version.value_or(1);
     reply.missing = r.missing;
     for (const auto* name : {&r.h, &r.r, &r.t}) {
-      if (*name && reply.results.size() < r.k) reply.results.push_back({**name, 1.5f, Confidence(1.5f)});
+      if (*name && reply.results.size() < r.k) reply.results.push_back({**name, 1.5f, Confidence(1.5f), 0.5f});
     }
     return reply;
   }

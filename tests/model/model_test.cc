@@ -319,3 +319,91 @@ TEST_CASE("rng is reproducible", "[model]") {
   CHECK(std::abs(sum / 10000) < 0.05);
   CHECK(sq / 10000 == Approx(1.0).margin(0.05));
 }
+
+TEST_CASE("reciprocal relations: a head query is the inverse relation's tail query", "[model]") {
+  for (ModelKind kind : kKinds) {
+    ModelOptions o;
+    o.kind = kind;
+    o.dim = 8;
+    o.init_scale = 0.5f;
+    o.reciprocal = true;
+    auto created = Model::Create(o, 9, 3, 7);
+    REQUIRE(created.ok());
+    const Model& m = *created;
+    REQUIRE(m.reciprocal());
+    std::vector<float> heads(9), tails(9);
+    for (RelationId r = 0; r < 3; ++r) {
+      // The inverse row is its own parameters, not the forward one.
+      CHECK(!std::equal(m.relation(r), m.relation(r) + 8, m.inverse_relation(r)));
+      for (EntityId t = 0; t < 9; ++t) {
+        m.ScoreHeads(r, t, heads.data());
+        // (t, r^-1, ?) scored with the inverse row as a plain tail query.
+        ModelOptions plain = o;
+        plain.reciprocal = false;
+        std::vector<float> e(m.entity_table(), m.entity_table() + 9 * 8);
+        std::vector<float> inv(m.inverse_relation_table(), m.inverse_relation_table() + 3 * 8);
+        auto as_tail = Model::FromTables(plain, 9, 3, e, inv);
+        REQUIRE(as_tail.ok());
+        as_tail->ScoreTails(t, r, tails.data());
+        for (EntityId h = 0; h < 9; ++h) {
+          CHECK(heads[h] == Approx(tails[h]).margin(1e-5));
+          CHECK(m.ScoreHead({h, r, t}) == Approx(heads[h]).margin(1e-5));
+          CHECK(m.ScoreHead({h, r, t}) == Approx(kernels::Score(m.entity(t), m.inverse_relation(r),
+                                                                m.entity(h), 8, m.real_dims()))
+                                              .margin(1e-6));
+        }
+      }
+    }
+    // Tail queries and Score use the forward relation, as without reciprocal relations.
+    for (EntityId h = 0; h < 9; ++h) {
+      m.ScoreTails(h, 1, tails.data());
+      for (EntityId t = 0; t < 9; ++t) CHECK(tails[t] == Approx(m.Score({h, 1, t})).margin(1e-5));
+    }
+  }
+}
+
+TEST_CASE("reciprocal relations grow, compare and count their parameters", "[model]") {
+  ModelOptions o;
+  o.dim = 4;
+  o.reciprocal = true;
+  auto a = Model::Create(o, 3, 2, 1);
+  REQUIRE(a.ok());
+  CHECK(a->ParameterBytes() == (3 + 2 + 2) * 4 * sizeof(float));
+  Model grown = *a;
+  grown.Resize(5, 4, 9);
+  CHECK(grown.num_relations() == 4);
+  for (RelationId r = 0; r < 2; ++r) {
+    CHECK(std::equal(a->inverse_relation(r), a->inverse_relation(r) + 4, grown.inverse_relation(r)));
+  }
+  CHECK(std::any_of(grown.inverse_relation(3), grown.inverse_relation(3) + 4, [](float x) { return x != 0; }));
+  Model b = *a;
+  CHECK(b == *a);
+  b.inverse_relation(1)[2] += 1.0f;
+  CHECK(!(b == *a));
+  // A reciprocal model needs its inverse table.
+  std::vector<float> e(12), r(8);
+  CHECK(!Model::FromTables(o, 3, 2, e, r).ok());
+  CHECK(Model::FromTables(o, 3, 2, e, r, std::vector<float>(8)).ok());
+}
+
+TEST_CASE("probabilities of every candidate sum to 1 and follow the temperature", "[model]") {
+  std::vector<float> s = {2.0f, -1.0f, 0.5f, 3.5f, -7.0f};
+  for (float t : {0.25f, 1.0f, 3.0f}) {
+    const double lse = LogSumExp(s.data(), s.size(), t);
+    double sum = 0;
+    for (float x : s) sum += SoftmaxProbability(x, t, lse);
+    CHECK(sum == Approx(1.0).epsilon(1e-6));
+  }
+  // A lower temperature sharpens: the best candidate's probability grows.
+  CHECK(SoftmaxProbability(3.5f, 0.5f, LogSumExp(s.data(), s.size(), 0.5f)) >
+        SoftmaxProbability(3.5f, 2.0f, LogSumExp(s.data(), s.size(), 2.0f)));
+  // Large scores do not overflow.
+  std::vector<float> big = {1000.0f, 999.0f};
+  const double lse = LogSumExp(big.data(), 2, 1.0f);
+  CHECK(SoftmaxProbability(1000.0f, 1.0f, lse) == Approx(1 / (1 + std::exp(-1.0))));
+  Calibration c;
+  c.score_scale = 2;
+  c.score_bias = -1;
+  CHECK(PlattProbability(0.5f, c) == Approx(0.5f));
+  CHECK(PlattProbability(3.0f, c) == Approx(1 / (1 + std::exp(-5.0))));
+}

@@ -437,7 +437,7 @@ TEST_CASE("replies encode every documented field") {
     QueryReply q;
     q.version = 4;
     q.missing = Slot::kHead;
-    q.results = {{"mug", 2.5f, Confidence(2.5f)}, {"cup", -1.0f, Confidence(-1.0f)}};
+    q.results = {{"mug", 2.5f, Confidence(2.5f), 0.875f}, {"cup", -1.0f, Confidence(-1.0f), 0.0625f}};
     auto oh = Parse(EncodeQueryReply({}, q));
     const auto& o = oh.get();
     CHECK(Get(o, "id") == nullptr);

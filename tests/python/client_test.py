@@ -70,6 +70,18 @@ class ClientAgainstDaemon(unittest.TestCase):
         self.assertEqual(len(q.results), 3)
         self.assertTrue(all(0.0 <= x.confidence <= 1.0 for x in q.results))
         self.assertGreaterEqual(q.results[0].score, q.results[-1].score)
+        # Probabilities are among every candidate: over all of them they sum
+        # to 1, and they follow the ranking (schemas/query.reply.json).
+        for slots in ({"h": "mug", "r": "atLocation"}, {"r": "atLocation", "t": "kitchen"},
+                      {"h": "mug", "t": "kitchen"}):
+            full = c.query(k=1000, version=q.version, **slots).results
+            self.assertAlmostEqual(sum(x.probability for x in full), 1.0, places=4)
+            probs = [x.probability for x in full]
+            self.assertEqual(probs, sorted(probs, reverse=True))
+        # The raw call carries the score op's calibrated probabilities.
+        raw = c.call("score", triples=[["mug", "atLocation", "kitchen"]], version=q.version)
+        self.assertEqual(len(raw["probabilities"]), 1)
+        self.assertTrue(0.0 <= raw["probabilities"][0] <= 1.0)
         version, scores = c.score([("mug", "atLocation", "kitchen")], version=q.version)
         self.assertEqual(version, q.version)
         self.assertEqual(len(scores), 1)

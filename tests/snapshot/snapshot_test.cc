@@ -6,7 +6,9 @@
 #include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <msgpack.hpp>
 #include <thread>
+#include <vector>
 
 #include "robocse/snapshot.h"
 #include "snapshot/crc32c.h"
@@ -109,11 +111,20 @@ TEST_CASE("bad magic, format version and forged sizes are refused", "[snapshot]"
   CHECK(d.status().message().find("magic") != std::string::npos);
 
   std::string version = bytes;
-  version[8] = 2;
+  version[8] = 3;
   Rechecksum(&version);
   d = DecodeSnapshot(version);
   CHECK(d.status().code() == StatusCode::kInvalidArgument);
-  CHECK(d.status().message().find("format version 2") != std::string::npos);
+  CHECK(d.status().message().find("format version 3") != std::string::npos);
+
+  // One bit flipped in the version field is an altered file: the checksum
+  // is checked before any field is interpreted.
+  for (int bit = 0; bit < 32; ++bit) {
+    std::string flipped = bytes;
+    flipped[8 + bit / 8] = static_cast<char>(flipped[8 + bit / 8] ^ (1 << (bit % 8)));
+    d = DecodeSnapshot(flipped);
+    CHECK(d.status().code() == StatusCode::kCorruption);
+  }
 
   // A metadata length pointing past the end, with a valid checksum.
   std::string meta_len = bytes;
@@ -209,4 +220,107 @@ TEST_CASE("the registry retains the last versions", "[snapshot]") {
   writer.join();
   CHECK(shared.Latest()->meta().version == 199);
   CHECK(shared.List().size() == 3);
+}
+
+namespace {
+
+// A format 1 file as the previous writers made it (schemas/snapshot.md,
+// version 1): no reciprocal flag, no calibration, two parameter tables.
+std::string EncodeFormat1(const Snapshot& snap) {
+  auto u32 = [](std::string* out, uint32_t v) {
+    for (int i = 0; i < 4; ++i) out->push_back(static_cast<char>((v >> (8 * i)) & 0xff));
+  };
+  const Model& m = snap.model();
+  msgpack::sbuffer meta;
+  msgpack::packer<msgpack::sbuffer> pk(&meta);
+  pk.pack_map(8);
+  pk.pack(std::string("version"));
+  pk.pack(uint64_t{snap.meta().version});
+  pk.pack(std::string("created_unix_ms"));
+  pk.pack(int64_t{snap.meta().created_unix_ms});
+  pk.pack(std::string("kind"));
+  pk.pack(uint64_t{static_cast<uint8_t>(m.kind())});
+  pk.pack(std::string("dim"));
+  pk.pack(uint64_t{m.dim()});
+  pk.pack(std::string("init_scale"));
+  pk.pack_double(m.options().init_scale);
+  pk.pack(std::string("trained_through_seq"));
+  pk.pack(uint64_t{snap.meta().trained_through_seq});
+  pk.pack(std::string("num_entities"));
+  pk.pack(uint64_t{m.num_entities()});
+  pk.pack(std::string("num_relations"));
+  pk.pack(uint64_t{m.num_relations()});
+  std::string out = "RBCSESNP";
+  u32(&out, 1);
+  u32(&out, static_cast<uint32_t>(meta.size()));
+  out.append(meta.data(), meta.size());
+  for (const auto* v : {&snap.entities(), &snap.relations()}) {
+    for (const auto& n : v->names()) {
+      u32(&out, static_cast<uint32_t>(n.size()));
+      out += n;
+    }
+  }
+  out.append(reinterpret_cast<const char*>(m.entity_table()), m.num_entities() * m.dim() * 4);
+  out.append(reinterpret_cast<const char*>(m.relation_table()), m.num_relations() * m.dim() * 4);
+  u32(&out, Crc32c(out.data(), out.size()));
+  return out;
+}
+
+}  // namespace
+
+TEST_CASE("a format 1 snapshot file still loads and answers as before", "[snapshot]") {
+  auto old = MakeSnapshot(5);
+  const std::string v1 = EncodeFormat1(*old);
+  auto d = DecodeSnapshot(v1);
+  REQUIRE(d.ok());
+  const Snapshot& s = **d;
+  CHECK(s.meta().version == 5);
+  CHECK(!s.model().reciprocal());
+  CHECK(!s.meta().reciprocal);
+  // What it lacks: no inverse relations, an unfitted calibration.
+  CHECK(s.meta().calibration == Calibration{});
+  CHECK(s.model() == old->model());
+  std::vector<float> a(4), b(4);
+  for (RelationId r = 0; r < 2; ++r) {
+    for (EntityId t = 0; t < 4; ++t) {
+      s.model().ScoreHeads(r, t, a.data());
+      old->model().ScoreHeads(r, t, b.data());
+      CHECK(a == b);
+      for (EntityId h = 0; h < 4; ++h) CHECK(s.model().ScoreHead({h, r, t}) == old->model().Score({h, r, t}));
+    }
+  }
+  // Written again, it is a current-format file that decodes to the same model.
+  auto again = DecodeSnapshot(EncodeSnapshot(s));
+  REQUIRE(again.ok());
+  CHECK((*again)->model() == old->model());
+}
+
+TEST_CASE("a reciprocal model and its calibration round-trip", "[snapshot]") {
+  Vocabulary e, r;
+  for (const char* n : {"mug", "kitchen", "cup"}) e.Add(n);
+  for (const char* n : {"atLocation", "hasMaterial"}) r.Add(n);
+  ModelOptions o;
+  o.dim = 8;
+  o.reciprocal = true;
+  auto m = Model::Create(o, e.size(), r.size(), 5);
+  REQUIRE(m.ok());
+  SnapshotMeta meta;
+  meta.version = 9;
+  meta.calibration.temperature = 0.75f;
+  meta.calibration.relation_temperature = 1.5f;
+  meta.calibration.score_scale = 0.5f;
+  meta.calibration.score_bias = -1.25f;
+  meta.calibration.fitted_queries = 42;
+  Snapshot snap(meta, e, r, std::move(m).value());
+  CHECK(snap.meta().reciprocal);
+  const std::string bytes = EncodeSnapshot(snap);
+  auto d = DecodeSnapshot(bytes);
+  REQUIRE(d.ok());
+  CHECK((*d)->model().reciprocal());
+  CHECK((*d)->model() == snap.model());
+  CHECK((*d)->meta().calibration == meta.calibration);
+  // The inverse table is part of the checked body: cutting it is refused.
+  std::string cut = bytes.substr(0, bytes.size() - 4 - 8 * 4);
+  Rechecksum(&cut);
+  CHECK(DecodeSnapshot(cut).status().code() == StatusCode::kCorruption);
 }

@@ -104,6 +104,14 @@ struct Published {
   }
 };
 
+// SGD updates per positive: two queries with 1-vs-all, the positive and
+// its negatives with negative sampling (and the positive's inverse
+// direction with reciprocal relations).
+uint64_t UpdatesPerPositive(const SgdOptions& o, bool reciprocal) {
+  if (o.mode == TrainMode::kOneVsAll) return 2;
+  return 1 + o.negatives + (reciprocal ? 1 : 0);
+}
+
 OnlineTrainerOptions SmallOptions() {
   OnlineTrainerOptions o;
   o.initial.model.dim = 32;
@@ -139,7 +147,8 @@ TEST_CASE("online: first start with data and no model trains a full pass before 
   REQUIRE(trainer.RunUntilCaughtUp().ok());
   const OnlineStats st = trainer.Stats();
   CHECK(st.initial_pass_done);
-  CHECK(st.initial_pass_updates == uint64_t{o.initial.epochs} * train.size() * (1 + o.sgd.negatives));
+  CHECK(st.initial_pass_updates ==
+        uint64_t{o.initial.epochs} * train.size() * UpdatesPerPositive(o.initial.sgd, o.initial.model.reciprocal));
   CHECK(st.steps == 0);  // nothing arrived after the pass
   REQUIRE(pub.calls == 1);
   auto snap = pub.Latest();
@@ -338,7 +347,8 @@ TEST_CASE("online: replay mix follows the ratio and the weighting", "[online]") 
         CHECK(st.consolidation_positives >= o.idle_epochs * history);
         CHECK(st.consolidation_positives < o.idle_epochs * history + 4 * o.batch_size * (1 + ratio));
       }
-      CHECK(st.sgd_updates == (st.fresh_positives + st.replay_positives) * (1 + o.sgd.negatives));
+      CHECK(st.sgd_updates == (st.fresh_positives + st.replay_positives) *
+                                 UpdatesPerPositive(o.sgd, o.initial.model.reciprocal));
     }
   }
 }

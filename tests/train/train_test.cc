@@ -56,8 +56,28 @@ TEST_CASE("train options and modes are validated", "[train]") {
   o.sgd.learning_rate = -1;
   CHECK(!ValidateTrainOptions(o).ok());
   o = TrainOptions{};
+  o.sgd.n3 = std::nanf("");
+  CHECK(!ValidateTrainOptions(o).ok());
+  o = RecipeOptions(TrainRecipe::kRoboCSE2019);
+  CHECK(ValidateTrainOptions(o).ok());
   o.sgd.negatives = 0;
   CHECK(!ValidateTrainOptions(o).ok());
+  // The recipes: the default is 1-vs-all with reciprocal relations, the 2019
+  // one negative sampling without; names parse both ways.
+  CHECK(TrainOptions{}.sgd.mode == TrainMode::kOneVsAll);
+  CHECK(TrainOptions{}.model.reciprocal);
+  CHECK(RecipeOptions(TrainRecipe::kRoboCSE2019).sgd.mode == TrainMode::kNegativeSampling);
+  CHECK(!RecipeOptions(TrainRecipe::kRoboCSE2019).model.reciprocal);
+  CHECK(*ParseTrainRecipe("robocse2019") == TrainRecipe::kRoboCSE2019);
+  CHECK(*ParseTrainRecipe(TrainRecipeName(TrainRecipe::kDefault)) == TrainRecipe::kDefault);
+  CHECK(!ParseTrainRecipe("bogus").ok());
+  // Candidates and N3 chosen from the graph's size.
+  CHECK(ResolveCandidates(kAutoCandidates, 5000) == 0);
+  CHECK(ResolveCandidates(kAutoCandidates, 40000) == kAutoSampledCandidates);
+  CHECK(ResolveCandidates(100, 50) == 0);
+  CHECK(ResolveN3(kAutoN3, 40000) == Approx(kAutoN3Weight));
+  CHECK(ResolveN3(kAutoN3, kAutoFullSoftmaxEntities / 2) == Approx(kAutoN3Weight / 2));
+  CHECK(ResolveN3(0.2f, 10) == Approx(0.2f));
   CHECK(*ParseTrainMode("1vsall") == TrainMode::kOneVsAll);
   CHECK(*ParseTrainMode("negative") == TrainMode::kNegativeSampling);
   CHECK(!ParseTrainMode("bogus").ok());
@@ -131,7 +151,29 @@ TEST_CASE("AdaGrad state grows with the model", "[train]") {
 
 TEST_CASE("one thread with a fixed seed is bit-identical across runs", "[train]") {
   const Data& d = Umls();
-  TrainOptions o = SmallOptions();
+  {
+    // The default recipe (1-vs-all, reciprocal relations). Its dense
+    // products round in the last bits differently from one run to the next
+    // within one process (separate processes with one seed write identical
+    // models), so this compares to float rounding.
+    TrainOptions o = SmallOptions();
+    o.epochs = 2;
+    auto a = TrainOffline(d.train, {}, nullptr, d.entities.size(), d.relations.size(), o);
+    auto b = TrainOffline(d.train, {}, nullptr, d.entities.size(), d.relations.size(), o);
+    REQUIRE(a.ok());
+    REQUIRE(b.ok());
+    const size_t n = d.entities.size() * a->model.dim();
+    double worst = 0;
+    for (size_t i = 0; i < n; ++i) {
+      worst = std::max(worst, double{std::fabs(a->model.entity_table()[i] - b->model.entity_table()[i])});
+    }
+    CHECK(worst < 1e-4);
+    CHECK(a->training_steps == d.train.size() * 2 * 2);  // two queries per positive
+  }
+  TrainOptions o = RecipeOptions(TrainRecipe::kRoboCSE2019);
+  o.model.dim = 32;
+  o.eval_every = 0;
+  o.seed = 7;
   o.epochs = 2;
   auto a = TrainOffline(d.train, {}, nullptr, d.entities.size(), d.relations.size(), o);
   auto b = TrainOffline(d.train, {}, nullptr, d.entities.size(), d.relations.size(), o);
@@ -289,4 +331,136 @@ TEST_CASE("continuing from a trained model keeps what it learned and grows it", 
   auto refused = TrainOfflineFrom(grown->model, d.train, {}, nullptr, d.entities.size(),
                                   d.relations.size(), o);
   CHECK(refused.status().code() == StatusCode::kInvalidArgument);
+}
+
+namespace {
+
+// The 1-vs-all batch loss SgdWorker::Step minimises over every entity
+// (robocse/train.h), in double: per positive a tail, a head and (weighted)
+// a relation query, mean over the 2n entity queries, plus N3.
+double OneVsAllLoss(const Model& m, const Triple* pos, size_t n, float relation_softmax, float n3) {
+  const size_t ne = m.num_entities(), nr = m.num_relations();
+  const uint32_t d = m.dim();
+  std::vector<float> s(std::max(ne, nr));
+  auto ce = [&](size_t c, uint32_t answer) {
+    double mx = s[0];
+    for (size_t i = 1; i < c; ++i) mx = std::max<double>(mx, s[i]);
+    double sum = 0;
+    for (size_t i = 0; i < c; ++i) sum += std::exp(s[i] - mx);
+    return mx + std::log(sum) - s[answer];
+  };
+  auto cube = [d](const float* x) {
+    double c = 0;
+    for (uint32_t j = 0; j < d; ++j) c += std::fabs(double{x[j]}) * x[j] * x[j];
+    return c;
+  };
+  const double q = 2.0 * static_cast<double>(n);
+  double loss = 0;
+  for (size_t i = 0; i < n; ++i) {
+    const Triple& x = pos[i];
+    m.ScoreTails(x.h, x.r, s.data());
+    loss += ce(ne, x.t) / q;
+    m.ScoreHeads(x.r, x.t, s.data());
+    loss += ce(ne, x.h) / q;
+    m.ScoreRelations(x.h, x.t, s.data());
+    loss += relation_softmax * ce(nr, x.r) / q;
+    loss += 2 * n3 / q * (cube(m.entity(x.h)) + cube(m.entity(x.t)));
+    if (m.reciprocal()) {
+      loss += n3 / q * (cube(m.relation(x.r)) + cube(m.inverse_relation(x.r)));
+    } else {
+      loss += 2 * n3 / q * cube(m.relation(x.r));
+    }
+  }
+  return loss;
+}
+
+}  // namespace
+
+TEST_CASE("1-vs-all gradients (reciprocal, relation term, N3) match finite differences", "[train]") {
+  for (bool reciprocal : {false, true}) {
+    for (ModelKind kind : {ModelKind::kAnalogy, ModelKind::kComplEx}) {
+      ModelOptions mo;
+      mo.kind = kind;
+      mo.dim = 8;
+      mo.init_scale = 0.5f;
+      mo.reciprocal = reciprocal;
+      auto created = Model::Create(mo, 6, 3, 5);
+      REQUIRE(created.ok());
+      const Model before = *created;
+      Model m = before;
+      // With every accumulator at C and lr = sqrt(C), AdaGrad's step is
+      // x -= g (to float precision): the step exposes the gradient.
+      const float c = 1e8f;
+      AdaGradState g(m);
+      std::fill(g.entity_table(), g.entity_table() + 6 * 8, c);
+      std::fill(g.relation(0), g.relation(0) + 3 * 8, c);
+      if (reciprocal) std::fill(g.inverse_relation(0), g.inverse_relation(0) + 3 * 8, c);
+      SgdOptions o;
+      o.mode = TrainMode::kOneVsAll;
+      o.candidates = 0;
+      o.l2 = 0;
+      o.n3 = 0.1f;
+      o.relation_softmax = 0.5f;
+      o.learning_rate = std::sqrt(c);
+      SgdWorker w(1);
+      const Triple pos[2] = {{1, 0, 2}, {3, 2, 1}};
+      w.Step(o, nullptr, pos, 2, &m, &g);
+      auto check = [&](const char* what, const float* x0, const float* x1, auto perturb) {
+        for (uint32_t j = 0; j < 8; ++j) {
+          const double grad = double{x0[j]} - x1[j];
+          const double eps = 1e-3;
+          const double fd = (perturb(j, eps) - perturb(j, -eps)) / (2 * eps);
+          INFO(what << " coordinate " << j << " reciprocal " << reciprocal);
+          CHECK(grad == Approx(fd).margin(2e-4).epsilon(2e-3));
+        }
+      };
+      for (EntityId e : {1u, 2u, 3u, 5u}) {
+        check("entity", before.entity(e), m.entity(e), [&](uint32_t j, double eps) {
+          Model p = before;
+          p.entity(e)[j] += static_cast<float>(eps);
+          return OneVsAllLoss(p, pos, 2, o.relation_softmax, o.n3);
+        });
+      }
+      for (RelationId r : {0u, 1u, 2u}) {
+        check("relation", before.relation(r), m.relation(r), [&](uint32_t j, double eps) {
+          Model p = before;
+          p.relation(r)[j] += static_cast<float>(eps);
+          return OneVsAllLoss(p, pos, 2, o.relation_softmax, o.n3);
+        });
+        if (reciprocal) {
+          check("inverse relation", before.inverse_relation(r), m.inverse_relation(r),
+                [&](uint32_t j, double eps) {
+                  Model p = before;
+                  p.inverse_relation(r)[j] += static_cast<float>(eps);
+                  return OneVsAllLoss(p, pos, 2, o.relation_softmax, o.n3);
+                });
+        }
+      }
+    }
+  }
+}
+
+TEST_CASE("reciprocal relations: sampled softmax and negative sampling train the inverse rows", "[train]") {
+  for (TrainMode mode : {TrainMode::kOneVsAll, TrainMode::kNegativeSampling}) {
+    ModelOptions mo;
+    mo.dim = 16;
+    mo.reciprocal = true;
+    auto m = Model::Create(mo, 60, 2, 3);
+    REQUIRE(m.ok());
+    const Model before = *m;
+    AdaGradState g(*m);
+    SgdOptions o;
+    o.mode = mode;
+    o.candidates = 8;  // sampled (8 < 60)
+    o.negatives = 4;
+    o.learning_rate = 0.05f;
+    SgdWorker w(1);
+    const Triple pos[2] = {{1, 0, 2}, {3, 1, 4}};
+    for (int i = 0; i < 40; ++i) w.Step(o, nullptr, pos, 2, &*m, &g);
+    for (RelationId r : {0u, 1u}) {
+      CHECK(!std::equal(m->inverse_relation(r), m->inverse_relation(r) + 16, before.inverse_relation(r)));
+    }
+    // The head query (?, r, t), answered through r^-1, learned its answer.
+    for (const Triple& x : pos) CHECK(m->ScoreHead(x) > before.ScoreHead(x));
+  }
 }

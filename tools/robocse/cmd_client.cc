@@ -258,10 +258,10 @@ Command query("query", "Rank completions of a triple with one slot '?': e.g. 'mu
     if (!r.ok()) return Fail("query", r.status());
     std::printf("%s %s %s   (snapshot v%llu)\n", q.h ? q.h->c_str() : "?", q.r ? q.r->c_str() : "?",
                 q.t ? q.t->c_str() : "?", static_cast<unsigned long long>(r->version));
-    std::printf("%4s  %-32s %10s %10s\n", "rank", "name", "score", "confidence");
+    std::printf("%4s  %-32s %10s %11s\n", "rank", "name", "score", "probability");
     int rank = 0;
     for (const auto& x : r->results) {
-      std::printf("%4d  %-32s %10.3f %10.3f\n", ++rank, x.name.c_str(), x.score, x.confidence);
+      std::printf("%4d  %-32s %10.3f %11.3f\n", ++rank, x.name.c_str(), x.score, x.probability);
     }
     if (r->results.empty()) std::printf("(no completions)\n");
     return kExitOk;
@@ -297,13 +297,13 @@ Command score("score", "Score whole triples: HEAD RELATION TAIL [...]", [](CLI::
     }
     auto r = client->Score(req);
     if (!r.ok()) return Fail("score", r.status());
-    std::printf("snapshot v%llu\n%-48s %10s %10s\n", static_cast<unsigned long long>(r->version), "triple", "score",
-                "confidence");
+    std::printf("snapshot v%llu\n%-48s %10s %11s\n", static_cast<unsigned long long>(r->version), "triple", "score",
+                "probability");
     for (size_t i = 0; i < t->size(); ++i) {
       const auto& x = (*t)[i];
       std::string name = x.h + " " + x.r + " " + x.t;
-      std::printf("%-48s %10.3f %10.3f\n", name.c_str(), i < r->scores.size() ? r->scores[i] : NAN,
-                  i < r->confidences.size() ? r->confidences[i] : NAN);
+      std::printf("%-48s %10.3f %11.3f\n", name.c_str(), i < r->scores.size() ? r->scores[i] : NAN,
+                  i < r->probabilities.size() ? r->probabilities[i] : NAN);
     }
     return kExitOk;
   };

@@ -1,5 +1,7 @@
 // `robocse eval`: filtered ranking metrics of a model file on test triples.
 #include <cstdio>
+#include <fstream>
+#include <nlohmann/json.hpp>
 #include <memory>
 #include <string>
 #include <vector>
@@ -18,8 +20,39 @@ struct EvalArgs {
   std::vector<std::string> known;
   bool json = false;
   bool no_relations = false;
+  bool calibration = false;
+  std::string calibration_json;
   uint32_t threads = 1;
 };
+
+// The calibration figures as JSON: {"queries", "temperature", "ece",
+// "mean_probability", "accuracy", "bins": [{"lo","hi","count",
+// "mean_probability","accuracy"}], "filtered": {the same}}.
+nlohmann::json CalibrationJson(const CalibrationReport& r, const Calibration& c) {
+  auto bins = [](const std::vector<CalibrationBin>& b) {
+    nlohmann::json out = nlohmann::json::array();
+    for (size_t i = 0; i < b.size(); ++i) {
+      out.push_back({{"lo", static_cast<double>(i) / b.size()},
+                     {"hi", static_cast<double>(i + 1) / b.size()},
+                     {"count", b[i].count},
+                     {"mean_probability", b[i].mean_probability},
+                     {"accuracy", b[i].accuracy}});
+    }
+    return out;
+  };
+  return {{"queries", r.queries},
+          {"temperature", c.temperature},
+          {"fitted_queries", c.fitted_queries},
+          {"ece", r.ece},
+          {"mean_probability", r.mean_probability},
+          {"accuracy", r.accuracy},
+          {"bins", bins(r.bins)},
+          {"filtered",
+           {{"ece", r.filtered_ece},
+            {"mean_probability", r.filtered_mean_probability},
+            {"accuracy", r.filtered_accuracy},
+            {"bins", bins(r.filtered_bins)}}}};
+}
 
 int Fail(const Status& s) {
   std::fprintf(stderr, "robocse eval: %s\n", s.ToString().c_str());
@@ -42,6 +75,39 @@ int RunEval(const EvalArgs& a) {
     if (!k.ok()) return Fail(k.status());
     known.Add(k->triples);
     known_skipped += k->skipped;
+  }
+  if (a.calibration) {
+    const Calibration& c = s.meta().calibration;
+    auto report = EvaluateCalibration(s.model(), c, test->triples, known, a.threads);
+    if (!report.ok()) return Fail(report.status());
+    const CalibrationReport& r = *report;
+    const nlohmann::json j = CalibrationJson(r, c);
+    if (!a.calibration_json.empty()) {
+      std::ofstream f(a.calibration_json);
+      f << j.dump(2) << "\n";
+      if (!f) return Fail(Status::IOError("cannot write " + a.calibration_json));
+    }
+    if (a.json) {
+      std::printf("%s\n", j.dump().c_str());
+    } else {
+      std::printf("calibration of the top-1 answer's probability, %llu head and tail queries%s\n",
+                  static_cast<unsigned long long>(r.queries),
+                  c.fitted_queries ? "" : " (the model's calibration is unfitted: temperature 1)");
+      std::printf("  temperature %.4f (fitted on %llu held-out queries)\n", c.temperature,
+                  static_cast<unsigned long long>(c.fitted_queries));
+      std::printf("  served   (top-1 over every entity, true when known):  ECE %.4f  mean p %.4f  accuracy %.4f\n",
+                  r.ece, r.mean_probability, r.accuracy);
+      std::printf("  filtered (other known answers removed, renormalised): ECE %.4f  mean p %.4f  accuracy %.4f\n",
+                  r.filtered_ece, r.filtered_mean_probability, r.filtered_accuracy);
+      std::printf("  %-11s %8s %8s %8s\n", "bin", "count", "mean p", "accuracy");
+      for (size_t i = 0; i < r.bins.size(); ++i) {
+        std::printf("  %.3f-%.3f %8llu %8.4f %8.4f\n", static_cast<double>(i) / r.bins.size(),
+                    static_cast<double>(i + 1) / r.bins.size(),
+                    static_cast<unsigned long long>(r.bins[i].count), r.bins[i].mean_probability,
+                    r.bins[i].accuracy);
+      }
+    }
+    return cli::kExitOk;
   }
   RankingOptions ro;
   ro.relations = !a.no_relations;
@@ -67,6 +133,12 @@ cli::Command reg("eval", "Filtered ranking metrics (MRR, Hits@1/3/10) of a model
   app.add_flag("--json", a->json, "Print one JSON object");
   app.add_flag("--no-relations", a->no_relations, "Skip relation-prediction queries");
   app.add_option("--threads", a->threads, "Ranking threads")->capture_default_str();
+  app.add_flag("--calibration", a->calibration,
+               "Instead of ranking: the expected calibration error (15 bins) of the top-1 "
+               "answer's probability, served and filtered");
+  app.add_option("--calibration-json", a->calibration_json,
+                 "With --calibration: also write the figures and bins to this JSON file "
+                 "(tools/plot_reliability.py draws the diagram)");
   return [a] { return RunEval(*a); };
 });
 

@@ -16,6 +16,7 @@
 #include <vector>
 
 #include "robocse/command.h"
+#include "robocse/recipe_flags.h"
 #include "robocse/eval.h"
 #include "robocse/experiment.h"
 #include "robocse/experiments.h"
@@ -42,7 +43,12 @@ struct PaperArgs {
   std::string data, out;
   bool json_out = false;
   bool quiet = false;
-  TrainOptions train;
+  TrainOptions train = RecipeOptions(TrainRecipe::kRoboCSE2019);
+  // The paper's recipe by default; flags given override the recipe's values.
+  std::string recipe = "robocse2019";
+  std::unique_ptr<cli::RecipeFlags> flags;
+  CLI::Option* mode_option = nullptr;
+  CLI::Option* dim_option = nullptr;
   std::string mode = "negative";
   // triple-generalization
   TripleGeneralizationOptions tg;
@@ -95,6 +101,8 @@ json SettingsJson(const PaperArgs& a) {
           {"l2", o.sgd.l2},
           {"n3", o.sgd.n3},
           {"relation_softmax", o.sgd.relation_softmax},
+          {"recipe", a.recipe},
+          {"reciprocal", o.model.reciprocal},
           {"epochs", o.epochs},
           {"batch", o.batch_size},
           {"eval_every", o.eval_every},
@@ -221,9 +229,19 @@ int Finish(const PaperArgs& a, const std::string& results, const json& runs, dou
 int RunPaper(PaperArgs& a) {
   const auto t0 = std::chrono::steady_clock::now();
   if (a.name != "memory") {
-    auto mode = ParseTrainMode(a.mode);
-    if (!mode.ok()) return Fail(a.name, mode.status());
-    a.train.sgd.mode = *mode;
+    auto recipe = ParseTrainRecipe(a.recipe);
+    if (!recipe.ok()) return Fail(a.name, recipe.status());
+    TrainOptions base = RecipeOptions(*recipe);
+    base.model.dim = 100;  // the paper's d, whichever the recipe
+    a.flags->Apply(base);
+    a.train.model.reciprocal = base.model.reciprocal;
+    a.train.sgd.candidates = base.sgd.candidates;
+    a.train.sgd.mode = base.sgd.mode;
+    if (a.mode_option->count() > 0) {
+      auto mode = ParseTrainMode(a.mode);
+      if (!mode.ok()) return Fail(a.name, mode.status());
+      a.train.sgd.mode = *mode;
+    }
   }
   if (Status s = ValidateTrainOptions(a.train); !s.ok()) return Fail(a.name, s);
   auto data = LoadExperimentData(a.data);
@@ -280,6 +298,8 @@ cli::Runner SetupPaper(const std::string& name, CLI::App& app) {
   a->name = name;
   TrainOptions& o = a->train;
   o.model.dim = 100;  // the paper's d ((117 + 3) x d x 8 = 96 KB)
+  a->flags = std::make_unique<cli::RecipeFlags>(&o);
+  cli::RecipeFlags& f = *a->flags;
   app.add_option("--data", a->data,
                  name == "environment-generalization"
                      ? "TSV of head, relation, tail, env (room type = text after the last '_')"
@@ -293,26 +313,34 @@ cli::Runner SetupPaper(const std::string& name, CLI::App& app) {
     app.add_option("--scale-entities", a->memory.scale_entities, "Synthetic entity counts measured")
         ->delimiter(',')->capture_default_str();
   } else {
-    app.add_option("--dim", o.model.dim, "Embedding dimension (the paper: 100)")->capture_default_str();
-    app.add_option("--epochs", o.epochs, "Maximum epochs per run")->capture_default_str();
-    app.add_option("--mode", a->mode,
-                   "negative (sampling, RoboCSE) or 1vsall (softmax over every entity per query)")
+    app.add_option("--recipe", a->recipe,
+                   "robocse2019 (the paper's negative sampling) or default (robocse train's: "
+                   "1-vs-all, N3, reciprocal relations, relation prediction); the flags below "
+                   "override it, their defaults shown are the paper's")
         ->capture_default_str();
-    app.add_option("--n3", o.sgd.n3, "1vsall: N3 regularizer weight")->capture_default_str();
-    app.add_option("--relation-softmax", o.sgd.relation_softmax,
-                   "1vsall: weight of a third, (h,?,t) query per positive scored against every "
-                   "relation (0: off)")
-        ->capture_default_str();
-    app.add_option("--negatives", o.sgd.negatives, "Filtered negatives per positive")->capture_default_str();
-    app.add_option("--lr", o.sgd.learning_rate, "AdaGrad learning rate")->capture_default_str();
+    f.Add(app, "--dim", [](TrainOptions& t) -> auto& { return t.model.dim; },
+          "Embedding dimension (the paper: 100)");
+    f.Add(app, "--epochs", [](TrainOptions& t) -> auto& { return t.epochs; }, "Maximum epochs per run");
+    a->mode_option = app.add_option("--mode", a->mode,
+                                    "negative (sampling, RoboCSE) or 1vsall (softmax over every "
+                                    "entity per query); default: the recipe's")
+                         ->capture_default_str();
+    f.Add(app, "--n3", [](TrainOptions& t) -> auto& { return t.sgd.n3; }, "1vsall: N3 regularizer weight");
+    f.Add(app, "--relation-softmax", [](TrainOptions& t) -> auto& { return t.sgd.relation_softmax; },
+          "1vsall: weight of a third, (h,?,t) query per positive scored against every relation (0: off)");
+    f.Add(app, "--negatives", [](TrainOptions& t) -> auto& { return t.sgd.negatives; },
+          "Filtered negatives per positive");
+    f.Add(app, "--lr", [](TrainOptions& t) -> auto& { return t.sgd.learning_rate; }, "AdaGrad learning rate");
     app.add_flag("--corrupt-relations", o.sgd.corrupt_relations,
                  "Also corrupt relations (one negative in three)");
-    app.add_option("--init-scale", o.model.init_scale, "Stddev of initial parameters")->capture_default_str();
-    app.add_option("--l2", o.sgd.l2, "L2 weight")->capture_default_str();
-    app.add_option("--batch", o.batch_size, "Positives per step")->capture_default_str();
-    app.add_option("--eval-every", o.eval_every, "Epochs between validations (0: never)")->capture_default_str();
-    app.add_option("--patience", o.patience, "Validations without improvement before stopping")
-        ->capture_default_str();
+    f.Add(app, "--init-scale", [](TrainOptions& t) -> auto& { return t.model.init_scale; },
+          "Stddev of initial parameters");
+    f.Add(app, "--l2", [](TrainOptions& t) -> auto& { return t.sgd.l2; }, "L2 weight");
+    f.Add(app, "--batch", [](TrainOptions& t) -> auto& { return t.batch_size; }, "Positives per step");
+    f.Add(app, "--eval-every", [](TrainOptions& t) -> auto& { return t.eval_every; },
+          "Epochs between validations (0: never)");
+    f.Add(app, "--patience", [](TrainOptions& t) -> auto& { return t.patience; },
+          "Validations without improvement before stopping");
     app.add_option("--threads", o.threads, "Hogwild training threads")->capture_default_str();
     app.add_option("--seed", o.seed, "Base seed (run k uses seed + k)")->capture_default_str();
     app.add_option("--max-folds", name == "triple-generalization" ? a->tg.max_folds : a->eg.max_folds,

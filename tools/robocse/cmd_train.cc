@@ -1,12 +1,17 @@
 // `robocse train`: trains a model offline from triple files and writes a
 // snapshot file.
 #include <chrono>
+#include <functional>
+#include <stdexcept>
+#include <utility>
+#include <vector>
 #include <cstdio>
 #include <memory>
 #include <optional>
 #include <string>
 
 #include "robocse/command.h"
+#include "robocse/recipe_flags.h"
 #include "robocse/eval.h"
 #include "robocse/snapshot.h"
 #include "robocse/train.h"
@@ -19,14 +24,21 @@ using namespace robocse;
 struct TrainArgs {
   std::string train, valid, out, init;
   std::vector<std::string> known;
+  std::string recipe = "default";
   std::string kind = "analogy";
-  std::string mode = "negative";
+  std::string mode = std::string(TrainModeName(TrainOptions{}.sgd.mode));
+  std::string candidates = "auto";
   bool counts = false;
   bool quiet = false;
   bool no_filter = false;
+  bool no_reciprocal = false;
   TrainOptions options;
   CLI::Option* kind_option = nullptr;
   CLI::Option* dim_option = nullptr;
+  CLI::Option* mode_option = nullptr;
+  CLI::Option* candidates_option = nullptr;
+  CLI::Option* epochs_option = nullptr;
+  std::unique_ptr<cli::RecipeFlags> flags;
 };
 
 int Fail(const Status& s) {
@@ -35,14 +47,42 @@ int Fail(const Status& s) {
 }
 
 int RunTrain(TrainArgs& a) {
+  auto recipe = ParseTrainRecipe(a.recipe);
+  if (!recipe.ok()) return Fail(recipe.status());
+  const TrainOptions base = RecipeOptions(*recipe);
+  a.flags->Apply(base);
   auto kind = ParseModelKind(a.kind);
   if (!kind.ok()) return Fail(kind.status());
-  auto mode = ParseTrainMode(a.mode);
-  if (!mode.ok()) return Fail(mode.status());
   TrainOptions& o = a.options;
+  o.sgd.mode = base.sgd.mode;
+  if (a.mode_option->count() > 0) {
+    auto mode = ParseTrainMode(a.mode);
+    if (!mode.ok()) return Fail(mode.status());
+    o.sgd.mode = *mode;
+  }
+  a.mode = std::string(TrainModeName(o.sgd.mode));
+  o.sgd.candidates = base.sgd.candidates;
+  if (a.candidates_option->count() > 0 && a.candidates != "auto") {
+    try {
+      size_t used = 0;
+      const unsigned long c = std::stoul(a.candidates, &used);
+      if (used != a.candidates.size() || c >= kAutoCandidates) throw std::invalid_argument("");
+      o.sgd.candidates = static_cast<uint32_t>(c);
+    } catch (const std::exception&) {
+      return Fail(Status::InvalidArgument("--candidates takes auto or a count, not '" +
+                                          a.candidates + "'"));
+    }
+  } else if (a.candidates_option->count() > 0) {
+    o.sgd.candidates = kAutoCandidates;
+  }
   o.model.kind = *kind;
-  o.sgd.mode = *mode;
+  o.model.reciprocal = base.model.reciprocal && !a.no_reciprocal;
   o.sgd.filter_negatives = !a.no_filter;
+  // Without validation there is no early stop: the default recipe's epoch
+  // bound then becomes the 2019 recipe's fixed count.
+  if (a.valid.empty() && a.epochs_option->count() == 0 && *recipe == TrainRecipe::kDefault) {
+    o.epochs = RecipeOptions(TrainRecipe::kRoboCSE2019).epochs;
+  }
   if (Status s = ValidateTrainOptions(o); !s.ok()) return Fail(s);
 
   // --init: the file's names keep their ids, and its model's kind,
@@ -80,11 +120,20 @@ int RunTrain(TrainArgs& a) {
     valid_skipped = v->skipped;
   }
   if (!a.quiet) {
+    const uint32_t c = ResolveCandidates(o.sgd.candidates, entities.size());
+    const std::string scheme =
+        o.sgd.mode == TrainMode::kNegativeSampling
+            ? std::to_string(o.sgd.negatives) + " negatives"
+            : (c == 0 ? std::string("every entity a candidate")
+                      : std::to_string(c) + " sampled candidates");
     std::fprintf(stderr,
                  "robocse train: %zu training triples, %zu entities, %zu relations; %zu "
-                 "validation triples (%zu skipped for unknown names); %s d=%u, %s, %u threads\n",
+                 "validation triples (%zu skipped for unknown names); recipe %s: %s%s d=%u, %s "
+                 "(%s), %u epochs at most, %u threads\n",
                  train->triples.size(), entities.size(), relations.size(), valid.size(),
-                 valid_skipped, a.kind.c_str(), o.model.dim, a.mode.c_str(), o.threads);
+                 valid_skipped, a.recipe.c_str(), a.kind.c_str(),
+                 o.model.reciprocal ? " reciprocal" : "", o.model.dim, a.mode.c_str(),
+                 scheme.c_str(), o.epochs, o.threads);
   }
   // Filtering for validation: train + valid + any --known files.
   KnownTriples known;
@@ -108,23 +157,12 @@ int RunTrain(TrainArgs& a) {
                              .count();
   meta.training_steps = result->training_steps;
   auto& hp = meta.hyperparameters;
-  hp["mode"] = std::string(TrainModeName(o.sgd.mode));
-  hp["lr"] = o.sgd.learning_rate;
-  hp["l2"] = o.sgd.l2;
-  hp["n3"] = o.sgd.n3;
-  hp["relation_softmax"] = o.sgd.relation_softmax;
-  hp["negatives"] = static_cast<double>(o.sgd.negatives);
-  hp["corrupt_relations"] = o.sgd.corrupt_relations ? 1.0 : 0.0;
-  hp["filter_negatives"] = o.sgd.filter_negatives ? 1.0 : 0.0;
-  hp["epochs"] = static_cast<double>(o.epochs);
-  hp["epochs_run"] = static_cast<double>(result->epochs_run);
-  hp["best_epoch"] = static_cast<double>(result->best_epoch);
-  hp["batch_size"] = static_cast<double>(o.batch_size);
-  hp["candidates"] = static_cast<double>(o.sgd.candidates);
-  hp["threads"] = static_cast<double>(o.threads);
-  hp["seed"] = static_cast<double>(o.seed);
-  hp["init_scale"] = o.model.init_scale;
-  if (result->best_valid_mrr >= 0) hp["valid_mrr"] = result->best_valid_mrr;
+  RecordTrainOptions(o, &*result, &hp);
+  hp["recipe"] = a.recipe;
+  if (!valid.empty()) {
+    // Probabilities calibrated on the validation triples, held out of training.
+    meta.calibration = FitCalibration(result->model, valid, known);
+  }
   hp["train_file"] = a.train;
   if (!a.init.empty()) hp["init_file"] = a.init;
   Snapshot snap(std::move(meta), std::move(entities), std::move(relations),
@@ -142,44 +180,60 @@ int RunTrain(TrainArgs& a) {
 
 cli::Command reg("train", "Train a model offline from triple files", [](CLI::App& app) {
   auto a = std::make_shared<TrainArgs>();
+  a->flags = std::make_unique<cli::RecipeFlags>(&a->options);
+  cli::RecipeFlags& f = *a->flags;
   TrainOptions& o = a->options;
   app.add_option("--train", a->train, "Training triples (TSV head relation tail)")->required();
-  app.add_option("--valid", a->valid, "Validation triples for early stopping");
+  app.add_option("--valid", a->valid,
+                 "Validation triples: early stopping, and the calibration of probabilities");
   app.add_option("--known", a->known,
                  "More known triples to filter validation ranks with (repeatable; train and "
                  "valid always are)");
   app.add_option("--out", a->out, "Model (snapshot) file to write")->required();
   app.add_option("--init", a->init,
                  "Continue from this model (snapshot) file: its names, kind, dimension and init scale");
+  app.add_option("--recipe", a->recipe,
+                 "default (1-vs-all, N3, reciprocal relations, relation prediction, early "
+                 "stopping) or robocse2019 (the RoboCSE paper's negative sampling); the flags "
+                 "below override it, and their defaults shown are the default recipe's")
+      ->capture_default_str();
   a->kind_option =
       app.add_option("--kind", a->kind, "analogy, distmult or complex")->capture_default_str();
-  app.add_option("--mode", a->mode, "negative (sampling) or 1vsall")->capture_default_str();
-  a->dim_option = app.add_option("--dim", o.model.dim, "Embedding dimension")->capture_default_str();
-  app.add_option("--init-scale", o.model.init_scale, "Stddev of initial parameters")
-      ->capture_default_str();
-  app.add_option("--epochs", o.epochs, "Maximum passes over the training triples")
-      ->capture_default_str();
-  app.add_option("--negatives", o.sgd.negatives, "Negatives per positive")->capture_default_str();
+  a->mode_option =
+      app.add_option("--mode", a->mode, "negative (sampling) or 1vsall")->capture_default_str();
+  app.add_flag("--no-reciprocal", a->no_reciprocal,
+               "No inverse relations: head queries use W_r as tail queries do");
+  a->dim_option = f.Add(app, "--dim", [](TrainOptions& t) -> auto& { return t.model.dim; },
+                                  "Embedding dimension");
+  f.Add(app, "--init-scale", [](TrainOptions& t) -> auto& { return t.model.init_scale; },
+                  "Stddev of initial parameters");
+  a->epochs_option = f.Add(app, "--epochs", [](TrainOptions& t) -> auto& { return t.epochs; },
+      "Maximum passes over the training triples (without --valid: 100 unless given)");
+  f.Add(app, "--negatives", [](TrainOptions& t) -> auto& { return t.sgd.negatives; },
+                  "negative: negatives per positive");
   app.add_flag("--corrupt-relations", o.sgd.corrupt_relations, "Also corrupt relations");
   app.add_flag("--no-filter", a->no_filter, "Do not filter known triples out of the negatives");
-  app.add_option("--lr", o.sgd.learning_rate, "AdaGrad learning rate")->capture_default_str();
-  app.add_option("--l2", o.sgd.l2, "L2 weight")->capture_default_str();
-  app.add_option("--n3", o.sgd.n3, "1vsall: N3 regularizer weight")->capture_default_str();
-  app.add_option("--relation-softmax", o.sgd.relation_softmax,
-                 "1vsall: weight of a relation query (h, ?, t) per positive beside the tail and head queries")
-      ->capture_default_str();
-  app.add_option("--candidates", o.sgd.candidates,
-                 "1vsall: score against the batch's entities and this many sampled ones instead "
-                 "of all (0: all)")
-      ->capture_default_str();
-  app.add_option("--batch", o.batch_size, "Positives per step (1vsall batch)")
-      ->capture_default_str();
+  f.Add(app, "--lr", [](TrainOptions& t) -> auto& { return t.sgd.learning_rate; },
+                  "AdaGrad learning rate");
+  f.Add(app, "--l2", [](TrainOptions& t) -> auto& { return t.sgd.l2; }, "L2 weight");
+  f.Add(app, "--n3", [](TrainOptions& t) -> auto& { return t.sgd.n3; },
+                  "1vsall: N3 regularizer weight (negative: 0.05 x min(1, entities / 16384))");
+  f.Add(app, "--relation-softmax",
+                  [](TrainOptions& t) -> auto& { return t.sgd.relation_softmax; },
+                  "1vsall: weight of a relation query (h, ?, t) per positive beside the tail and "
+                  "head queries");
+  a->candidates_option = app.add_option(
+      "--candidates", a->candidates,
+      "1vsall: score against the batch's entities and this many sampled ones instead of all "
+      "(0: all; auto: all up to 16384 entities, else 2048)")->capture_default_str();
+  f.Add(app, "--batch", [](TrainOptions& t) -> auto& { return t.batch_size; },
+                  "Positives per step (1vsall batch)");
   app.add_option("--threads", o.threads, "Hogwild worker threads")->capture_default_str();
   app.add_option("--seed", o.seed, "Random seed")->capture_default_str();
-  app.add_option("--eval-every", o.eval_every, "Epochs between validations (0: never)")
-      ->capture_default_str();
-  app.add_option("--patience", o.patience, "Validations without improvement before stopping")
-      ->capture_default_str();
+  f.Add(app, "--eval-every", [](TrainOptions& t) -> auto& { return t.eval_every; },
+                  "Epochs between validations (0: never)");
+  f.Add(app, "--patience", [](TrainOptions& t) -> auto& { return t.patience; },
+                  "Validations without improvement before stopping");
   app.add_option("--valid-max", o.valid_max, "Validation triples used (0: all)")
       ->capture_default_str();
   app.add_option("--time-limit", o.time_limit_seconds, "Stop after this many seconds (0: none)")
