@@ -13,9 +13,12 @@
 //
 // Envelopes. A REQ client's message reaches a worker as [peer, "", request]
 // and a DEALER client's as [peer, request] or [peer, "", request], each after
-// one frame holding the caller's CURVE key (empty without CURVE); the reply
-// goes back with the very envelope the request came with. Anything else
-// (more frames) is answered with bad_request.
+// one frame holding the caller's CURVE key (empty without CURVE), and with
+// the routing ids libzmq generated for ROUTER-DEALER brokers after `peer`;
+// the reply goes back with the very envelope the request came with.
+// Anything else (no frame or several after the envelope) is answered with
+// one bad_request frame after the envelope, which never holds a client
+// frame but the delimiter (schemas/protocol.md, "Framing").
 //
 // Snapshots. The served model is an immutable Snapshot; Service::Publish
 // persists it in the Store, then swaps it in (a shared_ptr swap in the

@@ -203,20 +203,29 @@ void SetCommon(zmq::socket_t& s, const ServerOptions& o) {
   s.set(zmq::sockopt::linger, 0);
 }
 
-// The reply envelope of a request as a worker receives it: every frame up
-// to and including the first empty delimiter (REQ clients, and DEALER
-// clients that imitate them, possibly through proxies), or just the peer
-// identity when there is none (a bare DEALER client). *payload is set to
-// the index of the request frame, or frames.size() when the request is not
-// exactly one frame.
+// The reply envelope of a message as a worker receives it, [peer, client
+// frames...] (schemas/protocol.md, "Framing"): the peer's routing id, then
+// any routing ids ZeroMQ generated for brokers in between (ROUTER-DEALER
+// proxies: 1..255 bytes starting with a zero byte, which no msgpack map
+// does), then an empty delimiter, when such a delimiter is followed by at
+// least one frame (REQ clients and DEALER clients that imitate them);
+// otherwise just the peer's routing id (a bare DEALER client). *payload is
+// set to the index of the request frame when exactly one frame follows the
+// envelope, else to frames.size(). The envelope never holds a frame that
+// could be a request, so an error reply to odd framing never sends the
+// client's request back to it. REQUIRES: !frames.empty().
 size_t EnvelopeEnd(const std::vector<zmq::message_t>& frames, size_t* payload) {
-  for (size_t i = 1; i < frames.size(); ++i) {
-    if (frames[i].size() == 0) {
-      *payload = (i + 2 == frames.size()) ? i + 1 : frames.size();
-      return i + 1;
-    }
+  const size_t n = frames.size();
+  size_t i = 1;
+  while (i < n && frames[i].size() > 0 && frames[i].size() <= 255 &&
+         static_cast<const unsigned char*>(frames[i].data())[0] == 0) {
+    ++i;
   }
-  *payload = frames.size() == 2 ? 1 : frames.size();
+  if (i + 1 < n && frames[i].size() == 0) {
+    *payload = i + 2 == n ? i + 1 : n;
+    return i + 1;
+  }
+  *payload = n == 2 ? 1 : n;
   return 1;
 }
 
@@ -385,7 +394,8 @@ void Server::Impl::WorkerLoop(uint32_t index) {
                               limits, &op, &failed, caller);
       } else {
         reply = protocol::EncodeError(
-            {}, Status::InvalidArgument("a request is exactly one frame holding one msgpack map; got " +
+            {}, Status::InvalidArgument("a request is exactly one frame holding one msgpack map, after an "
+                                        "optional empty delimiter frame; got " +
                                         std::to_string(frames.size() - env_end) + " frames"));
       }
       const double us = std::chrono::duration<double, std::micro>(Clock::now() - t0).count();

@@ -541,6 +541,104 @@ TEST_CASE("a battery of bad requests: each gets a clear error, nothing changes, 
   CHECK(d.server().service()->Latest()->meta().version == 1);
 }
 
+// A DEALER client that sent [map, ""] used to get [map, "", error]: the
+// frames up to the empty one were taken for a routing envelope and sent
+// back, so the client read its own request as the reply.
+TEST_CASE("odd framing gets one error frame after the envelope and never the request's own bytes") {
+  Daemon d;
+  Msg m;
+  m.Map(2).S("op").S("ping").S("id").S("framing-1");
+  const std::string map = m.str();
+  auto check_error = [&](const std::string& frame, const char* message_part) {
+    CHECK(frame.find(map) == std::string::npos);
+    Reply r(frame);
+    CHECK_FALSE(r.ok());
+    CHECK(r.code() == "bad_request");
+    CHECK_THAT(r.message(), Catch::Matchers::Contains(message_part));
+  };
+  struct Case {
+    const char* what;
+    std::vector<std::string> frames;
+    bool reply_delimited;  // the reply starts with the client's empty delimiter
+    const char* message_part;
+  };
+  const std::vector<Case> cases = {
+      {"map, then an empty frame", {map, ""}, false, "got 2 frames"},
+      {"map, empty, map", {map, "", map}, false, "got 3 frames"},
+      {"two maps", {map, map}, false, "got 2 frames"},
+      {"one empty frame", {""}, false, "empty message"},
+      {"delimiter, map, empty", {"", map, ""}, true, "got 2 frames"},
+      {"delimiter, empty, map", {"", "", map}, true, "got 2 frames"},
+      {"a zero-led frame, then map", {std::string("\0abcd", 5), map}, false, "got 2 frames"},
+  };
+  for (const Case& k : cases) {
+    INFO(k.what);
+    RawClient dealer(d.endpoint(), RawClient::Kind::kDealer);
+    dealer.SendFrames(k.frames);
+    auto frames = dealer.RecvFrames();
+    REQUIRE(frames);
+    REQUIRE(frames->size() == (k.reply_delimited ? 2u : 1u));
+    if (k.reply_delimited) CHECK((*frames)[0].empty());
+    check_error(frames->back(), k.message_part);
+  }
+  // A REQ client's multi-frame request: the reply keeps only REQ's own
+  // delimiter, so the REQ socket accepts it.
+  {
+    RawClient req(d.endpoint(), RawClient::Kind::kReq);
+    req.SendFrames({map, ""});
+    auto frames = req.RecvFrames();
+    REQUIRE(frames);
+    REQUIRE(frames->size() == 1);
+    check_error(frames->front(), "got 2 frames");
+  }
+  // Well-formed requests still get their reply, with each framing.
+  for (auto kind : {RawClient::Kind::kReq, RawClient::Kind::kDealer, RawClient::Kind::kDealerWithDelimiter}) {
+    RawClient c(d.endpoint(), kind);
+    CHECK(c.Call(map).Str("id") == "framing-1");
+  }
+}
+
+TEST_CASE("a REQ client behind a ROUTER-DEALER broker gets its reply through the broker") {
+  Daemon d;
+  zmq::context_t ctx;
+  zmq::socket_t front(ctx, zmq::socket_type::router), back(ctx, zmq::socket_type::dealer);
+  front.set(zmq::sockopt::linger, 0);
+  back.set(zmq::sockopt::linger, 0);
+  front.bind("tcp://127.0.0.1:*");
+  const std::string broker = front.get(zmq::sockopt::last_endpoint);
+  back.connect(d.endpoint());
+  std::atomic<bool> stop{false};
+  std::thread relay([&] {
+    std::vector<zmq::message_t> msg;
+    while (!stop.load()) {
+      zmq::pollitem_t items[2] = {{front.handle(), 0, ZMQ_POLLIN, 0}, {back.handle(), 0, ZMQ_POLLIN, 0}};
+      zmq::poll(items, 2, std::chrono::milliseconds(20));
+      for (int i = 0; i < 2; ++i) {
+        if (!(items[i].revents & ZMQ_POLLIN)) continue;
+        msg.clear();
+        (void)zmq::recv_multipart(i == 0 ? front : back, std::back_inserter(msg));
+        (void)zmq::send_multipart(i == 0 ? back : front, msg);
+      }
+    }
+  });
+  {
+    RawClient c(broker, RawClient::Kind::kReq);
+    Msg m;
+    m.Map(2).S("op").S("ping").S("id").S("via-broker");
+    Reply r = c.Call(m.str());
+    CHECK(r.ok());
+    CHECK(r.Str("id") == "via-broker");
+    // Odd framing through the broker is answered through it too.
+    c.SendFrames({m.str(), ""});
+    auto frames = c.RecvFrames();
+    REQUIRE(frames);
+    REQUIRE(frames->size() == 1);
+    CHECK(Reply(frames->front()).code() == "bad_request");
+  }
+  stop.store(true);
+  relay.join();
+}
+
 TEST_CASE("a message over max_message_bytes drops the connection and the server keeps serving") {
   ServerOptions o;
   o.max_message_bytes = size_t{1} << 20;
