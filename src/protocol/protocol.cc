@@ -324,6 +324,15 @@ Status Unpack(const char* data, size_t size, const DecodeLimits& limits, msgpack
   } catch (const std::exception& e) {
     return Status::InvalidArgument(std::string("malformed msgpack: ") + e.what());
   }
+  if (oh->get().type != msgpack::type::MAP) {
+    // Said before any complaint about what follows: a frame that starts
+    // with some other value (JSON text starts with an integer) is not a
+    // request map, whatever comes after it.
+    return Status::InvalidArgument("not a map: a request must be a msgpack map; this message starts with " +
+                                   std::string(TypeName(oh->get())) +
+                                   (off != size ? " followed by " + std::to_string(size - off) + " more bytes"
+                                                : std::string()));
+  }
   if (off != size) {
     return Status::InvalidArgument("trailing bytes: " + std::to_string(size - off) +
                                    " bytes follow the request map; a request is exactly one msgpack map");
@@ -335,8 +344,7 @@ Status DecodeChecked(const char* data, size_t size, const DecodeLimits& limits, 
   request->id.clear();
   msgpack::object_handle oh;
   ROBOCSE_RETURN_IF_ERROR(Unpack(data, size, limits, &oh));
-  const object& root = oh.get();
-  if (root.type != msgpack::type::MAP) return WrongType("a request", "a msgpack map", root);
+  const object& root = oh.get();  // a map (Unpack)
 
   std::vector<std::pair<std::string_view, const object*>> entries;
   entries.reserve(root.via.map.size);

@@ -152,7 +152,12 @@ std::vector<Bad> Battery() {
   };
   add("empty", "", StatusCode::kInvalidArgument, "empty");
   add("not msgpack", std::string("\xc1\xc1\xc1", 3), StatusCode::kInvalidArgument, "not msgpack");
-  add("text", "hello world", StatusCode::kInvalidArgument, "trailing bytes");
+  // Text (or JSON) starts with a msgpack integer: it is not a map, whatever
+  // follows, so it is not called trailing bytes.
+  add("text", "hello world", StatusCode::kInvalidArgument, "not a map");
+  add("json text", R"({"op": "ping"})", StatusCode::kInvalidArgument, "not a map");
+  add("a string then more", std::string("\xa2op\x80", 4), StatusCode::kInvalidArgument,
+      "starts with a string followed by 1 more bytes");
   {
     Msg m;
     m.Map(2).S("op").S("query").S("h");
@@ -166,7 +171,7 @@ std::vector<Bad> Battery() {
   {
     Msg m;
     m.Array(2).S("op").S("ping");
-    add("array root", m.str(), StatusCode::kInvalidArgument, "must be a msgpack map");
+    add("array root", m.str(), StatusCode::kInvalidArgument, "not a map: a request must be a msgpack map");
   }
   {
     Msg m;
