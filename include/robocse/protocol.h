@@ -135,8 +135,13 @@ struct Request {
 // unknown field, value out of range, invalid name), TooLarge (over a
 // DecodeLimits bound) or UnknownOp, with a message naming the field; then
 // request->id still holds the id when the request was a map with a valid
-// id, so that the error reply can echo it. Never throws.
-Status DecodeRequest(const char* data, size_t size, const DecodeLimits& limits, Request* request);
+// id, so that the error reply can echo it. A buffer whose first value is
+// not a map gets InvalidArgument "not a map: ..." (whatever follows it).
+// When `op` is not null it is set to the op the request names as soon as
+// that is read, so it holds the op even when a later field is refused, and
+// nullopt when the request names no known op. Never throws.
+Status DecodeRequest(const char* data, size_t size, const DecodeLimits& limits, Request* request,
+                     std::optional<Op>* op = nullptr);
 
 // The msgpack encoding of `request`, as a client sends it. Throws only
 // std::bad_alloc. `request.id` must be empty or one encoded msgpack value.
@@ -244,7 +249,12 @@ struct StatsReply {
   uint64_t rss_bytes = 0;               // resident memory of the process
   uint64_t model_bytes = 0;             // parameters of the retained snapshots
   std::optional<TrainingStats> training;  // nullopt when no trainer runs
+  // Per op, every reply to a request naming that op, refusals while
+  // decoding its fields included.
   std::vector<OpStats> ops;
+  // Replies to messages that named no known op (odd framing, not a map,
+  // no op, an unknown op); every one is an error reply.
+  uint64_t undecodable_requests = 0;
 };
 
 // The encodings of the replies. `id` is Request::id (possibly empty).

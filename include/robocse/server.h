@@ -99,8 +99,9 @@ bool IsAdminOp(protocol::Op op);
 // id when it had a readable one). An admin op from a caller that is not an
 // admin is answered unauthorized without calling the handler. A handler
 // that throws gets an internal error reply. Never throws anything but
-// std::bad_alloc. Sets *op to the decoded op (nullopt when the request did
-// not decode) and *failed to whether the reply is an error.
+// std::bad_alloc. Sets *op to the op the request names, also when a later
+// field is refused (nullopt when it names no known op: not a map, no op,
+// an unknown op), and *failed to whether the reply is an error.
 std::string HandleRequest(Handler& handler, const char* data, size_t size,
                           const protocol::DecodeLimits& limits, std::optional<protocol::Op>* op,
                           bool* failed, const Caller& caller = {});

@@ -340,7 +340,8 @@ Status Unpack(const char* data, size_t size, const DecodeLimits& limits, msgpack
   return Status::OK();
 }
 
-Status DecodeChecked(const char* data, size_t size, const DecodeLimits& limits, Request* request) {
+Status DecodeChecked(const char* data, size_t size, const DecodeLimits& limits, Request* request,
+                     std::optional<Op>* named_op) {
   request->id.clear();
   msgpack::object_handle oh;
   ROBOCSE_RETURN_IF_ERROR(Unpack(data, size, limits, &oh));
@@ -392,6 +393,8 @@ Status DecodeChecked(const char* data, size_t size, const DecodeLimits& limits, 
     return Status::UnknownOp("unknown op " + Quoted(View(*op)) +
                              "; protocol v1 has ping, observe, query, score, snapshots, export, restore, stats");
   }
+
+  if (named_op) *named_op = *which;
 
   // Drop id and op from the fields an op reads.
   std::erase_if(entries, [](const auto& e) { return e.first == "id" || e.first == "op"; });
@@ -525,11 +528,13 @@ std::string_view SlotName(Slot slot) {
   return "?";
 }
 
-Status DecodeRequest(const char* data, size_t size, const DecodeLimits& limits, Request* request) {
+Status DecodeRequest(const char* data, size_t size, const DecodeLimits& limits, Request* request,
+                     std::optional<Op>* op) {
+  if (op) op->reset();
   // Everything inside is written not to throw; this is the last line that
   // keeps a decoder surprise from becoming a crash.
   try {
-    return DecodeChecked(data, size, limits, request);
+    return DecodeChecked(data, size, limits, request, op);
   } catch (const std::bad_alloc&) {
     return Status::TooLarge("request needs more memory than the server can give it");
   } catch (const std::exception& e) {
@@ -667,7 +672,7 @@ std::string EncodeRestoreReply(std::string_view id, const RestoreReply& reply) {
 
 std::string EncodeStatsReply(std::string_view id, const StatsReply& r) {
   Writer w;
-  w.ReplyHead(id, 16);
+  w.ReplyHead(id, 17);
   w.Str("entities").Uint(r.entities);
   w.Str("relations").Uint(r.relations);
   w.Str("observations").Uint(r.observations);
@@ -716,6 +721,7 @@ std::string EncodeStatsReply(std::string_view id, const StatsReply& r) {
     w.Str("p90_ms").Double(o.p90_ms);
     w.Str("p99_ms").Double(o.p99_ms);
   }
+  w.Str("undecodable_requests").Uint(r.undecodable_requests);
   return w.Take();
 }
 

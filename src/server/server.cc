@@ -98,12 +98,11 @@ bool IsAdminOp(protocol::Op op) { return op == protocol::Op::kRestore; }
 std::string HandleRequest(Handler& handler, const char* data, size_t size, const protocol::DecodeLimits& limits,
                           std::optional<protocol::Op>* op, bool* failed, const Caller& caller) {
   protocol::Request req;
-  Status s = protocol::DecodeRequest(data, size, limits, &req);
+  Status s = protocol::DecodeRequest(data, size, limits, &req, op);
   if (!s.ok()) {
     *failed = true;
     return protocol::EncodeError(req.id, s);
   }
-  *op = req.op();
   if (IsAdminOp(req.op()) && !caller.admin) {
     spdlog::warn("refused {} from key {}: not an admin key", protocol::OpName(req.op()), caller.key);
     *failed = true;
@@ -191,6 +190,7 @@ struct Server::Impl : public Handler {
       o.p99_ms = ops[i].latency.PercentileMs(0.99);
       s.ops.push_back(o);
     }
+    s.undecodable_requests = undecoded_requests.load();
     return s;
   }
 };

@@ -372,6 +372,32 @@ TEST_CASE("every bad request gets a clear error, and the decoder never throws") 
   }
 }
 
+TEST_CASE("the op a request names is reported even when a later field is refused") {
+  auto op_of = [](const std::string& bytes) {
+    Request r;
+    std::optional<Op> op = Op::kStats;  // overwritten either way
+    (void)DecodeRequest(bytes.data(), bytes.size(), DecodeLimits{}, &r, &op);
+    return op;
+  };
+  Msg observe;
+  observe.Map(2).S("op").S("observe").S("triples").Array(1).Array(3).S("").S("r").S("t");
+  CHECK(op_of(observe.str()) == Op::kObserve);
+  Msg query;
+  query.Map(4).S("op").S("query").S("h").S("mug").S("r").S("atLocation").S("k").U(0);
+  CHECK(op_of(query.str()) == Op::kQuery);
+  Msg restore;
+  restore.Map(1).S("op").S("restore");
+  CHECK(op_of(restore.str()) == Op::kRestore);
+  Msg ping;
+  ping.Map(1).S("op").S("ping");
+  CHECK(op_of(ping.str()) == Op::kPing);
+  Msg unknown;
+  unknown.Map(1).S("op").S("launch");
+  CHECK(op_of(unknown.str()) == std::nullopt);
+  CHECK(op_of("hello") == std::nullopt);
+  CHECK(op_of("") == std::nullopt);
+}
+
 TEST_CASE("a request over max_message_bytes is too_large") {
   DecodeLimits limits;
   limits.max_message_bytes = 100;

@@ -639,6 +639,72 @@ TEST_CASE("a REQ client behind a ROUTER-DEALER broker gets its reply through the
   relay.join();
 }
 
+// Requests refused while their fields were decoded used to be counted
+// nowhere in stats.ops: 83 bad observes left ops.observe.requests at 0.
+TEST_CASE("stats.ops counts requests refused while decoding under their op, undecodable ones apart") {
+  Daemon d;
+  RawClient c(d.endpoint());
+  auto bad = [&](const std::string& bytes) { CHECK_FALSE(c.Call(bytes).ok()); };
+  for (int i = 0; i < 3; ++i) {
+    Msg m;
+    m.Map(2).S("op").S("observe").S("triples").Array(1).Triple("", "r", "t");
+    bad(m.str());
+  }
+  for (int i = 0; i < 2; ++i) {
+    Msg m;
+    m.Map(4).S("op").S("query").S("h").S("mug").S("r").S("atLocation").S("k").U(0);
+    bad(m.str());
+  }
+  {
+    Msg m;
+    m.Map(1).S("op").S("restore");
+    bad(m.str());
+  }
+  // Nothing says which op these are.
+  bad("hello world");
+  bad(std::string("\x91\x01", 2));
+  {
+    Msg m;
+    m.Map(1).S("op").S("explode");
+    bad(m.str());
+  }
+  {
+    Msg m;
+    m.Map(1).S("x").U(1);
+    bad(m.str());
+  }
+  {
+    RawClient dealer(d.endpoint(), RawClient::Kind::kDealer);
+    Msg m;
+    m.Map(1).S("op").S("ping");
+    dealer.SendFrames({m.str(), ""});
+    REQUIRE(dealer.RecvFrames());
+  }
+  Reply s = c.Call(Req(protocol::StatsRequest{}));
+  REQUIRE(s.ok());
+  const auto* ops = s.Get("ops");
+  REQUIRE(ops);
+  auto count = [&](const char* op, const char* field) {
+    const auto* o = Reply::Find(*ops, op);
+    REQUIRE(o);
+    const auto* v = Reply::Find(*o, field);
+    REQUIRE(v);
+    return v->via.u64;
+  };
+  CHECK(count("observe", "requests") == 3);
+  CHECK(count("observe", "errors") == 3);
+  CHECK(count("query", "requests") == 2);
+  CHECK(count("query", "errors") == 2);
+  CHECK(count("restore", "requests") == 1);
+  CHECK(count("restore", "errors") == 1);
+  CHECK(count("ping", "requests") == 0);
+  CHECK(s.U("undecodable_requests") == 5);
+  // Every reply is counted once: 11 errors, then the stats request.
+  const ServerCounters sc = d.server().counters();
+  CHECK(sc.requests == 12);
+  CHECK(sc.errors == 11);
+}
+
 TEST_CASE("a message over max_message_bytes drops the connection and the server keeps serving") {
   ServerOptions o;
   o.max_message_bytes = size_t{1} << 20;
