@@ -365,6 +365,18 @@ TEST_CASE("export returns the snapshot file; restore publishes it as latest + 1 
   CHECK(latest->model() == (*v1)->model());
   auto stored = d.store().SnapshotVersions();
   CHECK(std::find(stored.begin(), stored.end(), 3) != stored.end());
+  // Only the version is new: the creation time is the file's
+  // (schemas/protocol.md, "export and restore").
+  CHECK(latest->meta().created_unix_ms == (*v1)->meta().created_unix_ms);
+  Reply snaps = c.Call(Req(protocol::SnapshotsRequest{}));
+  REQUIRE(snaps.ok());
+  const auto* list = snaps.Get("snapshots");
+  REQUIRE(list->via.array.size == 3);
+  const auto& restored = list->via.array.ptr[2];
+  CHECK(Reply::Find(restored, "version")->via.u64 == 3);
+  CHECK(Reply::Find(restored, "created_unix_ms")->via.u64 ==
+        static_cast<uint64_t>((*v1)->meta().created_unix_ms));
+  CHECK(Reply::Find(restored, "steps")->via.u64 == (*v1)->meta().training_steps);
   // Version 3 answers as version 1 did.
   protocol::QueryRequest q = TailQuery("mug", "atLocation", 5);
   Reply a = c.Call(Req(q));
