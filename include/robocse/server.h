@@ -51,13 +51,12 @@
 
 #include "robocse/curve_keys.h"
 #include "robocse/protocol.h"
+#include "robocse/snapshot.h"
 #include "robocse/status.h"
 #include "robocse/triples.h"
 
 namespace robocse {
 
-class Snapshot;
-class SnapshotRegistry;
 class Store;
 
 // The software version a ping reports.
@@ -135,9 +134,12 @@ struct ServiceHooks {
 };
 
 struct ServiceOptions {
-  // Published versions kept in memory for pinned queries and in the store.
-  // Default: 5. Each costs about (|E| + |R|) x dim x 4 bytes of memory.
-  size_t retain_snapshots = 5;
+  // Published versions kept for pinned requests (RetentionOptions in
+  // robocse/snapshot.h): the `retain` newest in memory and in the store
+  // (default 5), and in memory only, every version published or pinned in
+  // the last retain_seconds (default 60), within max_bytes (default
+  // 256 MiB). Each costs about (|E| + |R|) x dim x 4 bytes of memory.
+  RetentionOptions retention;
   // What ping reports as `server`. Default: kServerName.
   std::string server_name = kServerName;
 };
@@ -145,7 +147,7 @@ struct ServiceOptions {
 // The ops of protocol v1 over a Store and a SnapshotRegistry.
 class Service : public Handler {
  public:
-  // Loads the newest `retain_snapshots` snapshots persisted in `store`, so
+  // Loads the newest `retention.retain` snapshots persisted in `store`, so
   // the newest is served at once; one that fails to decode is skipped with
   // a warning in the log (it stays in the store). `store` is not owned and
   // must outlive the Service. Fails only when a stored snapshot cannot be
@@ -269,9 +271,9 @@ struct ServerOptions {
   size_t max_message_bytes = size_t{64} << 20;
   // Decoding bounds (max_message_bytes above overrides its own field).
   protocol::DecodeLimits limits;
-  // Published versions retained (ServiceOptions::retain_snapshots) when the
-  // server builds its own Service. Default: 5.
-  size_t retain_snapshots = 5;
+  // Published versions retained (ServiceOptions::retention) when the
+  // server builds its own Service. Default: RetentionOptions' defaults.
+  RetentionOptions retention;
   // Stop(): how long requests in flight may take to finish, and then how
   // long their replies may take to be sent. Default: 5000 ms and 1000 ms.
   int drain_timeout_ms = 5000;

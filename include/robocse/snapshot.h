@@ -7,8 +7,10 @@
 // read it, and it is safe to read from any number of threads.
 #pragma once
 
+#include <chrono>
 #include <cstddef>
 #include <cstdint>
+#include <functional>
 #include <map>
 #include <memory>
 #include <mutex>
@@ -105,29 +107,72 @@ Status WriteSnapshotFile(const std::string& path, const Snapshot& snapshot);
 // DecodeSnapshot (messages are prefixed with the path).
 Result<std::shared_ptr<const Snapshot>> ReadSnapshotFile(const std::string& path);
 
-// The published versions of a daemon's model. Thread-safe.
+// Which published versions a SnapshotRegistry keeps, so that a client
+// that pins a version (query/score/export `version`) for a long scan keeps
+// it while the trainer publishes newer ones.
+struct RetentionOptions {
+  // The newest versions always retained, whatever their age and size (at
+  // least 1; 0 counts as 1). Default: 5.
+  size_t retain = 5;
+  // Besides those, every version published or looked up by Get() (a pinned
+  // request) within the last retain_seconds stays retained, so a version
+  // in use is kept as long as it keeps being used. 0 keeps only the
+  // `retain` newest. Default: 60. Publishing every 0.5 s, that is up to
+  // 120 more versions, each about (|E| + |R|) x dim x 4 bytes: bounded by
+  // max_bytes.
+  double retain_seconds = 60;
+  // The memory budget of the retained versions (Snapshot::MemoryBytes
+  // summed). While the total is over it, the versions kept only by
+  // retain_seconds are dropped, least recently used (published or looked
+  // up) first; the `retain` newest are kept even beyond it. Default:
+  // 256 MiB.
+  size_t max_bytes = size_t{256} << 20;
+  // The clock that ages versions; empty: std::chrono::steady_clock::now.
+  // A seam for tests.
+  std::function<std::chrono::steady_clock::time_point()> clock;
+};
+
+// The published versions of a daemon's model. Versions leave the registry
+// only when a newer one is published (readers holding one keep it alive).
+// Thread-safe.
 class SnapshotRegistry {
  public:
-  // Retains the `retain` most recently published versions (at least 1).
-  explicit SnapshotRegistry(size_t retain);
+  explicit SnapshotRegistry(RetentionOptions options = {});
 
-  // Makes `snapshot` the latest, dropping the oldest retained one beyond
-  // `retain` (readers holding it keep it alive). REQUIRES: snapshot != nullptr.
+  // Makes `snapshot` the latest, then drops the versions `options` no
+  // longer retains. REQUIRES: snapshot != nullptr.
   void Publish(std::shared_ptr<const Snapshot> snapshot);
   // The latest published snapshot, or nullptr before the first Publish.
   std::shared_ptr<const Snapshot> Latest() const;
-  // The retained snapshot with meta().version == version, else UnknownVersion.
+  // The retained snapshot with meta().version == version, else
+  // UnknownVersion. A hit counts as a use: the version stays retained for
+  // retain_seconds more.
   Result<std::shared_ptr<const Snapshot>> Get(uint64_t version) const;
   // Metadata of the retained versions, oldest first.
   std::vector<SnapshotMeta> List() const;
-  size_t retain() const { return retain_; }
+  // Snapshot::MemoryBytes() of the retained versions, summed (not a use).
+  size_t MemoryBytes() const;
+  // The count always retained (options.retain, at least 1).
+  size_t retain() const { return options_.retain; }
 
  private:
+  using Clock = std::chrono::steady_clock;
+  struct Entry {
+    std::shared_ptr<const Snapshot> snapshot;
+    size_t bytes = 0;                 // snapshot->MemoryBytes()
+    Clock::time_point last_used;      // published or last looked up
+  };
+  Clock::time_point Now() const;
+  // Drops what options_ no longer retains into *dropped (released by the
+  // caller outside the lock). REQUIRES: mu_ held.
+  void PruneLocked(Clock::time_point now, std::vector<std::shared_ptr<const Snapshot>>* dropped);
+
   // Constant after construction.
-  const size_t retain_;
+  const RetentionOptions options_;
   mutable std::mutex mu_;
-  // Guarded by mu_; oldest first.
-  std::vector<std::shared_ptr<const Snapshot>> retained_;
+  // Guarded by mu_: oldest first, and their bytes summed.
+  mutable std::vector<Entry> retained_;
+  size_t bytes_ = 0;
 };
 
 }  // namespace robocse

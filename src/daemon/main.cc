@@ -46,7 +46,9 @@ struct DaemonOptions {
   size_t max_message_mb = kServer.max_message_bytes >> 20;
   size_t max_batch = kServer.limits.max_batch_triples;
   uint32_t max_k = kServer.limits.max_k;
-  size_t retain = kServer.retain_snapshots;
+  size_t retain = kServer.retention.retain;
+  double retain_seconds = kServer.retention.retain_seconds;
+  size_t retain_memory_mb = kServer.retention.max_bytes >> 20;
   int drain_timeout_ms = kServer.drain_timeout_ms;
   // The online trainer (robocse/online.h): its defaults, except where the
   // daemon chooses its own (publish_every_seconds).
@@ -351,7 +353,9 @@ int Run(const DaemonOptions& o) {
   opts.max_message_bytes = o.max_message_mb << 20;
   opts.limits.max_batch_triples = o.max_batch;
   opts.limits.max_k = o.max_k;
-  opts.retain_snapshots = o.retain;
+  opts.retention.retain = o.retain;
+  opts.retention.retain_seconds = o.retain_seconds;
+  opts.retention.max_bytes = o.retain_memory_mb << 20;
   opts.drain_timeout_ms = o.drain_timeout_ms;
   opts.curve = std::move(curve);
   Result<std::unique_ptr<Server>> server = Server::Start(opts, store->get());
@@ -431,6 +435,14 @@ int main(int argc, char** argv) {
   app.add_option("--retain", o.retain, "Snapshot versions retained for pinned queries")
       ->capture_default_str()
       ->check(CLI::Range(1, 1000));
+  app.add_option("--retain-seconds", o.retain_seconds,
+                 "Also retain every version published or pinned by a request in the last S seconds (0: off)")
+      ->capture_default_str()
+      ->check(CLI::Range(0.0, 86400.0));
+  app.add_option("--retain-memory-mb", o.retain_memory_mb,
+                 "Memory budget in MiB of the versions retained by --retain-seconds (the --retain newest stay)")
+      ->capture_default_str()
+      ->check(CLI::Range(0, 1 << 20));
   app.add_option("--drain-timeout-ms", o.drain_timeout_ms, "On SIGINT/SIGTERM, how long requests in flight may take")
       ->capture_default_str()
       ->check(CLI::NonNegativeNumber);

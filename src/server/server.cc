@@ -467,7 +467,7 @@ void Server::Stop() {
 
 Result<std::unique_ptr<Server>> Server::Start(const ServerOptions& options, Store* store) {
   ServiceOptions so;
-  so.retain_snapshots = options.retain_snapshots;
+  so.retention = options.retention;
   ROBOCSE_ASSIGN_OR_RETURN(std::unique_ptr<Service> service, Service::Open(store, so));
   Handler* h = service.get();
   auto server = StartWithHandler(options, h);

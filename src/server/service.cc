@@ -53,7 +53,7 @@ uint64_t ResidentBytes() {
 Service::Service(Store* store, const ServiceOptions& options)
     : store_(store),
       options_(options),
-      registry_(std::make_unique<SnapshotRegistry>(options.retain_snapshots)),
+      registry_(std::make_unique<SnapshotRegistry>(options.retention)),
       started_unix_ms_(NowUnixMs()),
       hooks_(std::make_shared<const ServiceHooks>()) {}
 
@@ -430,9 +430,7 @@ Result<protocol::StatsReply> Service::Stats(const protocol::StatsRequest&) {
   r.ingest_per_s = uptime_s > 0 ? static_cast<double>(s.observations_committed) / uptime_s : 0;
   const std::vector<SnapshotMeta> retained = registry_->List();
   r.snapshots_retained = retained.size();
-  for (const SnapshotMeta& m : retained) {
-    if (auto snap = registry_->Get(m.version); snap.ok()) r.model_bytes += (*snap)->MemoryBytes();
-  }
+  r.model_bytes = registry_->MemoryBytes();
   if (auto latest = registry_->Latest()) {
     r.version = latest->meta().version;
     r.training_steps = latest->meta().training_steps;

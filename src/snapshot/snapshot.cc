@@ -464,31 +464,75 @@ Result<std::shared_ptr<const Snapshot>> ReadSnapshotFile(const std::string& path
 
 // ---- Registry ----
 
-SnapshotRegistry::SnapshotRegistry(size_t retain) : retain_(retain == 0 ? 1 : retain) {}
+namespace {
+RetentionOptions Normalized(RetentionOptions o) {
+  if (o.retain == 0) o.retain = 1;
+  if (!(o.retain_seconds > 0)) o.retain_seconds = 0;  // NaN and negatives too
+  return o;
+}
+}  // namespace
+
+SnapshotRegistry::SnapshotRegistry(RetentionOptions options) : options_(Normalized(std::move(options))) {}
+
+SnapshotRegistry::Clock::time_point SnapshotRegistry::Now() const {
+  return options_.clock ? options_.clock() : Clock::now();
+}
 
 void SnapshotRegistry::Publish(std::shared_ptr<const Snapshot> snapshot) {
   if (!snapshot) {
     std::fprintf(stderr, "robocse: SnapshotRegistry::Publish(nullptr)\n");
     std::abort();
   }
-  std::shared_ptr<const Snapshot> dropped;  // released outside the lock
+  const size_t bytes = snapshot->MemoryBytes();
+  const Clock::time_point now = Now();
+  std::vector<std::shared_ptr<const Snapshot>> dropped;  // released outside the lock
   std::lock_guard<std::mutex> lock(mu_);
-  retained_.push_back(std::move(snapshot));
-  if (retained_.size() > retain_) {
-    dropped = std::move(retained_.front());
-    retained_.erase(retained_.begin());
+  retained_.push_back(Entry{std::move(snapshot), bytes, now});
+  bytes_ += bytes;
+  PruneLocked(now, &dropped);
+}
+
+void SnapshotRegistry::PruneLocked(Clock::time_point now, std::vector<std::shared_ptr<const Snapshot>>* dropped) {
+  // Entries before `first_kept` may go; the `retain` newest stay.
+  const size_t first_kept = retained_.size() > options_.retain ? retained_.size() - options_.retain : 0;
+  const auto horizon = std::chrono::duration<double>(options_.retain_seconds);
+  auto drop = [&](size_t i) {
+    bytes_ -= retained_[i].bytes;
+    dropped->push_back(std::move(retained_[i].snapshot));
+    retained_.erase(retained_.begin() + static_cast<std::ptrdiff_t>(i));
+  };
+  size_t candidates = first_kept;
+  for (size_t i = 0; i < candidates;) {
+    if (std::chrono::duration<double>(now - retained_[i].last_used) >= horizon) {
+      drop(i);
+      --candidates;
+    } else {
+      ++i;
+    }
+  }
+  while (bytes_ > options_.max_bytes && candidates > 0) {
+    size_t lru = 0;
+    for (size_t i = 1; i < candidates; ++i) {
+      if (retained_[i].last_used < retained_[lru].last_used) lru = i;
+    }
+    drop(lru);
+    --candidates;
   }
 }
 
 std::shared_ptr<const Snapshot> SnapshotRegistry::Latest() const {
   std::lock_guard<std::mutex> lock(mu_);
-  return retained_.empty() ? nullptr : retained_.back();
+  return retained_.empty() ? nullptr : retained_.back().snapshot;
 }
 
 Result<std::shared_ptr<const Snapshot>> SnapshotRegistry::Get(uint64_t version) const {
+  const Clock::time_point now = Now();
   std::lock_guard<std::mutex> lock(mu_);
   for (auto it = retained_.rbegin(); it != retained_.rend(); ++it) {
-    if ((*it)->meta().version == version) return *it;
+    if (it->snapshot->meta().version == version) {
+      if (now > it->last_used) it->last_used = now;
+      return it->snapshot;
+    }
   }
   return Status::UnknownVersion("snapshot version " + std::to_string(version) +
                                 " is not retained");
@@ -498,8 +542,13 @@ std::vector<SnapshotMeta> SnapshotRegistry::List() const {
   std::lock_guard<std::mutex> lock(mu_);
   std::vector<SnapshotMeta> out;
   out.reserve(retained_.size());
-  for (const auto& s : retained_) out.push_back(s->meta());
+  for (const auto& e : retained_) out.push_back(e.snapshot->meta());
   return out;
+}
+
+size_t SnapshotRegistry::MemoryBytes() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  return bytes_;
 }
 
 }  // namespace robocse

@@ -290,7 +290,8 @@ TEST_CASE("unknown names get unknown_entity and unknown_relation, saying whether
 
 TEST_CASE("pinned versions: retained ones answer, dropped and unknown ones are unknown_version") {
   ServerOptions o;
-  o.retain_snapshots = 2;
+  o.retention.retain = 2;
+  o.retention.retain_seconds = 0;  // the count alone
   Daemon d(o);
   RawClient c(d.endpoint());
   ObserveHousehold(c);
@@ -759,7 +760,7 @@ TEST_CASE("on restart the newest persisted snapshot is served at once") {
 
 TEST_CASE("swap under load: every reply is consistent with the version it names") {
   ServerOptions o;
-  o.retain_snapshots = 3;
+  o.retention.retain = 3;
   Daemon d(o);
   {
     RawClient c(d.endpoint());

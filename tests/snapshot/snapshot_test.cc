@@ -175,7 +175,10 @@ TEST_CASE("snapshot files are written atomically and read back", "[snapshot]") {
 }
 
 TEST_CASE("the registry retains the last versions", "[snapshot]") {
-  SnapshotRegistry reg(2);
+  RetentionOptions count_only;
+  count_only.retain = 2;
+  count_only.retain_seconds = 0;
+  SnapshotRegistry reg(count_only);
   CHECK(reg.Latest() == nullptr);
   CHECK(reg.Get(1).status().code() == StatusCode::kUnknownVersion);
   auto v1 = MakeSnapshot(1), v2 = MakeSnapshot(2), v3 = MakeSnapshot(3);
@@ -194,7 +197,8 @@ TEST_CASE("the registry retains the last versions", "[snapshot]") {
   CHECK(v1.use_count() == 1);  // dropped by the registry, alive only here
 
   // Concurrent publishers and readers.
-  SnapshotRegistry shared(3);
+  count_only.retain = 3;
+  SnapshotRegistry shared(count_only);
   std::thread writer([&] {
     for (uint64_t v = 10; v < 200; ++v) shared.Publish(MakeSnapshot(v));
   });
@@ -209,4 +213,100 @@ TEST_CASE("the registry retains the last versions", "[snapshot]") {
   writer.join();
   CHECK(shared.Latest()->meta().version == 199);
   CHECK(shared.List().size() == 3);
+}
+
+namespace {
+
+// A clock the test moves by hand.
+struct ManualClock {
+  std::shared_ptr<std::chrono::steady_clock::time_point> now =
+      std::make_shared<std::chrono::steady_clock::time_point>();
+  void Advance(double seconds) {
+    *now += std::chrono::duration_cast<std::chrono::steady_clock::duration>(std::chrono::duration<double>(seconds));
+  }
+  std::function<std::chrono::steady_clock::time_point()> Fn() const {
+    return [n = now] { return *n; };
+  }
+};
+
+std::vector<uint64_t> Versions(const SnapshotRegistry& reg) {
+  std::vector<uint64_t> out;
+  for (const auto& m : reg.List()) out.push_back(m.version);
+  return out;
+}
+
+}  // namespace
+
+// With a count alone, a version pinned by a long scan left the registry
+// after `retain` publishes (2.5 s at --retain 5 and 0.5 s publishes).
+TEST_CASE("the registry keeps versions published or pinned within retain_seconds", "[snapshot]") {
+  ManualClock clock;
+  RetentionOptions o;
+  o.retain = 2;
+  o.retain_seconds = 10;
+  o.clock = clock.Fn();
+  SnapshotRegistry reg(o);
+  for (uint64_t v = 1; v <= 5; ++v) {
+    reg.Publish(MakeSnapshot(v));
+    clock.Advance(1);
+  }
+  // Published within the last 10 s: all of them, though retain is 2.
+  CHECK(Versions(reg) == std::vector<uint64_t>{1, 2, 3, 4, 5});
+  // t = 5: a client pins version 2 and keeps using it.
+  REQUIRE(reg.Get(2).ok());
+  clock.Advance(6);  // t = 11
+  reg.Publish(MakeSnapshot(6));
+  // 1 is 11 s old and unused; 2 was used 6 s ago; 3 (t = 2) is 9 s old.
+  CHECK(Versions(reg) == std::vector<uint64_t>{2, 3, 4, 5, 6});
+  for (int i = 0; i < 5; ++i) {
+    clock.Advance(4);
+    REQUIRE(reg.Get(2).ok());
+    reg.Publish(MakeSnapshot(7 + i));
+  }
+  // t = 31: 2 was used just now; 3 to 8 aged out; 10 and 11 are the
+  // newest; 9 was published 8 s ago.
+  CHECK(Versions(reg) == std::vector<uint64_t>{2, 9, 10, 11});
+  clock.Advance(10.5);
+  reg.Publish(MakeSnapshot(12));
+  // Unused for 10 s: gone, pinned or not; the `retain` newest stay.
+  CHECK(Versions(reg) == std::vector<uint64_t>{11, 12});
+  CHECK(reg.Get(2).status().code() == StatusCode::kUnknownVersion);
+  CHECK(reg.MemoryBytes() == 2 * MakeSnapshot(1)->MemoryBytes());
+
+  // retain_seconds 0: the count alone.
+  o.retain_seconds = 0;
+  SnapshotRegistry count(o);
+  for (uint64_t v = 1; v <= 4; ++v) count.Publish(MakeSnapshot(v));
+  CHECK(Versions(count) == std::vector<uint64_t>{3, 4});
+}
+
+TEST_CASE("the registry's memory budget drops the least recently used extra versions first", "[snapshot]") {
+  const size_t one = MakeSnapshot(1)->MemoryBytes();
+  ManualClock clock;
+  RetentionOptions o;
+  o.retain = 1;
+  o.retain_seconds = 60;
+  o.max_bytes = 3 * one;  // room for three versions
+  o.clock = clock.Fn();
+  SnapshotRegistry reg(o);
+  for (uint64_t v = 1; v <= 3; ++v) {
+    reg.Publish(MakeSnapshot(v));
+    clock.Advance(1);
+  }
+  REQUIRE(reg.Get(1).ok());  // 1 is now the most recently used
+  clock.Advance(1);
+  reg.Publish(MakeSnapshot(4));
+  // Over budget by one: 2 is the least recently used.
+  CHECK(Versions(reg) == std::vector<uint64_t>{1, 3, 4});
+  CHECK(reg.MemoryBytes() == 3 * one);
+  reg.Publish(MakeSnapshot(5));
+  CHECK(Versions(reg) == std::vector<uint64_t>{1, 4, 5});
+
+  // A budget below one snapshot: the newest is kept all the same.
+  o.max_bytes = 0;
+  SnapshotRegistry tiny(o);
+  tiny.Publish(MakeSnapshot(1));
+  tiny.Publish(MakeSnapshot(2));
+  CHECK(Versions(tiny) == std::vector<uint64_t>{2});
+  CHECK(tiny.Latest()->meta().version == 2);
 }

@@ -194,7 +194,7 @@ int main(int argc, char** argv) {
 
     const auto t1 = Clock::now();
     ServiceOptions so;
-    so.retain_snapshots = snapshots;
+    so.retention.retain = snapshots;
     Result<std::unique_ptr<Service>> service = Service::Open(store->get(), so);
     if (!service.ok()) Fail(service.status().ToString());
     ModelOptions mo;
@@ -299,7 +299,7 @@ int main(int argc, char** argv) {
     if (!store.ok()) Fail(store.status().ToString());
     bd.store_open_s = SecondsBetween(t0, Clock::now());
     ServiceOptions so;
-    so.retain_snapshots = snapshots;
+    so.retention.retain = snapshots;
     t0 = Clock::now();
     Result<std::unique_ptr<Service>> service = Service::Open(store->get(), so);
     if (!service.ok()) Fail(service.status().ToString());

@@ -133,7 +133,7 @@ Row Measure(size_t ne, size_t nr, uint32_t dim, size_t name_bytes, size_t retain
   Result<std::unique_ptr<Store>> store = Store::Open(dir, StoreOptions{});
   if (!store.ok()) Fail(store.status().ToString());
   ServiceOptions so;
-  so.retain_snapshots = retain;
+  so.retention.retain = retain;
   Result<std::unique_ptr<Service>> service = Service::Open(store->get(), so);
   if (!service.ok()) Fail(service.status().ToString());
 
