@@ -72,7 +72,7 @@ endif()
 # Debian's /usr/bin/python3 (python3-zmq, python3-msgpack, python3-numpy).
 find_program(ROBOCSE_DEBIAN_PYTHON NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
 if(ROBOCSE_DEBIAN_PYTHON AND TARGET robocsed)
-  foreach(pytest client cli schema retention)
+  foreach(pytest client cli schema retention examples)
     add_test(NAME python/${pytest}
       COMMAND ${ROBOCSE_DEBIAN_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/python/${pytest}_test.py
               ${CMAKE_RUNTIME_OUTPUT_DIRECTORY} ${PROJECT_SOURCE_DIR})
