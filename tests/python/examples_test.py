@@ -2,12 +2,16 @@
 """What ships in examples/ and tools/demo, run for real:
 
 - tools/demo stopped by SIGTERM (not Ctrl-C in a terminal, which signals
-  the whole process group) stops its robot and its robocsed before it exits.
+  the whole process group) stops its robot and its robocsed before it exits;
+- examples/systemd/robocsed.json is a config robocsed starts with, and the
+  unit runs robocsed with it.
 
     /usr/bin/python3 tests/python/examples_test.py BIN_DIR SOURCE_DIR
 """
 
+import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -17,7 +21,11 @@ import time
 import unittest
 
 BIN_DIR, SOURCE_DIR = sys.argv[1], sys.argv[2]
+sys.path.insert(0, os.path.join(SOURCE_DIR, "examples", "python"))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
+from daemon import Daemon  # noqa: E402
+from robocse_client import Client  # noqa: E402
 
 
 def free_port() -> int:
@@ -101,6 +109,39 @@ class Demo(unittest.TestCase):
                     demo.wait()
                 if daemon and alive(daemon):
                     os.kill(daemon, signal.SIGKILL)
+
+
+class Systemd(unittest.TestCase):
+    UNIT = os.path.join(SOURCE_DIR, "examples", "systemd", "robocsed.service")
+    CONFIG = os.path.join(SOURCE_DIR, "examples", "systemd", "robocsed.json")
+
+    def test_the_example_config_starts_robocsed(self):
+        with open(self.CONFIG) as f:
+            config = json.load(f)
+        self.assertEqual(config["db"], "/var/lib/robocse")
+        # The config file as the unit names it, with the store and the port
+        # moved to a temporary folder and a free port (the command line wins).
+        with Daemon(BIN_DIR, "--config", self.CONFIG) as d, Client(d.endpoint, timeout=10.0) as c:
+            self.assertEqual(c.ping()["protocol"], 1)
+            self.assertEqual(c.stats()["workers"], config["workers"])
+
+    def test_the_unit_runs_robocsed_with_the_config_file(self):
+        with open(self.UNIT) as f:
+            unit = f.read()
+        exec_start = [line for line in unit.splitlines() if line.startswith("ExecStart=")]
+        self.assertEqual(len(exec_start), 1)
+        self.assertIn("robocsed --config /etc/robocse/robocsed.json", exec_start[0])
+        self.assertIn("StateDirectory=robocse", unit)  # /var/lib/robocse, the config's db
+        self.assertIn("RestartPreventExitStatus=2", unit)
+        analyze = shutil.which("systemd-analyze")
+        if analyze:
+            with tempfile.TemporaryDirectory() as tmp:
+                # verify wants ExecStart's program to exist: point it at this build.
+                path = os.path.join(tmp, "robocsed.service")
+                with open(path, "w") as f:
+                    f.write(unit.replace("/usr/local/bin/robocsed", os.path.abspath(os.path.join(BIN_DIR, "robocsed"))))
+                r = subprocess.run([analyze, "verify", path], capture_output=True, text=True)
+                self.assertNotIn("robocsed.service:", r.stderr, r.stderr)
 
 
 if __name__ == "__main__":
