@@ -250,8 +250,15 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   bool failed = false;
   const std::string reply = HandleRequest(handler, bytes, size, kDefaultLimits, &op, &failed, Caller{"", true});
   FUZZ_CHECK(failed == (!s.ok() || (s.ok() && req.op() == Op::kScore && std::get<ScoreRequest>(req.body).version)));
-  FUZZ_CHECK(op.has_value() == s.ok());
-  if (op) FUZZ_CHECK(*op == req.op());
+  // The op is reported once it is read, also when a later field is
+  // refused (stats count the request under it); a request that names no
+  // known op never decodes.
+  Request named_req;
+  std::optional<Op> named;
+  (void)DecodeRequest(bytes, size, kDefaultLimits, &named_req, &named);
+  FUZZ_CHECK(op == named);
+  if (s.ok()) FUZZ_CHECK(op.has_value() && *op == req.op());
+  if (!named) FUZZ_CHECK(!s.ok());
   CheckReply(reply, req.id, failed);
 
   if (s.ok() && IsAdminOp(req.op())) {
