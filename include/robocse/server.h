@@ -13,9 +13,12 @@
 //
 // Envelopes. A REQ client's message reaches a worker as [peer, "", request]
 // and a DEALER client's as [peer, request] or [peer, "", request], each after
-// one frame holding the caller's CURVE key (empty without CURVE); the reply
-// goes back with the very envelope the request came with. Anything else
-// (more frames) is answered with bad_request.
+// one frame holding the caller's CURVE key (empty without CURVE), and with
+// the routing ids libzmq generated for ROUTER-DEALER brokers after `peer`;
+// the reply goes back with the very envelope the request came with.
+// Anything else (no frame or several after the envelope) is answered with
+// one bad_request frame after the envelope, which never holds a client
+// frame but the delimiter (schemas/protocol.md, "Framing").
 //
 // Snapshots. The served model is an immutable Snapshot; Service::Publish
 // persists it in the Store, then swaps it in (a shared_ptr swap in the
@@ -48,13 +51,12 @@
 
 #include "robocse/curve_keys.h"
 #include "robocse/protocol.h"
+#include "robocse/snapshot.h"
 #include "robocse/status.h"
 #include "robocse/triples.h"
 
 namespace robocse {
 
-class Snapshot;
-class SnapshotRegistry;
 class Store;
 
 // The software version a ping reports.
@@ -96,8 +98,9 @@ bool IsAdminOp(protocol::Op op);
 // id when it had a readable one). An admin op from a caller that is not an
 // admin is answered unauthorized without calling the handler. A handler
 // that throws gets an internal error reply. Never throws anything but
-// std::bad_alloc. Sets *op to the decoded op (nullopt when the request did
-// not decode) and *failed to whether the reply is an error.
+// std::bad_alloc. Sets *op to the op the request names, also when a later
+// field is refused (nullopt when it names no known op: not a map, no op,
+// an unknown op), and *failed to whether the reply is an error.
 std::string HandleRequest(Handler& handler, const char* data, size_t size,
                           const protocol::DecodeLimits& limits, std::optional<protocol::Op>* op,
                           bool* failed, const Caller& caller = {});
@@ -131,9 +134,12 @@ struct ServiceHooks {
 };
 
 struct ServiceOptions {
-  // Published versions kept in memory for pinned queries and in the store.
-  // Default: 5. Each costs about (|E| + |R|) x dim x 4 bytes of memory.
-  size_t retain_snapshots = 5;
+  // Published versions kept for pinned requests (RetentionOptions in
+  // robocse/snapshot.h): the `retain` newest in memory and in the store
+  // (default 5), and in memory only, every version published or pinned in
+  // the last retain_seconds (default 60), within max_bytes (default
+  // 256 MiB). Each costs about (|E| + |R|) x dim x 4 bytes of memory.
+  RetentionOptions retention;
   // What ping reports as `server`. Default: kServerName.
   std::string server_name = kServerName;
 };
@@ -141,7 +147,7 @@ struct ServiceOptions {
 // The ops of protocol v1 over a Store and a SnapshotRegistry.
 class Service : public Handler {
  public:
-  // Loads the newest `retain_snapshots` snapshots persisted in `store`, so
+  // Loads the newest `retention.retain` snapshots persisted in `store`, so
   // the newest is served at once; one that fails to decode is skipped with
   // a warning in the log (it stays in the store). `store` is not owned and
   // must outlive the Service. Fails only when a stored snapshot cannot be
@@ -265,9 +271,9 @@ struct ServerOptions {
   size_t max_message_bytes = size_t{64} << 20;
   // Decoding bounds (max_message_bytes above overrides its own field).
   protocol::DecodeLimits limits;
-  // Published versions retained (ServiceOptions::retain_snapshots) when the
-  // server builds its own Service. Default: 5.
-  size_t retain_snapshots = 5;
+  // Published versions retained (ServiceOptions::retention) when the
+  // server builds its own Service. Default: RetentionOptions' defaults.
+  RetentionOptions retention;
   // Stop(): how long requests in flight may take to finish, and then how
   // long their replies may take to be sent. Default: 5000 ms and 1000 ms.
   int drain_timeout_ms = 5000;

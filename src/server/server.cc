@@ -98,12 +98,11 @@ bool IsAdminOp(protocol::Op op) { return op == protocol::Op::kRestore; }
 std::string HandleRequest(Handler& handler, const char* data, size_t size, const protocol::DecodeLimits& limits,
                           std::optional<protocol::Op>* op, bool* failed, const Caller& caller) {
   protocol::Request req;
-  Status s = protocol::DecodeRequest(data, size, limits, &req);
+  Status s = protocol::DecodeRequest(data, size, limits, &req, op);
   if (!s.ok()) {
     *failed = true;
     return protocol::EncodeError(req.id, s);
   }
-  *op = req.op();
   if (IsAdminOp(req.op()) && !caller.admin) {
     spdlog::warn("refused {} from key {}: not an admin key", protocol::OpName(req.op()), caller.key);
     *failed = true;
@@ -191,6 +190,7 @@ struct Server::Impl : public Handler {
       o.p99_ms = ops[i].latency.PercentileMs(0.99);
       s.ops.push_back(o);
     }
+    s.undecodable_requests = undecoded_requests.load();
     return s;
   }
 };
@@ -203,20 +203,29 @@ void SetCommon(zmq::socket_t& s, const ServerOptions& o) {
   s.set(zmq::sockopt::linger, 0);
 }
 
-// The reply envelope of a request as a worker receives it: every frame up
-// to and including the first empty delimiter (REQ clients, and DEALER
-// clients that imitate them, possibly through proxies), or just the peer
-// identity when there is none (a bare DEALER client). *payload is set to
-// the index of the request frame, or frames.size() when the request is not
-// exactly one frame.
+// The reply envelope of a message as a worker receives it, [peer, client
+// frames...] (schemas/protocol.md, "Framing"): the peer's routing id, then
+// any routing ids ZeroMQ generated for brokers in between (ROUTER-DEALER
+// proxies: 1..255 bytes starting with a zero byte, which no msgpack map
+// does), then an empty delimiter, when such a delimiter is followed by at
+// least one frame (REQ clients and DEALER clients that imitate them);
+// otherwise just the peer's routing id (a bare DEALER client). *payload is
+// set to the index of the request frame when exactly one frame follows the
+// envelope, else to frames.size(). The envelope never holds a frame that
+// could be a request, so an error reply to odd framing never sends the
+// client's request back to it. REQUIRES: !frames.empty().
 size_t EnvelopeEnd(const std::vector<zmq::message_t>& frames, size_t* payload) {
-  for (size_t i = 1; i < frames.size(); ++i) {
-    if (frames[i].size() == 0) {
-      *payload = (i + 2 == frames.size()) ? i + 1 : frames.size();
-      return i + 1;
-    }
+  const size_t n = frames.size();
+  size_t i = 1;
+  while (i < n && frames[i].size() > 0 && frames[i].size() <= 255 &&
+         static_cast<const unsigned char*>(frames[i].data())[0] == 0) {
+    ++i;
   }
-  *payload = frames.size() == 2 ? 1 : frames.size();
+  if (i + 1 < n && frames[i].size() == 0) {
+    *payload = i + 2 == n ? i + 1 : n;
+    return i + 1;
+  }
+  *payload = n == 2 ? 1 : n;
   return 1;
 }
 
@@ -385,7 +394,8 @@ void Server::Impl::WorkerLoop(uint32_t index) {
                               limits, &op, &failed, caller);
       } else {
         reply = protocol::EncodeError(
-            {}, Status::InvalidArgument("a request is exactly one frame holding one msgpack map; got " +
+            {}, Status::InvalidArgument("a request is exactly one frame holding one msgpack map, after an "
+                                        "optional empty delimiter frame; got " +
                                         std::to_string(frames.size() - env_end) + " frames"));
       }
       const double us = std::chrono::duration<double, std::micro>(Clock::now() - t0).count();
@@ -457,7 +467,7 @@ void Server::Stop() {
 
 Result<std::unique_ptr<Server>> Server::Start(const ServerOptions& options, Store* store) {
   ServiceOptions so;
-  so.retain_snapshots = options.retain_snapshots;
+  so.retention = options.retention;
   ROBOCSE_ASSIGN_OR_RETURN(std::unique_ptr<Service> service, Service::Open(store, so));
   Handler* h = service.get();
   auto server = StartWithHandler(options, h);

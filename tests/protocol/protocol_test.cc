@@ -152,7 +152,12 @@ std::vector<Bad> Battery() {
   };
   add("empty", "", StatusCode::kInvalidArgument, "empty");
   add("not msgpack", std::string("\xc1\xc1\xc1", 3), StatusCode::kInvalidArgument, "not msgpack");
-  add("text", "hello world", StatusCode::kInvalidArgument, "trailing bytes");
+  // Text (or JSON) starts with a msgpack integer: it is not a map, whatever
+  // follows, so it is not called trailing bytes.
+  add("text", "hello world", StatusCode::kInvalidArgument, "not a map");
+  add("json text", R"({"op": "ping"})", StatusCode::kInvalidArgument, "not a map");
+  add("a string then more", std::string("\xa2op\x80", 4), StatusCode::kInvalidArgument,
+      "starts with a string followed by 1 more bytes");
   {
     Msg m;
     m.Map(2).S("op").S("query").S("h");
@@ -166,7 +171,7 @@ std::vector<Bad> Battery() {
   {
     Msg m;
     m.Array(2).S("op").S("ping");
-    add("array root", m.str(), StatusCode::kInvalidArgument, "must be a msgpack map");
+    add("array root", m.str(), StatusCode::kInvalidArgument, "not a map: a request must be a msgpack map");
   }
   {
     Msg m;
@@ -365,6 +370,32 @@ TEST_CASE("every bad request gets a clear error, and the decoder never throws") 
     CHECK(s.code() == b.code);
     CHECK_THAT(s.message(), Catch::Matchers::Contains(b.message_part));
   }
+}
+
+TEST_CASE("the op a request names is reported even when a later field is refused") {
+  auto op_of = [](const std::string& bytes) {
+    Request r;
+    std::optional<Op> op = Op::kStats;  // overwritten either way
+    (void)DecodeRequest(bytes.data(), bytes.size(), DecodeLimits{}, &r, &op);
+    return op;
+  };
+  Msg observe;
+  observe.Map(2).S("op").S("observe").S("triples").Array(1).Array(3).S("").S("r").S("t");
+  CHECK(op_of(observe.str()) == Op::kObserve);
+  Msg query;
+  query.Map(4).S("op").S("query").S("h").S("mug").S("r").S("atLocation").S("k").U(0);
+  CHECK(op_of(query.str()) == Op::kQuery);
+  Msg restore;
+  restore.Map(1).S("op").S("restore");
+  CHECK(op_of(restore.str()) == Op::kRestore);
+  Msg ping;
+  ping.Map(1).S("op").S("ping");
+  CHECK(op_of(ping.str()) == Op::kPing);
+  Msg unknown;
+  unknown.Map(1).S("op").S("launch");
+  CHECK(op_of(unknown.str()) == std::nullopt);
+  CHECK(op_of("hello") == std::nullopt);
+  CHECK(op_of("") == std::nullopt);
 }
 
 TEST_CASE("a request over max_message_bytes is too_large") {

@@ -290,7 +290,8 @@ TEST_CASE("unknown names get unknown_entity and unknown_relation, saying whether
 
 TEST_CASE("pinned versions: retained ones answer, dropped and unknown ones are unknown_version") {
   ServerOptions o;
-  o.retain_snapshots = 2;
+  o.retention.retain = 2;
+  o.retention.retain_seconds = 0;  // the count alone
   Daemon d(o);
   RawClient c(d.endpoint());
   ObserveHousehold(c);
@@ -365,6 +366,18 @@ TEST_CASE("export returns the snapshot file; restore publishes it as latest + 1 
   CHECK(latest->model() == (*v1)->model());
   auto stored = d.store().SnapshotVersions();
   CHECK(std::find(stored.begin(), stored.end(), 3) != stored.end());
+  // Only the version is new: the creation time is the file's
+  // (schemas/protocol.md, "export and restore").
+  CHECK(latest->meta().created_unix_ms == (*v1)->meta().created_unix_ms);
+  Reply snaps = c.Call(Req(protocol::SnapshotsRequest{}));
+  REQUIRE(snaps.ok());
+  const auto* list = snaps.Get("snapshots");
+  REQUIRE(list->via.array.size == 3);
+  const auto& restored = list->via.array.ptr[2];
+  CHECK(Reply::Find(restored, "version")->via.u64 == 3);
+  CHECK(Reply::Find(restored, "created_unix_ms")->via.u64 ==
+        static_cast<uint64_t>((*v1)->meta().created_unix_ms));
+  CHECK(Reply::Find(restored, "steps")->via.u64 == (*v1)->meta().training_steps);
   // Version 3 answers as version 1 did.
   protocol::QueryRequest q = TailQuery("mug", "atLocation", 5);
   Reply a = c.Call(Req(q));
@@ -541,6 +554,170 @@ TEST_CASE("a battery of bad requests: each gets a clear error, nothing changes, 
   CHECK(d.server().service()->Latest()->meta().version == 1);
 }
 
+// A DEALER client that sent [map, ""] used to get [map, "", error]: the
+// frames up to the empty one were taken for a routing envelope and sent
+// back, so the client read its own request as the reply.
+TEST_CASE("odd framing gets one error frame after the envelope and never the request's own bytes") {
+  Daemon d;
+  Msg m;
+  m.Map(2).S("op").S("ping").S("id").S("framing-1");
+  const std::string map = m.str();
+  auto check_error = [&](const std::string& frame, const char* message_part) {
+    CHECK(frame.find(map) == std::string::npos);
+    Reply r(frame);
+    CHECK_FALSE(r.ok());
+    CHECK(r.code() == "bad_request");
+    CHECK_THAT(r.message(), Catch::Matchers::Contains(message_part));
+  };
+  struct Case {
+    const char* what;
+    std::vector<std::string> frames;
+    bool reply_delimited;  // the reply starts with the client's empty delimiter
+    const char* message_part;
+  };
+  const std::vector<Case> cases = {
+      {"map, then an empty frame", {map, ""}, false, "got 2 frames"},
+      {"map, empty, map", {map, "", map}, false, "got 3 frames"},
+      {"two maps", {map, map}, false, "got 2 frames"},
+      {"one empty frame", {""}, false, "empty message"},
+      {"delimiter, map, empty", {"", map, ""}, true, "got 2 frames"},
+      {"delimiter, empty, map", {"", "", map}, true, "got 2 frames"},
+      {"a zero-led frame, then map", {std::string("\0abcd", 5), map}, false, "got 2 frames"},
+  };
+  for (const Case& k : cases) {
+    INFO(k.what);
+    RawClient dealer(d.endpoint(), RawClient::Kind::kDealer);
+    dealer.SendFrames(k.frames);
+    auto frames = dealer.RecvFrames();
+    REQUIRE(frames);
+    REQUIRE(frames->size() == (k.reply_delimited ? 2u : 1u));
+    if (k.reply_delimited) CHECK((*frames)[0].empty());
+    check_error(frames->back(), k.message_part);
+  }
+  // A REQ client's multi-frame request: the reply keeps only REQ's own
+  // delimiter, so the REQ socket accepts it.
+  {
+    RawClient req(d.endpoint(), RawClient::Kind::kReq);
+    req.SendFrames({map, ""});
+    auto frames = req.RecvFrames();
+    REQUIRE(frames);
+    REQUIRE(frames->size() == 1);
+    check_error(frames->front(), "got 2 frames");
+  }
+  // Well-formed requests still get their reply, with each framing.
+  for (auto kind : {RawClient::Kind::kReq, RawClient::Kind::kDealer, RawClient::Kind::kDealerWithDelimiter}) {
+    RawClient c(d.endpoint(), kind);
+    CHECK(c.Call(map).Str("id") == "framing-1");
+  }
+}
+
+TEST_CASE("a REQ client behind a ROUTER-DEALER broker gets its reply through the broker") {
+  Daemon d;
+  zmq::context_t ctx;
+  zmq::socket_t front(ctx, zmq::socket_type::router), back(ctx, zmq::socket_type::dealer);
+  front.set(zmq::sockopt::linger, 0);
+  back.set(zmq::sockopt::linger, 0);
+  front.bind("tcp://127.0.0.1:*");
+  const std::string broker = front.get(zmq::sockopt::last_endpoint);
+  back.connect(d.endpoint());
+  std::atomic<bool> stop{false};
+  std::thread relay([&] {
+    std::vector<zmq::message_t> msg;
+    while (!stop.load()) {
+      zmq::pollitem_t items[2] = {{front.handle(), 0, ZMQ_POLLIN, 0}, {back.handle(), 0, ZMQ_POLLIN, 0}};
+      zmq::poll(items, 2, std::chrono::milliseconds(20));
+      for (int i = 0; i < 2; ++i) {
+        if (!(items[i].revents & ZMQ_POLLIN)) continue;
+        msg.clear();
+        (void)zmq::recv_multipart(i == 0 ? front : back, std::back_inserter(msg));
+        (void)zmq::send_multipart(i == 0 ? back : front, msg);
+      }
+    }
+  });
+  {
+    RawClient c(broker, RawClient::Kind::kReq);
+    Msg m;
+    m.Map(2).S("op").S("ping").S("id").S("via-broker");
+    Reply r = c.Call(m.str());
+    CHECK(r.ok());
+    CHECK(r.Str("id") == "via-broker");
+    // Odd framing through the broker is answered through it too.
+    c.SendFrames({m.str(), ""});
+    auto frames = c.RecvFrames();
+    REQUIRE(frames);
+    REQUIRE(frames->size() == 1);
+    CHECK(Reply(frames->front()).code() == "bad_request");
+  }
+  stop.store(true);
+  relay.join();
+}
+
+// Requests refused while their fields were decoded used to be counted
+// nowhere in stats.ops: 83 bad observes left ops.observe.requests at 0.
+TEST_CASE("stats.ops counts requests refused while decoding under their op, undecodable ones apart") {
+  Daemon d;
+  RawClient c(d.endpoint());
+  auto bad = [&](const std::string& bytes) { CHECK_FALSE(c.Call(bytes).ok()); };
+  for (int i = 0; i < 3; ++i) {
+    Msg m;
+    m.Map(2).S("op").S("observe").S("triples").Array(1).Triple("", "r", "t");
+    bad(m.str());
+  }
+  for (int i = 0; i < 2; ++i) {
+    Msg m;
+    m.Map(4).S("op").S("query").S("h").S("mug").S("r").S("atLocation").S("k").U(0);
+    bad(m.str());
+  }
+  {
+    Msg m;
+    m.Map(1).S("op").S("restore");
+    bad(m.str());
+  }
+  // Nothing says which op these are.
+  bad("hello world");
+  bad(std::string("\x91\x01", 2));
+  {
+    Msg m;
+    m.Map(1).S("op").S("explode");
+    bad(m.str());
+  }
+  {
+    Msg m;
+    m.Map(1).S("x").U(1);
+    bad(m.str());
+  }
+  {
+    RawClient dealer(d.endpoint(), RawClient::Kind::kDealer);
+    Msg m;
+    m.Map(1).S("op").S("ping");
+    dealer.SendFrames({m.str(), ""});
+    REQUIRE(dealer.RecvFrames());
+  }
+  Reply s = c.Call(Req(protocol::StatsRequest{}));
+  REQUIRE(s.ok());
+  const auto* ops = s.Get("ops");
+  REQUIRE(ops);
+  auto count = [&](const char* op, const char* field) {
+    const auto* o = Reply::Find(*ops, op);
+    REQUIRE(o);
+    const auto* v = Reply::Find(*o, field);
+    REQUIRE(v);
+    return v->via.u64;
+  };
+  CHECK(count("observe", "requests") == 3);
+  CHECK(count("observe", "errors") == 3);
+  CHECK(count("query", "requests") == 2);
+  CHECK(count("query", "errors") == 2);
+  CHECK(count("restore", "requests") == 1);
+  CHECK(count("restore", "errors") == 1);
+  CHECK(count("ping", "requests") == 0);
+  CHECK(s.U("undecodable_requests") == 5);
+  // Every reply is counted once: 11 errors, then the stats request.
+  const ServerCounters sc = d.server().counters();
+  CHECK(sc.requests == 12);
+  CHECK(sc.errors == 11);
+}
+
 TEST_CASE("a message over max_message_bytes drops the connection and the server keeps serving") {
   ServerOptions o;
   o.max_message_bytes = size_t{1} << 20;
@@ -583,7 +760,7 @@ TEST_CASE("on restart the newest persisted snapshot is served at once") {
 
 TEST_CASE("swap under load: every reply is consistent with the version it names") {
   ServerOptions o;
-  o.retain_snapshots = 3;
+  o.retention.retain = 3;
   Daemon d(o);
   {
     RawClient c(d.endpoint());
