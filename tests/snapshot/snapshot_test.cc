@@ -348,6 +348,8 @@ TEST_CASE("a reciprocal model and its calibration round-trip", "[snapshot]") {
   std::string cut = bytes.substr(0, bytes.size() - 4 - 8 * 4);
   Rechecksum(&cut);
   CHECK(DecodeSnapshot(cut).status().code() == StatusCode::kCorruption);
+}
+
 // With a count alone, a version pinned by a long scan left the registry
 // after `retain` publishes (2.5 s at --retain 5 and 0.5 s publishes).
 TEST_CASE("the registry keeps versions published or pinned within retain_seconds", "[snapshot]") {
