@@ -365,7 +365,9 @@ inline std::string CheckQueryReply(const Reply& r, const protocol::QueryRequest&
     if (c.type != msgpack::type::MAP) return "a result is not a map";
     const std::set<std::string> ck = internal::Keys(c, &error);
     if (!error.empty()) return error;
-    if (ck != std::set<std::string>{"name", "score", "confidence"}) return "a result has keys " + internal::Join(ck);
+    if (ck != std::set<std::string>{"name", "score", "confidence", "probability"}) {
+      return "a result has keys " + internal::Join(ck);
+    }
     auto name = Reply::S(Reply::Find(c, "name"));
     const msgpack::object* score = Reply::Find(c, "score");
     const msgpack::object* conf = Reply::Find(c, "confidence");

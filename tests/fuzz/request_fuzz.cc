@@ -67,7 +67,7 @@ class EchoHandler : public Handler {
   Result<SnapshotsReply> Snapshots(const SnapshotsRequest&) override {
     SnapshotsReply reply;
     reply.latest = 3;
-    reply.snapshots.push_back({3, 1765600000123, 77, 4, 2, 6, 1234, 0.25});
+    reply.snapshots.push_back({3, 1765600000123, 77, 4, 2, 6, 1234, 0.25, 3.5, true, 64});
     return reply;
   }
   Result<ExportReply> Export(const ExportRequest& r) override {

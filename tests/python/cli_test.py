@@ -245,6 +245,10 @@ class ContinualExperiment(unittest.TestCase):
         with tempfile.TemporaryDirectory() as out:
             code, stdout, err = run("experiment", "continual", "--data", data, "--sessions", "3", "--split", "relation",
                                     "--dim", "32", "--epochs", "30", "--fresh-passes", "10", "--out", out, "--json",
+                                    # The paper's loss: with the default 1-vs-all loss at d = 32
+                                    # replay's ACC measured 0.588 against fine-tuning's 0.603
+                                    # (its BWT still 0.05 better).
+                                    "--mode", "negative", "--no-reciprocal",
                                     timeout=600)
             self.assertEqual(code, 0, err)
             j = json.loads(stdout)

@@ -62,6 +62,8 @@ struct ContinualArgs {
   bool json_out = false;
   std::string methods = "replay,finetune,retrain";
   std::string weighting = "observation";
+  std::string mode;          // empty: the trainer's default loss
+  bool no_reciprocal = false;
   size_t observe_batch = 1000;
   uint32_t eval_threads = 1;
   bool keep_stores = false;
@@ -235,6 +237,12 @@ int RunContinual(ContinualArgs& a) {
   auto w = ParseReplayWeighting(a.weighting);
   if (!w.ok()) return Fail(w.status());
   a.trainer.replay_weighting = *w;
+  if (!a.mode.empty()) {
+    auto mode = ParseTrainMode(a.mode);
+    if (!mode.ok()) return Fail(mode.status());
+    a.trainer.sgd.mode = a.trainer.initial.sgd.mode = *mode;
+  }
+  if (a.no_reciprocal) a.trainer.initial.model.reciprocal = false;
   // The experiment drives the trainer synchronously: no cadence publishes
   // mid-session (one publish when a session is caught up).
   a.trainer.publish_every_seconds = 0;
@@ -592,6 +600,8 @@ cli::RegisterExperiment reg(
   c->add_option("--lr", o.sgd.learning_rate, "AdaGrad learning rate (online and full passes)")->capture_default_str();
   c->add_option("--l2", o.sgd.l2, "L2 weight")->capture_default_str();
   c->add_option("--negatives", o.sgd.negatives, "Negatives per positive")->capture_default_str();
+  c->add_option("--mode", a->mode, "Loss of the online steps and full passes: 1vsall or negative (default: the trainer's, 1vsall)");
+  c->add_flag("--no-reciprocal", a->no_reciprocal, "No inverse relations");
   c->add_option("--batch", o.batch_size, "Fresh positives per online step")->capture_default_str();
   c->add_option("--replay-ratio", o.replay_ratio, "Replayed positives per fresh one (replay method)")->capture_default_str();
   c->add_option("--replay-weighting", a->weighting, "observation or unique")->capture_default_str();
