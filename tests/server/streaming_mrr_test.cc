@@ -228,7 +228,9 @@ TEST_CASE("robocsed fed thor-u through observe reaches 0.95 of offline filtered 
     if (!q.ok()) CHECK(q.code() == "not_ready");
   }
   CHECK(last_seq == train.size());
-  const std::optional<TrainerState> settled = WaitSettled(c, last_seq, 0.5, 120);
+  // The bound only catches a trainer that never settles: about 20 s here in
+  // a Release build, several times that under the sanitizers.
+  const std::optional<TrainerState> settled = WaitSettled(c, last_seq, 0.5, 900);
   REQUIRE(settled.has_value());
   CHECK(settled->version >= 2);  // snapshots were published as it learned, not once at the end
   const double train_seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
@@ -297,7 +299,8 @@ TEST_CASE("robocsed fed thor-u through observe reaches 0.95 of offline filtered 
   const Seq new_seq = o.U("seq");
   CHECK(new_seq == last_seq + 1);
   std::optional<uint64_t> answered_version;
-  for (int i = 0; i < 600 && !answered_version; ++i) {
+  const auto answer_deadline = std::chrono::steady_clock::now() + std::chrono::seconds(120);
+  while (!answered_version && std::chrono::steady_clock::now() < answer_deadline) {
     Reply r = c.Call(Req(q));
     if (r.ok()) {
       answered_version = r.U("version");
