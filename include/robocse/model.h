@@ -119,19 +119,21 @@ class Model {
   // complex part even for kAnalogy (100 of 200), d for kDistMult, 0 for kComplEx.
   uint32_t real_dims() const { return real_dims_; }
 
-  // f(h, r, t) = v_h^T W_r v_t. REQUIRES: ids in range.
+  // f(h, r, t) = v_h^T W_r v_t, computed as <q, v_t> with the tail query
+  // vector q = v_h^T W_r and kernels::ServedDot. Every served score of a
+  // triple is this float, bit for bit: ScoreTails, and without reciprocal
+  // relations ScoreHead, ScoreHeads and ScoreRelations. REQUIRES: ids in range.
   float Score(const Triple& x) const;
 
-  // out[e] = f(h, r, e) for every entity: one query vector q = v_h^T W_r,
-  // then one matrix-vector product E q.
-  // REQUIRES: h < num_entities(), r < num_relations().
+  // out[e] = Score({h, r, e}) for every entity (one query vector q, then
+  // <q, v_e> for each row). REQUIRES: h < num_entities(), r < num_relations().
   // out: size num_entities().
   void ScoreTails(EntityId h, RelationId r, float* out) const;
-  // The score of head e in the query (?, r, t): f(e, r, t) = <v_e, W_r v_t>,
-  // or, with reciprocal relations, f(t, r^-1, e). REQUIRES: ids in range.
+  // The score of head e in the query (?, r, t): Score({e, r, t}), or, with
+  // reciprocal relations, f(t, r^-1, e) = <p, v_e> with the head query
+  // vector p. REQUIRES: ids in range.
   float ScoreHead(const Triple& x) const;
-  // out[e] = ScoreHead({e, r, t}) for every entity (one query vector p, then
-  // E p). out: size num_entities().
+  // out[e] = ScoreHead({e, r, t}) for every entity. out: size num_entities().
   void ScoreHeads(RelationId r, EntityId t, float* out) const;
   // The head query vector p of (?, r, t), so that ScoreHead({e, r, t}) =
   // <v_e, p> up to float rounding: W_r v_t, or v_t^T W_{r^-1} with
@@ -139,9 +141,7 @@ class Model {
   void HeadQueryVector(RelationId r, EntityId t, float* p) const;
   // The tail query vector q = v_h^T W_r of (h, r, ?). q: out, size dim().
   void TailQueryVector(EntityId h, RelationId r, float* q) const;
-  // out[r] = f(h, r, t) for every relation (R (v_h o v_t) in the real
-  // part, the complex analogue in the block part).
-  // out: size num_relations().
+  // out[r] = Score({h, r, t}) for every relation. out: size num_relations().
   void ScoreRelations(EntityId h, EntityId t, float* out) const;
 
   // A model over existing tables (a decoded snapshot file): `entities` is
@@ -212,6 +212,12 @@ void HeadQuery(const float* r, const float* t, uint32_t dim, uint32_t real_dims,
 void RelationQuery(const float* h, const float* t, uint32_t dim, uint32_t real_dims, float* g);
 // <a, b>.
 float Dot(const float* a, const float* b, uint32_t dim);
+// <q, row> summed in one fixed order (16 running sums, then a fixed pairwise
+// reduction), whatever the caller: every served score of the same triple and
+// model is the same float, bit for bit, from `score`, `query` or a batch.
+float ServedDot(const float* q, const float* row, uint32_t dim);
+// out[i] = ServedDot(q, rows + i * dim, dim) for i < n.
+void ServedScores(const float* rows, size_t n, uint32_t dim, const float* q, float* out);
 // Backward of TailQuery: given dq = dL/dq, adds dL/dh to dh and dL/dr to dr.
 void TailQueryBackward(const float* h, const float* r, const float* dq, uint32_t dim,
                        uint32_t real_dims, float* dh, float* dr);

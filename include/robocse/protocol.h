@@ -175,7 +175,8 @@ struct QueryReply {
 
 struct ScoreReply {
   uint64_t version = 0;
-  std::vector<float> scores;            // one per requested triple, in order
+  std::vector<float> scores;            // one per requested triple, in order: the tail query's score
+  std::vector<float> head_scores;       // the head query's score of each (differs only with reciprocal relations)
   std::vector<float> confidences;       // sigmoid(scores[i]), kept for v1 clients
   std::vector<float> probabilities;     // calibrated P(triple i holds), see schemas/score.reply.json
 };

@@ -325,7 +325,8 @@ Result<protocol::ScoreReply> Client::Score(const protocol::ScoreRequest& request
   const object& m = oh.get();
   protocol::ScoreReply r;
   ROBOCSE_RETURN_IF_ERROR(GetUint(m, "version", &r.version));
-  for (auto [key, out] : {std::pair{"scores", &r.scores}, std::pair{"confidences", &r.confidences},
+  for (auto [key, out] : {std::pair{"scores", &r.scores}, std::pair{"head_scores", &r.head_scores},
+                          std::pair{"confidences", &r.confidences},
                           std::pair{"probabilities", &r.probabilities}}) {
     const object* a = Field(m, key);
     if (!a) continue;

@@ -16,8 +16,6 @@ using VecMap = Eigen::Map<Eigen::VectorXf>;
 using ConstVecMap = Eigen::Map<const Eigen::VectorXf>;
 using CVecMap = Eigen::Map<Eigen::VectorXcf>;
 using ConstCVecMap = Eigen::Map<const Eigen::VectorXcf>;
-using ConstRowMajor =
-    Eigen::Map<const Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>>;
 
 // The complex part of a row, (re, im) interleaved, viewed as complex numbers
 // (std::complex<float> is layout-compatible with float[2]).
@@ -134,6 +132,26 @@ namespace kernels {
 
 float Dot(const float* a, const float* b, uint32_t dim) {
   return ConstVecMap(a, dim).dot(ConstVecMap(b, dim));
+}
+
+float ServedDot(const float* q, const float* row, uint32_t dim) {
+  // Independent lanes the compiler maps onto vector registers; the order of
+  // every addition is fixed by this source, not by the vector width.
+  constexpr uint32_t kLanes = 16;
+  float lane[kLanes] = {};
+  uint32_t j = 0;
+  for (; j + kLanes <= dim; j += kLanes) {
+    for (uint32_t k = 0; k < kLanes; ++k) lane[k] += q[j + k] * row[j + k];
+  }
+  for (uint32_t k = 0; j < dim; ++j, ++k) lane[k] += q[j] * row[j];
+  for (uint32_t width = kLanes / 2; width > 0; width /= 2) {
+    for (uint32_t k = 0; k < width; ++k) lane[k] += lane[k + width];
+  }
+  return lane[0];
+}
+
+void ServedScores(const float* rows, size_t n, uint32_t dim, const float* q, float* out) {
+  for (size_t i = 0; i < n; ++i) out[i] = ServedDot(q, rows + i * dim, dim);
 }
 
 float Score(const float* h, const float* r, const float* t, uint32_t dim, uint32_t real_dims) {
@@ -315,26 +333,29 @@ void Model::Resize(size_t num_entities, size_t num_relations, uint64_t seed) {
   }
 }
 
+// The served scores are <query vector, entity row> through
+// kernels::ServedDot, so Score and ScoreTails agree bit for bit (as
+// ScoreHead and ScoreHeads do).
 float Model::Score(const Triple& x) const {
   assert(x.h < num_entities_ && x.t < num_entities_ && x.r < num_relations_);
-  return kernels::Score(entity(x.h), relation(x.r), entity(x.t), options_.dim, real_dims_);
+  Eigen::VectorXf q(options_.dim);
+  kernels::TailQuery(entity(x.h), relation(x.r), options_.dim, real_dims_, q.data());
+  return kernels::ServedDot(q.data(), entity(x.t), options_.dim);
 }
 
 void Model::ScoreTails(EntityId h, RelationId r, float* out) const {
   assert(h < num_entities_ && r < num_relations_);
   Eigen::VectorXf q(options_.dim);
   kernels::TailQuery(entity(h), relation(r), options_.dim, real_dims_, q.data());
-  VecMap(out, num_entities_).noalias() =
-      ConstRowMajor(entities_.data(), num_entities_, options_.dim) * q;
+  kernels::ServedScores(entities_.data(), num_entities_, options_.dim, q.data(), out);
 }
 
 float Model::ScoreHead(const Triple& x) const {
   assert(x.h < num_entities_ && x.t < num_entities_ && x.r < num_relations_);
-  if (options_.reciprocal) {
-    return kernels::Score(entity(x.t), inverse_relation(x.r), entity(x.h), options_.dim,
-                          real_dims_);
-  }
-  return kernels::Score(entity(x.h), relation(x.r), entity(x.t), options_.dim, real_dims_);
+  if (!options_.reciprocal) return Score(x);
+  Eigen::VectorXf p(options_.dim);
+  HeadQueryVector(x.r, x.t, p.data());
+  return kernels::ServedDot(p.data(), entity(x.h), options_.dim);
 }
 
 void Model::HeadQueryVector(RelationId r, EntityId t, float* p) const {
@@ -354,17 +375,27 @@ void Model::TailQueryVector(EntityId h, RelationId r, float* q) const {
 void Model::ScoreHeads(RelationId r, EntityId t, float* out) const {
   assert(t < num_entities_ && r < num_relations_);
   Eigen::VectorXf p(options_.dim);
-  HeadQueryVector(r, t, p.data());
-  VecMap(out, num_entities_).noalias() =
-      ConstRowMajor(entities_.data(), num_entities_, options_.dim) * p;
+  if (options_.reciprocal) {
+    HeadQueryVector(r, t, p.data());
+    kernels::ServedScores(entities_.data(), num_entities_, options_.dim, p.data(), out);
+    return;
+  }
+  // Each candidate's score as Score() computes it, so that a head query, a
+  // tail query and `score` give one triple the same float.
+  for (size_t e = 0; e < num_entities_; ++e) {
+    kernels::TailQuery(entity(static_cast<EntityId>(e)), relation(r), options_.dim, real_dims_, p.data());
+    out[e] = kernels::ServedDot(p.data(), entity(t), options_.dim);
+  }
 }
 
 void Model::ScoreRelations(EntityId h, EntityId t, float* out) const {
   assert(h < num_entities_ && t < num_entities_);
-  Eigen::VectorXf g(options_.dim);
-  kernels::RelationQuery(entity(h), entity(t), options_.dim, real_dims_, g.data());
-  VecMap(out, num_relations_).noalias() =
-      ConstRowMajor(relations_.data(), num_relations_, options_.dim) * g;
+  // Each relation's score as Score() computes it (see ScoreHeads).
+  Eigen::VectorXf q(options_.dim);
+  for (size_t r = 0; r < num_relations_; ++r) {
+    kernels::TailQuery(entity(h), relation(static_cast<RelationId>(r)), options_.dim, real_dims_, q.data());
+    out[r] = kernels::ServedDot(q.data(), entity(t), options_.dim);
+  }
 }
 
 bool operator==(const Model& a, const Model& b) {

@@ -628,10 +628,12 @@ std::string EncodeQueryReply(std::string_view id, const QueryReply& reply) {
 
 std::string EncodeScoreReply(std::string_view id, const ScoreReply& reply) {
   Writer w;
-  w.ReplyHead(id, 4);
+  w.ReplyHead(id, 5);
   w.Str("version").Uint(reply.version);
   w.Str("scores").Array(reply.scores.size());
   for (float s : reply.scores) w.Float(s);
+  w.Str("head_scores").Array(reply.head_scores.size());
+  for (float s : reply.head_scores) w.Float(s);
   w.Str("confidences").Array(reply.confidences.size());
   for (float c : reply.confidences) w.Float(c);
   w.Str("probabilities").Array(reply.probabilities.size());

@@ -367,6 +367,7 @@ Result<protocol::ScoreReply> Service::Score(const protocol::ScoreRequest& req) {
   protocol::ScoreReply reply;
   reply.version = snap->meta().version;
   reply.scores.reserve(req.triples.size());
+  reply.head_scores.reserve(req.triples.size());
   reply.confidences.reserve(req.triples.size());
   reply.probabilities.reserve(req.triples.size());
   for (size_t i = 0; i < req.triples.size(); ++i) {
@@ -375,8 +376,10 @@ Result<protocol::ScoreReply> Service::Score(const protocol::ScoreRequest& req) {
     ROBOCSE_ASSIGN_OR_RETURN(uint32_t h, Lookup(*snap, *store_, t.h, false, where));
     ROBOCSE_ASSIGN_OR_RETURN(uint32_t r, Lookup(*snap, *store_, t.r, true, where));
     ROBOCSE_ASSIGN_OR_RETURN(uint32_t tt, Lookup(*snap, *store_, t.t, false, where));
+    // The same floats as the query op's, bit for bit (Model::Score).
     const float s = snap->model().Score(Triple{h, r, tt});
     reply.scores.push_back(s);
+    reply.head_scores.push_back(snap->model().ScoreHead(Triple{h, r, tt}));
     reply.confidences.push_back(protocol::Confidence(s));
     reply.probabilities.push_back(PlattProbability(s, snap->meta().calibration));
   }

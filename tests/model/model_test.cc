@@ -189,16 +189,27 @@ TEST_CASE("AdaGrad update follows its formula", "[model]") {
   CHECK(x[2] == Approx(0.5f + 0.2f * 0.45f / std::sqrt(4.2025f)));
 }
 
-TEST_CASE("batched scoring equals one score per candidate", "[model]") {
-  for (ModelKind k : kKinds) {
-    Model m = MakeModel(k, 16, 11, 4);
-    std::vector<float> out(11), rel(4);
-    m.ScoreTails(3, 2, out.data());
-    for (EntityId e = 0; e < 11; ++e) CHECK(out[e] == Approx(m.Score({3, 2, e})).margin(1e-5));
-    m.ScoreHeads(1, 7, out.data());
-    for (EntityId e = 0; e < 11; ++e) CHECK(out[e] == Approx(m.Score({e, 1, 7})).margin(1e-5));
-    m.ScoreRelations(4, 9, rel.data());
-    for (RelationId r = 0; r < 4; ++r) CHECK(rel[r] == Approx(m.Score({4, r, 9})).margin(1e-5));
+TEST_CASE("batched scoring equals one score per candidate, bit for bit", "[model]") {
+  // Dimensions with and without a tail beyond the 16 running sums of
+  // kernels::ServedDot: the served score of a triple is one float whichever
+  // path computes it.
+  for (uint32_t dim : {16u, 40u, 200u}) {
+    for (ModelKind k : kKinds) {
+      Model m = MakeModel(k, dim, 11, 4);
+      std::vector<float> out(11), rel(4);
+      m.ScoreTails(3, 2, out.data());
+      for (EntityId e = 0; e < 11; ++e) CHECK(out[e] == m.Score({3, 2, e}));
+      m.ScoreHeads(1, 7, out.data());
+      for (EntityId e = 0; e < 11; ++e) CHECK(out[e] == m.Score({e, 1, 7}));
+      for (EntityId e = 0; e < 11; ++e) CHECK(m.ScoreHead({e, 1, 7}) == m.Score({e, 1, 7}));
+      m.ScoreRelations(4, 9, rel.data());
+      for (RelationId r = 0; r < 4; ++r) CHECK(rel[r] == m.Score({4, r, 9}));
+      // And the value is f(h, r, t) = v_h^T W_r v_t up to rounding.
+      for (EntityId e = 0; e < 11; ++e) {
+        CHECK(out[e] == Approx(kernels::Score(m.entity(e), m.relation(1), m.entity(7), dim, m.real_dims()))
+                            .margin(1e-5));
+      }
+    }
   }
 }
 
@@ -347,7 +358,7 @@ TEST_CASE("reciprocal relations: a head query is the inverse relation's tail que
         as_tail->ScoreTails(t, r, tails.data());
         for (EntityId h = 0; h < 9; ++h) {
           CHECK(heads[h] == Approx(tails[h]).margin(1e-5));
-          CHECK(m.ScoreHead({h, r, t}) == Approx(heads[h]).margin(1e-5));
+          CHECK(m.ScoreHead({h, r, t}) == heads[h]);  // bit for bit
           CHECK(m.ScoreHead({h, r, t}) == Approx(kernels::Score(m.entity(t), m.inverse_relation(r),
                                                                 m.entity(h), 8, m.real_dims()))
                                               .margin(1e-6));

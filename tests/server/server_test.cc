@@ -266,6 +266,67 @@ TEST_CASE("score answers each triple from the named version") {
   CHECK(r.Get("confidences")->via.array.size == 2);
 }
 
+TEST_CASE("one triple, one version, one score: score and the three queries give the same float") {
+  // d = 200 leaves a remainder beyond the scoring kernel's 16 running sums;
+  // both kinds of model: with reciprocal relations a head query ranks by
+  // f(t, r^-1, h), which the score op reports as head_scores.
+  for (bool reciprocal : {false, true}) {
+    DYNAMIC_SECTION("reciprocal " << reciprocal) {
+      Daemon d;
+      RawClient c(d.endpoint());
+      ObserveHousehold(c);
+      REQUIRE(d.server().Publish(MakeSnapshot(d.store(), 3, 200, reciprocal)).ok());
+      const auto triples = Household();
+      protocol::ScoreRequest sc;
+      sc.triples = triples;
+      Reply s = c.Call(Req(sc));
+      REQUIRE(s.ok());
+      const auto* scores = s.Get("scores");
+      const auto* head_scores = s.Get("head_scores");
+      REQUIRE(scores->via.array.size == triples.size());
+      REQUIRE(head_scores->via.array.size == triples.size());
+      size_t heads_differ = 0;
+      for (size_t i = 0; i < triples.size(); ++i) {
+        const auto& x = triples[i];
+        const float score = static_cast<float>(scores->via.array.ptr[i].via.f64);
+        const float head_score = static_cast<float>(head_scores->via.array.ptr[i].via.f64);
+        auto find = [](const Reply& r, const std::string& name) {
+          for (const auto& [n, v] : Results(r)) {
+            if (n == name) return std::optional<float>(v);
+          }
+          return std::optional<float>();
+        };
+        protocol::QueryRequest tail = TailQuery(x.h, x.r, 100);
+        protocol::QueryRequest head;
+        head.r = x.r, head.t = x.t, head.missing = Slot::kHead, head.k = 100;
+        protocol::QueryRequest rel;
+        rel.h = x.h, rel.t = x.t, rel.missing = Slot::kRelation, rel.k = 100;
+        const auto in_tail = find(c.Call(Req(tail)), x.t);
+        const auto in_head = find(c.Call(Req(head)), x.h);
+        const auto in_rel = find(c.Call(Req(rel)), x.r);
+        REQUIRE(in_tail);
+        REQUIRE(in_head);
+        REQUIRE(in_rel);
+        CHECK(*in_tail == score);  // bit for bit
+        CHECK(*in_rel == score);
+        CHECK(*in_head == head_score);
+        // A score request of this triple alone gives the same floats too.
+        protocol::ScoreRequest one;
+        one.triples = {x};
+        Reply alone = c.Call(Req(one));
+        REQUIRE(alone.ok());
+        CHECK(static_cast<float>(alone.Get("scores")->via.array.ptr[0].via.f64) == score);
+        heads_differ += head_score != score;
+      }
+      if (reciprocal) {
+        CHECK(heads_differ == triples.size());  // the inverse relation's own parameters
+      } else {
+        CHECK(heads_differ == 0);
+      }
+    }
+  }
+}
+
 TEST_CASE("unknown names get unknown_entity and unknown_relation, saying whether they were observed") {
   Daemon d;
   RawClient c(d.endpoint());

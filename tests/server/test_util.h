@@ -192,10 +192,12 @@ inline std::vector<protocol::NamedTriple> Household() {
 
 // A snapshot of a randomly initialised model over the store's current
 // vocabularies (dimension 8), trained through the store's last seq.
-inline std::shared_ptr<const Snapshot> MakeSnapshot(const Store& store, uint64_t seed) {
+inline std::shared_ptr<const Snapshot> MakeSnapshot(const Store& store, uint64_t seed, uint32_t dim = 8,
+                                                   bool reciprocal = false) {
   ModelOptions mo;
-  mo.dim = 8;
+  mo.dim = dim;
   mo.init_scale = 1.0f;
+  mo.reciprocal = reciprocal;
   Vocabulary entities = store.Entities();
   Vocabulary relations = store.Relations();
   Result<Model> m = Model::Create(mo, entities.size(), relations.size(), seed);
