@@ -35,6 +35,8 @@
 // implementations are called from every worker thread at once.
 #pragma once
 
+#include <array>
+#include <atomic>
 #include <condition_variable>
 #include <cstddef>
 #include <cstdint>
@@ -182,6 +184,9 @@ class Service : public Handler {
   Status FlushPersists();
   // Persists that failed since Open.
   uint64_t persist_failures() const;
+  // Snapshots published (Publish and PublishServeFirst, restores included)
+  // since Open.
+  uint64_t publishes() const;
 
   // Replaces the hooks. Thread-safe; a request in progress finishes with
   // the hooks it started with.
@@ -229,6 +234,8 @@ class Service : public Handler {
   // and the store's version floor as last written.
   uint64_t max_version_ = 0;
   uint64_t version_floor_ = 0;
+
+  std::atomic<uint64_t> publishes_{0};
 
   std::mutex persist_mu_;           // serialises snapshot writes and pruning
   uint64_t max_persisted_ = 0;      // guarded by persist_mu_
@@ -287,6 +294,40 @@ struct ServerCounters {
   uint64_t rejected_while_stopping = 0;
 };
 
+// Number of StatusCode values (kOk .. kUnavailable), the size of the
+// per-code arrays below.
+inline constexpr int kStatusCodeCount = 13;
+
+// A latency histogram as the Server keeps it: counts[i] requests took at
+// most UpperBoundSeconds(i) and more than UpperBoundSeconds(i - 1); the
+// bounds are 2^((i + 1) / 4) microseconds, and the last bucket also holds
+// everything slower.
+struct LatencyCounts {
+  static constexpr int kBuckets = 100;  // up to 2^25 us = 33.6 s
+  static double UpperBoundSeconds(int i);
+  std::array<uint64_t, kBuckets> counts{};
+  double sum_seconds = 0;  // of every latency recorded
+};
+
+// Cumulative figures of one op since Start, for monitoring.
+struct OpMetrics {
+  uint64_t requests = 0;  // replied to
+  // Error replies by code: errors[static_cast<int>(StatusCode)].
+  std::array<uint64_t, kStatusCodeCount> errors{};
+  // From receipt by a worker to its reply.
+  LatencyCounts latency;
+};
+
+// What a monitoring endpoint reads from a Server (robocsed's Prometheus
+// endpoint, schemas/metrics.md). Every count only grows while the Server
+// runs.
+struct ServerMetrics {
+  std::array<OpMetrics, protocol::kOpCount> ops;  // indexed by protocol::Op
+  OpMetrics undecoded;                            // requests whose op could not be read
+  uint64_t in_flight = 0;
+  uint32_t workers = 0;
+};
+
 class Server {
  public:
   // Opens a Service over `store` (not owned, must outlive the Server) and
@@ -319,6 +360,9 @@ class Server {
   Result<uint64_t> Publish(std::shared_ptr<const Snapshot> snapshot);
 
   ServerCounters counters() const;
+  ServerMetrics metrics() const;
+  // The reply the stats op gives, without a round trip through the socket.
+  Result<protocol::StatsReply> Stats();
 
  private:
   struct Impl;

@@ -13,6 +13,7 @@
 #include <set>
 #include <thread>
 #include <vector>
+#include <msgpack.hpp>
 #include <zmq.hpp>
 #include <zmq_addon.hpp>
 
@@ -26,12 +27,18 @@ using protocol::Op;
 // [2^(i/4), 2^((i+1)/4)) microseconds, so percentiles are within 19%.
 class LatencyHistogram {
  public:
-  static constexpr int kBuckets = 100;  // up to 2^25 us = 33 s
+  static constexpr int kBuckets = LatencyCounts::kBuckets;
 
   void Record(double us) {
     int i = us <= 1 ? 0 : static_cast<int>(std::floor(4 * std::log2(us)));
     if (i >= kBuckets) i = kBuckets - 1;
     buckets_[i].fetch_add(1, std::memory_order_relaxed);
+    sum_ns_.fetch_add(static_cast<uint64_t>(us * 1000.0), std::memory_order_relaxed);
+  }
+
+  void Read(LatencyCounts* out) const {
+    for (int i = 0; i < kBuckets; ++i) out->counts[i] = buckets_[i].load(std::memory_order_relaxed);
+    out->sum_seconds = static_cast<double>(sum_ns_.load(std::memory_order_relaxed)) / 1e9;
   }
 
   // The upper bound of the bucket holding the p-quantile, in milliseconds;
@@ -45,20 +52,50 @@ class LatencyHistogram {
     uint64_t seen = 0;
     for (int i = 0; i < kBuckets; ++i) {
       seen += counts[i];
-      if (seen >= rank && counts[i] > 0) return std::exp2((i + 1) / 4.0) / 1000.0;
+      if (seen >= rank && counts[i] > 0) return LatencyCounts::UpperBoundSeconds(i) * 1000.0;
     }
-    return std::exp2(kBuckets / 4.0) / 1000.0;
+    return LatencyCounts::UpperBoundSeconds(kBuckets - 1) * 1000.0;
   }
 
  private:
   std::array<std::atomic<uint64_t>, kBuckets> buckets_{};
+  std::atomic<uint64_t> sum_ns_{0};
 };
+
+using CodeCounters = std::array<std::atomic<uint64_t>, kStatusCodeCount>;
+static_assert(static_cast<int>(StatusCode::kUnavailable) + 1 == kStatusCodeCount);
 
 struct OpCounters {
   std::atomic<uint64_t> requests{0};
   std::atomic<uint64_t> errors{0};
   LatencyHistogram latency;
+  CodeCounters errors_by_code{};
 };
+
+// The error code of an error reply as protocol::EncodeError wrote it
+// ({ok, id?, error: {code, message}}). The workers read it back for the
+// per-code counters because error replies are encoded at many exits;
+// kInternal when the reply holds no known code (which would be a bug).
+StatusCode ErrorCodeOf(const std::string& reply) {
+  auto str = [](const msgpack::object& o) { return std::string_view(o.via.str.ptr, o.via.str.size); };
+  try {
+    msgpack::object_handle oh = msgpack::unpack(reply.data(), reply.size());
+    const msgpack::object& o = oh.get();
+    if (o.type != msgpack::type::MAP) return StatusCode::kInternal;
+    for (const auto& kv : o.via.map) {
+      if (kv.key.type != msgpack::type::STR || str(kv.key) != "error") continue;
+      if (kv.val.type != msgpack::type::MAP) break;
+      for (const auto& e : kv.val.via.map) {
+        if (e.key.type == msgpack::type::STR && str(e.key) == "code" &&
+            e.val.type == msgpack::type::STR) {
+          return Status::FromWireCode(str(e.val)).value_or(StatusCode::kInternal);
+        }
+      }
+    }
+  } catch (const std::exception&) {
+  }
+  return StatusCode::kInternal;
+}
 
 template <typename R>
 std::string Reply(const std::string& id, Result<R> r, std::string (*encode)(std::string_view, const R&),
@@ -92,6 +129,8 @@ std::string Dispatch(Handler& h, const protocol::Request& req, bool* failed) {
 }
 
 }  // namespace
+
+double LatencyCounts::UpperBoundSeconds(int i) { return std::exp2((i + 1) / 4.0) / 1e6; }
 
 bool IsAdminOp(protocol::Op op) { return op == protocol::Op::kRestore; }
 
@@ -159,6 +198,8 @@ struct Server::Impl : public Handler {
   std::array<OpCounters, protocol::kOpCount> ops;
   std::atomic<uint64_t> undecoded_requests{0};
   std::atomic<uint64_t> undecoded_errors{0};
+  CodeCounters undecoded_errors_by_code{};
+  LatencyHistogram undecoded_latency;
 
   void FrontLoop();
   void ZapLoop();
@@ -398,6 +439,12 @@ void Server::Impl::WorkerLoop(uint32_t index) {
         undecoded_requests.fetch_add(1, std::memory_order_relaxed);
         undecoded_errors.fetch_add(1, std::memory_order_relaxed);
       }
+      // For metrics(): errors by code, and the latency of undecoded requests.
+      if (failed) {
+        CodeCounters& codes = op ? ops[static_cast<int>(*op)].errors_by_code : undecoded_errors_by_code;
+        codes[static_cast<int>(ErrorCodeOf(reply))].fetch_add(1, std::memory_order_relaxed);
+      }
+      if (!op) undecoded_latency.Record(us);
       std::vector<zmq::message_t> out;
       out.reserve(env_end + 1);
       for (size_t i = 0; i < env_end; ++i) out.push_back(std::move(frames[i]));
@@ -434,6 +481,27 @@ ServerCounters Server::counters() const {
   c.rejected_while_stopping = impl_->rejected.load();
   return c;
 }
+
+ServerMetrics Server::metrics() const {
+  ServerMetrics m;
+  auto read_codes = [](const CodeCounters& from, std::array<uint64_t, kStatusCodeCount>* to) {
+    for (int i = 0; i < kStatusCodeCount; ++i) (*to)[i] = from[i].load(std::memory_order_relaxed);
+  };
+  for (int i = 0; i < protocol::kOpCount; ++i) {
+    const OpCounters& o = impl_->ops[i];
+    m.ops[i].requests = o.requests.load();
+    read_codes(o.errors_by_code, &m.ops[i].errors);
+    o.latency.Read(&m.ops[i].latency);
+  }
+  m.undecoded.requests = impl_->undecoded_requests.load();
+  read_codes(impl_->undecoded_errors_by_code, &m.undecoded.errors);
+  impl_->undecoded_latency.Read(&m.undecoded.latency);
+  m.in_flight = impl_->in_flight.load();
+  m.workers = impl_->options.workers;
+  return m;
+}
+
+Result<protocol::StatsReply> Server::Stats() { return impl_->Stats(protocol::StatsRequest{}); }
 
 void Server::Stop() {
   std::lock_guard<std::mutex> lock(impl_->stop_mu);

@@ -117,6 +117,7 @@ Result<uint64_t> Service::Publish(std::shared_ptr<const Snapshot> snapshot) {
   ROBOCSE_RETURN_IF_ERROR(Persist(snapshot));
   max_version_ = version;
   registry_->Publish(snapshot);
+  publishes_.fetch_add(1, std::memory_order_relaxed);
   spdlog::debug("published snapshot {} ({} entities, {} relations, trained through seq {})", version,
                 snapshot->meta().num_entities, snapshot->meta().num_relations, snapshot->meta().trained_through_seq);
   return version;
@@ -136,6 +137,7 @@ Result<uint64_t> Service::PublishServeFirst(std::shared_ptr<const Snapshot> snap
     if (snapshot->meta().version != version) snapshot = WithVersion(*snapshot, version);
     max_version_ = version;
     registry_->Publish(snapshot);
+    publishes_.fetch_add(1, std::memory_order_relaxed);
   }
   {
     std::lock_guard<std::mutex> lock(queue_mu_);
@@ -208,6 +210,8 @@ uint64_t Service::persist_failures() const {
   std::lock_guard<std::mutex> lock(queue_mu_);
   return persist_failures_;
 }
+
+uint64_t Service::publishes() const { return publishes_.load(std::memory_order_relaxed); }
 
 std::shared_ptr<const Snapshot> Service::Latest() const { return registry_->Latest(); }
 
