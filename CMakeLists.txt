@@ -37,6 +37,9 @@ find_package(spdlog REQUIRED)
 find_package(CLI11 REQUIRED)
 find_package(nlohmann_json 3 REQUIRED)
 find_package(Catch2 2 REQUIRED)
+# robocsed's Prometheus endpoint (prometheus-cpp's pull exposer; only the
+# daemon links it).
+find_package(prometheus-cpp CONFIG REQUIRED)
 
 # Per-target warning and sanitizer settings, applied through one interface
 # target instead of global flag edits.

@@ -31,5 +31,5 @@ if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/daemon/main.cc)
   add_executable(robocsed ${daemon_sources})
   target_include_directories(robocsed PRIVATE ${PROJECT_SOURCE_DIR}/src)
   target_link_libraries(robocsed PRIVATE robocse_server CLI11::CLI11 nlohmann_json::nlohmann_json
-    spdlog::spdlog robocse_build_flags)
+    spdlog::spdlog prometheus-cpp::pull robocse_build_flags)
 endif()

@@ -23,6 +23,7 @@
 #include <thread>
 #include <vector>
 
+#include "daemon/metrics.h"
 #include "robocse/server.h"
 #include "robocse/snapshot.h"
 #include "robocse/store.h"
@@ -48,6 +49,8 @@ struct DaemonOptions {
   uint32_t max_k = kServer.limits.max_k;
   size_t retain = kServer.retain_snapshots;
   int drain_timeout_ms = kServer.drain_timeout_ms;
+  // HOST:PORT of the Prometheus endpoint (daemon/metrics.h); "" is off.
+  std::string metrics_bind;
   // The online trainer (robocse/online.h): its defaults, except where the
   // daemon chooses its own (publish_every_seconds).
   bool train = true;
@@ -189,6 +192,7 @@ class TrainerLink {
       // trainer would publish on stop, as it does at shutdown).
       discard_publishes_->store(true);
       paused_stats_ = trainer_->Stats();
+      AddCounters(paused_stats_, &retired_);
       trainer_.reset();
       restoring_ = true;
     };
@@ -200,8 +204,7 @@ class TrainerLink {
       if (!s.ok()) spdlog::error("the trainer did not restart after the restore: {}", s.ToString());
     };
     h.stats = [this](protocol::StatsReply* r) {
-      std::lock_guard<std::mutex> lock(mu_);
-      const OnlineStats t = trainer_ ? trainer_->Stats() : paused_stats_;
+      const OnlineStats t = Totals();
       protocol::TrainingStats out;
       out.running = t.running;
       out.caught_up = t.caught_up;
@@ -226,7 +229,41 @@ class TrainerLink {
     return h;
   }
 
+  // The trainer's figures, its counters cumulative over every trainer this
+  // link ran (a restore replaces the trainer). Thread-safe.
+  OnlineStats Totals() {
+    std::lock_guard<std::mutex> lock(mu_);
+    OnlineStats t = trainer_ ? trainer_->Stats() : paused_stats_;
+    if (!trainer_) ZeroCounters(&t);  // paused_stats_'s counters are in retired_
+    AddCounters(retired_, &t);
+    return t;
+  }
+
  private:
+  // The cumulative fields of OnlineStats (those counted since construction).
+  template <typename Fn>
+  static void ForEachCounter(OnlineStats& a, const OnlineStats& b, Fn fn) {
+    fn(a.steps, b.steps);
+    fn(a.sgd_updates, b.sgd_updates);
+    fn(a.fresh_positives, b.fresh_positives);
+    fn(a.first_pass_positives, b.first_pass_positives);
+    fn(a.replay_positives, b.replay_positives);
+    fn(a.consolidation_positives, b.consolidation_positives);
+    fn(a.train_seconds, b.train_seconds);
+    fn(a.publishes, b.publishes);
+    fn(a.new_entities, b.new_entities);
+    fn(a.neighbour_inits, b.neighbour_inits);
+    fn(a.backoffs, b.backoffs);
+    fn(a.throttled_seconds, b.throttled_seconds);
+    fn(a.errors, b.errors);
+  }
+  static void AddCounters(const OnlineStats& from, OnlineStats* to) {
+    ForEachCounter(*to, from, [](auto& a, const auto& b) { a += b; });
+  }
+  static void ZeroCounters(OnlineStats* t) {
+    ForEachCounter(*t, *t, [](auto& a, const auto&) { a = {}; });
+  }
+
   // REQUIRES: mu_ held.
   Status StartLocked(std::shared_ptr<const Snapshot> resume_from) {
     if (resume_from) {
@@ -268,6 +305,7 @@ class TrainerLink {
   // Guarded by mu_.
   std::unique_ptr<OnlineTrainer> trainer_;
   OnlineStats paused_stats_;
+  OnlineStats retired_;  // counters of the trainers replaced by restores
   bool restoring_ = false;
   std::shared_ptr<std::atomic<bool>> discard_publishes_ = std::make_shared<std::atomic<bool>>(false);
 };
@@ -328,6 +366,13 @@ int Run(const DaemonOptions& o) {
                  "\"Security\"", o.bind);
   }
 
+  if (!o.metrics_bind.empty()) {
+    if (Status s = CheckMetricsBind(o.metrics_bind); !s.ok()) {
+      spdlog::error("--metrics-bind: {}", s.message());
+      return kExitUsage;
+    }
+  }
+
   // RocksDB's flushes and compactions (snapshots are large writes) yield to
   // the query workers, as the trainer does.
   for (auto pool : {rocksdb::Env::Priority::LOW, rocksdb::Env::Priority::HIGH}) {
@@ -359,13 +404,32 @@ int Run(const DaemonOptions& o) {
     spdlog::error("cannot start the server: {}", server.status().ToString());
     return kExitFailure;
   }
-  // The line tests and scripts wait for; it names the bound endpoint.
+  std::unique_ptr<TrainerLink> trainer;
+  if (o.train) trainer = std::make_unique<TrainerLink>(o, store->get(), server->get());
+
+  std::unique_ptr<MetricsEndpoint> metrics;
+  if (!o.metrics_bind.empty()) {
+    MetricsSources sources;
+    sources.server = server->get();
+    sources.store = store->get();
+    if (TrainerLink* t = trainer.get()) sources.training = [t] { return t->Totals(); };
+    Result<std::unique_ptr<MetricsEndpoint>> m = MetricsEndpoint::Start(o.metrics_bind, std::move(sources));
+    if (!m.ok()) {
+      spdlog::error("cannot start the metrics endpoint: {}", m.status().ToString());
+      return kExitFailure;
+    }
+    metrics = std::move(m).value();
+    if (!IsLocalEndpoint("tcp://" + o.metrics_bind)) {
+      spdlog::warn("metrics are served on {}, beyond this machine, without authentication", metrics->url());
+    }
+  }
+
+  // The lines tests and scripts wait for; they name the bound endpoints.
   std::printf("robocsed listening on %s\n", (*server)->endpoint().c_str());
+  if (metrics) std::printf("robocsed metrics on %s\n", metrics->url().c_str());
   std::fflush(stdout);
 
-  std::unique_ptr<TrainerLink> trainer;
-  if (o.train) {
-    trainer = std::make_unique<TrainerLink>(o, store->get(), server->get());
+  if (trainer) {
     (*server)->service()->SetHooks(trainer->Hooks());
     Status s = trainer->Start();
     if (!s.ok()) {
@@ -377,6 +441,7 @@ int Run(const DaemonOptions& o) {
   int sig = 0;
   sigwait(&signals, &sig);
   spdlog::info("received {}; finishing the requests in flight", sig == SIGINT ? "SIGINT" : "SIGTERM");
+  metrics.reset();
 
   (*server)->Stop();
   if (trainer) {
@@ -417,6 +482,9 @@ int main(int argc, char** argv) {
   app.add_option("--db", o.db, "Data folder (RocksDB store)")->capture_default_str();
   app.add_option("--bind", o.bind, "ZeroMQ endpoint of the ROUTER socket")->capture_default_str();
   app.add_option("--config", o.config, "JSON config file; command-line flags override it");
+  app.add_option("--metrics-bind", o.metrics_bind,
+                 "HOST:PORT of a Prometheus endpoint serving GET /metrics (schemas/metrics.md); off when empty")
+      ->capture_default_str();
   app.add_option("--workers", o.workers, "Worker threads")->capture_default_str()->check(CLI::Range(1, 256));
   app.add_option("--hwm", o.hwm, "ZMQ_SNDHWM and ZMQ_RCVHWM of every socket, in messages")
       ->capture_default_str()
