@@ -80,6 +80,16 @@ if(ROBOCSE_DEBIAN_PYTHON AND TARGET robocsed)
   endforeach()
 endif()
 
+# robocsed's Prometheus endpoint: promtool checks the exposition and a real
+# Prometheus server scrapes it. Skipped (exit 77) only when Debian's
+# prometheus package, which holds both programs, is not installed.
+if(ROBOCSE_DEBIAN_PYTHON AND TARGET robocsed)
+  add_test(NAME python/metrics
+    COMMAND ${ROBOCSE_DEBIAN_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/python/metrics_test.py
+            ${CMAKE_RUNTIME_OUTPUT_DIRECTORY} ${PROJECT_SOURCE_DIR})
+  set_tests_properties(python/metrics PROPERTIES TIMEOUT 120 SKIP_RETURN_CODE 77)
+endif()
+
 # robocse_load: its echo floor, and a short mixed load on a real robocsed.
 if(ROBOCSE_DEBIAN_PYTHON AND TARGET robocsed AND TARGET robocse_load)
   add_test(NAME python/load

@@ -18,6 +18,7 @@ class Daemon:
                      "--dim", "16", "--epochs", "30", "--publish-every-seconds", "0.1", *args]
         self.proc = None
         self.endpoint = None
+        self.metrics_url = None  # with --metrics-bind: http://HOST:PORT/metrics
 
     def start(self) -> "Daemon":
         self.log = open(self.log_path, "ab")
@@ -27,6 +28,12 @@ class Daemon:
         if not line.startswith(prefix):
             raise RuntimeError(f"robocsed did not start: {line!r}; log: {open(self.log_path).read()}")
         self.endpoint = line[len(prefix):].strip()
+        if any(a == "--metrics-bind" or a.startswith("--metrics-bind=") for a in self.args):
+            line = self.proc.stdout.readline().decode()
+            prefix = "robocsed metrics on "
+            if not line.startswith(prefix):
+                raise RuntimeError(f"robocsed serves no metrics: {line!r}; log: {open(self.log_path).read()}")
+            self.metrics_url = line[len(prefix):].strip()
         return self
 
     def stop(self, sig=signal.SIGTERM) -> int:
