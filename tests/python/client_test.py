@@ -15,7 +15,7 @@ BIN_DIR, SOURCE_DIR = sys.argv[1], sys.argv[2]
 sys.path.insert(0, os.path.join(SOURCE_DIR, "examples", "python"))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from daemon import Daemon, wait_for  # noqa: E402
+from daemon import Daemon, wait_model  # noqa: E402
 from robocse_client import Client, RobocseError, Unavailable  # noqa: E402
 
 HOUSEHOLD = [
@@ -30,17 +30,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def wait_model(c: Client, h="mug", r="atLocation"):
-    def ready():
-        try:
-            return c.query(h=h, r=r, k=3)
-        except RobocseError as e:
-            if e.code in ("not_ready", "unknown_entity"):
-                return None
-            raise
-    return wait_for(ready)
 
 
 class ClientAgainstDaemon(unittest.TestCase):

@@ -77,3 +77,18 @@ def wait_for(predicate, timeout: float = 30.0, interval: float = 0.05):
             return value
         time.sleep(interval)
     return None
+
+
+def wait_model(client, h: str = "mug", r: str = "atLocation"):
+    """Queries (h, r, ?) through a robocse_client.Client until the daemon
+    serves a model that knows h and r; the reply, or None on timeout."""
+    from robocse_client import RobocseError
+
+    def ready():
+        try:
+            return client.query(h=h, r=r, k=3)
+        except RobocseError as e:
+            if e.code in ("not_ready", "unknown_entity"):
+                return None
+            raise
+    return wait_for(ready)

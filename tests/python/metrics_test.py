@@ -17,7 +17,6 @@ import socket
 import subprocess
 import sys
 import tempfile
-import time
 import unittest
 import urllib.parse
 import urllib.request
@@ -28,7 +27,7 @@ BIN_DIR, SOURCE_DIR = sys.argv[1], sys.argv[2]
 sys.path.insert(0, os.path.join(SOURCE_DIR, "examples", "python"))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from daemon import Daemon, wait_for  # noqa: E402
+from daemon import Daemon, wait_for, wait_model  # noqa: E402
 from robocse_client import Client, RobocseError  # noqa: E402
 
 PROMTOOL = shutil.which("promtool")
@@ -94,20 +93,10 @@ class MetricsEndpoint(unittest.TestCase):
         cls.daemon.kill()
         cls.daemon.tmp.cleanup()
 
-    def wait_model(self):
-        def ready():
-            try:
-                return self.client.query(h="mug", r="atLocation", k=1)
-            except RobocseError as e:
-                if e.code in ("not_ready", "unknown_entity"):
-                    return None
-                raise
-        self.assertIsNotNone(wait_for(ready), "no model was published")
-
     def test_1_exposition_is_valid_and_counters_move_with_the_requests(self):
         self.assertTrue(self.daemon.metrics_url.startswith("http://127.0.0.1:"), self.daemon.metrics_url)
         self.client.observe([("mug", "atLocation", "kitchen"), ("plate", "atLocation", "kitchen")])
-        self.wait_model()
+        self.assertIsNotNone(wait_model(self.client), "no model was published")
         before = parse(scrape(self.daemon.metrics_url))
 
         self.client.observe([("mug", "hasMaterial", "ceramic"), ("towel", "atLocation", "bathroom"),
