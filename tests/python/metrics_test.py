@@ -217,6 +217,18 @@ class MetricsBindOption(unittest.TestCase):
                 self.assertIn("--metrics-bind", p.stderr)
                 self.assertFalse(os.path.exists(os.path.join(tmp, "db")), "a refused start created the store")
 
+    def test_the_config_file_key_turns_it_on(self):
+        with tempfile.TemporaryDirectory() as tmp:
+            config = os.path.join(tmp, "robocsed.json")
+            with open(config, "w") as f:
+                json.dump({"metrics_bind": "127.0.0.1:0", "train": False}, f)
+            with Daemon(BIN_DIR, "--config", config) as d:
+                line = d.proc.stdout.readline().decode()
+                self.assertTrue(line.startswith("robocsed metrics on http://127.0.0.1:"), line)
+                text = scrape(line.split()[-1])
+                self.assertIn("robocse_requests_total{op=\"query\"} 0", text)
+                self.assertNotIn("robocse_training_", text)  # no trainer, no training metrics
+
     def test_a_port_in_use_exits_1(self):
         with socket.socket() as s, tempfile.TemporaryDirectory() as tmp:
             s.bind(("127.0.0.1", 0))
