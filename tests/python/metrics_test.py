@@ -164,6 +164,21 @@ class MetricsEndpoint(unittest.TestCase):
             if name.endswith("_total"):
                 self.assertGreaterEqual(later.get((name, labels), 0.0), v, name)
 
+    def test_3_training_counters_keep_growing_across_a_restore(self):
+        # A restore replaces the trainer; the counters still add up over the daemon's life.
+        before = parse(scrape(self.daemon.metrics_url))
+        self.assertGreater(value(before, "robocse_training_steps_total"), 0)
+        _, data = self.client.export()
+        restored = self.client.restore(data)
+        after = parse(scrape(self.daemon.metrics_url))
+        for name in ("robocse_training_steps_total", "robocse_training_updates_total",
+                     "robocse_training_publishes_total", "robocse_training_step_seconds_total"):
+            self.assertGreaterEqual(value(after, name), value(before, name), name)
+        self.assertGreaterEqual(value(after, "robocse_snapshot_publishes_total"),
+                                value(before, "robocse_snapshot_publishes_total") + 1)
+        self.assertGreaterEqual(value(after, "robocse_snapshot_version"), restored)
+        self.assertGreaterEqual(self.client.stats()["training"]["steps"], value(before, "robocse_training_steps_total"))
+
     def test_2_a_prometheus_server_scrapes_it(self):
         target = urllib.parse.urlparse(self.daemon.metrics_url)
         with tempfile.TemporaryDirectory(prefix="robocse-prometheus-") as tmp:
