@@ -95,7 +95,40 @@ class CliAgainstDaemon(unittest.TestCase):
         self.assertIn("(latest)", out)
         code, out, err = run("stats", *self.ep, "--json")
         self.assertEqual(code, 0, err)
-        self.assertEqual(json.loads(out)["observations"], 10)
+        j = json.loads(out)
+        self.assertEqual(j["observations"], 10)
+        self.check_stats_text(j)
+
+    def check_stats_text(self, j):
+        """`robocse stats` without --json: lines with units, then an aligned per-op table, agreeing with `j`
+        (the --json reply just before)."""
+        code, out, err = run("stats", *self.ep)
+        self.assertEqual(code, 0, err)
+        self.assertNotIn("{", out)  # no raw JSON
+        self.assertRegex(out, r"(?m)^store +10 observations, 10 unique triples, \d+ entities, 2 relations$")
+        self.assertRegex(out, r"(?m)^uptime +\d+(\.\d+)? (ms|s)$|^uptime +\d+m \d\ds$")
+        self.assertRegex(out, r"(?m)^memory +\d+\.\d (KiB|MiB|GiB) resident$")
+        self.assertRegex(out, rf"(?m)^snapshot +v{j['version']} latest, \d+ retained \(\d+(\.\d)? (B|KiB|MiB)\)")
+        self.assertRegex(out, r"(?m)^training +running")
+        self.assertRegex(out, r"(?m)^  ack to served +p50 \d+(\.\d+)? (us|ms|s), p99 ")
+        lines = out.splitlines()
+        header = next(line for line in lines if line.startswith("op "))
+        self.assertEqual(header.split(), ["op", "requests", "errors", "p50", "p90", "p99"])
+        rows = [line for line in lines[lines.index(header) + 1:] if line.strip()]
+        self.assertEqual([r.split()[0] for r in rows],
+                         ["ping", "observe", "query", "score", "snapshots", "export", "restore", "stats"])
+        for r in rows:  # every column ends where its heading does
+            for heading in ("requests", "errors", "p50", "p90", "p99"):
+                end = header.index(heading) + len(heading)
+                self.assertNotEqual(r[end - 1], " ", r)
+                self.assertTrue(end == len(r) or r[end] == " ", r)
+        row = {r.split()[0]: r.split() for r in rows}
+        for op in ("observe", "query", "score"):
+            self.assertEqual(int(row[op][1].replace(",", "")), j["ops"][op]["requests"])
+            self.assertEqual(int(row[op][2].replace(",", "")), j["ops"][op]["errors"])
+            self.assertIn(row[op][4], ("us", "ms", "s"))  # p50 with its unit
+        self.assertEqual(int(row["stats"][1]), j["ops"]["stats"]["requests"] + 1)
+        self.assertEqual(row["export"][1:], ["0", "0", "-", "-", "-"])  # nothing measured, nothing shown
 
     def test_2_export_restore_and_embeddings(self):
         self.wait_model()

@@ -14,6 +14,7 @@
 #include "robocse/client.h"
 #include "robocse/command.h"
 #include "robocse/msgpack_json.h"
+#include "robocse/stats_text.h"
 
 namespace robocse::cli {
 namespace {
@@ -414,14 +415,7 @@ Command stats("stats", "Show the daemon's counters, rates and latencies", [](CLI
       std::cout << j.dump(2) << "\n";
       return kExitOk;
     }
-    for (auto& [key, value] : j.items()) {
-      if (value.is_object()) {
-        std::printf("%s:\n", key.c_str());
-        for (auto& [k2, v2] : value.items()) std::printf("  %-28s %s\n", k2.c_str(), v2.dump().c_str());
-      } else {
-        std::printf("%-30s %s\n", key.c_str(), value.dump().c_str());
-      }
-    }
+    std::cout << StatsText(j);
     return kExitOk;
   };
 });
