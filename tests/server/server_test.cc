@@ -5,6 +5,7 @@
 #include <atomic>
 #include <cmath>
 #include <map>
+#include <numeric>
 #include <set>
 #include <thread>
 
@@ -429,6 +430,52 @@ TEST_CASE("stats reports counts, versions, memory and per-op latency") {
   CHECK(Reply::Find(*query, "requests")->via.u64 == 6);
   CHECK(Reply::Find(*query, "errors")->via.u64 == 1);
   CHECK(Reply::Find(*query, "p50_ms")->via.f64 > 0);
+}
+
+TEST_CASE("metrics() counts replies by op and error code, and each latency histogram holds every reply") {
+  Daemon d;
+  RawClient c(d.endpoint());
+  ObserveHousehold(c);
+  REQUIRE(d.server().Publish(MakeSnapshot(d.store(), 1)).ok());
+  for (int i = 0; i < 3; ++i) REQUIRE(c.Call(Req(TailQuery("mug", "atLocation"))).ok());
+  CHECK(c.Call(Req(TailQuery("nobody", "atLocation"))).code() == "unknown_entity");
+  CHECK(c.Call(Req(protocol::ExportRequest{7})).code() == "unknown_version");
+  CHECK(c.Call(std::string("\xc1")).code() == "bad_request");  // not msgpack
+  Msg unknown;
+  unknown.Map(1).S("op").S("frobnicate");
+  CHECK(c.Call(unknown.str()).code() == "unknown_op");
+
+  const ServerMetrics m = d.server().metrics();
+  auto errors = [](const OpMetrics& o, StatusCode code) { return o.errors[static_cast<int>(code)]; };
+  auto all_errors = [](const OpMetrics& o) { return std::accumulate(o.errors.begin(), o.errors.end(), uint64_t{0}); };
+  const OpMetrics& query = m.ops[static_cast<int>(protocol::Op::kQuery)];
+  CHECK(query.requests == 4);
+  CHECK(errors(query, StatusCode::kUnknownEntity) == 1);
+  CHECK(all_errors(query) == 1);
+  const OpMetrics& exp = m.ops[static_cast<int>(protocol::Op::kExport)];
+  CHECK(exp.requests == 1);
+  CHECK(errors(exp, StatusCode::kUnknownVersion) == 1);
+  CHECK(m.undecoded.requests == 2);
+  CHECK(errors(m.undecoded, StatusCode::kInvalidArgument) == 1);
+  CHECK(errors(m.undecoded, StatusCode::kUnknownOp) == 1);
+  CHECK(all_errors(m.ops[static_cast<int>(protocol::Op::kObserve)]) == 0);
+  for (const OpMetrics* o : {&query, &exp, &m.undecoded}) {
+    CHECK(std::accumulate(o->latency.counts.begin(), o->latency.counts.end(), uint64_t{0}) == o->requests);
+    CHECK(o->latency.sum_seconds > 0);
+  }
+  CHECK(LatencyCounts::UpperBoundSeconds(3) == 2e-6);  // four buckets per power of two microseconds
+  CHECK(m.workers == ServerOptions{}.workers);
+
+  // The stats op reads the same counters.
+  Reply s = c.Call(Req(protocol::StatsRequest{}));
+  const auto* q = Reply::Find(*s.Get("ops"), "query");
+  REQUIRE(q);
+  CHECK(Reply::Find(*q, "requests")->via.u64 == query.requests);
+  CHECK(Reply::Find(*q, "errors")->via.u64 == all_errors(query));
+  Result<protocol::StatsReply> direct = d.server().Stats();
+  REQUIRE(direct.ok());
+  CHECK(direct->observations == Household().size());
+  CHECK(direct->version == 1);
 }
 
 TEST_CASE("a battery of bad requests: each gets a clear error, nothing changes, the server keeps serving") {
