@@ -286,7 +286,7 @@ void Replies() {
   q.version = 4;
   q.results = {{"kitchen", 2.5f, Confidence(2.5f), 0.9f}, {"cupboard", -0.5f, Confidence(-0.5f), 0.02f}};
   Reply("valid_query", Op::kQuery, EncodeQueryReply("", q));
-  Reply("valid_score", Op::kScore, EncodeScoreReply("", {4, {1.0f, -3.0f}, {Confidence(1.0f), Confidence(-3.0f)}, {0.75f, 0.05f}}));
+  Reply("valid_score", Op::kScore, EncodeScoreReply("", {4, {1.0f, -3.0f}, {1.0f, -2.5f}, {Confidence(1.0f), Confidence(-3.0f)}, {0.75f, 0.05f}}));
   SnapshotsReply snaps;
   snaps.latest = 4;
   snaps.snapshots = {{3, 1765600000123, 70, 4, 2, 6, 1000, 0.5, 12.5, true, 256}, {4, 1765600000999, 77, 5, 2, 6, 1200, std::nullopt, std::nullopt, false, 0}};
