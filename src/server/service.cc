@@ -232,7 +232,9 @@ Result<std::shared_ptr<const Snapshot>> Service::Resolve(const std::optional<uin
   std::shared_ptr<const Snapshot> latest = registry_->Latest();
   if (!latest) {
     return Status::NotReady("no model has been published yet (" + std::to_string(store_->last_seq()) +
-                            " observations stored); retry once the first training pass has finished");
+                            " observations stored); the first is published after the trainer's first step over "
+                            "them (or its full first pass, when the daemon started with stored observations): "
+                            "retry shortly");
   }
   return latest;
 }

@@ -11,6 +11,7 @@ Needs Debian's python3-jsonschema (tools/setup).
 import json
 import os
 import sys
+import time
 import unittest
 
 import msgpack
@@ -147,6 +148,82 @@ class SchemasAgreeWithTheDaemon(unittest.TestCase):
         with open(os.path.join(SCHEMAS, "restore.reply.json"), encoding="utf-8") as f:
             reply = json.load(f)
         self.assertIn("created_unix_ms", reply["properties"]["version"]["description"])
+
+
+class RepliesMatchTheirSchemas(unittest.TestCase):
+    """Every reply of a training robocsed, ok or error, is valid against
+    schemas/<op>.reply.json or error.reply.json: a client that validates the
+    replies it gets (additionalProperties false) accepts all of them."""
+
+    @classmethod
+    def setUpClass(cls):
+        cls.daemon = Daemon(BIN_DIR, "--dim", "16", "--publish-every-seconds", "0.1").start()
+        cls.ctx = zmq.Context()
+        cls.sock = cls.ctx.socket(zmq.REQ)
+        cls.sock.setsockopt(zmq.LINGER, 0)
+        cls.sock.setsockopt(zmq.RCVTIMEO, 10000)
+        cls.sock.connect(cls.daemon.endpoint)
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.sock.close()
+        cls.ctx.term()
+        cls.daemon.kill()
+        cls.daemon.tmp.cleanup()
+
+    def call(self, request: dict) -> dict:
+        self.sock.send(msgpack.packb(request, use_bin_type=True))
+        return msgpack.unpackb(self.sock.recv(), raw=False)
+
+    def validate(self, request: dict, reply: dict):
+        name = f"{request['op']}.reply.json" if reply.get("ok") else "error.reply.json"
+        with open(os.path.join(SCHEMAS, name), encoding="utf-8") as f:
+            s = json.load(f)
+        errors = [f"{'/'.join(map(str, e.absolute_path))}: {e.message}"
+                  for e in Draft202012Validator(s).iter_errors(as_json(reply))]
+        self.assertEqual(errors, [], f"{name} on the reply to {request['op']}")
+
+    def test_every_reply_is_valid_against_its_schema(self):
+        triples = [["mug", "atLocation", "kitchen"], ["plate", "atLocation", "kitchen"],
+                   ["towel", "atLocation", "bathroom"], ["mug", "hasAffordance", "fill"]]
+        # Before the first model: not_ready errors.
+        for request in ({"op": "ping"}, {"op": "snapshots"}, {"op": "stats"},
+                        {"op": "query", "h": "mug", "r": "atLocation"}):
+            self.validate(request, self.call(request))
+        observe = {"op": "observe", "triples": triples, "source": "schema-test", "batch_id": "1"}
+        self.validate(observe, self.call(observe))
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if self.call({"op": "query", "h": "mug", "r": "atLocation"}).get("ok"):
+                break
+            time.sleep(0.05)
+        requests = [
+            {"op": "ping", "id": "p"},
+            observe,  # a duplicate batch
+            {"op": "query", "h": "mug", "r": "atLocation", "k": 3},
+            {"op": "query", "r": "atLocation", "t": "kitchen", "missing": "h", "exclude_known": True},
+            {"op": "query", "h": "mug", "t": "kitchen", "missing": "r"},
+            {"op": "score", "triples": triples},
+            {"op": "snapshots"},
+            {"op": "stats"},
+            {"op": "query", "h": "spaceship", "r": "atLocation"},
+            {"op": "query", "h": "mug", "r": "atLocation", "version": 999999},
+            {"op": "query", "h": "mug", "r": "atLocation", "k": 0},
+            {"op": "fly"},
+        ]
+        for request in requests:
+            with self.subTest(op=request["op"]):
+                self.validate(request, self.call(request))
+        exported = self.call({"op": "export"})
+        self.validate({"op": "export"}, exported)
+        restore = {"op": "restore", "data": exported["data"]}
+        self.validate(restore, self.call(restore))
+        snapshots = self.call({"op": "snapshots"})
+        self.validate({"op": "snapshots"}, snapshots)
+        # The trainer's own snapshots say how far they have been trained.
+        trained = [s for s in snapshots["snapshots"] if s["steps"] > 0]
+        self.assertTrue(trained)
+        self.assertTrue(all(s["passes"] is None or s["passes"] > 0 for s in trained))
 
 
 if __name__ == "__main__":
