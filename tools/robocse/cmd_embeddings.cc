@@ -1,10 +1,12 @@
 // `robocse embeddings`: a snapshot's vectors as NumPy arrays (or TSV) with
-// id-to-name files, in the layout DGL-KE and PyKEEN users load with NumPy.
+// id-to-name files, in the layout DGL-KE and PyKEEN users load with NumPy,
+// or as a PyTorch-BigGraph checkpoint (pbg.h).
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
 #include <memory>
 
+#include "pbg.h"
 #include "robocse/client.h"
 #include "robocse/command.h"
 #include "robocse/snapshot.h"
@@ -70,7 +72,9 @@ struct EmbeddingsArgs {
   std::string format = "npy";
 };
 
-Command reg("embeddings", "Write a model's entity and relation vectors as .npy (or TSV) files with id-to-name files",
+Command reg("embeddings",
+            "Write a model's entity and relation vectors as .npy (or TSV) files with id-to-name files, or as a "
+            "PyTorch-BigGraph checkpoint",
             [](CLI::App& app) {
   auto a = std::make_shared<EmbeddingsArgs>();
   auto* model = app.add_option("--model", a->model, "a model or snapshot file");
@@ -85,7 +89,9 @@ Command reg("embeddings", "Write a model's entity and relation vectors as .npy (
   server_key->needs(key_file);
   key_file->needs(server_key);
   app.add_option("--out", a->out, "the folder to write")->required();
-  app.add_option("--format", a->format, "npy or tsv")->capture_default_str()->check(CLI::IsMember({"npy", "tsv"}));
+  app.add_option("--format", a->format, "npy, tsv, or pbg (a PyTorch-BigGraph checkpoint folder, docs/interop.md)")
+      ->capture_default_str()
+      ->check(CLI::IsMember({"npy", "tsv", "pbg"}));
   return [a] {
     if (a->model.empty() == a->connect.empty()) {
       std::fprintf(stderr, "robocse embeddings: give --model FILE or --connect ENDPOINT\n");
@@ -137,6 +143,19 @@ Command reg("embeddings", "Write a model's entity and relation vectors as .npy (
     const Model& m = snap->model();
     const std::string dir = a->out + "/";
     Status s;
+    if (a->format == "pbg") {
+      s = pbg::WriteCheckpoint(*snap, a->out);
+      if (!s.ok()) {
+        std::fprintf(stderr, "robocse embeddings: %s\n", s.ToString().c_str());
+        return kExitFailure;
+      }
+      std::printf("%zu entities and %zu relations of dimension %u (snapshot v%llu) written to %s as a "
+                  "PyTorch-BigGraph checkpoint (operator %s)\n",
+                  m.num_entities(), m.num_relations(), m.dim(),
+                  static_cast<unsigned long long>(snap->meta().version), a->out.c_str(),
+                  pbg::OperatorName(m.kind()));
+      return kExitOk;
+    }
     if (a->format == "npy") {
       s = WriteNpy(dir + "entities.npy", m.entity_table(), m.num_entities(), m.dim());
       if (s.ok()) s = WriteNpy(dir + "relations.npy", m.relation_table(), m.num_relations(), m.dim());
