@@ -69,10 +69,11 @@ if(TARGET robocse_fault_tests AND TARGET robocsed)
 endif()
 
 # The Python client and the robocse tool against a real daemon, run with
-# Debian's /usr/bin/python3 (python3-zmq, python3-msgpack, python3-numpy).
+# Debian's /usr/bin/python3 (python3-zmq, python3-msgpack, python3-numpy; python3-h5py for
+# the PyTorch-BigGraph checkpoints).
 find_program(ROBOCSE_DEBIAN_PYTHON NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
 if(ROBOCSE_DEBIAN_PYTHON AND TARGET robocsed)
-  foreach(pytest client cli)
+  foreach(pytest client cli pbg)
     add_test(NAME python/${pytest}
       COMMAND ${ROBOCSE_DEBIAN_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/python/${pytest}_test.py
               ${CMAKE_RUNTIME_OUTPUT_DIRECTORY} ${PROJECT_SOURCE_DIR})
