@@ -28,7 +28,8 @@ ROBOCSE = os.path.join(BIN_DIR, "robocse")
 TRIPLES = [("mug", "atLocation", "kitchen"), ("mug", "hasMaterial", "ceramic"), ("plate", "atLocation", "kitchen"),
            ("plate", "hasMaterial", "ceramic"), ("towel", "atLocation", "bathroom"),
            ("towel", "hasMaterial", "fabric"), ("pillow", "atLocation", "bedroom"),
-           ("pillow", "hasMaterial", "fabric"), ("mug", "hasAffordance", "fill"), ("plate", "hasAffordance", "wash")]
+           ("pillow", "hasMaterial", "fabric"), ("mug", "hasAffordance", "fill"), ("plate", "hasAffordance", "wash"),
+           ("tasse", "atLocation", "café")]
 
 
 def run(*args, timeout=60):
@@ -172,7 +173,8 @@ class PbgInterop(unittest.TestCase):
                     self.assertEqual(json.load(f), rel_names)
                 with open(os.path.join(out, "entity_count_entity_0.txt")) as f:
                     self.assertEqual(int(f.read()), len(names))
-                self.assertEqual(len(names), 11)
+                self.assertEqual(len(names), 13)
+                self.assertIn("café", names)
 
                 with h5py.File(os.path.join(out, "embeddings_entity_0.v1.h5"), "r") as hf:
                     self.assertEqual(hf.attrs["format_version"], 1)

@@ -9,6 +9,7 @@
 #include <chrono>
 #include <cmath>
 #include <cstdio>
+#include <cstdlib>
 #include <filesystem>
 #include <fstream>
 #include <nlohmann/json.hpp>
@@ -230,6 +231,21 @@ Status WriteOperators(hid_t group, const char* side, const Model& m, const float
   return Status::OK();
 }
 
+// JSON as Python's json.dump writes it (\uXXXX escapes), so PBG reads it
+// whatever the locale's encoding.
+constexpr bool kEnsureAscii = true;
+
+// The float as the double of its shortest decimal form (0.1f -> 0.1, not
+// 0.10000000149011612).
+double ShortestDecimal(float x) {
+  char buf[32];
+  for (int digits = 1; digits <= 9; ++digits) {
+    std::snprintf(buf, sizeof(buf), "%.*g", digits, static_cast<double>(x));
+    if (std::strtof(buf, nullptr) == x) break;
+  }
+  return std::strtod(buf, nullptr);
+}
+
 Json ConfigJson(const Snapshot& snap, const std::string& dir) {
   const Model& m = snap.model();
   Json relations = Json::array();
@@ -247,7 +263,7 @@ Json ConfigJson(const Snapshot& snap, const std::string& dir) {
   c["entities"] = {{kEntityType, {{"num_partitions", 1}, {"featurized", false}, {"dimension", nullptr}}}};
   c["relations"] = std::move(relations);
   c["dimension"] = m.dim();
-  c["init_scale"] = m.options().init_scale > 0 ? m.options().init_scale : 1e-3;
+  c["init_scale"] = m.options().init_scale > 0 ? ShortestDecimal(m.options().init_scale) : 1e-3;
   c["max_norm"] = nullptr;
   c["global_emb"] = false;
   c["comparator"] = "dot";
@@ -657,7 +673,7 @@ Status WriteCheckpoint(const Snapshot& snap, const std::string& out_dir) {
   const Model& m = snap.model();
   const uint32_t d = m.dim();
   const std::string type = kEntityType;
-  const std::string config = ConfigJson(snap, dir.string()).dump(4);
+  const std::string config = ConfigJson(snap, dir.string()).dump(4, ' ', kEnsureAscii);
 
   // Entity rows in PBG's layout: ComplEx moves from interleaved (re, im)
   // pairs to the real half then the imaginary half.
@@ -696,10 +712,11 @@ Status WriteCheckpoint(const Snapshot& snap, const std::string& out_dir) {
     return WriteOperators(g.get(), "rhs", m, m.relation_table(), model_path.string());
   }));
 
-  ROBOCSE_RETURN_IF_ERROR(WriteTextFile(dir / NamesFile(type), Json(snap.entities().names()).dump(4) + "\n"));
-  ROBOCSE_RETURN_IF_ERROR(WriteTextFile(dir / CountFile(type), std::to_string(m.num_entities()) + "\n"));
   ROBOCSE_RETURN_IF_ERROR(
-      WriteTextFile(dir / "dynamic_rel_names.json", Json(snap.relations().names()).dump(4) + "\n"));
+      WriteTextFile(dir / NamesFile(type), Json(snap.entities().names()).dump(4, ' ', kEnsureAscii) + "\n"));
+  ROBOCSE_RETURN_IF_ERROR(WriteTextFile(dir / CountFile(type), std::to_string(m.num_entities()) + "\n"));
+  ROBOCSE_RETURN_IF_ERROR(WriteTextFile(dir / "dynamic_rel_names.json",
+                                        Json(snap.relations().names()).dump(4, ' ', kEnsureAscii) + "\n"));
   ROBOCSE_RETURN_IF_ERROR(WriteTextFile(dir / "config.json", config + "\n"));
   return WriteTextFile(dir / "checkpoint_version.txt", std::to_string(kWrittenVersion) + "\n");
 }
