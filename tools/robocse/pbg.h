@@ -29,7 +29,8 @@
 
 namespace robocse::cli::pbg {
 
-// The single entity type and partition robocse writes and reads.
+// The entity type robocse writes, in one partition (it reads any single,
+// unpartitioned entity type).
 inline constexpr const char* kEntityType = "entity";
 // The checkpoint version written by WriteCheckpoint.
 inline constexpr int kWrittenVersion = 1;
