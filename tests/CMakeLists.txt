@@ -73,12 +73,22 @@ endif()
 # the PyTorch-BigGraph checkpoints).
 find_program(ROBOCSE_DEBIAN_PYTHON NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
 if(ROBOCSE_DEBIAN_PYTHON AND TARGET robocsed)
-  foreach(pytest client cli pbg)
+  foreach(pytest client cli schema retention examples pbg)
     add_test(NAME python/${pytest}
       COMMAND ${ROBOCSE_DEBIAN_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/python/${pytest}_test.py
               ${CMAKE_RUNTIME_OUTPUT_DIRECTORY} ${PROJECT_SOURCE_DIR})
     set_tests_properties(python/${pytest} PROPERTIES TIMEOUT 300)
   endforeach()
+endif()
+
+# robocsed's Prometheus endpoint: promtool checks the exposition and a real
+# Prometheus server scrapes it. Skipped (exit 77) only when Debian's
+# prometheus package, which holds both programs, is not installed.
+if(ROBOCSE_DEBIAN_PYTHON AND TARGET robocsed)
+  add_test(NAME python/metrics
+    COMMAND ${ROBOCSE_DEBIAN_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/python/metrics_test.py
+            ${CMAKE_RUNTIME_OUTPUT_DIRECTORY} ${PROJECT_SOURCE_DIR})
+  set_tests_properties(python/metrics PROPERTIES TIMEOUT 120 SKIP_RETURN_CODE 77)
 endif()
 
 # robocse_load: its echo floor, and a short mixed load on a real robocsed.

@@ -135,8 +135,13 @@ struct Request {
 // unknown field, value out of range, invalid name), TooLarge (over a
 // DecodeLimits bound) or UnknownOp, with a message naming the field; then
 // request->id still holds the id when the request was a map with a valid
-// id, so that the error reply can echo it. Never throws.
-Status DecodeRequest(const char* data, size_t size, const DecodeLimits& limits, Request* request);
+// id, so that the error reply can echo it. A buffer whose first value is
+// not a map gets InvalidArgument "not a map: ..." (whatever follows it).
+// When `op` is not null it is set to the op the request names as soon as
+// that is read, so it holds the op even when a later field is refused, and
+// nullopt when the request names no known op. Never throws.
+Status DecodeRequest(const char* data, size_t size, const DecodeLimits& limits, Request* request,
+                     std::optional<Op>* op = nullptr);
 
 // The msgpack encoding of `request`, as a client sends it. Throws only
 // std::bad_alloc. `request.id` must be empty or one encoded msgpack value.
@@ -158,7 +163,8 @@ struct ObserveReply {
 struct Completion {
   std::string name;
   float score = 0;                      // f(h, r, t) of the completed triple
-  float confidence = 0;                 // sigmoid(score), see schemas/query.reply.json
+  float confidence = 0;                 // sigmoid(score), kept for v1 clients
+  float probability = 0;                // P(this answer | query), see schemas/query.reply.json
 };
 
 struct QueryReply {
@@ -169,8 +175,10 @@ struct QueryReply {
 
 struct ScoreReply {
   uint64_t version = 0;
-  std::vector<float> scores;            // one per requested triple, in order
-  std::vector<float> confidences;       // sigmoid(scores[i])
+  std::vector<float> scores;            // one per requested triple, in order: the tail query's score
+  std::vector<float> head_scores;       // the head query's score of each (differs only with reciprocal relations)
+  std::vector<float> confidences;       // sigmoid(scores[i]), kept for v1 clients
+  std::vector<float> probabilities;     // calibrated P(triple i holds), see schemas/score.reply.json
 };
 
 struct SnapshotInfo {
@@ -181,7 +189,10 @@ struct SnapshotInfo {
   uint64_t relations = 0;
   uint32_t dim = 0;
   uint64_t steps = 0;
-  std::optional<double> loss;
+  std::optional<double> loss;           // recent mean loss per update (online trainer)
+  std::optional<double> passes;         // passes over the observations trained so far
+  bool reciprocal = false;              // the model has inverse relations
+  uint64_t calibration_queries = 0;     // held-out queries its probabilities were fitted on
 };
 
 struct SnapshotsReply {
@@ -244,7 +255,12 @@ struct StatsReply {
   uint64_t rss_bytes = 0;               // resident memory of the process
   uint64_t model_bytes = 0;             // parameters of the retained snapshots
   std::optional<TrainingStats> training;  // nullopt when no trainer runs
+  // Per op, every reply to a request naming that op, refusals while
+  // decoding its fields included.
   std::vector<OpStats> ops;
+  // Replies to messages that named no known op (odd framing, not a map,
+  // no op, an unknown op); every one is an error reply.
+  uint64_t undecodable_requests = 0;
 };
 
 // The encodings of the replies. `id` is Request::id (possibly empty).

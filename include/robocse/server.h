@@ -13,9 +13,12 @@
 //
 // Envelopes. A REQ client's message reaches a worker as [peer, "", request]
 // and a DEALER client's as [peer, request] or [peer, "", request], each after
-// one frame holding the caller's CURVE key (empty without CURVE); the reply
-// goes back with the very envelope the request came with. Anything else
-// (more frames) is answered with bad_request.
+// one frame holding the caller's CURVE key (empty without CURVE), and with
+// the routing ids libzmq generated for ROUTER-DEALER brokers after `peer`;
+// the reply goes back with the very envelope the request came with.
+// Anything else (no frame or several after the envelope) is answered with
+// one bad_request frame after the envelope, which never holds a client
+// frame but the delimiter (schemas/protocol.md, "Framing").
 //
 // Snapshots. The served model is an immutable Snapshot; Service::Publish
 // persists it in the Store, then swaps it in (a shared_ptr swap in the
@@ -35,6 +38,8 @@
 // implementations are called from every worker thread at once.
 #pragma once
 
+#include <array>
+#include <atomic>
 #include <condition_variable>
 #include <cstddef>
 #include <cstdint>
@@ -48,13 +53,12 @@
 
 #include "robocse/curve_keys.h"
 #include "robocse/protocol.h"
+#include "robocse/snapshot.h"
 #include "robocse/status.h"
 #include "robocse/triples.h"
 
 namespace robocse {
 
-class Snapshot;
-class SnapshotRegistry;
 class Store;
 
 // The software version a ping reports.
@@ -96,8 +100,9 @@ bool IsAdminOp(protocol::Op op);
 // id when it had a readable one). An admin op from a caller that is not an
 // admin is answered unauthorized without calling the handler. A handler
 // that throws gets an internal error reply. Never throws anything but
-// std::bad_alloc. Sets *op to the decoded op (nullopt when the request did
-// not decode) and *failed to whether the reply is an error.
+// std::bad_alloc. Sets *op to the op the request names, also when a later
+// field is refused (nullopt when it names no known op: not a map, no op,
+// an unknown op), and *failed to whether the reply is an error.
 std::string HandleRequest(Handler& handler, const char* data, size_t size,
                           const protocol::DecodeLimits& limits, std::optional<protocol::Op>* op,
                           bool* failed, const Caller& caller = {});
@@ -131,9 +136,12 @@ struct ServiceHooks {
 };
 
 struct ServiceOptions {
-  // Published versions kept in memory for pinned queries and in the store.
-  // Default: 5. Each costs about (|E| + |R|) x dim x 4 bytes of memory.
-  size_t retain_snapshots = 5;
+  // Published versions kept for pinned requests (RetentionOptions in
+  // robocse/snapshot.h): the `retain` newest in memory and in the store
+  // (default 5), and in memory only, every version published or pinned in
+  // the last retain_seconds (default 60), within max_bytes (default
+  // 256 MiB). Each costs about (|E| + |R|) x dim x 4 bytes of memory.
+  RetentionOptions retention;
   // What ping reports as `server`. Default: kServerName.
   std::string server_name = kServerName;
 };
@@ -141,7 +149,7 @@ struct ServiceOptions {
 // The ops of protocol v1 over a Store and a SnapshotRegistry.
 class Service : public Handler {
  public:
-  // Loads the newest `retain_snapshots` snapshots persisted in `store`, so
+  // Loads the newest `retention.retain` snapshots persisted in `store`, so
   // the newest is served at once; one that fails to decode is skipped with
   // a warning in the log (it stays in the store). `store` is not owned and
   // must outlive the Service. Fails only when a stored snapshot cannot be
@@ -182,6 +190,9 @@ class Service : public Handler {
   Status FlushPersists();
   // Persists that failed since Open.
   uint64_t persist_failures() const;
+  // Snapshots published (Publish and PublishServeFirst, restores included)
+  // since Open.
+  uint64_t publishes() const;
 
   // Replaces the hooks. Thread-safe; a request in progress finishes with
   // the hooks it started with.
@@ -230,6 +241,8 @@ class Service : public Handler {
   uint64_t max_version_ = 0;
   uint64_t version_floor_ = 0;
 
+  std::atomic<uint64_t> publishes_{0};
+
   std::mutex persist_mu_;           // serialises snapshot writes and pruning
   uint64_t max_persisted_ = 0;      // guarded by persist_mu_
 
@@ -265,9 +278,9 @@ struct ServerOptions {
   size_t max_message_bytes = size_t{64} << 20;
   // Decoding bounds (max_message_bytes above overrides its own field).
   protocol::DecodeLimits limits;
-  // Published versions retained (ServiceOptions::retain_snapshots) when the
-  // server builds its own Service. Default: 5.
-  size_t retain_snapshots = 5;
+  // Published versions retained (ServiceOptions::retention) when the
+  // server builds its own Service. Default: RetentionOptions' defaults.
+  RetentionOptions retention;
   // Stop(): how long requests in flight may take to finish, and then how
   // long their replies may take to be sent. Default: 5000 ms and 1000 ms.
   int drain_timeout_ms = 5000;
@@ -285,6 +298,40 @@ struct ServerCounters {
   uint64_t errors = 0;       // replied to with an error
   uint64_t in_flight = 0;    // received, not yet replied to
   uint64_t rejected_while_stopping = 0;
+};
+
+// Number of StatusCode values (kOk .. kUnavailable), the size of the
+// per-code arrays below.
+inline constexpr int kStatusCodeCount = 13;
+
+// A latency histogram as the Server keeps it: counts[i] requests took at
+// most UpperBoundSeconds(i) and more than UpperBoundSeconds(i - 1); the
+// bounds are 2^((i + 1) / 4) microseconds, and the last bucket also holds
+// everything slower.
+struct LatencyCounts {
+  static constexpr int kBuckets = 100;  // up to 2^25 us = 33.6 s
+  static double UpperBoundSeconds(int i);
+  std::array<uint64_t, kBuckets> counts{};
+  double sum_seconds = 0;  // of every latency recorded
+};
+
+// Cumulative figures of one op since Start, for monitoring.
+struct OpMetrics {
+  uint64_t requests = 0;  // replied to
+  // Error replies by code: errors[static_cast<int>(StatusCode)].
+  std::array<uint64_t, kStatusCodeCount> errors{};
+  // From receipt by a worker to its reply.
+  LatencyCounts latency;
+};
+
+// What a monitoring endpoint reads from a Server (robocsed's Prometheus
+// endpoint, schemas/metrics.md). Every count only grows while the Server
+// runs.
+struct ServerMetrics {
+  std::array<OpMetrics, protocol::kOpCount> ops;  // indexed by protocol::Op
+  OpMetrics undecoded;                            // requests whose op could not be read
+  uint64_t in_flight = 0;
+  uint32_t workers = 0;
 };
 
 class Server {
@@ -319,6 +366,9 @@ class Server {
   Result<uint64_t> Publish(std::shared_ptr<const Snapshot> snapshot);
 
   ServerCounters counters() const;
+  ServerMetrics metrics() const;
+  // The reply the stats op gives, without a round trip through the socket.
+  Result<protocol::StatsReply> Stats();
 
  private:
   struct Impl;

@@ -16,8 +16,6 @@ using VecMap = Eigen::Map<Eigen::VectorXf>;
 using ConstVecMap = Eigen::Map<const Eigen::VectorXf>;
 using CVecMap = Eigen::Map<Eigen::VectorXcf>;
 using ConstCVecMap = Eigen::Map<const Eigen::VectorXcf>;
-using ConstRowMajor =
-    Eigen::Map<const Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>>;
 
 // The complex part of a row, (re, im) interleaved, viewed as complex numbers
 // (std::complex<float> is layout-compatible with float[2]).
@@ -134,6 +132,26 @@ namespace kernels {
 
 float Dot(const float* a, const float* b, uint32_t dim) {
   return ConstVecMap(a, dim).dot(ConstVecMap(b, dim));
+}
+
+float ServedDot(const float* q, const float* row, uint32_t dim) {
+  // Independent lanes the compiler maps onto vector registers; the order of
+  // every addition is fixed by this source, not by the vector width.
+  constexpr uint32_t kLanes = 16;
+  float lane[kLanes] = {};
+  uint32_t j = 0;
+  for (; j + kLanes <= dim; j += kLanes) {
+    for (uint32_t k = 0; k < kLanes; ++k) lane[k] += q[j + k] * row[j + k];
+  }
+  for (uint32_t k = 0; j < dim; ++j, ++k) lane[k] += q[j] * row[j];
+  for (uint32_t width = kLanes / 2; width > 0; width /= 2) {
+    for (uint32_t k = 0; k < width; ++k) lane[k] += lane[k + width];
+  }
+  return lane[0];
+}
+
+void ServedScores(const float* rows, size_t n, uint32_t dim, const float* q, float* out) {
+  for (size_t i = 0; i < n; ++i) out[i] = ServedDot(q, rows + i * dim, dim);
 }
 
 float Score(const float* h, const float* r, const float* t, uint32_t dim, uint32_t real_dims) {
@@ -276,14 +294,16 @@ Result<Model> Model::Create(const ModelOptions& options, size_t num_entities,
 
 Result<Model> Model::FromTables(const ModelOptions& options, size_t num_entities,
                                 size_t num_relations, std::vector<float> entities,
-                                std::vector<float> relations) {
+                                std::vector<float> relations,
+                                std::vector<float> inverse_relations) {
   ROBOCSE_RETURN_IF_ERROR(ValidateModelOptions(options));
   if (num_entities > std::numeric_limits<uint32_t>::max() ||
       num_relations > std::numeric_limits<uint32_t>::max()) {
     return Status::InvalidArgument("a model holds at most 2^32 - 1 entities and relations");
   }
   if (entities.size() != num_entities * options.dim ||
-      relations.size() != num_relations * options.dim) {
+      relations.size() != num_relations * options.dim ||
+      inverse_relations.size() != (options.reciprocal ? num_relations * options.dim : 0)) {
     return Status::InvalidArgument("parameter tables do not match the entity/relation counts");
   }
   Model m;
@@ -293,6 +313,7 @@ Result<Model> Model::FromTables(const ModelOptions& options, size_t num_entities
   m.num_relations_ = num_relations;
   m.entities_ = std::move(entities);
   m.relations_ = std::move(relations);
+  m.inverse_relations_ = std::move(inverse_relations);
   return m;
 }
 
@@ -304,46 +325,111 @@ void Model::Resize(size_t num_entities, size_t num_relations, uint64_t seed) {
   if (num_relations > num_relations_) {
     InitRows(&relations_, num_relations_, num_relations, options_.dim, options_.init_scale, seed,
              2);
+    if (options_.reciprocal) {
+      InitRows(&inverse_relations_, num_relations_, num_relations, options_.dim,
+               options_.init_scale, seed, 3);
+    }
     num_relations_ = num_relations;
   }
 }
 
+// The served scores are <query vector, entity row> through
+// kernels::ServedDot, so Score and ScoreTails agree bit for bit (as
+// ScoreHead and ScoreHeads do).
 float Model::Score(const Triple& x) const {
   assert(x.h < num_entities_ && x.t < num_entities_ && x.r < num_relations_);
-  return kernels::Score(entity(x.h), relation(x.r), entity(x.t), options_.dim, real_dims_);
+  Eigen::VectorXf q(options_.dim);
+  kernels::TailQuery(entity(x.h), relation(x.r), options_.dim, real_dims_, q.data());
+  return kernels::ServedDot(q.data(), entity(x.t), options_.dim);
 }
 
 void Model::ScoreTails(EntityId h, RelationId r, float* out) const {
   assert(h < num_entities_ && r < num_relations_);
   Eigen::VectorXf q(options_.dim);
   kernels::TailQuery(entity(h), relation(r), options_.dim, real_dims_, q.data());
-  VecMap(out, num_entities_).noalias() =
-      ConstRowMajor(entities_.data(), num_entities_, options_.dim) * q;
+  kernels::ServedScores(entities_.data(), num_entities_, options_.dim, q.data(), out);
+}
+
+float Model::ScoreHead(const Triple& x) const {
+  assert(x.h < num_entities_ && x.t < num_entities_ && x.r < num_relations_);
+  if (!options_.reciprocal) return Score(x);
+  Eigen::VectorXf p(options_.dim);
+  HeadQueryVector(x.r, x.t, p.data());
+  return kernels::ServedDot(p.data(), entity(x.h), options_.dim);
+}
+
+void Model::HeadQueryVector(RelationId r, EntityId t, float* p) const {
+  assert(t < num_entities_ && r < num_relations_);
+  if (options_.reciprocal) {
+    kernels::TailQuery(entity(t), inverse_relation(r), options_.dim, real_dims_, p);
+  } else {
+    kernels::HeadQuery(relation(r), entity(t), options_.dim, real_dims_, p);
+  }
+}
+
+void Model::TailQueryVector(EntityId h, RelationId r, float* q) const {
+  assert(h < num_entities_ && r < num_relations_);
+  kernels::TailQuery(entity(h), relation(r), options_.dim, real_dims_, q);
 }
 
 void Model::ScoreHeads(RelationId r, EntityId t, float* out) const {
   assert(t < num_entities_ && r < num_relations_);
   Eigen::VectorXf p(options_.dim);
-  kernels::HeadQuery(relation(r), entity(t), options_.dim, real_dims_, p.data());
-  VecMap(out, num_entities_).noalias() =
-      ConstRowMajor(entities_.data(), num_entities_, options_.dim) * p;
+  if (options_.reciprocal) {
+    HeadQueryVector(r, t, p.data());
+    kernels::ServedScores(entities_.data(), num_entities_, options_.dim, p.data(), out);
+    return;
+  }
+  // Each candidate's score as Score() computes it, so that a head query, a
+  // tail query and `score` give one triple the same float.
+  for (size_t e = 0; e < num_entities_; ++e) {
+    kernels::TailQuery(entity(static_cast<EntityId>(e)), relation(r), options_.dim, real_dims_, p.data());
+    out[e] = kernels::ServedDot(p.data(), entity(t), options_.dim);
+  }
 }
 
 void Model::ScoreRelations(EntityId h, EntityId t, float* out) const {
   assert(h < num_entities_ && t < num_entities_);
-  Eigen::VectorXf g(options_.dim);
-  kernels::RelationQuery(entity(h), entity(t), options_.dim, real_dims_, g.data());
-  VecMap(out, num_relations_).noalias() =
-      ConstRowMajor(relations_.data(), num_relations_, options_.dim) * g;
+  // Each relation's score as Score() computes it (see ScoreHeads).
+  Eigen::VectorXf q(options_.dim);
+  for (size_t r = 0; r < num_relations_; ++r) {
+    kernels::TailQuery(entity(h), relation(static_cast<RelationId>(r)), options_.dim, real_dims_, q.data());
+    out[r] = kernels::ServedDot(q.data(), entity(t), options_.dim);
+  }
 }
 
 bool operator==(const Model& a, const Model& b) {
   return a.options_.kind == b.options_.kind && a.options_.dim == b.options_.dim &&
+         a.options_.reciprocal == b.options_.reciprocal &&
          a.num_entities_ == b.num_entities_ && a.num_relations_ == b.num_relations_ &&
+         (a.inverse_relations_.empty() ||
+          std::memcmp(a.inverse_relations_.data(), b.inverse_relations_.data(),
+                      a.inverse_relations_.size() * sizeof(float)) == 0) &&
          std::memcmp(a.entities_.data(), b.entities_.data(), a.entities_.size() * sizeof(float)) ==
              0 &&
          std::memcmp(a.relations_.data(), b.relations_.data(),
                      a.relations_.size() * sizeof(float)) == 0;
+}
+
+// ---- Probabilities ----
+
+double LogSumExp(const float* scores, size_t n, float temperature) {
+  if (n == 0) return -std::numeric_limits<double>::infinity();
+  Eigen::Map<const Eigen::ArrayXf> s(scores, static_cast<Eigen::Index>(n));
+  const float inv_t = 1.0f / temperature;
+  const float mx = s.maxCoeff() * inv_t;
+  const double sum = static_cast<double>((s * inv_t - mx).exp().sum());
+  return static_cast<double>(mx) + std::log(sum);
+}
+
+float SoftmaxProbability(float score, float temperature, double log_normalizer) {
+  const double p = std::exp(static_cast<double>(score) / temperature - log_normalizer);
+  return static_cast<float>(std::min(1.0, p));
+}
+
+float PlattProbability(float score, const Calibration& c) {
+  const double z = static_cast<double>(c.score_scale) * score + c.score_bias;
+  return static_cast<float>(1.0 / (1.0 + std::exp(-z)));
 }
 
 // ---- TopK ----

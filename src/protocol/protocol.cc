@@ -324,6 +324,15 @@ Status Unpack(const char* data, size_t size, const DecodeLimits& limits, msgpack
   } catch (const std::exception& e) {
     return Status::InvalidArgument(std::string("malformed msgpack: ") + e.what());
   }
+  if (oh->get().type != msgpack::type::MAP) {
+    // Said before any complaint about what follows: a frame that starts
+    // with some other value (JSON text starts with an integer) is not a
+    // request map, whatever comes after it.
+    return Status::InvalidArgument("not a map: a request must be a msgpack map; this message starts with " +
+                                   std::string(TypeName(oh->get())) +
+                                   (off != size ? " followed by " + std::to_string(size - off) + " more bytes"
+                                                : std::string()));
+  }
   if (off != size) {
     return Status::InvalidArgument("trailing bytes: " + std::to_string(size - off) +
                                    " bytes follow the request map; a request is exactly one msgpack map");
@@ -331,12 +340,12 @@ Status Unpack(const char* data, size_t size, const DecodeLimits& limits, msgpack
   return Status::OK();
 }
 
-Status DecodeChecked(const char* data, size_t size, const DecodeLimits& limits, Request* request) {
+Status DecodeChecked(const char* data, size_t size, const DecodeLimits& limits, Request* request,
+                     std::optional<Op>* named_op) {
   request->id.clear();
   msgpack::object_handle oh;
   ROBOCSE_RETURN_IF_ERROR(Unpack(data, size, limits, &oh));
-  const object& root = oh.get();
-  if (root.type != msgpack::type::MAP) return WrongType("a request", "a msgpack map", root);
+  const object& root = oh.get();  // a map (Unpack)
 
   std::vector<std::pair<std::string_view, const object*>> entries;
   entries.reserve(root.via.map.size);
@@ -384,6 +393,8 @@ Status DecodeChecked(const char* data, size_t size, const DecodeLimits& limits, 
     return Status::UnknownOp("unknown op " + Quoted(View(*op)) +
                              "; protocol v1 has ping, observe, query, score, snapshots, export, restore, stats");
   }
+
+  if (named_op) *named_op = *which;
 
   // Drop id and op from the fields an op reads.
   std::erase_if(entries, [](const auto& e) { return e.first == "id" || e.first == "op"; });
@@ -517,11 +528,13 @@ std::string_view SlotName(Slot slot) {
   return "?";
 }
 
-Status DecodeRequest(const char* data, size_t size, const DecodeLimits& limits, Request* request) {
+Status DecodeRequest(const char* data, size_t size, const DecodeLimits& limits, Request* request,
+                     std::optional<Op>* op) {
+  if (op) op->reset();
   // Everything inside is written not to throw; this is the last line that
   // keeps a decoder surprise from becoming a crash.
   try {
-    return DecodeChecked(data, size, limits, request);
+    return DecodeChecked(data, size, limits, request, op);
   } catch (const std::bad_alloc&) {
     return Status::TooLarge("request needs more memory than the server can give it");
   } catch (const std::exception& e) {
@@ -607,19 +620,24 @@ std::string EncodeQueryReply(std::string_view id, const QueryReply& reply) {
   w.Str("missing").Str(SlotName(reply.missing));
   w.Str("results").Array(reply.results.size());
   for (const auto& c : reply.results) {
-    w.Map(3).Str("name").Str(c.name).Str("score").Float(c.score).Str("confidence").Float(c.confidence);
+    w.Map(4).Str("name").Str(c.name).Str("score").Float(c.score).Str("confidence").Float(c.confidence);
+    w.Str("probability").Float(c.probability);
   }
   return w.Take();
 }
 
 std::string EncodeScoreReply(std::string_view id, const ScoreReply& reply) {
   Writer w;
-  w.ReplyHead(id, 3);
+  w.ReplyHead(id, 5);
   w.Str("version").Uint(reply.version);
   w.Str("scores").Array(reply.scores.size());
   for (float s : reply.scores) w.Float(s);
+  w.Str("head_scores").Array(reply.head_scores.size());
+  for (float s : reply.head_scores) w.Float(s);
   w.Str("confidences").Array(reply.confidences.size());
   for (float c : reply.confidences) w.Float(c);
+  w.Str("probabilities").Array(reply.probabilities.size());
+  for (float p : reply.probabilities) w.Float(p);
   return w.Take();
 }
 
@@ -629,7 +647,7 @@ std::string EncodeSnapshotsReply(std::string_view id, const SnapshotsReply& repl
   w.Str("latest").OptUint(reply.latest);
   w.Str("snapshots").Array(reply.snapshots.size());
   for (const auto& s : reply.snapshots) {
-    w.Map(8);
+    w.Map(11);
     w.Str("version").Uint(s.version);
     w.Str("created_unix_ms").Int(s.created_unix_ms);
     w.Str("trained_through_seq").Uint(s.trained_through_seq);
@@ -638,6 +656,9 @@ std::string EncodeSnapshotsReply(std::string_view id, const SnapshotsReply& repl
     w.Str("dim").Uint(s.dim);
     w.Str("steps").Uint(s.steps);
     w.Str("loss").OptDouble(s.loss);
+    w.Str("passes").OptDouble(s.passes);
+    w.Str("reciprocal").Bool(s.reciprocal);
+    w.Str("calibration_queries").Uint(s.calibration_queries);
   }
   return w.Take();
 }
@@ -659,7 +680,7 @@ std::string EncodeRestoreReply(std::string_view id, const RestoreReply& reply) {
 
 std::string EncodeStatsReply(std::string_view id, const StatsReply& r) {
   Writer w;
-  w.ReplyHead(id, 16);
+  w.ReplyHead(id, 17);
   w.Str("entities").Uint(r.entities);
   w.Str("relations").Uint(r.relations);
   w.Str("observations").Uint(r.observations);
@@ -708,6 +729,7 @@ std::string EncodeStatsReply(std::string_view id, const StatsReply& r) {
     w.Str("p90_ms").Double(o.p90_ms);
     w.Str("p99_ms").Double(o.p99_ms);
   }
+  w.Str("undecodable_requests").Uint(r.undecodable_requests);
   return w.Take();
 }
 

@@ -53,7 +53,7 @@ uint64_t ResidentBytes() {
 Service::Service(Store* store, const ServiceOptions& options)
     : store_(store),
       options_(options),
-      registry_(std::make_unique<SnapshotRegistry>(options.retain_snapshots)),
+      registry_(std::make_unique<SnapshotRegistry>(options.retention)),
       started_unix_ms_(NowUnixMs()),
       hooks_(std::make_shared<const ServiceHooks>()) {}
 
@@ -117,6 +117,7 @@ Result<uint64_t> Service::Publish(std::shared_ptr<const Snapshot> snapshot) {
   ROBOCSE_RETURN_IF_ERROR(Persist(snapshot));
   max_version_ = version;
   registry_->Publish(snapshot);
+  publishes_.fetch_add(1, std::memory_order_relaxed);
   spdlog::debug("published snapshot {} ({} entities, {} relations, trained through seq {})", version,
                 snapshot->meta().num_entities, snapshot->meta().num_relations, snapshot->meta().trained_through_seq);
   return version;
@@ -136,6 +137,7 @@ Result<uint64_t> Service::PublishServeFirst(std::shared_ptr<const Snapshot> snap
     if (snapshot->meta().version != version) snapshot = WithVersion(*snapshot, version);
     max_version_ = version;
     registry_->Publish(snapshot);
+    publishes_.fetch_add(1, std::memory_order_relaxed);
   }
   {
     std::lock_guard<std::mutex> lock(queue_mu_);
@@ -208,6 +210,8 @@ uint64_t Service::persist_failures() const {
   std::lock_guard<std::mutex> lock(queue_mu_);
   return persist_failures_;
 }
+
+uint64_t Service::publishes() const { return publishes_.load(std::memory_order_relaxed); }
 
 std::shared_ptr<const Snapshot> Service::Latest() const { return registry_->Latest(); }
 
@@ -349,8 +353,15 @@ Result<protocol::QueryReply> Service::Query(const protocol::QueryRequest& q) {
   reply.missing = q.missing;
   reply.results.reserve(top.size());
   const Vocabulary& names = q.missing == Slot::kRelation ? relations : entities;
+  // Probabilities among every candidate of the snapshot, known answers
+  // included (schemas/query.reply.json).
+  const Calibration& cal = snap->meta().calibration;
+  const float temperature =
+      q.missing == Slot::kRelation ? cal.relation_temperature : cal.temperature;
+  const double log_normalizer = top.empty() ? 0.0 : LogSumExp(scores.data(), n, temperature);
   for (const ScoredId& s : top) {
-    reply.results.push_back({names.Name(s.id), s.score, protocol::Confidence(s.score)});
+    reply.results.push_back({names.Name(s.id), s.score, protocol::Confidence(s.score),
+                             SoftmaxProbability(s.score, temperature, log_normalizer)});
   }
   return reply;
 }
@@ -360,16 +371,21 @@ Result<protocol::ScoreReply> Service::Score(const protocol::ScoreRequest& req) {
   protocol::ScoreReply reply;
   reply.version = snap->meta().version;
   reply.scores.reserve(req.triples.size());
+  reply.head_scores.reserve(req.triples.size());
   reply.confidences.reserve(req.triples.size());
+  reply.probabilities.reserve(req.triples.size());
   for (size_t i = 0; i < req.triples.size(); ++i) {
     const auto& t = req.triples[i];
     const std::string where = "score.triples[" + std::to_string(i) + "]";
     ROBOCSE_ASSIGN_OR_RETURN(uint32_t h, Lookup(*snap, *store_, t.h, false, where));
     ROBOCSE_ASSIGN_OR_RETURN(uint32_t r, Lookup(*snap, *store_, t.r, true, where));
     ROBOCSE_ASSIGN_OR_RETURN(uint32_t tt, Lookup(*snap, *store_, t.t, false, where));
+    // The same floats as the query op's, bit for bit (Model::Score).
     const float s = snap->model().Score(Triple{h, r, tt});
     reply.scores.push_back(s);
+    reply.head_scores.push_back(snap->model().ScoreHead(Triple{h, r, tt}));
     reply.confidences.push_back(protocol::Confidence(s));
+    reply.probabilities.push_back(PlattProbability(s, snap->meta().calibration));
   }
   return reply;
 }
@@ -389,6 +405,11 @@ Result<protocol::SnapshotsReply> Service::Snapshots(const protocol::SnapshotsReq
     if (auto it = m.hyperparameters.find("loss"); it != m.hyperparameters.end()) {
       if (const double* d = std::get_if<double>(&it->second)) info.loss = *d;
     }
+    if (auto it = m.hyperparameters.find("passes"); it != m.hyperparameters.end()) {
+      if (const double* d = std::get_if<double>(&it->second)) info.passes = *d;
+    }
+    info.reciprocal = m.reciprocal;
+    info.calibration_queries = m.calibration.fitted_queries;
     reply.snapshots.push_back(info);
   }
   return reply;
@@ -430,9 +451,7 @@ Result<protocol::StatsReply> Service::Stats(const protocol::StatsRequest&) {
   r.ingest_per_s = uptime_s > 0 ? static_cast<double>(s.observations_committed) / uptime_s : 0;
   const std::vector<SnapshotMeta> retained = registry_->List();
   r.snapshots_retained = retained.size();
-  for (const SnapshotMeta& m : retained) {
-    if (auto snap = registry_->Get(m.version); snap.ok()) r.model_bytes += (*snap)->MemoryBytes();
-  }
+  r.model_bytes = registry_->MemoryBytes();
   if (auto latest = registry_->Latest()) {
     r.version = latest->meta().version;
     r.training_steps = latest->meta().training_steps;

@@ -15,7 +15,7 @@ BIN_DIR, SOURCE_DIR = sys.argv[1], sys.argv[2]
 sys.path.insert(0, os.path.join(SOURCE_DIR, "examples", "python"))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from daemon import Daemon, wait_for  # noqa: E402
+from daemon import Daemon, wait_model  # noqa: E402
 from robocse_client import Client, RobocseError, Unavailable  # noqa: E402
 
 HOUSEHOLD = [
@@ -30,17 +30,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def wait_model(c: Client, h="mug", r="atLocation"):
-    def ready():
-        try:
-            return c.query(h=h, r=r, k=3)
-        except RobocseError as e:
-            if e.code in ("not_ready", "unknown_entity"):
-                return None
-            raise
-    return wait_for(ready)
 
 
 class ClientAgainstDaemon(unittest.TestCase):
@@ -70,6 +59,18 @@ class ClientAgainstDaemon(unittest.TestCase):
         self.assertEqual(len(q.results), 3)
         self.assertTrue(all(0.0 <= x.confidence <= 1.0 for x in q.results))
         self.assertGreaterEqual(q.results[0].score, q.results[-1].score)
+        # Probabilities are among every candidate: over all of them they sum
+        # to 1, and they follow the ranking (schemas/query.reply.json).
+        for slots in ({"h": "mug", "r": "atLocation"}, {"r": "atLocation", "t": "kitchen"},
+                      {"h": "mug", "t": "kitchen"}):
+            full = c.query(k=1000, version=q.version, **slots).results
+            self.assertAlmostEqual(sum(x.probability for x in full), 1.0, places=4)
+            probs = [x.probability for x in full]
+            self.assertEqual(probs, sorted(probs, reverse=True))
+        # The raw call carries the score op's calibrated probabilities.
+        raw = c.call("score", triples=[["mug", "atLocation", "kitchen"]], version=q.version)
+        self.assertEqual(len(raw["probabilities"]), 1)
+        self.assertTrue(0.0 <= raw["probabilities"][0] <= 1.0)
         version, scores = c.score([("mug", "atLocation", "kitchen")], version=q.version)
         self.assertEqual(version, q.version)
         self.assertEqual(len(scores), 1)

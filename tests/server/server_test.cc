@@ -5,6 +5,7 @@
 #include <atomic>
 #include <cmath>
 #include <map>
+#include <numeric>
 #include <set>
 #include <thread>
 
@@ -266,6 +267,67 @@ TEST_CASE("score answers each triple from the named version") {
   CHECK(r.Get("confidences")->via.array.size == 2);
 }
 
+TEST_CASE("one triple, one version, one score: score and the three queries give the same float") {
+  // d = 200 leaves a remainder beyond the scoring kernel's 16 running sums;
+  // both kinds of model: with reciprocal relations a head query ranks by
+  // f(t, r^-1, h), which the score op reports as head_scores.
+  for (bool reciprocal : {false, true}) {
+    DYNAMIC_SECTION("reciprocal " << reciprocal) {
+      Daemon d;
+      RawClient c(d.endpoint());
+      ObserveHousehold(c);
+      REQUIRE(d.server().Publish(MakeSnapshot(d.store(), 3, 200, reciprocal)).ok());
+      const auto triples = Household();
+      protocol::ScoreRequest sc;
+      sc.triples = triples;
+      Reply s = c.Call(Req(sc));
+      REQUIRE(s.ok());
+      const auto* scores = s.Get("scores");
+      const auto* head_scores = s.Get("head_scores");
+      REQUIRE(scores->via.array.size == triples.size());
+      REQUIRE(head_scores->via.array.size == triples.size());
+      size_t heads_differ = 0;
+      for (size_t i = 0; i < triples.size(); ++i) {
+        const auto& x = triples[i];
+        const float score = static_cast<float>(scores->via.array.ptr[i].via.f64);
+        const float head_score = static_cast<float>(head_scores->via.array.ptr[i].via.f64);
+        auto find = [](const Reply& r, const std::string& name) {
+          for (const auto& [n, v] : Results(r)) {
+            if (n == name) return std::optional<float>(v);
+          }
+          return std::optional<float>();
+        };
+        protocol::QueryRequest tail = TailQuery(x.h, x.r, 100);
+        protocol::QueryRequest head;
+        head.r = x.r, head.t = x.t, head.missing = Slot::kHead, head.k = 100;
+        protocol::QueryRequest rel;
+        rel.h = x.h, rel.t = x.t, rel.missing = Slot::kRelation, rel.k = 100;
+        const auto in_tail = find(c.Call(Req(tail)), x.t);
+        const auto in_head = find(c.Call(Req(head)), x.h);
+        const auto in_rel = find(c.Call(Req(rel)), x.r);
+        REQUIRE(in_tail);
+        REQUIRE(in_head);
+        REQUIRE(in_rel);
+        CHECK(*in_tail == score);  // bit for bit
+        CHECK(*in_rel == score);
+        CHECK(*in_head == head_score);
+        // A score request of this triple alone gives the same floats too.
+        protocol::ScoreRequest one;
+        one.triples = {x};
+        Reply alone = c.Call(Req(one));
+        REQUIRE(alone.ok());
+        CHECK(static_cast<float>(alone.Get("scores")->via.array.ptr[0].via.f64) == score);
+        heads_differ += head_score != score;
+      }
+      if (reciprocal) {
+        CHECK(heads_differ == triples.size());  // the inverse relation's own parameters
+      } else {
+        CHECK(heads_differ == 0);
+      }
+    }
+  }
+}
+
 TEST_CASE("unknown names get unknown_entity and unknown_relation, saying whether they were observed") {
   Daemon d;
   RawClient c(d.endpoint());
@@ -290,7 +352,8 @@ TEST_CASE("unknown names get unknown_entity and unknown_relation, saying whether
 
 TEST_CASE("pinned versions: retained ones answer, dropped and unknown ones are unknown_version") {
   ServerOptions o;
-  o.retain_snapshots = 2;
+  o.retention.retain = 2;
+  o.retention.retain_seconds = 0;  // the count alone
   Daemon d(o);
   RawClient c(d.endpoint());
   ObserveHousehold(c);
@@ -365,6 +428,18 @@ TEST_CASE("export returns the snapshot file; restore publishes it as latest + 1 
   CHECK(latest->model() == (*v1)->model());
   auto stored = d.store().SnapshotVersions();
   CHECK(std::find(stored.begin(), stored.end(), 3) != stored.end());
+  // Only the version is new: the creation time is the file's
+  // (schemas/protocol.md, "export and restore").
+  CHECK(latest->meta().created_unix_ms == (*v1)->meta().created_unix_ms);
+  Reply snaps = c.Call(Req(protocol::SnapshotsRequest{}));
+  REQUIRE(snaps.ok());
+  const auto* list = snaps.Get("snapshots");
+  REQUIRE(list->via.array.size == 3);
+  const auto& restored = list->via.array.ptr[2];
+  CHECK(Reply::Find(restored, "version")->via.u64 == 3);
+  CHECK(Reply::Find(restored, "created_unix_ms")->via.u64 ==
+        static_cast<uint64_t>((*v1)->meta().created_unix_ms));
+  CHECK(Reply::Find(restored, "steps")->via.u64 == (*v1)->meta().training_steps);
   // Version 3 answers as version 1 did.
   protocol::QueryRequest q = TailQuery("mug", "atLocation", 5);
   Reply a = c.Call(Req(q));
@@ -429,6 +504,52 @@ TEST_CASE("stats reports counts, versions, memory and per-op latency") {
   CHECK(Reply::Find(*query, "requests")->via.u64 == 6);
   CHECK(Reply::Find(*query, "errors")->via.u64 == 1);
   CHECK(Reply::Find(*query, "p50_ms")->via.f64 > 0);
+}
+
+TEST_CASE("metrics() counts replies by op and error code, and each latency histogram holds every reply") {
+  Daemon d;
+  RawClient c(d.endpoint());
+  ObserveHousehold(c);
+  REQUIRE(d.server().Publish(MakeSnapshot(d.store(), 1)).ok());
+  for (int i = 0; i < 3; ++i) REQUIRE(c.Call(Req(TailQuery("mug", "atLocation"))).ok());
+  CHECK(c.Call(Req(TailQuery("nobody", "atLocation"))).code() == "unknown_entity");
+  CHECK(c.Call(Req(protocol::ExportRequest{7})).code() == "unknown_version");
+  CHECK(c.Call(std::string("\xc1")).code() == "bad_request");  // not msgpack
+  Msg unknown;
+  unknown.Map(1).S("op").S("frobnicate");
+  CHECK(c.Call(unknown.str()).code() == "unknown_op");
+
+  const ServerMetrics m = d.server().metrics();
+  auto errors = [](const OpMetrics& o, StatusCode code) { return o.errors[static_cast<int>(code)]; };
+  auto all_errors = [](const OpMetrics& o) { return std::accumulate(o.errors.begin(), o.errors.end(), uint64_t{0}); };
+  const OpMetrics& query = m.ops[static_cast<int>(protocol::Op::kQuery)];
+  CHECK(query.requests == 4);
+  CHECK(errors(query, StatusCode::kUnknownEntity) == 1);
+  CHECK(all_errors(query) == 1);
+  const OpMetrics& exp = m.ops[static_cast<int>(protocol::Op::kExport)];
+  CHECK(exp.requests == 1);
+  CHECK(errors(exp, StatusCode::kUnknownVersion) == 1);
+  CHECK(m.undecoded.requests == 2);
+  CHECK(errors(m.undecoded, StatusCode::kInvalidArgument) == 1);
+  CHECK(errors(m.undecoded, StatusCode::kUnknownOp) == 1);
+  CHECK(all_errors(m.ops[static_cast<int>(protocol::Op::kObserve)]) == 0);
+  for (const OpMetrics* o : {&query, &exp, &m.undecoded}) {
+    CHECK(std::accumulate(o->latency.counts.begin(), o->latency.counts.end(), uint64_t{0}) == o->requests);
+    CHECK(o->latency.sum_seconds > 0);
+  }
+  CHECK(LatencyCounts::UpperBoundSeconds(3) == 2e-6);  // four buckets per power of two microseconds
+  CHECK(m.workers == ServerOptions{}.workers);
+
+  // The stats op reads the same counters.
+  Reply s = c.Call(Req(protocol::StatsRequest{}));
+  const auto* q = Reply::Find(*s.Get("ops"), "query");
+  REQUIRE(q);
+  CHECK(Reply::Find(*q, "requests")->via.u64 == query.requests);
+  CHECK(Reply::Find(*q, "errors")->via.u64 == all_errors(query));
+  Result<protocol::StatsReply> direct = d.server().Stats();
+  REQUIRE(direct.ok());
+  CHECK(direct->observations == Household().size());
+  CHECK(direct->version == 1);
 }
 
 TEST_CASE("a battery of bad requests: each gets a clear error, nothing changes, the server keeps serving") {
@@ -541,6 +662,170 @@ TEST_CASE("a battery of bad requests: each gets a clear error, nothing changes, 
   CHECK(d.server().service()->Latest()->meta().version == 1);
 }
 
+// A DEALER client that sent [map, ""] used to get [map, "", error]: the
+// frames up to the empty one were taken for a routing envelope and sent
+// back, so the client read its own request as the reply.
+TEST_CASE("odd framing gets one error frame after the envelope and never the request's own bytes") {
+  Daemon d;
+  Msg m;
+  m.Map(2).S("op").S("ping").S("id").S("framing-1");
+  const std::string map = m.str();
+  auto check_error = [&](const std::string& frame, const char* message_part) {
+    CHECK(frame.find(map) == std::string::npos);
+    Reply r(frame);
+    CHECK_FALSE(r.ok());
+    CHECK(r.code() == "bad_request");
+    CHECK_THAT(r.message(), Catch::Matchers::Contains(message_part));
+  };
+  struct Case {
+    const char* what;
+    std::vector<std::string> frames;
+    bool reply_delimited;  // the reply starts with the client's empty delimiter
+    const char* message_part;
+  };
+  const std::vector<Case> cases = {
+      {"map, then an empty frame", {map, ""}, false, "got 2 frames"},
+      {"map, empty, map", {map, "", map}, false, "got 3 frames"},
+      {"two maps", {map, map}, false, "got 2 frames"},
+      {"one empty frame", {""}, false, "empty message"},
+      {"delimiter, map, empty", {"", map, ""}, true, "got 2 frames"},
+      {"delimiter, empty, map", {"", "", map}, true, "got 2 frames"},
+      {"a zero-led frame, then map", {std::string("\0abcd", 5), map}, false, "got 2 frames"},
+  };
+  for (const Case& k : cases) {
+    INFO(k.what);
+    RawClient dealer(d.endpoint(), RawClient::Kind::kDealer);
+    dealer.SendFrames(k.frames);
+    auto frames = dealer.RecvFrames();
+    REQUIRE(frames);
+    REQUIRE(frames->size() == (k.reply_delimited ? 2u : 1u));
+    if (k.reply_delimited) CHECK((*frames)[0].empty());
+    check_error(frames->back(), k.message_part);
+  }
+  // A REQ client's multi-frame request: the reply keeps only REQ's own
+  // delimiter, so the REQ socket accepts it.
+  {
+    RawClient req(d.endpoint(), RawClient::Kind::kReq);
+    req.SendFrames({map, ""});
+    auto frames = req.RecvFrames();
+    REQUIRE(frames);
+    REQUIRE(frames->size() == 1);
+    check_error(frames->front(), "got 2 frames");
+  }
+  // Well-formed requests still get their reply, with each framing.
+  for (auto kind : {RawClient::Kind::kReq, RawClient::Kind::kDealer, RawClient::Kind::kDealerWithDelimiter}) {
+    RawClient c(d.endpoint(), kind);
+    CHECK(c.Call(map).Str("id") == "framing-1");
+  }
+}
+
+TEST_CASE("a REQ client behind a ROUTER-DEALER broker gets its reply through the broker") {
+  Daemon d;
+  zmq::context_t ctx;
+  zmq::socket_t front(ctx, zmq::socket_type::router), back(ctx, zmq::socket_type::dealer);
+  front.set(zmq::sockopt::linger, 0);
+  back.set(zmq::sockopt::linger, 0);
+  front.bind("tcp://127.0.0.1:*");
+  const std::string broker = front.get(zmq::sockopt::last_endpoint);
+  back.connect(d.endpoint());
+  std::atomic<bool> stop{false};
+  std::thread relay([&] {
+    std::vector<zmq::message_t> msg;
+    while (!stop.load()) {
+      zmq::pollitem_t items[2] = {{front.handle(), 0, ZMQ_POLLIN, 0}, {back.handle(), 0, ZMQ_POLLIN, 0}};
+      zmq::poll(items, 2, std::chrono::milliseconds(20));
+      for (int i = 0; i < 2; ++i) {
+        if (!(items[i].revents & ZMQ_POLLIN)) continue;
+        msg.clear();
+        (void)zmq::recv_multipart(i == 0 ? front : back, std::back_inserter(msg));
+        (void)zmq::send_multipart(i == 0 ? back : front, msg);
+      }
+    }
+  });
+  {
+    RawClient c(broker, RawClient::Kind::kReq);
+    Msg m;
+    m.Map(2).S("op").S("ping").S("id").S("via-broker");
+    Reply r = c.Call(m.str());
+    CHECK(r.ok());
+    CHECK(r.Str("id") == "via-broker");
+    // Odd framing through the broker is answered through it too.
+    c.SendFrames({m.str(), ""});
+    auto frames = c.RecvFrames();
+    REQUIRE(frames);
+    REQUIRE(frames->size() == 1);
+    CHECK(Reply(frames->front()).code() == "bad_request");
+  }
+  stop.store(true);
+  relay.join();
+}
+
+// Requests refused while their fields were decoded used to be counted
+// nowhere in stats.ops: 83 bad observes left ops.observe.requests at 0.
+TEST_CASE("stats.ops counts requests refused while decoding under their op, undecodable ones apart") {
+  Daemon d;
+  RawClient c(d.endpoint());
+  auto bad = [&](const std::string& bytes) { CHECK_FALSE(c.Call(bytes).ok()); };
+  for (int i = 0; i < 3; ++i) {
+    Msg m;
+    m.Map(2).S("op").S("observe").S("triples").Array(1).Triple("", "r", "t");
+    bad(m.str());
+  }
+  for (int i = 0; i < 2; ++i) {
+    Msg m;
+    m.Map(4).S("op").S("query").S("h").S("mug").S("r").S("atLocation").S("k").U(0);
+    bad(m.str());
+  }
+  {
+    Msg m;
+    m.Map(1).S("op").S("restore");
+    bad(m.str());
+  }
+  // Nothing says which op these are.
+  bad("hello world");
+  bad(std::string("\x91\x01", 2));
+  {
+    Msg m;
+    m.Map(1).S("op").S("explode");
+    bad(m.str());
+  }
+  {
+    Msg m;
+    m.Map(1).S("x").U(1);
+    bad(m.str());
+  }
+  {
+    RawClient dealer(d.endpoint(), RawClient::Kind::kDealer);
+    Msg m;
+    m.Map(1).S("op").S("ping");
+    dealer.SendFrames({m.str(), ""});
+    REQUIRE(dealer.RecvFrames());
+  }
+  Reply s = c.Call(Req(protocol::StatsRequest{}));
+  REQUIRE(s.ok());
+  const auto* ops = s.Get("ops");
+  REQUIRE(ops);
+  auto count = [&](const char* op, const char* field) {
+    const auto* o = Reply::Find(*ops, op);
+    REQUIRE(o);
+    const auto* v = Reply::Find(*o, field);
+    REQUIRE(v);
+    return v->via.u64;
+  };
+  CHECK(count("observe", "requests") == 3);
+  CHECK(count("observe", "errors") == 3);
+  CHECK(count("query", "requests") == 2);
+  CHECK(count("query", "errors") == 2);
+  CHECK(count("restore", "requests") == 1);
+  CHECK(count("restore", "errors") == 1);
+  CHECK(count("ping", "requests") == 0);
+  CHECK(s.U("undecodable_requests") == 5);
+  // Every reply is counted once: 11 errors, then the stats request.
+  const ServerCounters sc = d.server().counters();
+  CHECK(sc.requests == 12);
+  CHECK(sc.errors == 11);
+}
+
 TEST_CASE("a message over max_message_bytes drops the connection and the server keeps serving") {
   ServerOptions o;
   o.max_message_bytes = size_t{1} << 20;
@@ -583,7 +868,7 @@ TEST_CASE("on restart the newest persisted snapshot is served at once") {
 
 TEST_CASE("swap under load: every reply is consistent with the version it names") {
   ServerOptions o;
-  o.retain_snapshots = 3;
+  o.retention.retain = 3;
   Daemon d(o);
   {
     RawClient c(d.endpoint());

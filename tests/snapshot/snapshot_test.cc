@@ -6,7 +6,12 @@
 #include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <chrono>
+#include <functional>
+#include <memory>
+#include <msgpack.hpp>
 #include <thread>
+#include <vector>
 
 #include "robocse/snapshot.h"
 #include "snapshot/crc32c.h"
@@ -109,11 +114,20 @@ TEST_CASE("bad magic, format version and forged sizes are refused", "[snapshot]"
   CHECK(d.status().message().find("magic") != std::string::npos);
 
   std::string version = bytes;
-  version[8] = 2;
+  version[8] = 3;
   Rechecksum(&version);
   d = DecodeSnapshot(version);
   CHECK(d.status().code() == StatusCode::kInvalidArgument);
-  CHECK(d.status().message().find("format version 2") != std::string::npos);
+  CHECK(d.status().message().find("format version 3") != std::string::npos);
+
+  // One bit flipped in the version field is an altered file: the checksum
+  // is checked before any field is interpreted.
+  for (int bit = 0; bit < 32; ++bit) {
+    std::string flipped = bytes;
+    flipped[8 + bit / 8] = static_cast<char>(flipped[8 + bit / 8] ^ (1 << (bit % 8)));
+    d = DecodeSnapshot(flipped);
+    CHECK(d.status().code() == StatusCode::kCorruption);
+  }
 
   // A metadata length pointing past the end, with a valid checksum.
   std::string meta_len = bytes;
@@ -175,7 +189,10 @@ TEST_CASE("snapshot files are written atomically and read back", "[snapshot]") {
 }
 
 TEST_CASE("the registry retains the last versions", "[snapshot]") {
-  SnapshotRegistry reg(2);
+  RetentionOptions count_only;
+  count_only.retain = 2;
+  count_only.retain_seconds = 0;
+  SnapshotRegistry reg(count_only);
   CHECK(reg.Latest() == nullptr);
   CHECK(reg.Get(1).status().code() == StatusCode::kUnknownVersion);
   auto v1 = MakeSnapshot(1), v2 = MakeSnapshot(2), v3 = MakeSnapshot(3);
@@ -194,7 +211,8 @@ TEST_CASE("the registry retains the last versions", "[snapshot]") {
   CHECK(v1.use_count() == 1);  // dropped by the registry, alive only here
 
   // Concurrent publishers and readers.
-  SnapshotRegistry shared(3);
+  count_only.retain = 3;
+  SnapshotRegistry shared(count_only);
   std::thread writer([&] {
     for (uint64_t v = 10; v < 200; ++v) shared.Publish(MakeSnapshot(v));
   });
@@ -209,4 +227,199 @@ TEST_CASE("the registry retains the last versions", "[snapshot]") {
   writer.join();
   CHECK(shared.Latest()->meta().version == 199);
   CHECK(shared.List().size() == 3);
+}
+
+namespace {
+
+// A format 1 file as the previous writers made it (schemas/snapshot.md,
+// version 1): no reciprocal flag, no calibration, two parameter tables.
+std::string EncodeFormat1(const Snapshot& snap) {
+  auto u32 = [](std::string* out, uint32_t v) {
+    for (int i = 0; i < 4; ++i) out->push_back(static_cast<char>((v >> (8 * i)) & 0xff));
+  };
+  const Model& m = snap.model();
+  msgpack::sbuffer meta;
+  msgpack::packer<msgpack::sbuffer> pk(&meta);
+  pk.pack_map(8);
+  pk.pack(std::string("version"));
+  pk.pack(uint64_t{snap.meta().version});
+  pk.pack(std::string("created_unix_ms"));
+  pk.pack(int64_t{snap.meta().created_unix_ms});
+  pk.pack(std::string("kind"));
+  pk.pack(uint64_t{static_cast<uint8_t>(m.kind())});
+  pk.pack(std::string("dim"));
+  pk.pack(uint64_t{m.dim()});
+  pk.pack(std::string("init_scale"));
+  pk.pack_double(m.options().init_scale);
+  pk.pack(std::string("trained_through_seq"));
+  pk.pack(uint64_t{snap.meta().trained_through_seq});
+  pk.pack(std::string("num_entities"));
+  pk.pack(uint64_t{m.num_entities()});
+  pk.pack(std::string("num_relations"));
+  pk.pack(uint64_t{m.num_relations()});
+  std::string out = "RBCSESNP";
+  u32(&out, 1);
+  u32(&out, static_cast<uint32_t>(meta.size()));
+  out.append(meta.data(), meta.size());
+  for (const auto* v : {&snap.entities(), &snap.relations()}) {
+    for (const auto& n : v->names()) {
+      u32(&out, static_cast<uint32_t>(n.size()));
+      out += n;
+    }
+  }
+  out.append(reinterpret_cast<const char*>(m.entity_table()), m.num_entities() * m.dim() * 4);
+  out.append(reinterpret_cast<const char*>(m.relation_table()), m.num_relations() * m.dim() * 4);
+  u32(&out, Crc32c(out.data(), out.size()));
+  return out;
+}
+
+// A clock the test moves by hand.
+struct ManualClock {
+  std::shared_ptr<std::chrono::steady_clock::time_point> now =
+      std::make_shared<std::chrono::steady_clock::time_point>();
+  void Advance(double seconds) {
+    *now += std::chrono::duration_cast<std::chrono::steady_clock::duration>(std::chrono::duration<double>(seconds));
+  }
+  std::function<std::chrono::steady_clock::time_point()> Fn() const {
+    return [n = now] { return *n; };
+  }
+};
+
+std::vector<uint64_t> Versions(const SnapshotRegistry& reg) {
+  std::vector<uint64_t> out;
+  for (const auto& m : reg.List()) out.push_back(m.version);
+  return out;
+}
+
+}  // namespace
+
+TEST_CASE("a format 1 snapshot file still loads and answers as before", "[snapshot]") {
+  auto old = MakeSnapshot(5);
+  const std::string v1 = EncodeFormat1(*old);
+  auto d = DecodeSnapshot(v1);
+  REQUIRE(d.ok());
+  const Snapshot& s = **d;
+  CHECK(s.meta().version == 5);
+  CHECK(!s.model().reciprocal());
+  CHECK(!s.meta().reciprocal);
+  // What it lacks: no inverse relations, an unfitted calibration.
+  CHECK(s.meta().calibration == Calibration{});
+  CHECK(s.model() == old->model());
+  std::vector<float> a(4), b(4);
+  for (RelationId r = 0; r < 2; ++r) {
+    for (EntityId t = 0; t < 4; ++t) {
+      s.model().ScoreHeads(r, t, a.data());
+      old->model().ScoreHeads(r, t, b.data());
+      CHECK(a == b);
+      for (EntityId h = 0; h < 4; ++h) CHECK(s.model().ScoreHead({h, r, t}) == old->model().Score({h, r, t}));
+    }
+  }
+  // Written again, it is a current-format file that decodes to the same model.
+  auto again = DecodeSnapshot(EncodeSnapshot(s));
+  REQUIRE(again.ok());
+  CHECK((*again)->model() == old->model());
+}
+
+TEST_CASE("a reciprocal model and its calibration round-trip", "[snapshot]") {
+  Vocabulary e, r;
+  for (const char* n : {"mug", "kitchen", "cup"}) e.Add(n);
+  for (const char* n : {"atLocation", "hasMaterial"}) r.Add(n);
+  ModelOptions o;
+  o.dim = 8;
+  o.reciprocal = true;
+  auto m = Model::Create(o, e.size(), r.size(), 5);
+  REQUIRE(m.ok());
+  SnapshotMeta meta;
+  meta.version = 9;
+  meta.calibration.temperature = 0.75f;
+  meta.calibration.relation_temperature = 1.5f;
+  meta.calibration.score_scale = 0.5f;
+  meta.calibration.score_bias = -1.25f;
+  meta.calibration.fitted_queries = 42;
+  Snapshot snap(meta, e, r, std::move(m).value());
+  CHECK(snap.meta().reciprocal);
+  const std::string bytes = EncodeSnapshot(snap);
+  auto d = DecodeSnapshot(bytes);
+  REQUIRE(d.ok());
+  CHECK((*d)->model().reciprocal());
+  CHECK((*d)->model() == snap.model());
+  CHECK((*d)->meta().calibration == meta.calibration);
+  // The inverse table is part of the checked body: cutting it is refused.
+  std::string cut = bytes.substr(0, bytes.size() - 4 - 8 * 4);
+  Rechecksum(&cut);
+  CHECK(DecodeSnapshot(cut).status().code() == StatusCode::kCorruption);
+}
+
+// With a count alone, a version pinned by a long scan left the registry
+// after `retain` publishes (2.5 s at --retain 5 and 0.5 s publishes).
+TEST_CASE("the registry keeps versions published or pinned within retain_seconds", "[snapshot]") {
+  ManualClock clock;
+  RetentionOptions o;
+  o.retain = 2;
+  o.retain_seconds = 10;
+  o.clock = clock.Fn();
+  SnapshotRegistry reg(o);
+  for (uint64_t v = 1; v <= 5; ++v) {
+    reg.Publish(MakeSnapshot(v));
+    clock.Advance(1);
+  }
+  // Published within the last 10 s: all of them, though retain is 2.
+  CHECK(Versions(reg) == std::vector<uint64_t>{1, 2, 3, 4, 5});
+  // t = 5: a client pins version 2 and keeps using it.
+  REQUIRE(reg.Get(2).ok());
+  clock.Advance(6);  // t = 11
+  reg.Publish(MakeSnapshot(6));
+  // 1 is 11 s old and unused; 2 was used 6 s ago; 3 (t = 2) is 9 s old.
+  CHECK(Versions(reg) == std::vector<uint64_t>{2, 3, 4, 5, 6});
+  for (int i = 0; i < 5; ++i) {
+    clock.Advance(4);
+    REQUIRE(reg.Get(2).ok());
+    reg.Publish(MakeSnapshot(7 + i));
+  }
+  // t = 31: 2 was used just now; 3 to 8 aged out; 10 and 11 are the
+  // newest; 9 was published 8 s ago.
+  CHECK(Versions(reg) == std::vector<uint64_t>{2, 9, 10, 11});
+  clock.Advance(10.5);
+  reg.Publish(MakeSnapshot(12));
+  // Unused for 10 s: gone, pinned or not; the `retain` newest stay.
+  CHECK(Versions(reg) == std::vector<uint64_t>{11, 12});
+  CHECK(reg.Get(2).status().code() == StatusCode::kUnknownVersion);
+  CHECK(reg.MemoryBytes() == 2 * MakeSnapshot(1)->MemoryBytes());
+
+  // retain_seconds 0: the count alone.
+  o.retain_seconds = 0;
+  SnapshotRegistry count(o);
+  for (uint64_t v = 1; v <= 4; ++v) count.Publish(MakeSnapshot(v));
+  CHECK(Versions(count) == std::vector<uint64_t>{3, 4});
+}
+
+TEST_CASE("the registry's memory budget drops the least recently used extra versions first", "[snapshot]") {
+  const size_t one = MakeSnapshot(1)->MemoryBytes();
+  ManualClock clock;
+  RetentionOptions o;
+  o.retain = 1;
+  o.retain_seconds = 60;
+  o.max_bytes = 3 * one;  // room for three versions
+  o.clock = clock.Fn();
+  SnapshotRegistry reg(o);
+  for (uint64_t v = 1; v <= 3; ++v) {
+    reg.Publish(MakeSnapshot(v));
+    clock.Advance(1);
+  }
+  REQUIRE(reg.Get(1).ok());  // 1 is now the most recently used
+  clock.Advance(1);
+  reg.Publish(MakeSnapshot(4));
+  // Over budget by one: 2 is the least recently used.
+  CHECK(Versions(reg) == std::vector<uint64_t>{1, 3, 4});
+  CHECK(reg.MemoryBytes() == 3 * one);
+  reg.Publish(MakeSnapshot(5));
+  CHECK(Versions(reg) == std::vector<uint64_t>{1, 4, 5});
+
+  // A budget below one snapshot: the newest is kept all the same.
+  o.max_bytes = 0;
+  SnapshotRegistry tiny(o);
+  tiny.Publish(MakeSnapshot(1));
+  tiny.Publish(MakeSnapshot(2));
+  CHECK(Versions(tiny) == std::vector<uint64_t>{2});
+  CHECK(tiny.Latest()->meta().version == 2);
 }
