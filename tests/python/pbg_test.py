@@ -38,11 +38,12 @@ def run(*args, timeout=60):
 
 
 def pbg_operator(op, params, v):
-    """PBG's operators (torchbiggraph/operators.py) applied to the vector v."""
+    """PBG's operators (torchbiggraph/operators.py) applied to the vector v; the
+    dynamic ones' parameters are given as one relation's slice, under their plural names."""
     if op == "linear":
-        return params["linear_transformation"] @ v
+        return params.get("linear_transformation", params.get("linear_transformations")) @ v
     if op == "diagonal":
-        return params["diagonal"] * v
+        return params.get("diagonal", params.get("diagonals")) * v
     if op == "complex_diagonal":
         n = v.shape[0] // 2
         re, im = params["real"], params["imag"]
@@ -57,9 +58,21 @@ def pbg_score(emb, op, params, h, t):
     return float(e[h] @ pbg_operator(op, p, e[t]))
 
 
+def pbg_dynamic_scores(emb, op, lhs, rhs, h, t):
+    """PBG's dynamic relations (torchbiggraph/model.py): a tail query (h, r, ?) scores
+    dot(lhs_op_r(e_h), e_t), a head query (?, r, t) dot(e_h, rhs_op_r(e_t)). lhs and rhs
+    are the relation's slices of the two operators' parameters."""
+    e = emb.astype(np.float64)
+    lo = {k: v.astype(np.float64) for k, v in lhs.items()}
+    ro = {k: v.astype(np.float64) for k, v in rhs.items()}
+    return float(pbg_operator(op, lo, e[h]) @ e[t]), float(e[h] @ pbg_operator(op, ro, e[t]))
+
+
 def write_pbg(folder, names, rel_names, op, emb, rel_params, *, version=3, entity_type="all", global_emb=None,
-              names_dir=None, config_overrides=None):
-    """A checkpoint as PBG's trainer writes it (checkpoint_storage.py, importers.py)."""
+              names_dir=None, config_overrides=None, dynamic=None):
+    """A checkpoint as PBG's trainer writes it (checkpoint_storage.py, importers.py). With
+    dynamic = {"lhs": {param: array}, "rhs": {...}} (arrays with a leading relation
+    dimension), dynamic relations: one relations entry, the names in dynamic_rel_names.json."""
     os.makedirs(folder, exist_ok=True)
     names_dir = names_dir or folder
     os.makedirs(names_dir, exist_ok=True)
@@ -71,8 +84,14 @@ def write_pbg(folder, names, rel_names, op, emb, rel_params, *, version=3, entit
         "global_emb": global_emb is not None, "comparator": "dot", "bias": False, "loss_fn": "softmax",
         "margin": 0.1, "regularization_coef": 0.0, "regularizer": "N3", "entity_path": names_dir,
         "edge_paths": ["/nowhere/edges"], "checkpoint_path": folder, "num_epochs": 10, "lr": 0.1,
-        "dynamic_relations": False, "bucket_order": "inside_out", "workers": None,
+        "dynamic_relations": dynamic is not None, "bucket_order": "inside_out", "workers": None,
     }
+    if dynamic is not None:
+        config["relations"] = [{"name": "all_edges", "lhs": entity_type, "rhs": entity_type, "operator": op}]
+        with open(os.path.join(names_dir, "dynamic_rel_names.json"), "w") as f:
+            json.dump(rel_names, f)
+        with open(os.path.join(names_dir, "dynamic_rel_count.txt"), "w") as f:
+            f.write(f"{len(rel_names)}\n")
     config.update(config_overrides or {})
     text = json.dumps(config, indent=4)
     with open(os.path.join(folder, "config.json"), "w") as f:
@@ -92,6 +111,10 @@ def write_pbg(folder, names, rel_names, op, emb, rel_params, *, version=3, entit
             for pname, value in params.items():
                 ds = g.create_dataset(f"relations/{i}/operator/rhs/{pname}", data=value)
                 ds.attrs["state_dict_key"] = f"rhs_operators.{i}.{pname}"
+        for side, params in (dynamic or {}).items():
+            for pname, value in params.items():
+                ds = g.create_dataset(f"relations/0/operator/{side}/{pname}", data=value)
+                ds.attrs["state_dict_key"] = f"{side}_operators.0.{pname}"
         if global_emb is not None:
             ds = g.create_dataset(f"entities/{entity_type}/global_embedding", data=global_emb)
             ds.attrs["state_dict_key"] = f"global_embs.emb_{entity_type}"
@@ -140,108 +163,160 @@ class PbgInterop(unittest.TestCase):
         self.assertEqual(v, version)
         return np.array(scores, dtype=np.float64)
 
+    def daemon_both_scores(self, version, triples):
+        """The score op's scores (tail queries) and head_scores (head queries)."""
+        reply = self.client.call("score", triples=[list(t) for t in triples], version=version)
+        self.assertEqual(reply["version"], version)
+        return np.array(reply["scores"], dtype=np.float64), np.array(reply["head_scores"], dtype=np.float64)
+
     def test_export_is_read_by_h5py_and_its_scores_are_robocses(self):
         expected_op = {"analogy": "linear", "distmult": "diagonal", "complex": "complex_diagonal"}
-        for kind, op in expected_op.items():
-            with self.subTest(kind=kind):
-                model = self.path(f"{kind}.model")
-                code, _, err = run("train", "--train", self.tsv, "--out", model, "--kind", kind, "--dim", "10",
-                                   "--mode", "1vsall", "--epochs", "20", "--seed", "7", "--quiet")
-                self.assertEqual(code, 0, err)
-                out = self.path(f"{kind}.pbg")
-                code, stdout, err = run("embeddings", "--model", model, "--out", out, "--format", "pbg")
-                self.assertEqual(code, 0, err)
-                self.assertIn(f"operator {op}", stdout)
+        # Reciprocal relations (the default) are written as PBG's dynamic relations.
+        for reciprocal in (False, True):
+            for kind, op in expected_op.items():
+                with self.subTest(kind=kind, reciprocal=reciprocal):
+                    self.check_export(kind, op, reciprocal)
 
-                with open(os.path.join(out, "checkpoint_version.txt")) as f:
-                    self.assertEqual(f.read(), "1\n")
-                with open(os.path.join(out, "config.json")) as f:
-                    config = json.load(f)
-                self.assertEqual(config["comparator"], "dot")
-                self.assertIs(config["global_emb"], False)
-                self.assertIs(config["bias"], False)
-                self.assertIs(config["dynamic_relations"], False)
-                self.assertEqual(config["dimension"], 10)
-                self.assertEqual(config["entities"], {"entity": {"num_partitions": 1, "featurized": False,
-                                                                 "dimension": None}})
-                rel_names = [r["name"] for r in config["relations"]]
-                self.assertEqual(sorted(rel_names), ["atLocation", "hasAffordance", "hasMaterial"])
-                self.assertEqual({r["operator"] for r in config["relations"]}, {op})
-                with open(os.path.join(out, "entity_names_entity_0.json")) as f:
-                    names = json.load(f)
-                with open(os.path.join(out, "dynamic_rel_names.json")) as f:
-                    self.assertEqual(json.load(f), rel_names)
-                with open(os.path.join(out, "entity_count_entity_0.txt")) as f:
-                    self.assertEqual(int(f.read()), len(names))
-                self.assertEqual(len(names), 13)
-                self.assertIn("café", names)
+    def check_export(self, kind, op, reciprocal):
+        tag = f"{kind}{'-reciprocal' if reciprocal else ''}"
+        model = self.path(f"{tag}.model")
+        code, _, err = run("train", "--train", self.tsv, "--out", model, "--kind", kind, "--dim", "10",
+                           "--mode", "1vsall", "--epochs", "20", "--seed", "7", "--quiet",
+                           *([] if reciprocal else ["--no-reciprocal"]))
+        self.assertEqual(code, 0, err)
+        out = self.path(f"{tag}.pbg")
+        code, stdout, err = run("embeddings", "--model", model, "--out", out, "--format", "pbg")
+        self.assertEqual(code, 0, err)
+        self.assertIn(f"operator {op}", stdout)
 
-                with h5py.File(os.path.join(out, "embeddings_entity_0.v1.h5"), "r") as hf:
-                    self.assertEqual(hf.attrs["format_version"], 1)
-                    self.assertEqual(json.loads(hf.attrs["config/json"]), config)
-                    emb = hf["embeddings"][...]
-                self.assertEqual(emb.shape, (len(names), 10))
-                self.assertEqual(emb.dtype, np.float32)
-                shapes = {"linear": {"linear_transformation": (10, 10)}, "diagonal": {"diagonal": (10,)},
-                          "complex_diagonal": {"real": (5,), "imag": (5,)}}[op]
-                params = []
-                with h5py.File(os.path.join(out, "model.v1.h5"), "r") as hf:
-                    self.assertEqual(hf.attrs["format_version"], 1)
-                    datasets = []
-                    hf["model"].visititems(lambda n, o: datasets.append(n) if isinstance(o, h5py.Dataset) else None)
-                    self.assertEqual(sorted(datasets), sorted(f"relations/{i}/operator/rhs/{p}"
-                                                              for i in range(3) for p in shapes))
-                    for i in range(3):
-                        p = {}
-                        for pname, shape in shapes.items():
-                            ds = hf[f"model/relations/{i}/operator/rhs/{pname}"]
-                            self.assertEqual(ds.shape, shape)
-                            self.assertEqual(ds.dtype, np.float32)
-                            self.assertEqual(ds.attrs["state_dict_key"], f"rhs_operators.{i}.{pname}")
-                            p[pname] = ds[...]
-                        params.append(p)
-                if op == "linear":
-                    # ANALOGY (d = 10): 6 real diagonal entries, then two 2x2 blocks [[a, -b], [b, a]].
-                    for p in params:
-                        a = p["linear_transformation"]
-                        mask = np.zeros((10, 10), dtype=bool)
-                        mask[np.arange(6), np.arange(6)] = True
-                        for j in (6, 8):
-                            mask[j:j + 2, j:j + 2] = True
-                            self.assertEqual(a[j, j], a[j + 1, j + 1])
-                            self.assertEqual(a[j, j + 1], -a[j + 1, j])
-                        self.assertTrue(np.all(a[~mask] == 0))
-                        self.assertTrue(np.any(a[6:, 6:][~np.eye(4, dtype=bool) & mask[6:, 6:]] != 0))
+        with open(os.path.join(out, "checkpoint_version.txt")) as f:
+            self.assertEqual(f.read(), "1\n")
+        with open(os.path.join(out, "config.json")) as f:
+            config = json.load(f)
+        self.assertEqual(config["comparator"], "dot")
+        self.assertIs(config["global_emb"], False)
+        self.assertIs(config["bias"], False)
+        self.assertIs(config["dynamic_relations"], reciprocal)
+        self.assertEqual(config["dimension"], 10)
+        self.assertEqual(config["entities"], {"entity": {"num_partitions": 1, "featurized": False,
+                                                         "dimension": None}})
+        with open(os.path.join(out, "dynamic_rel_names.json")) as f:
+            rel_names = json.load(f)
+        self.assertEqual(sorted(rel_names), ["atLocation", "hasAffordance", "hasMaterial"])
+        if reciprocal:
+            self.assertEqual([r["name"] for r in config["relations"]], ["all_edges"])
+            with open(os.path.join(out, "dynamic_rel_count.txt")) as f:
+                self.assertEqual(f.read(), "3\n")
+        else:
+            self.assertEqual([r["name"] for r in config["relations"]], rel_names)
+            self.assertFalse(os.path.exists(os.path.join(out, "dynamic_rel_count.txt")))
+        self.assertEqual({r["operator"] for r in config["relations"]}, {op})
+        with open(os.path.join(out, "entity_names_entity_0.json")) as f:
+            names = json.load(f)
+        with open(os.path.join(out, "entity_count_entity_0.txt")) as f:
+            self.assertEqual(int(f.read()), len(names))
+        self.assertEqual(len(names), 13)
+        self.assertIn("café", names)
 
-                # PBG's score of every (h, r, t) from the h5 files equals robocsed's.
-                version = self.restore(model)
-                idx = {n: i for i, n in enumerate(names)}
-                triples = [(h, r, t) for h in names[:6] for r in rel_names for t in names[5:]]
-                mine = [pbg_score(emb, op, params[rel_names.index(r)], idx[h], idx[t]) for h, r, t in triples]
-                theirs = self.daemon_scores(version, triples)
-                np.testing.assert_allclose(theirs, mine, rtol=1e-5, atol=1e-5)
-                self.assertGreater(np.std(theirs), 0.1)  # a trained model, not a constant
+        with h5py.File(os.path.join(out, "embeddings_entity_0.v1.h5"), "r") as hf:
+            self.assertEqual(hf.attrs["format_version"], 1)
+            self.assertEqual(json.loads(hf.attrs["config/json"]), config)
+            emb = hf["embeddings"][...]
+        self.assertEqual(emb.shape, (len(names), 10))
+        self.assertEqual(emb.dtype, np.float32)
+        shapes = {"linear": {"linear_transformation": (10, 10)}, "diagonal": {"diagonal": (10,)},
+                  "complex_diagonal": {"real": (5,), "imag": (5,)}}[op]
+        plural = {"linear_transformation": "linear_transformations", "diagonal": "diagonals",
+                  "real": "real", "imag": "imag"}
+        # params[side][i]: relation i's operator of that side.
+        params = {}
+        with h5py.File(os.path.join(out, "model.v1.h5"), "r") as hf:
+            self.assertEqual(hf.attrs["format_version"], 1)
+            datasets = []
+            hf["model"].visititems(lambda n, o: datasets.append(n) if isinstance(o, h5py.Dataset) else None)
+            if reciprocal:
+                self.assertEqual(sorted(datasets), sorted(f"relations/0/operator/{side}/{plural[p]}"
+                                                          for side in ("lhs", "rhs") for p in shapes))
+                for side in ("lhs", "rhs"):
+                    params[side] = [{} for _ in range(3)]
+                    for pname, shape in shapes.items():
+                        ds = hf[f"model/relations/0/operator/{side}/{plural[pname]}"]
+                        self.assertEqual(ds.shape, (3, *shape))
+                        self.assertEqual(ds.dtype, np.float32)
+                        self.assertEqual(ds.attrs["state_dict_key"], f"{side}_operators.0.{plural[pname]}")
+                        for i in range(3):
+                            params[side][i][pname] = ds[i]
+            else:
+                self.assertEqual(sorted(datasets), sorted(f"relations/{i}/operator/rhs/{p}"
+                                                          for i in range(3) for p in shapes))
+                params["rhs"] = []
+                for i in range(3):
+                    p = {}
+                    for pname, shape in shapes.items():
+                        ds = hf[f"model/relations/{i}/operator/rhs/{pname}"]
+                        self.assertEqual(ds.shape, shape)
+                        self.assertEqual(ds.dtype, np.float32)
+                        self.assertEqual(ds.attrs["state_dict_key"], f"rhs_operators.{i}.{pname}")
+                        p[pname] = ds[...]
+                    params["rhs"].append(p)
+        if op == "linear":
+            # ANALOGY (d = 10): 6 real diagonal entries, then two 2x2 blocks [[a, -b], [b, a]]
+            # (their transposes [[a, b], [-b, a]] for the dynamic operators).
+            for side_params in params.values():
+                for p in side_params:
+                    a = p["linear_transformation"]
+                    mask = np.zeros((10, 10), dtype=bool)
+                    mask[np.arange(6), np.arange(6)] = True
+                    for j in (6, 8):
+                        mask[j:j + 2, j:j + 2] = True
+                        self.assertEqual(a[j, j], a[j + 1, j + 1])
+                        self.assertEqual(a[j, j + 1], -a[j + 1, j])
+                    self.assertTrue(np.all(a[~mask] == 0))
+                    self.assertTrue(np.any(a[6:, 6:][~np.eye(4, dtype=bool) & mask[6:, 6:]] != 0))
 
-                # Imported back, the model is bit for bit the one exported.
-                back = self.path(f"{kind}.back.model")
-                code, stdout, err = run("import-model", "--pbg", out, "--out", back)
-                self.assertEqual(code, 0, err)
-                self.assertIn(f"(kind {kind})", stdout)
-                arrays = []
-                for m in (model, back):
-                    d = self.path(os.path.basename(m) + ".npy")
-                    code, _, err = run("embeddings", "--model", m, "--out", d)
-                    self.assertEqual(code, 0, err)
-                    arrays.append([np.load(os.path.join(d, f)) for f in ("entities.npy", "relations.npy")])
-                    with open(os.path.join(d, "relations.tsv")) as f:
-                        arrays[-1].append(f.read())
-                    with open(os.path.join(d, "entities.tsv")) as f:
-                        arrays[-1].append(f.read())
-                for a, b in zip(*arrays):
-                    if isinstance(a, str):
-                        self.assertEqual(a, b)
-                    else:
-                        np.testing.assert_array_equal(a, b)
+        # PBG's scores of every (h, r, t) from the h5 files equal robocsed's: the tail
+        # query's (the score op's scores) and the head query's (head_scores).
+        version = self.restore(model)
+        idx = {n: i for i, n in enumerate(names)}
+        triples = [(h, r, t) for h in names[:6] for r in rel_names for t in names[5:]]
+        tails, heads = self.daemon_both_scores(version, triples)
+        if reciprocal:
+            pairs = [pbg_dynamic_scores(emb, op, params["lhs"][rel_names.index(r)],
+                                        params["rhs"][rel_names.index(r)], idx[h], idx[t]) for h, r, t in triples]
+            np.testing.assert_allclose(tails, [p[0] for p in pairs], rtol=1e-5, atol=1e-5)
+            np.testing.assert_allclose(heads, [p[1] for p in pairs], rtol=1e-5, atol=1e-5)
+            self.assertGreater(np.max(np.abs(tails - heads)), 0.01)  # two directions, two parameter sets
+        else:
+            mine = [pbg_score(emb, op, params["rhs"][rel_names.index(r)], idx[h], idx[t]) for h, r, t in triples]
+            np.testing.assert_allclose(tails, mine, rtol=1e-5, atol=1e-5)
+            np.testing.assert_array_equal(heads, tails)
+        self.assertGreater(np.std(tails), 0.1)  # a trained model, not a constant
+
+        # Imported back, the model is the one exported: the same tables, and the
+        # same scores of both directions, bit for bit.
+        back = self.path(f"{tag}.back.model")
+        code, stdout, err = run("import-model", "--pbg", out, "--out", back)
+        self.assertEqual(code, 0, err)
+        self.assertIn(f"(kind {kind}{', reciprocal relations' if reciprocal else ''})", stdout)
+        files = ["entities.npy", "relations.npy"] + (["inverse_relations.npy"] if reciprocal else [])
+        arrays = []
+        for m in (model, back):
+            d = self.path(os.path.basename(m) + ".npy")
+            code, _, err = run("embeddings", "--model", m, "--out", d)
+            self.assertEqual(code, 0, err)
+            arrays.append([np.load(os.path.join(d, f)) for f in files])
+            with open(os.path.join(d, "relations.tsv")) as f:
+                arrays[-1].append(f.read())
+            with open(os.path.join(d, "entities.tsv")) as f:
+                arrays[-1].append(f.read())
+        for a, b in zip(*arrays):
+            if isinstance(a, str):
+                self.assertEqual(a, b)
+            else:
+                np.testing.assert_array_equal(a, b)
+        back_tails, back_heads = self.daemon_both_scores(self.restore(back), triples)
+        np.testing.assert_array_equal(back_tails, tails)
+        np.testing.assert_array_equal(back_heads, heads)
 
     def test_import_of_pbg_layouts_restores_scores_and_keeps_training(self):
         rng = np.random.default_rng(11)
@@ -284,6 +359,78 @@ class PbgInterop(unittest.TestCase):
         self.assertTrue(latest, "no snapshot was published after the observations")
         _, scores = self.client.score([("newthing", "near", "thing3")])
         self.assertTrue(np.isfinite(scores[0]))
+
+    def test_import_of_dynamic_relations_gives_reciprocal_relations(self):
+        # PBG's dynamic relations hold a left-hand and a right-hand operator per relation:
+        # robocse's reciprocal relations, tail queries through lhs, head queries through rhs.
+        rng = np.random.default_rng(13)
+        names = [f"item{i}" for i in range(8)]
+        rel_names = ["on", "in", "near", "under"]
+        d, n = 10, len(rel_names)
+
+        def side(op):
+            if op == "linear":
+                return {"linear_transformations": np.stack([block_matrix(rng, d, 6) for _ in range(n)])}
+            if op == "diagonal":
+                return {"diagonals": rng.normal(size=(n, d)).astype(np.float32)}
+            return {"real": rng.normal(size=(n, d // 2)).astype(np.float32),
+                    "imag": rng.normal(size=(n, d // 2)).astype(np.float32)}
+
+        for op, kind in (("linear", "analogy"), ("diagonal", "distmult"), ("complex_diagonal", "complex")):
+            with self.subTest(op=op):
+                emb = rng.normal(size=(len(names), d)).astype(np.float32)
+                ops = {"lhs": side(op), "rhs": side(op)}
+                folder = self.path(f"dyn-{op}")
+                write_pbg(folder, names, rel_names, op, emb, [], dynamic=ops)
+                out = self.path(f"dyn-{op}.snap")
+                code, stdout, err = run("import-model", "--pbg", folder, "--out", out)
+                self.assertEqual(code, 0, err)
+                self.assertIn(f"8 entities and 4 relations of dimension 10 written to {out} "
+                              f"(kind {kind}, reciprocal relations)", stdout)
+                version = self.restore(out)
+                triples = [(h, r, t) for h in names for r in rel_names for t in names]
+                tails, heads = self.daemon_both_scores(version, triples)
+                pairs = []
+                for h, r, t in triples:
+                    i = rel_names.index(r)
+                    lhs = {k: v[i] for k, v in ops["lhs"].items()}
+                    rhs = {k: v[i] for k, v in ops["rhs"].items()}
+                    pairs.append(pbg_dynamic_scores(emb, op, lhs, rhs, names.index(h), names.index(t)))
+                np.testing.assert_allclose(tails, [p[0] for p in pairs], rtol=1e-5, atol=1e-5)
+                np.testing.assert_allclose(heads, [p[1] for p in pairs], rtol=1e-5, atol=1e-5)
+                snap = [s for s in self.client.snapshots() if s.version == version][0]
+                self.assertIs(snap.meta["reciprocal"], True)
+
+        # Refusals particular to dynamic relations.
+        emb = rng.normal(size=(len(names), d)).astype(np.float32)
+
+        def count_mismatch(folder):
+            write_pbg(folder, names, rel_names, "diagonal", emb, [], dynamic={"lhs": side("diagonal"),
+                                                                              "rhs": side("diagonal")})
+            with open(os.path.join(folder, "dynamic_rel_count.txt"), "w") as f:
+                f.write("5\n")
+
+        def one_side(folder):
+            write_pbg(folder, names, rel_names, "diagonal", emb, [], dynamic={"lhs": side("diagonal")})
+
+        def wrong_leading(folder):
+            ops = {"lhs": side("diagonal"), "rhs": side("diagonal")}
+            ops["rhs"]["diagonals"] = ops["rhs"]["diagonals"][:3]
+            write_pbg(folder, names, rel_names, "diagonal", emb, [], dynamic=ops)
+
+        for make, expected in {count_mismatch: ["dynamic_rel_count.txt says 5 relations", "names 4"],
+                               one_side: ["no dataset model/relations/0/operator/rhs/diagonals"],
+                               wrong_leading: ["relations/0/operator/rhs/diagonals has shape (3, 10), "
+                                               "expected (4, 10)"]}.items():
+            with self.subTest(case=make.__name__):
+                folder = self.path(f"dyn-bad-{make.__name__}")
+                make(folder)
+                out = self.path(f"dyn-bad-{make.__name__}.snap")
+                code, stdout, err = run("import-model", "--pbg", folder, "--out", out)
+                self.assertEqual(code, 1, stdout + err)
+                for text in expected:
+                    self.assertIn(text, err)
+                self.assertFalse(os.path.exists(out))
 
     def test_refusals_say_why_and_write_nothing(self):
         rng = np.random.default_rng(5)

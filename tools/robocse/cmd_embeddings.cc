@@ -150,18 +150,26 @@ Command reg("embeddings",
         return kExitFailure;
       }
       std::printf("%zu entities and %zu relations of dimension %u (snapshot v%llu) written to %s as a "
-                  "PyTorch-BigGraph checkpoint (operator %s)\n",
+                  "PyTorch-BigGraph checkpoint (operator %s%s)\n",
                   m.num_entities(), m.num_relations(), m.dim(),
                   static_cast<unsigned long long>(snap->meta().version), a->out.c_str(),
-                  pbg::OperatorName(m.kind()));
+                  pbg::OperatorName(m.kind()),
+                  m.reciprocal() ? ", dynamic relations: lhs W_r^T, rhs W_{r^-1}^T" : "");
       return kExitOk;
     }
     if (a->format == "npy") {
       s = WriteNpy(dir + "entities.npy", m.entity_table(), m.num_entities(), m.dim());
       if (s.ok()) s = WriteNpy(dir + "relations.npy", m.relation_table(), m.num_relations(), m.dim());
+      if (s.ok() && m.reciprocal()) {
+        s = WriteNpy(dir + "inverse_relations.npy", m.inverse_relation_table(), m.num_relations(), m.dim());
+      }
     } else {
       s = WriteVectorsTsv(dir + "entities_vectors.tsv", m.entity_table(), m.num_entities(), m.dim());
       if (s.ok()) s = WriteVectorsTsv(dir + "relations_vectors.tsv", m.relation_table(), m.num_relations(), m.dim());
+      if (s.ok() && m.reciprocal()) {
+        s = WriteVectorsTsv(dir + "inverse_relations_vectors.tsv", m.inverse_relation_table(), m.num_relations(),
+                            m.dim());
+      }
     }
     if (s.ok()) s = WriteNames(dir + "entities.tsv", snap->entities());
     if (s.ok()) s = WriteNames(dir + "relations.tsv", snap->relations());
@@ -170,8 +178,13 @@ Command reg("embeddings",
       f << "{\n  \"kind\": \"" << ModelKindName(m.kind()) << "\",\n  \"dim\": " << m.dim()
         << ",\n  \"real_dims\": " << m.real_dims() << ",\n  \"version\": " << snap->meta().version
         << ",\n  \"entities\": " << m.num_entities() << ",\n  \"relations\": " << m.num_relations()
+        << ",\n  \"reciprocal\": " << (m.reciprocal() ? "true" : "false")
         << ",\n  \"score\": \"f(h,r,t) = sum_i<real_dims h_i r_i t_i + sum over complex pairs (a,b) at "
-           "j=real_dims+2k: Re(conj(h_j + i h_j+1) (r_j + i r_j+1) (t_j + i t_j+1))\"\n}\n";
+           "j=real_dims+2k: Re(conj(h_j + i h_j+1) (r_j + i r_j+1) (t_j + i t_j+1))\""
+        << (m.reciprocal() ? ",\n  \"head_query\": \"(?, r, t) is scored f(t, r^-1, h), r^-1 being row r of "
+                             "inverse_relations\""
+                           : "")
+        << "\n}\n";
       if (!f) s = Status::IOError("cannot write " + dir + "model.json");
     }
     if (!s.ok()) {

@@ -35,9 +35,10 @@ Command reg(
           return kExitFailure;
         }
         const Model& m = (*snap)->model();
-        std::printf("%zu entities and %zu relations of dimension %u written to %s (kind %s)\n",
+        std::printf("%zu entities and %zu relations of dimension %u written to %s (kind %s%s)\n",
                     m.num_entities(), m.num_relations(), m.dim(), a->out.c_str(),
-                    std::string(ModelKindName(m.kind())).c_str());
+                    std::string(ModelKindName(m.kind())).c_str(),
+                    m.reciprocal() ? ", reciprocal relations" : "");
         return kExitOk;
       };
     });

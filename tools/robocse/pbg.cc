@@ -33,6 +33,12 @@ const char* const kStateDictKeyAttr = "state_dict_key";
 const char* const kConfigJsonAttr = "config/json";
 const char* const kEmbeddingsDataset = "embeddings";
 const char* const kModelGroup = "model";
+// Dynamic relations (robocse's reciprocal relations): the config's single
+// relation entry as robocse names it, and the files of the relations' names
+// and count (in entity_path; robocse writes the checkpoint folder there).
+const char* const kDynamicRelationEntry = "all_edges";
+const char* const kDynamicNamesFile = "dynamic_rel_names.json";
+const char* const kDynamicCountFile = "dynamic_rel_count.txt";
 
 std::string EmbeddingsFile(const std::string& type, int version) {
   return "embeddings_" + type + "_0.v" + std::to_string(version) + ".h5";
@@ -191,42 +197,83 @@ void DenseOperator(const float* r, uint32_t d, uint32_t real_dims, float* a) {
   }
 }
 
-// The operators of one side ("rhs": PBG scores dot(e_h, op_r(e_t))) for the
-// relation rows of `table` (num_relations x d) into the "model" group.
-Status WriteOperators(hid_t group, const char* side, const Model& m, const float* table,
-                      const std::string& file) {
-  const uint32_t d = m.dim();
+// The parameters of the PBG operator of one robocse relation row `r`, in
+// the order of OperatorParams(kind): op(v) = W_r v, or with `transpose`
+// op(v) = W_r^T v (the dense transpose; for ComplEx the conjugate, imag
+// negated; DistMult's diagonal is its own transpose).
+std::vector<std::vector<float>> OperatorValues(ModelKind kind, const float* r, uint32_t d, uint32_t real_dims,
+                                               bool transpose) {
   const uint32_t half = d / 2;
-  std::vector<float> scratch;
-  for (size_t i = 0; i < m.num_relations(); ++i) {
-    const float* r = table + i * d;
-    switch (m.kind()) {
-      case ModelKind::kAnalogy: {
-        scratch.resize(size_t{d} * d);
-        DenseOperator(r, d, m.real_dims(), scratch.data());
-        ROBOCSE_RETURN_IF_ERROR(WriteFloatDataset(group, OperatorDataset(i, side, "linear_transformation"),
-                                                  scratch.data(), {d, d},
-                                                  OperatorStateKey(i, side, "linear_transformation"), file));
-        break;
+  switch (kind) {
+    case ModelKind::kAnalogy: {
+      std::vector<float> a(size_t{d} * d);
+      DenseOperator(r, d, real_dims, a.data());
+      if (transpose) {
+        for (uint32_t i = 0; i < d; ++i)
+          for (uint32_t j = i + 1; j < d; ++j) std::swap(a[size_t{i} * d + j], a[size_t{j} * d + i]);
       }
-      case ModelKind::kDistMult:
-        ROBOCSE_RETURN_IF_ERROR(WriteFloatDataset(group, OperatorDataset(i, side, "diagonal"), r, {d},
-                                                  OperatorStateKey(i, side, "diagonal"), file));
-        break;
-      case ModelKind::kComplEx: {
-        scratch.resize(d);
-        for (uint32_t k = 0; k < half; ++k) {
-          scratch[k] = r[2 * k];
-          scratch[half + k] = r[2 * k + 1];
-        }
-        ROBOCSE_RETURN_IF_ERROR(WriteFloatDataset(group, OperatorDataset(i, side, "real"), scratch.data(),
-                                                  {half}, OperatorStateKey(i, side, "real"), file));
-        ROBOCSE_RETURN_IF_ERROR(WriteFloatDataset(group, OperatorDataset(i, side, "imag"),
-                                                  scratch.data() + half, {half},
-                                                  OperatorStateKey(i, side, "imag"), file));
-        break;
-      }
+      return {std::move(a)};
     }
+    case ModelKind::kDistMult:
+      return {std::vector<float>(r, r + d)};
+    case ModelKind::kComplEx: {
+      std::vector<float> re(half), im(half);
+      for (uint32_t k = 0; k < half; ++k) {
+        re[k] = r[2 * k];
+        im[k] = transpose ? -r[2 * k + 1] : r[2 * k + 1];
+      }
+      return {std::move(re), std::move(im)};
+    }
+  }
+  return {};
+}
+
+// The parameter names of the operator of `kind` and their shapes for one
+// relation; `dynamic`: PBG's dynamic operators, whose parameters hold every
+// relation along a leading dimension under plural names.
+std::vector<std::pair<std::string, std::vector<hsize_t>>> OperatorParams(ModelKind kind, uint32_t d,
+                                                                         bool dynamic) {
+  switch (kind) {
+    case ModelKind::kAnalogy:
+      return {{dynamic ? "linear_transformations" : "linear_transformation", {d, d}}};
+    case ModelKind::kDistMult:
+      return {{dynamic ? "diagonals" : "diagonal", {d}}};
+    case ModelKind::kComplEx:
+      return {{"real", {d / 2}}, {"imag", {d / 2}}};
+  }
+  return {};
+}
+
+// Writes the operators of one side into the "model" group: without dynamic
+// relations, "relations/<i>/operator/<side>/<param>" per relation; with
+// them, "relations/0/operator/<side>/<params>" holding every relation.
+// `table` holds the relation rows (num_relations x d); `transpose` as in
+// OperatorValues.
+Status WriteOperators(hid_t group, const char* side, const Model& m, const float* table, bool dynamic,
+                      bool transpose, const std::string& file) {
+  const uint32_t d = m.dim();
+  const size_t n = m.num_relations();
+  const auto params = OperatorParams(m.kind(), d, dynamic);
+  std::vector<std::vector<float>> stacked(params.size());
+  for (size_t i = 0; i < n; ++i) {
+    auto values = OperatorValues(m.kind(), table + i * d, d, m.real_dims(), transpose);
+    for (size_t p = 0; p < params.size(); ++p) {
+      if (dynamic) {
+        stacked[p].insert(stacked[p].end(), values[p].begin(), values[p].end());
+        continue;
+      }
+      ROBOCSE_RETURN_IF_ERROR(WriteFloatDataset(group, OperatorDataset(i, side, params[p].first),
+                                                values[p].data(), params[p].second,
+                                                OperatorStateKey(i, side, params[p].first), file));
+    }
+  }
+  if (!dynamic) return Status::OK();
+  for (size_t p = 0; p < params.size(); ++p) {
+    std::vector<hsize_t> dims = params[p].second;
+    dims.insert(dims.begin(), static_cast<hsize_t>(n));
+    ROBOCSE_RETURN_IF_ERROR(WriteFloatDataset(group, OperatorDataset(0, side, params[p].first),
+                                              stacked[p].data(), dims,
+                                              OperatorStateKey(0, side, params[p].first), file));
   }
   return Status::OK();
 }
@@ -249,13 +296,18 @@ double ShortestDecimal(float x) {
 Json ConfigJson(const Snapshot& snap, const std::string& dir) {
   const Model& m = snap.model();
   Json relations = Json::array();
-  for (const std::string& name : snap.relations().names()) {
-    relations.push_back({{"name", name},
-                         {"lhs", kEntityType},
-                         {"rhs", kEntityType},
-                         {"weight", 1.0},
-                         {"operator", OperatorName(m.kind())},
-                         {"all_negs", false}});
+  auto relation = [&](const std::string& name) {
+    return Json{{"name", name},      {"lhs", kEntityType},
+                {"rhs", kEntityType}, {"weight", 1.0},
+                {"operator", OperatorName(m.kind())}, {"all_negs", false}};
+  };
+  // Reciprocal relations are PBG's dynamic relations: one entry for all of
+  // them, their names and count in dynamic_rel_names.json and
+  // dynamic_rel_count.txt.
+  if (m.reciprocal()) {
+    relations.push_back(relation(kDynamicRelationEntry));
+  } else {
+    for (const std::string& name : snap.relations().names()) relations.push_back(relation(name));
   }
   // Only fields of PBG's ConfigSchema (it refuses unknown keys); the ones
   // whose PBG default would change the scores are set explicitly.
@@ -272,7 +324,7 @@ Json ConfigJson(const Snapshot& snap, const std::string& dir) {
   c["entity_path"] = dir;
   c["edge_paths"] = Json::array();
   c["checkpoint_path"] = dir;
-  c["dynamic_relations"] = false;
+  c["dynamic_relations"] = m.reciprocal();
   return c;
 }
 
@@ -337,6 +389,9 @@ struct Config {
   bool global_emb = false;
   float init_scale = 1e-3f;
   std::string entity_path;
+  // Dynamic relations: a left-hand and a right-hand operator per relation,
+  // the relations named by dynamic_rel_names.json (read by ReadCheckpoint).
+  bool dynamic = false;
   Vocabulary relations;
 };
 
@@ -406,12 +461,7 @@ Result<Config> ParseConfig(const std::string& text) {
     return Status::InvalidArgument("config.json: 'max_norm' is " + mn->dump() +
                                    "; PBG rescales rows above it when it looks them up, robocse does not");
   }
-  ROBOCSE_ASSIGN_OR_RETURN(bool dynamic, GetBool(c, "dynamic_relations", false));
-  if (dynamic) {
-    return Status::InvalidArgument(
-        "config.json: 'dynamic_relations' is true; robocse reads checkpoints with one operator per relation "
-        "(dynamic relations hold a left-hand and a right-hand operator each)");
-  }
+  ROBOCSE_ASSIGN_OR_RETURN(out.dynamic, GetBool(c, "dynamic_relations", false));
   ROBOCSE_ASSIGN_OR_RETURN(out.global_emb, GetBool(c, "global_emb", true));
   if (auto is = c.find("init_scale"); is != c.end()) {
     if (!is->is_number() || !std::isfinite(is->get<double>()) || is->get<double>() <= 0) {
@@ -427,14 +477,21 @@ Result<Config> ParseConfig(const std::string& text) {
     return Status::Corruption("config.json: 'relations' is missing or not a non-empty list");
   }
   if (rels->size() > kMaxSnapshotRows) return Status::TooLarge("config.json lists too many relations");
+  if (out.dynamic && rels->size() != 1) {
+    return Status::Corruption("config.json: 'dynamic_relations' is true but 'relations' has " +
+                              std::to_string(rels->size()) + " entries; PBG needs exactly one");
+  }
   for (size_t i = 0; i < rels->size(); ++i) {
     const Json& r = (*rels)[i];
     const std::string at = "relation #" + std::to_string(i);
     if (!r.is_object()) return Status::Corruption("config.json: " + at + " is not an object");
     ROBOCSE_ASSIGN_OR_RETURN(std::string name, GetString(r, "name", nullptr, at));
-    if (Status s = ValidateName(name); !s.ok()) {
-      return Status::InvalidArgument("config.json: the name of " + at +
-                                     " is not a valid robocse name: " + s.message());
+    // With dynamic relations the one entry is a template, not a relation.
+    if (!out.dynamic) {
+      if (Status s = ValidateName(name); !s.ok()) {
+        return Status::InvalidArgument("config.json: the name of " + at +
+                                       " is not a valid robocse name: " + s.message());
+      }
     }
     if (out.relations.Find(name)) {
       return Status::InvalidArgument("config.json: relation name '" + name + "' is used twice (#" +
@@ -461,7 +518,7 @@ Result<Config> ParseConfig(const std::string& text) {
                                      "' but relation #0 uses '" + out.op +
                                      "'; robocse needs one operator for every relation");
     }
-    out.relations.Add(name);
+    if (!out.dynamic) out.relations.Add(name);
   }
   if (out.op == "complex_diagonal" && out.dim % 2 != 0) {
     return Status::Corruption("config.json: complex_diagonal needs an even dimension, not " +
@@ -642,6 +699,33 @@ Status RowFromDense(const float* a, uint32_t d, uint32_t real_dims, float* row) 
   return Status::OK();
 }
 
+// The d stored numbers of a relation from the values of its PBG operator
+// (OperatorValues of `param_kind`; `transposed`: of W_r^T), for a robocse
+// kind of `real_dims` real coordinates; InvalidArgument when a linear
+// operator lacks that kind's block structure. row: out, size d.
+Status RowFromValues(ModelKind param_kind, const std::vector<std::vector<float>>& values, uint32_t d,
+                     uint32_t real_dims, bool transposed, float* row) {
+  switch (param_kind) {
+    case ModelKind::kAnalogy: {
+      if (!transposed) return RowFromDense(values[0].data(), d, real_dims, row);
+      std::vector<float> a = values[0];
+      for (uint32_t i = 0; i < d; ++i)
+        for (uint32_t j = i + 1; j < d; ++j) std::swap(a[size_t{i} * d + j], a[size_t{j} * d + i]);
+      return RowFromDense(a.data(), d, real_dims, row);
+    }
+    case ModelKind::kDistMult:
+      std::copy(values[0].begin(), values[0].end(), row);
+      return Status::OK();
+    case ModelKind::kComplEx:
+      for (uint32_t k = 0; k < d / 2; ++k) {
+        row[2 * k] = values[0][k];
+        row[2 * k + 1] = transposed ? -values[1][k] : values[1][k];
+      }
+      return Status::OK();
+  }
+  return Status::OK();
+}
+
 // Model::real_dims() of a kind and dimension. REQUIRES: valid options.
 uint32_t RealDimsOf(ModelKind kind, uint32_t dim) {
   ModelOptions o;
@@ -707,16 +791,26 @@ Status WriteCheckpoint(const Snapshot& snap, const std::string& out_dir) {
     }
     Hid g(H5Gcreate2(f, kModelGroup, H5P_DEFAULT, gcpl.get(), H5P_DEFAULT), H5Gclose);
     if (!g.ok()) return Status::IOError("cannot write " + model_path.string() + H5Reason());
-    // A reciprocal model would add its "lhs" operators here, under
-    // dynamic_relations (docs/interop.md).
-    return WriteOperators(g.get(), "rhs", m, m.relation_table(), model_path.string());
+    if (!m.reciprocal()) {
+      return WriteOperators(g.get(), "rhs", m, m.relation_table(), false, false, model_path.string());
+    }
+    // PBG's dynamic relations score a tail query (h, r, ?) as
+    // dot(lhs_op_r(e_h), e_t) and a head query (?, r, t) as
+    // dot(e_h, rhs_op_r(e_t)): lhs_op_r = W_r^T, rhs_op_r = W_{r^-1}^T.
+    ROBOCSE_RETURN_IF_ERROR(
+        WriteOperators(g.get(), "lhs", m, m.relation_table(), true, true, model_path.string()));
+    return WriteOperators(g.get(), "rhs", m, m.inverse_relation_table(), true, true, model_path.string());
   }));
 
   ROBOCSE_RETURN_IF_ERROR(
       WriteTextFile(dir / NamesFile(type), Json(snap.entities().names()).dump(4, ' ', kEnsureAscii) + "\n"));
   ROBOCSE_RETURN_IF_ERROR(WriteTextFile(dir / CountFile(type), std::to_string(m.num_entities()) + "\n"));
-  ROBOCSE_RETURN_IF_ERROR(WriteTextFile(dir / "dynamic_rel_names.json",
+  ROBOCSE_RETURN_IF_ERROR(WriteTextFile(dir / kDynamicNamesFile,
                                         Json(snap.relations().names()).dump(4, ' ', kEnsureAscii) + "\n"));
+  if (m.reciprocal()) {
+    ROBOCSE_RETURN_IF_ERROR(
+        WriteTextFile(dir / kDynamicCountFile, std::to_string(m.num_relations()) + "\n"));
+  }
   ROBOCSE_RETURN_IF_ERROR(WriteTextFile(dir / "config.json", config + "\n"));
   return WriteTextFile(dir / "checkpoint_version.txt", std::to_string(kWrittenVersion) + "\n");
 }
@@ -728,21 +822,39 @@ Result<std::shared_ptr<const Snapshot>> ReadCheckpoint(const std::string& dir_na
   ROBOCSE_ASSIGN_OR_RETURN(std::string config_text, ReadWholeFile(dir / "config.json", kMaxConfigBytes));
   ROBOCSE_ASSIGN_OR_RETURN(Config cfg, ParseConfig(config_text));
   const uint32_t d = cfg.dim;
-  const size_t num_relations = cfg.relations.size();
 
   // Names: beside the checkpoint, or where PBG's importer put them.
-  fs::path names_path = dir / NamesFile(cfg.entity_type);
   std::error_code ec;
-  if (!fs::exists(names_path, ec) && !cfg.entity_path.empty()) {
-    const fs::path alt = fs::path(cfg.entity_path) / NamesFile(cfg.entity_type);
-    if (fs::exists(alt, ec)) names_path = alt;
-  }
-  if (!fs::exists(names_path, ec)) {
-    return Status::IOError(
-        "no " + NamesFile(cfg.entity_type) + " in " + dir.string() +
-        (cfg.entity_path.empty() ? "" : " or in the config's entity_path " + cfg.entity_path));
-  }
+  auto locate = [&](const std::string& file) -> Result<fs::path> {
+    fs::path path = dir / file;
+    if (!fs::exists(path, ec) && !cfg.entity_path.empty()) {
+      const fs::path alt = fs::path(cfg.entity_path) / file;
+      if (fs::exists(alt, ec)) path = alt;
+    }
+    if (!fs::exists(path, ec)) {
+      return Status::IOError("no " + file + " in " + dir.string() +
+                             (cfg.entity_path.empty() ? "" : " or in the config's entity_path " + cfg.entity_path));
+    }
+    return path;
+  };
+  ROBOCSE_ASSIGN_OR_RETURN(fs::path names_path, locate(NamesFile(cfg.entity_type)));
   ROBOCSE_ASSIGN_OR_RETURN(Vocabulary entities, ReadNames(names_path));
+  if (cfg.dynamic) {
+    // The relations of dynamic relations are named in their own file, and
+    // PBG reads their number from dynamic_rel_count.txt.
+    ROBOCSE_ASSIGN_OR_RETURN(fs::path rel_names, locate(kDynamicNamesFile));
+    ROBOCSE_ASSIGN_OR_RETURN(cfg.relations, ReadNames(rel_names));
+    if (cfg.relations.size() == 0) return Status::Corruption(rel_names.string() + " names no relation");
+    if (auto count_path = locate(kDynamicCountFile); count_path.ok()) {
+      ROBOCSE_ASSIGN_OR_RETURN(std::string count, ReadWholeFile(*count_path, 64));
+      if (std::strtoull(count.c_str(), nullptr, 10) != cfg.relations.size()) {
+        return Status::Corruption(count_path->string() + " says " + count.substr(0, count.find('\n')) +
+                                  " relations but " + rel_names.string() + " names " +
+                                  std::to_string(cfg.relations.size()));
+      }
+    }
+  }
+  const size_t num_relations = cfg.relations.size();
 
   // Entity embeddings: shape checked against the names before reading.
   const fs::path emb_path = dir / EmbeddingsFile(cfg.entity_type, version);
@@ -774,13 +886,20 @@ Result<std::shared_ptr<const Snapshot>> ReadCheckpoint(const std::string& dir_na
   Hid group(H5Gopen2(model_h5.get(), kModelGroup, H5P_DEFAULT), H5Gclose);
   if (!group.ok())
     return Status::Corruption(model_file + ": '" + kModelGroup + "' is not a group" + H5Reason());
-  std::vector<std::string> params;
-  if (cfg.op == "linear") params = {"linear_transformation"};
-  if (cfg.op == "diagonal") params = {"diagonal"};
-  if (cfg.op == "complex_diagonal") params = {"real", "imag"};
+  // The operator's kind of parameters: `linear` may be any robocse kind.
+  const ModelKind param_kind = cfg.op == "linear"     ? ModelKind::kAnalogy
+                               : cfg.op == "diagonal" ? ModelKind::kDistMult
+                                                      : ModelKind::kComplEx;
+  const auto params = OperatorParams(param_kind, d, cfg.dynamic);
+  // Dynamic relations: a left-hand and a right-hand operator each
+  // (docs/interop.md), else the right-hand one.
+  const std::vector<const char*> sides =
+      cfg.dynamic ? std::vector<const char*>{"lhs", "rhs"} : std::vector<const char*>{"rhs"};
   std::set<std::string> expected;
-  for (size_t i = 0; i < num_relations; ++i) {
-    for (const auto& p : params) expected.insert(OperatorDataset(i, "rhs", p));
+  for (const char* side : sides) {
+    for (size_t i = 0; i < (cfg.dynamic ? 1 : num_relations); ++i) {
+      for (const auto& p : params) expected.insert(OperatorDataset(i, side, p.first));
+    }
   }
   if (cfg.global_emb) expected.insert(GlobalEmbeddingDataset(cfg.entity_type));
   std::vector<std::string> found;
@@ -799,73 +918,86 @@ Result<std::shared_ptr<const Snapshot>> ReadCheckpoint(const std::string& dir_na
     }
   }
 
-  // Relation rows. A linear operator becomes the first kind, in the order
-  // DistMult, ANALOGY, ComplEx, whose block structure every relation has.
-  const ModelKind kinds[] = {ModelKind::kDistMult, ModelKind::kAnalogy, ModelKind::kComplEx};
-  std::vector<float> tables[3];
-  Status misfit[3];
-  uint32_t real_dims[3] = {};
-  for (int k = 0; k < 3; ++k) {
-    ModelOptions o;
-    o.kind = kinds[k];
-    o.dim = d;
-    misfit[k] = ValidateModelOptions(o).WithContext(ModelKindName(kinds[k]));
-    if (misfit[k].ok()) real_dims[k] = RealDimsOf(kinds[k], d);
+  // Each side's operator values, per relation and parameter.
+  std::vector<std::vector<std::vector<float>>> values[2];
+  for (size_t s = 0; s < sides.size(); ++s) {
+    values[s].assign(num_relations, std::vector<std::vector<float>>(params.size()));
+    for (size_t p = 0; p < params.size(); ++p) {
+      size_t per = 1;
+      for (hsize_t x : params[p].second) per *= x;
+      if (!cfg.dynamic) {
+        for (size_t i = 0; i < num_relations; ++i) {
+          values[s][i][p].resize(per);
+          ROBOCSE_RETURN_IF_ERROR(ReadExact(group.get(), OperatorDataset(i, sides[s], params[p].first),
+                                            params[p].second, model_file, values[s][i][p].data()));
+        }
+        continue;
+      }
+      std::vector<hsize_t> dims = params[p].second;
+      dims.insert(dims.begin(), static_cast<hsize_t>(num_relations));
+      std::vector<float> all(per * num_relations);
+      ROBOCSE_RETURN_IF_ERROR(
+          ReadExact(group.get(), OperatorDataset(0, sides[s], params[p].first), dims, model_file, all.data()));
+      for (size_t i = 0; i < num_relations; ++i) {
+        values[s][i][p].assign(all.begin() + static_cast<long>(i * per),
+                               all.begin() + static_cast<long>((i + 1) * per));
+      }
+    }
   }
-  ModelKind kind = ModelKind::kDistMult;
-  std::vector<float> relations;
+
+  // Relation rows. A linear operator becomes the first kind, in the order
+  // DistMult, ANALOGY, ComplEx, whose block structure every relation (of
+  // every side) has. Dynamic operators are the transposes (docs/interop.md):
+  // lhs = W_r^T, rhs = W_{r^-1}^T.
+  const ModelKind kinds[] = {ModelKind::kDistMult, ModelKind::kAnalogy, ModelKind::kComplEx};
+  std::vector<ModelKind> candidates;
   if (cfg.op == "linear") {
-    for (auto& t : tables) t.resize(num_relations * d);
-    std::vector<float> a(size_t{d} * d);
-    for (size_t i = 0; i < num_relations; ++i) {
-      const std::string name = OperatorDataset(i, "rhs", "linear_transformation");
-      ROBOCSE_RETURN_IF_ERROR(ReadExact(group.get(), name, {d, d}, model_file, a.data()));
-      for (int k = 0; k < 3; ++k) {
-        if (!misfit[k].ok()) continue;
-        Status s = RowFromDense(a.data(), d, real_dims[k], tables[k].data() + i * d);
-        if (!s.ok()) {
-          misfit[k] = Status::InvalidArgument(std::string(ModelKindName(kinds[k])) + ": relation '" +
-                                              cfg.relations.Name(static_cast<uint32_t>(i)) + "' (#" +
-                                              std::to_string(i) + "): " + s.message());
+    candidates.assign(std::begin(kinds), std::end(kinds));
+  } else {
+    candidates = {param_kind};
+  }
+  ModelKind kind = param_kind;
+  std::vector<float> tables[2];
+  std::string misfits;
+  bool fitted = false;
+  for (ModelKind k : candidates) {
+    ModelOptions o;
+    o.kind = k;
+    o.dim = d;
+    Status valid = ValidateModelOptions(o);
+    if (!valid.ok()) {
+      misfits += (misfits.empty() ? "" : "; ") + std::string(ModelKindName(k)) + ": " + valid.message();
+      continue;
+    }
+    const uint32_t rd = RealDimsOf(k, d);
+    Status fit = Status::OK();
+    for (size_t s = 0; s < sides.size() && fit.ok(); ++s) {
+      tables[s].assign(num_relations * d, 0.0f);
+      for (size_t i = 0; i < num_relations && fit.ok(); ++i) {
+        fit = RowFromValues(param_kind, values[s][i], d, rd, cfg.dynamic, tables[s].data() + i * d);
+        if (!fit.ok()) {
+          fit = Status::InvalidArgument(std::string(ModelKindName(k)) + ": " +
+                                        (cfg.dynamic ? std::string(sides[s]) + " operator of " : "") +
+                                        "relation '" + cfg.relations.Name(static_cast<uint32_t>(i)) + "' (#" +
+                                        std::to_string(i) + "): " + fit.message());
         }
       }
     }
-    int chosen = -1;
-    for (int k = 0; k < 3 && chosen < 0; ++k) {
-      if (misfit[k].ok()) chosen = k;
+    if (fit.ok()) {
+      kind = k;
+      fitted = true;
+      break;
     }
-    if (chosen < 0) {
-      return Status::InvalidArgument(model_file +
-                                     ": the linear operators lack the block structure of every robocse kind, "
-                                     "so they cannot be imported exactly; " +
-                                     misfit[0].message() + "; " + misfit[1].message() + "; " +
-                                     misfit[2].message());
-    }
-    kind = kinds[chosen];
-    relations = std::move(tables[chosen]);
-  } else if (cfg.op == "diagonal") {
-    kind = ModelKind::kDistMult;
-    relations.resize(num_relations * d);
-    for (size_t i = 0; i < num_relations; ++i) {
-      ROBOCSE_RETURN_IF_ERROR(ReadExact(group.get(), OperatorDataset(i, "rhs", "diagonal"), {d}, model_file,
-                                        relations.data() + i * d));
-    }
-  } else {
-    kind = ModelKind::kComplEx;
-    relations.resize(num_relations * d);
-    const uint32_t half = d / 2;
-    std::vector<float> re(half), im(half);
-    for (size_t i = 0; i < num_relations; ++i) {
-      ROBOCSE_RETURN_IF_ERROR(
-          ReadExact(group.get(), OperatorDataset(i, "rhs", "real"), {half}, model_file, re.data()));
-      ROBOCSE_RETURN_IF_ERROR(
-          ReadExact(group.get(), OperatorDataset(i, "rhs", "imag"), {half}, model_file, im.data()));
-      for (uint32_t k = 0; k < half; ++k) {
-        relations[i * d + 2 * k] = re[k];
-        relations[i * d + 2 * k + 1] = im[k];
-      }
-    }
+    misfits += (misfits.empty() ? "" : "; ") + fit.message();
   }
+  if (!fitted) {
+    return Status::InvalidArgument(model_file +
+                                   ": the linear operators lack the block structure of every robocse kind, "
+                                   "so they cannot be imported exactly; " +
+                                   misfits);
+  }
+  std::vector<float> relations = std::move(tables[0]);
+  std::vector<float> inverse_relations = cfg.dynamic ? std::move(tables[1]) : std::vector<float>{};
   std::vector<float> global(cfg.global_emb ? d : 0);
   if (cfg.global_emb) {
     ROBOCSE_RETURN_IF_ERROR(
@@ -906,8 +1038,10 @@ Result<std::shared_ptr<const Snapshot>> ReadCheckpoint(const std::string& dir_na
   options.kind = kind;
   options.dim = d;
   options.init_scale = cfg.init_scale;
+  options.reciprocal = cfg.dynamic;
   ROBOCSE_ASSIGN_OR_RETURN(Model model, Model::FromTables(options, num_entities, num_relations,
-                                                          std::move(table), std::move(relations)));
+                                                          std::move(table), std::move(relations),
+                                                          std::move(inverse_relations)));
   SnapshotMeta meta;
   meta.created_unix_ms = std::chrono::duration_cast<std::chrono::milliseconds>(
                              std::chrono::system_clock::now().time_since_epoch())

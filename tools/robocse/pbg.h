@@ -17,6 +17,9 @@
 //   ComplEx  -> `complex_diagonal`, real/imag = (a_k)/(b_k); entity vectors
 //               go from robocse's interleaved (re, im) pairs to PBG's real
 //               half then imaginary half.
+// A model with reciprocal relations is PBG's dynamic relations: a tail
+// query through lhs_op_r = W_r^T, a head query through rhs_op_r =
+// W_{r^-1}^T (docs/interop.md).
 //
 // Not thread-safe (the HDF5 library is built without thread-safety).
 #pragma once
@@ -51,10 +54,10 @@ Status WriteCheckpoint(const Snapshot& snapshot, const std::string& dir);
 // by robocse). The entity names are read from `dir`, or else from the
 // config's entity_path. Everything read is validated before the tables are
 // allocated: shapes, counts, names (valid, distinct, as many as rows),
-// finite values. A `linear` checkpoint becomes the first of DistMult,
+// finite values. Dynamic relations give a model with reciprocal relations. A `linear` checkpoint becomes the first of DistMult,
 // ANALOGY, ComplEx whose block structure every matrix has exactly. InvalidArgument naming the unsupported
-// thing for a checkpoint robocse cannot represent exactly (another comparator, bias, max_norm, dynamic
-// relations, several entity types or partitions, an operator other than linear/diagonal/complex_diagonal, a
+// thing for a checkpoint robocse cannot represent exactly (another comparator, bias, max_norm, several
+// entity types or partitions, an operator other than linear/diagonal/complex_diagonal, a
 // linear operator without the block structure of a robocse kind), Corruption for damaged or inconsistent
 // files, IOError for files that cannot be read.
 Result<std::shared_ptr<const Snapshot>> ReadCheckpoint(const std::string& dir);
