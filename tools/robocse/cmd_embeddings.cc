@@ -1,10 +1,12 @@
 // `robocse embeddings`: a snapshot's vectors as NumPy arrays (or TSV) with
-// id-to-name files, in the layout DGL-KE and PyKEEN users load with NumPy.
+// id-to-name files, in the layout DGL-KE and PyKEEN users load with NumPy,
+// or as a PyTorch-BigGraph checkpoint (pbg.h).
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
 #include <memory>
 
+#include "pbg.h"
 #include "robocse/client.h"
 #include "robocse/command.h"
 #include "robocse/snapshot.h"
@@ -70,7 +72,9 @@ struct EmbeddingsArgs {
   std::string format = "npy";
 };
 
-Command reg("embeddings", "Write a model's entity and relation vectors as .npy (or TSV) files with id-to-name files",
+Command reg("embeddings",
+            "Write a model's entity and relation vectors as .npy (or TSV) files with id-to-name files, or as a "
+            "PyTorch-BigGraph checkpoint",
             [](CLI::App& app) {
   auto a = std::make_shared<EmbeddingsArgs>();
   auto* model = app.add_option("--model", a->model, "a model or snapshot file");
@@ -85,7 +89,9 @@ Command reg("embeddings", "Write a model's entity and relation vectors as .npy (
   server_key->needs(key_file);
   key_file->needs(server_key);
   app.add_option("--out", a->out, "the folder to write")->required();
-  app.add_option("--format", a->format, "npy or tsv")->capture_default_str()->check(CLI::IsMember({"npy", "tsv"}));
+  app.add_option("--format", a->format, "npy, tsv, or pbg (a PyTorch-BigGraph checkpoint folder, docs/interop.md)")
+      ->capture_default_str()
+      ->check(CLI::IsMember({"npy", "tsv", "pbg"}));
   return [a] {
     if (a->model.empty() == a->connect.empty()) {
       std::fprintf(stderr, "robocse embeddings: give --model FILE or --connect ENDPOINT\n");
@@ -137,12 +143,33 @@ Command reg("embeddings", "Write a model's entity and relation vectors as .npy (
     const Model& m = snap->model();
     const std::string dir = a->out + "/";
     Status s;
+    if (a->format == "pbg") {
+      s = pbg::WriteCheckpoint(*snap, a->out);
+      if (!s.ok()) {
+        std::fprintf(stderr, "robocse embeddings: %s\n", s.ToString().c_str());
+        return kExitFailure;
+      }
+      std::printf("%zu entities and %zu relations of dimension %u (snapshot v%llu) written to %s as a "
+                  "PyTorch-BigGraph checkpoint (operator %s%s)\n",
+                  m.num_entities(), m.num_relations(), m.dim(),
+                  static_cast<unsigned long long>(snap->meta().version), a->out.c_str(),
+                  pbg::OperatorName(m.kind()),
+                  m.reciprocal() ? ", dynamic relations: lhs W_r^T, rhs W_{r^-1}^T" : "");
+      return kExitOk;
+    }
     if (a->format == "npy") {
       s = WriteNpy(dir + "entities.npy", m.entity_table(), m.num_entities(), m.dim());
       if (s.ok()) s = WriteNpy(dir + "relations.npy", m.relation_table(), m.num_relations(), m.dim());
+      if (s.ok() && m.reciprocal()) {
+        s = WriteNpy(dir + "inverse_relations.npy", m.inverse_relation_table(), m.num_relations(), m.dim());
+      }
     } else {
       s = WriteVectorsTsv(dir + "entities_vectors.tsv", m.entity_table(), m.num_entities(), m.dim());
       if (s.ok()) s = WriteVectorsTsv(dir + "relations_vectors.tsv", m.relation_table(), m.num_relations(), m.dim());
+      if (s.ok() && m.reciprocal()) {
+        s = WriteVectorsTsv(dir + "inverse_relations_vectors.tsv", m.inverse_relation_table(), m.num_relations(),
+                            m.dim());
+      }
     }
     if (s.ok()) s = WriteNames(dir + "entities.tsv", snap->entities());
     if (s.ok()) s = WriteNames(dir + "relations.tsv", snap->relations());
@@ -151,8 +178,13 @@ Command reg("embeddings", "Write a model's entity and relation vectors as .npy (
       f << "{\n  \"kind\": \"" << ModelKindName(m.kind()) << "\",\n  \"dim\": " << m.dim()
         << ",\n  \"real_dims\": " << m.real_dims() << ",\n  \"version\": " << snap->meta().version
         << ",\n  \"entities\": " << m.num_entities() << ",\n  \"relations\": " << m.num_relations()
+        << ",\n  \"reciprocal\": " << (m.reciprocal() ? "true" : "false")
         << ",\n  \"score\": \"f(h,r,t) = sum_i<real_dims h_i r_i t_i + sum over complex pairs (a,b) at "
-           "j=real_dims+2k: Re(conj(h_j + i h_j+1) (r_j + i r_j+1) (t_j + i t_j+1))\"\n}\n";
+           "j=real_dims+2k: Re(conj(h_j + i h_j+1) (r_j + i r_j+1) (t_j + i t_j+1))\""
+        << (m.reciprocal() ? ",\n  \"head_query\": \"(?, r, t) is scored f(t, r^-1, h), r^-1 being row r of "
+                             "inverse_relations\""
+                           : "")
+        << "\n}\n";
       if (!f) s = Status::IOError("cannot write " + dir + "model.json");
     }
     if (!s.ok()) {
