@@ -135,19 +135,25 @@ float Dot(const float* a, const float* b, uint32_t dim) {
 }
 
 float ServedDot(const float* q, const float* row, uint32_t dim) {
-  // Independent lanes the compiler maps onto vector registers; the order of
-  // every addition is fixed by this source, not by the vector width.
-  constexpr uint32_t kLanes = 16;
-  float lane[kLanes] = {};
+  // 16 running sums, lane k holding the products of the coordinates j with
+  // j mod 16 = k (the last partial block zero-padded, which adds +0 to the
+  // lanes beyond it), then a fixed pairwise reduction: one or two vector
+  // registers whatever the vector width, and the order of every addition
+  // fixed by this source, not by the build's vector unit or by the caller.
+  using Lanes = Eigen::Array<float, 16, 1>;
+  using ConstLanes = Eigen::Map<const Lanes>;
+  Lanes acc = Lanes::Zero();
   uint32_t j = 0;
-  for (; j + kLanes <= dim; j += kLanes) {
-    for (uint32_t k = 0; k < kLanes; ++k) lane[k] += q[j + k] * row[j + k];
+  for (; j + 16 <= dim; j += 16) acc += ConstLanes(q + j) * ConstLanes(row + j);
+  if (j < dim) {
+    Lanes a = Lanes::Zero(), b = Lanes::Zero();
+    for (uint32_t k = 0; j + k < dim; ++k) a[k] = q[j + k], b[k] = row[j + k];
+    acc += a * b;
   }
-  for (uint32_t k = 0; j < dim; ++j, ++k) lane[k] += q[j] * row[j];
-  for (uint32_t width = kLanes / 2; width > 0; width /= 2) {
-    for (uint32_t k = 0; k < width; ++k) lane[k] += lane[k + width];
-  }
-  return lane[0];
+  const Eigen::Array<float, 8, 1> s8 = acc.head<8>() + acc.tail<8>();
+  const Eigen::Array<float, 4, 1> s4 = s8.head<4>() + s8.tail<4>();
+  const Eigen::Array<float, 2, 1> s2 = s4.head<2>() + s4.tail<2>();
+  return s2[0] + s2[1];
 }
 
 void ServedScores(const float* rows, size_t n, uint32_t dim, const float* q, float* out) {

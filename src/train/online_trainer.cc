@@ -226,6 +226,7 @@ struct OnlineTrainer::State {
   Clock::time_point window_start = Clock::now();
   uint64_t w_steps = 0, w_updates = 0, w_fresh = 0, w_replay = 0;
   double w_loss = 0;
+  bool loss_window_closed = false;  // stats.loss has been a full window's mean
 
   mutable std::mutex stats_mu;
   OnlineStats stats;  // guarded by stats_mu
@@ -723,7 +724,12 @@ struct OnlineTrainer::State {
         window_start = end;
         w_steps = w_updates = w_fresh = w_replay = 0;
         w_loss = 0;
+        loss_window_closed = true;
       }
+    } else if (!loss_window_closed && w_updates > 0) {
+      // Before the first window closes, the mean over the steps so far, so
+      // that an early snapshot reports the loss it was trained with.
+      stats.loss = w_loss / static_cast<double>(w_updates);
     }
     if (!std::isfinite(s.loss)) {
       return Status::Internal("online training diverged (loss is not finite); lower the learning rate");

@@ -221,9 +221,15 @@ class RepliesMatchTheirSchemas(unittest.TestCase):
         snapshots = self.call({"op": "snapshots"})
         self.validate({"op": "snapshots"}, snapshots)
         # The trainer's own snapshots say how far they have been trained.
-        trained = [s for s in snapshots["snapshots"] if s["steps"] > 0]
+        # The trainer's own snapshots say how far they have been trained, and
+        # with what loss; stats reports the served model's.
+        trained = [s for s in snapshots["snapshots"] if s["steps"] > 0 and s["version"] != snapshots["latest"]]
         self.assertTrue(trained)
-        self.assertTrue(all(s["passes"] is None or s["passes"] > 0 for s in trained))
+        for s in trained:
+            self.assertGreater(s["passes"], 0)
+            self.assertIsInstance(s["loss"], float)
+            self.assertGreater(s["loss"], 0)
+        self.assertIsInstance(self.call({"op": "stats"})["training_loss"], float)
 
 
 if __name__ == "__main__":
