@@ -423,14 +423,7 @@ class PbgInterop(unittest.TestCase):
                                wrong_leading: ["relations/0/operator/rhs/diagonals has shape (3, 10), "
                                                "expected (4, 10)"]}.items():
             with self.subTest(case=make.__name__):
-                folder = self.path(f"dyn-bad-{make.__name__}")
-                make(folder)
-                out = self.path(f"dyn-bad-{make.__name__}.snap")
-                code, stdout, err = run("import-model", "--pbg", folder, "--out", out)
-                self.assertEqual(code, 1, stdout + err)
-                for text in expected:
-                    self.assertIn(text, err)
-                self.assertFalse(os.path.exists(out))
+                self.check_refused(f"dyn-bad-{make.__name__}", make, expected)
 
     def test_refusals_say_why_and_write_nothing(self):
         rng = np.random.default_rng(5)
@@ -512,23 +505,26 @@ class PbgInterop(unittest.TestCase):
         }
         for make, expected in cases.items():
             with self.subTest(case=make.__name__):
-                folder = self.path(f"bad-{make.__name__}")
-                make(folder)
-                out = self.path(f"bad-{make.__name__}.snap")
-                code, stdout, err = run("import-model", "--pbg", folder, "--out", out)
-                self.assertEqual(code, 1, stdout + err)
-                for text in expected:
-                    self.assertIn(text, err)
-                self.assertFalse(os.path.exists(out))
-                # An existing file at --out stays as it was.
-                with open(out, "wb") as f:
-                    f.write(b"earlier")
-                code, _, _ = run("import-model", "--pbg", folder, "--out", out)
-                self.assertEqual(code, 1)
-                with open(out, "rb") as f:
-                    self.assertEqual(f.read(), b"earlier")
-                self.assertEqual([n for n in os.listdir(self.tmp.name) if n.startswith(f"bad-{make.__name__}.snap")],
-                                 [f"bad-{make.__name__}.snap"])
+                self.check_refused(f"bad-{make.__name__}", make, expected)
+
+    def check_refused(self, name, make, expected):
+        """make(folder) writes a checkpoint import-model must refuse, saying every
+        text of `expected`, writing no file and leaving an existing --out file as it was."""
+        folder = self.path(name)
+        make(folder)
+        out = self.path(f"{name}.snap")
+        code, stdout, err = run("import-model", "--pbg", folder, "--out", out)
+        self.assertEqual(code, 1, stdout + err)
+        for text in expected:
+            self.assertIn(text, err)
+        self.assertFalse(os.path.exists(out))
+        with open(out, "wb") as f:
+            f.write(b"earlier")
+        code, _, _ = run("import-model", "--pbg", folder, "--out", out)
+        self.assertEqual(code, 1)
+        with open(out, "rb") as f:
+            self.assertEqual(f.read(), b"earlier")
+        self.assertEqual([n for n in os.listdir(self.tmp.name) if n.startswith(f"{name}.snap")], [f"{name}.snap"])
 
 
 if __name__ == "__main__":

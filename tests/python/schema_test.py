@@ -51,18 +51,18 @@ def utf8(s: str) -> int:
     return len(s.encode("utf-8"))
 
 
-class SchemasAgreeWithTheDaemon(unittest.TestCase):
+class WithDaemon(unittest.TestCase):
+    """A real robocsed started with DAEMON_ARGS for the class, and a REQ socket to it."""
+    DAEMON_ARGS: tuple = ()
+
     @classmethod
     def setUpClass(cls):
-        # No trainer: model ops answer not_ready once a request has decoded.
-        cls.daemon = Daemon(BIN_DIR, "--train", "false").start()
+        cls.daemon = Daemon(BIN_DIR, *cls.DAEMON_ARGS).start()
         cls.ctx = zmq.Context()
         cls.sock = cls.ctx.socket(zmq.REQ)
         cls.sock.setsockopt(zmq.LINGER, 0)
         cls.sock.setsockopt(zmq.RCVTIMEO, 10000)
         cls.sock.connect(cls.daemon.endpoint)
-        cls.validators = {op: schema(op) for op in
-                          ("ping", "observe", "query", "score", "snapshots", "export", "restore", "stats")}
 
     @classmethod
     def tearDownClass(cls):
@@ -71,9 +71,23 @@ class SchemasAgreeWithTheDaemon(unittest.TestCase):
         cls.daemon.kill()
         cls.daemon.tmp.cleanup()
 
-    def daemon_accepts(self, request: dict) -> bool:
+    def call(self, request: dict) -> dict:
         self.sock.send(msgpack.packb(request, use_bin_type=True))
-        reply = msgpack.unpackb(self.sock.recv(), raw=False)
+        return msgpack.unpackb(self.sock.recv(), raw=False)
+
+
+class SchemasAgreeWithTheDaemon(WithDaemon):
+    # No trainer: model ops answer not_ready once a request has decoded.
+    DAEMON_ARGS = ("--train", "false")
+
+    @classmethod
+    def setUpClass(cls):
+        super().setUpClass()
+        cls.validators = {op: schema(op) for op in
+                          ("ping", "observe", "query", "score", "snapshots", "export", "restore", "stats")}
+
+    def daemon_accepts(self, request: dict) -> bool:
+        reply = self.call(request)
         if reply["ok"]:
             return True
         return reply["error"]["code"] not in DECODE_ERRORS
@@ -150,30 +164,12 @@ class SchemasAgreeWithTheDaemon(unittest.TestCase):
         self.assertIn("created_unix_ms", reply["properties"]["version"]["description"])
 
 
-class RepliesMatchTheirSchemas(unittest.TestCase):
+class RepliesMatchTheirSchemas(WithDaemon):
     """Every reply of a training robocsed, ok or error, is valid against
     schemas/<op>.reply.json or error.reply.json: a client that validates the
     replies it gets (additionalProperties false) accepts all of them."""
 
-    @classmethod
-    def setUpClass(cls):
-        cls.daemon = Daemon(BIN_DIR, "--dim", "16", "--publish-every-seconds", "0.1").start()
-        cls.ctx = zmq.Context()
-        cls.sock = cls.ctx.socket(zmq.REQ)
-        cls.sock.setsockopt(zmq.LINGER, 0)
-        cls.sock.setsockopt(zmq.RCVTIMEO, 10000)
-        cls.sock.connect(cls.daemon.endpoint)
-
-    @classmethod
-    def tearDownClass(cls):
-        cls.sock.close()
-        cls.ctx.term()
-        cls.daemon.kill()
-        cls.daemon.tmp.cleanup()
-
-    def call(self, request: dict) -> dict:
-        self.sock.send(msgpack.packb(request, use_bin_type=True))
-        return msgpack.unpackb(self.sock.recv(), raw=False)
+    DAEMON_ARGS = ("--dim", "16", "--publish-every-seconds", "0.1")
 
     def validate(self, request: dict, reply: dict):
         name = f"{request['op']}.reply.json" if reply.get("ok") else "error.reply.json"
