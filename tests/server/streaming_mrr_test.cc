@@ -35,7 +35,13 @@ const std::string kDataset = std::string(ROBOCSE_DATA_DIR) + "/robocse-thor-u";
 // 0.1, L2 1e-3, 9 filtered negatives; online: 20 passes per fresh
 // observation, 2 replayed per fresh one, 5 epochs of consolidation), and
 // the offline baseline's (the same model settings and seed).
+#if defined(__SANITIZE_ADDRESS__)
+// The sanitizer build runs the same flow at a smaller dimension: it checks
+// the code paths, and trains several times slower.
+constexpr uint32_t kDim = 64;
+#else
 constexpr uint32_t kDim = 200;
+#endif
 constexpr uint32_t kEpochs = 100;
 constexpr uint64_t kSeed = 1;
 constexpr size_t kObserveBatch = 100;

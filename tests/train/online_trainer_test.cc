@@ -123,6 +123,11 @@ OnlineTrainerOptions SmallOptions() {
   return o;
 }
 
+// How long a test waits for what it expects before it fails: a bound on a
+// trainer that is stuck, far above what a sanitizer build on a loaded
+// machine needs, never a speed target.
+constexpr double kPatience = 240;
+
 template <typename Pred>
 bool WaitFor(Pred pred, double seconds) {
   const auto deadline = std::chrono::steady_clock::now() + std::chrono::duration<double>(seconds);
@@ -186,7 +191,7 @@ TEST_CASE("online: streaming observations reaches offline quality on the same da
         OnlineStats s = trainer.Stats();
         return s.served_through_seq == store->last_seq() && s.caught_up && s.lag_observations == 0;
       },
-      120));
+      kPatience));
   trainer.Stop();
   const OnlineStats st = trainer.Stats();
   CHECK_FALSE(st.running);
@@ -227,7 +232,7 @@ TEST_CASE("online: a new entity observed once is in the next snapshot and answer
   o.publish_every_seconds = 0.02;
   OnlineTrainer trainer(store.get(), o, pub.Fn());
   REQUIRE(trainer.Start().ok());
-  REQUIRE(WaitFor([&] { return pub.Latest() != nullptr; }, 60));
+  REQUIRE(WaitFor([&] { return pub.Latest() != nullptr; }, kPatience));
   const uint64_t before = pub.Latest()->meta().version;
   CHECK_FALSE(pub.Latest()->entities().Find("SpaceMug.o").has_value());
 
@@ -243,7 +248,7 @@ TEST_CASE("online: a new entity observed once is in the next snapshot and answer
   REQUIRE(r.ok());
   trainer.NoteAcknowledged(r->last_seq);
   // The first snapshot whose trained-through covers the observation has it.
-  REQUIRE(WaitFor([&] { return trainer.Stats().served_through_seq >= r->last_seq; }, 30));
+  REQUIRE(WaitFor([&] { return trainer.Stats().served_through_seq >= r->last_seq; }, kPatience));
   auto snap = pub.Latest();
   CHECK(snap->meta().version > before);
   auto id = snap->entities().Find("SpaceMug.o");
@@ -323,6 +328,9 @@ TEST_CASE("online: replay mix follows the ratio and the weighting", "[online]") 
       o.replay_ratio = ratio;
       o.replay_weighting = weighting;
       o.fresh_passes = 3;
+      // The mix, not freshness under a burst: a slow (sanitizer) build must
+      // not switch to first passes only.
+      o.catch_up_lag_seconds = 0;
       Published pub;
       pub.store = store.get();
       OnlineTrainer trainer(store.get(), o, pub.Fn());
@@ -365,14 +373,14 @@ TEST_CASE("online: the trainer backs off while the query queue is deep", "[onlin
   pub.store = store.get();
   OnlineTrainer trainer(store.get(), o, pub.Fn(), nullptr, [&] { return depth.load(); });
   REQUIRE(trainer.Start().ok());
-  REQUIRE(WaitFor([&] { return trainer.Stats().prepared; }, 10));
+  REQUIRE(WaitFor([&] { return trainer.Stats().prepared; }, kPatience));
   Observe(store.get(), train, 0, 300);
   std::this_thread::sleep_for(std::chrono::milliseconds(200));
   OnlineStats st = trainer.Stats();
   CHECK(st.steps == 0);
   CHECK(st.backoffs > 10);
   depth = 0;
-  REQUIRE(WaitFor([&] { return trainer.Stats().trained_through_seq == 300; }, 30));
+  REQUIRE(WaitFor([&] { return trainer.Stats().trained_through_seq == 300; }, kPatience));
   CHECK(trainer.Stats().steps > 0);
 }
 
@@ -388,9 +396,9 @@ TEST_CASE("online: cpu_share bounds the trainer's duty cycle", "[online]") {
   pub.store = store.get();
   OnlineTrainer trainer(store.get(), o, pub.Fn());
   REQUIRE(trainer.Start().ok());
-  REQUIRE(WaitFor([&] { return trainer.Stats().prepared; }, 10));
+  REQUIRE(WaitFor([&] { return trainer.Stats().prepared; }, kPatience));
   Observe(store.get(), train, 0, train.size());
-  REQUIRE(WaitFor([&] { return trainer.Stats().steps >= 20; }, 30));
+  REQUIRE(WaitFor([&] { return trainer.Stats().steps >= 20; }, kPatience));
   trainer.Stop();
   const OnlineStats st = trainer.Stats();
   // Each step of t seconds is followed by 3t of sleep.
