@@ -135,22 +135,29 @@ float Dot(const float* a, const float* b, uint32_t dim) {
 }
 
 float ServedDot(const float* q, const float* row, uint32_t dim) {
-  // 16 running sums, lane k holding the products of the coordinates j with
-  // j mod 16 = k (the last partial block zero-padded, which adds +0 to the
-  // lanes beyond it), then a fixed pairwise reduction: one or two vector
-  // registers whatever the vector width, and the order of every addition
-  // fixed by this source, not by the build's vector unit or by the caller.
-  using Lanes = Eigen::Array<float, 16, 1>;
+  // Two running sums of 8 lanes, block b of 8 coordinates going to sum
+  // b mod 2 (the last partial block zero-padded, adding +0 to the lanes
+  // beyond it), then a fixed pairwise reduction: the order of every
+  // addition is fixed by this source, not by the build's vector unit or by
+  // the caller.
+  using Lanes = Eigen::Array<float, 8, 1>;
   using ConstLanes = Eigen::Map<const Lanes>;
-  Lanes acc = Lanes::Zero();
+  Lanes even = Lanes::Zero(), odd = Lanes::Zero();
   uint32_t j = 0;
-  for (; j + 16 <= dim; j += 16) acc += ConstLanes(q + j) * ConstLanes(row + j);
+  for (; j + 16 <= dim; j += 16) {
+    even += ConstLanes(q + j) * ConstLanes(row + j);
+    odd += ConstLanes(q + j + 8) * ConstLanes(row + j + 8);
+  }
+  if (j + 8 <= dim) {
+    even += ConstLanes(q + j) * ConstLanes(row + j);
+    j += 8;
+  }
   if (j < dim) {
     Lanes a = Lanes::Zero(), b = Lanes::Zero();
     for (uint32_t k = 0; j + k < dim; ++k) a[k] = q[j + k], b[k] = row[j + k];
-    acc += a * b;
+    odd += a * b;
   }
-  const Eigen::Array<float, 8, 1> s8 = acc.head<8>() + acc.tail<8>();
+  const Lanes s8 = even + odd;
   const Eigen::Array<float, 4, 1> s4 = s8.head<4>() + s8.tail<4>();
   const Eigen::Array<float, 2, 1> s2 = s4.head<2>() + s4.tail<2>();
   return s2[0] + s2[1];
