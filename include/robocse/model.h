@@ -212,8 +212,8 @@ void HeadQuery(const float* r, const float* t, uint32_t dim, uint32_t real_dims,
 void RelationQuery(const float* h, const float* t, uint32_t dim, uint32_t real_dims, float* g);
 // <a, b>.
 float Dot(const float* a, const float* b, uint32_t dim);
-// <q, row> summed in one fixed order (16 running sums, then a fixed pairwise
-// reduction), whatever the caller: every served score of the same triple and
+// <q, row> summed in one fixed order (two running sums of 8 lanes, then a
+// fixed pairwise reduction), whatever the caller: every served score of the same triple and
 // model is the same float, bit for bit, from `score`, `query` or a batch.
 float ServedDot(const float* q, const float* row, uint32_t dim);
 // out[i] = ServedDot(q, rows + i * dim, dim) for i < n.

@@ -346,14 +346,28 @@ void Model::Resize(size_t num_entities, size_t num_relations, uint64_t seed) {
   }
 }
 
+namespace {
+// A query vector of `dim` floats for one score, reused by the thread so
+// that scoring one triple allocates nothing. Eigen-aligned like the query
+// vectors of ScoreTails and ScoreHeads: Eigen's element-wise kernels peel
+// an unaligned start into scalar steps, which may round differently, so
+// every served query vector must have the same alignment to give the same
+// floats.
+float* QueryScratch(uint32_t dim) {
+  thread_local Eigen::VectorXf scratch;
+  if (scratch.size() < static_cast<Eigen::Index>(dim)) scratch.resize(dim);
+  return scratch.data();
+}
+}  // namespace
+
 // The served scores are <query vector, entity row> through
 // kernels::ServedDot, so Score and ScoreTails agree bit for bit (as
 // ScoreHead and ScoreHeads do).
 float Model::Score(const Triple& x) const {
   assert(x.h < num_entities_ && x.t < num_entities_ && x.r < num_relations_);
-  Eigen::VectorXf q(options_.dim);
-  kernels::TailQuery(entity(x.h), relation(x.r), options_.dim, real_dims_, q.data());
-  return kernels::ServedDot(q.data(), entity(x.t), options_.dim);
+  float* q = QueryScratch(options_.dim);
+  kernels::TailQuery(entity(x.h), relation(x.r), options_.dim, real_dims_, q);
+  return kernels::ServedDot(q, entity(x.t), options_.dim);
 }
 
 void Model::ScoreTails(EntityId h, RelationId r, float* out) const {
@@ -366,9 +380,9 @@ void Model::ScoreTails(EntityId h, RelationId r, float* out) const {
 float Model::ScoreHead(const Triple& x) const {
   assert(x.h < num_entities_ && x.t < num_entities_ && x.r < num_relations_);
   if (!options_.reciprocal) return Score(x);
-  Eigen::VectorXf p(options_.dim);
-  HeadQueryVector(x.r, x.t, p.data());
-  return kernels::ServedDot(p.data(), entity(x.h), options_.dim);
+  float* p = QueryScratch(options_.dim);
+  HeadQueryVector(x.r, x.t, p);
+  return kernels::ServedDot(p, entity(x.h), options_.dim);
 }
 
 void Model::HeadQueryVector(RelationId r, EntityId t, float* p) const {
