@@ -73,7 +73,7 @@ endif()
 # the PyTorch-BigGraph checkpoints).
 find_program(ROBOCSE_DEBIAN_PYTHON NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
 if(ROBOCSE_DEBIAN_PYTHON AND TARGET robocsed)
-  foreach(pytest client cli schema retention examples pbg)
+  foreach(pytest client cli schema retention examples pbg lkge)
     add_test(NAME python/${pytest}
       COMMAND ${ROBOCSE_DEBIAN_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/python/${pytest}_test.py
               ${CMAKE_RUNTIME_OUTPUT_DIRECTORY} ${PROJECT_SOURCE_DIR})

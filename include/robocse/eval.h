@@ -81,6 +81,12 @@ struct RankingOptions {
   size_t max_triples = 0;
   // Worker threads (each with its own score buffer). Default: 1.
   uint32_t threads = 1;
+  // Head and tail queries rank the answer only among the entities e with
+  // (*candidates)[e] != 0 (nullptr: every entity); `entities` of the report
+  // is then their count. A test triple whose answer is not a candidate is
+  // the caller's to leave out. REQUIRES: size() == the model's entities.
+  // Default: nullptr.
+  const std::vector<uint8_t>* candidates = nullptr;
 };
 
 struct RankingReport {

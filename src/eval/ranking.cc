@@ -3,6 +3,7 @@
 #include <cinttypes>
 #include <cmath>
 #include <cstdio>
+#include <limits>
 #include <nlohmann/json.hpp>
 #include <thread>
 
@@ -90,8 +91,27 @@ double FilteredRank(const float* scores, size_t n, uint32_t answer,
   return 1.0 + static_cast<double>(greater) + 0.5 * static_cast<double>(equal);
 }
 
+namespace {
+
+// FilteredRank among the candidates, whose scores are the only ones not
+// NaN: a NaN answer ranks last among the unfiltered candidates.
+double CandidateRank(const float* scores, size_t n, uint32_t answer, const std::vector<uint32_t>& known,
+                     const std::vector<uint8_t>* candidates, size_t num_candidates) {
+  if (candidates == nullptr || !std::isnan(scores[answer])) return FilteredRank(scores, n, answer, known);
+  size_t others = num_candidates - 1;
+  for (uint32_t k : known) others -= (k != answer && (*candidates)[k]);
+  return 1.0 + static_cast<double>(others);
+}
+
+}  // namespace
+
 RankingReport EvaluateRanking(const Model& model, const std::vector<Triple>& test,
                               const KnownTriples& known, const RankingOptions& options) {
+  const size_t num_candidates =
+      options.candidates == nullptr
+          ? model.num_entities()
+          : static_cast<size_t>(std::count_if(options.candidates->begin(), options.candidates->end(),
+                                              [](uint8_t c) { return c != 0; }));
   const size_t n = options.max_triples ? std::min(options.max_triples, test.size()) : test.size();
   const uint32_t threads = std::max<uint32_t>(1, std::min<uint32_t>(options.threads,
                                                                     static_cast<uint32_t>(n ? n : 1)));
@@ -100,18 +120,31 @@ RankingReport EvaluateRanking(const Model& model, const std::vector<Triple>& tes
     RankingReport& rep = parts[w];
     rep.per_relation.resize(model.num_relations());
     std::vector<float> ent(model.num_entities()), rel(model.num_relations());
+    // A non-candidate scores NaN, which FilteredRank never counts as
+    // greater than or equal to the answer's score.
+    auto mask = [&] {
+      if (options.candidates == nullptr) return;
+      const std::vector<uint8_t>& c = *options.candidates;
+      for (size_t e = 0; e < ent.size(); ++e) {
+        if (!c[e]) ent[e] = std::numeric_limits<float>::quiet_NaN();
+      }
+    };
     for (size_t i = w; i < n; i += threads) {
       const Triple& x = test[i];
       if (options.tails) {
         model.ScoreTails(x.h, x.r, ent.data());
-        double rank = FilteredRank(ent.data(), ent.size(), x.t, known.Tails(x.h, x.r));
+        mask();
+        double rank = CandidateRank(ent.data(), ent.size(), x.t, known.Tails(x.h, x.r), options.candidates,
+                                    num_candidates);
         rep.tail.AddRank(rank);
         rep.overall.AddRank(rank);
         rep.per_relation[x.r].AddRank(rank);
       }
       if (options.heads) {
         model.ScoreHeads(x.r, x.t, ent.data());
-        double rank = FilteredRank(ent.data(), ent.size(), x.h, known.Heads(x.r, x.t));
+        mask();
+        double rank = CandidateRank(ent.data(), ent.size(), x.h, known.Heads(x.r, x.t), options.candidates,
+                                    num_candidates);
         rep.head.AddRank(rank);
         rep.overall.AddRank(rank);
         rep.per_relation[x.r].AddRank(rank);
@@ -141,7 +174,7 @@ RankingReport EvaluateRanking(const Model& model, const std::vector<Triple>& tes
     out.triples += p.triples;
   }
   if (out.per_relation.empty()) out.per_relation.resize(model.num_relations());
-  out.entities = model.num_entities();
+  out.entities = num_candidates;
   return out;
 }
 

@@ -104,6 +104,40 @@ TEST_CASE("filtered ranking on a hand-made graph", "[eval]") {
   CHECK(RankingReportText(rep, {"r0", "r1"}, 5).find("5 skipped") != std::string::npos);
 }
 
+TEST_CASE("ranking among candidates leaves the other entities out of every rank", "[eval]") {
+  // DistMult, d = 1 in effect: entities 0..4 score 5, 4, 3, 2, 1 times the
+  // query's other entity and relation weight.
+  ModelOptions o;
+  o.kind = ModelKind::kDistMult;
+  o.dim = 2;
+  std::vector<float> e = {5, 0, 4, 0, 3, 0, 2, 0, 1, 0};
+  std::vector<float> r = {1, 0};
+  auto m = Model::FromTables(o, 5, 1, e, r);
+  REQUIRE(m.ok());
+  KnownTriples known;
+  known.Add({3, 0, 2});
+  std::vector<Triple> test = {{3, 0, 2}};
+  // Every entity: tail (3, 0, ?) ranks 2 third (0 and 1 above); head
+  // (?, 0, 2) ranks 3 fourth (0, 1, 2 above).
+  RankingReport all = EvaluateRanking(*m, test, known);
+  CHECK(all.tail.mrr() == Approx(1.0 / 3));
+  CHECK(all.head.mrr() == Approx(1.0 / 4));
+  CHECK(all.entities == 5);
+  // Candidates {1, 2, 3}: entity 0 is gone from both, entity 4 from none
+  // (it was below): tail rank 2, head rank 3.
+  std::vector<uint8_t> cand = {0, 1, 1, 1, 0};
+  RankingOptions ro;
+  ro.candidates = &cand;
+  ro.threads = 2;
+  RankingReport some = EvaluateRanking(*m, test, known, ro);
+  CHECK(some.tail.mrr() == Approx(1.0 / 2));
+  CHECK(some.head.mrr() == Approx(1.0 / 3));
+  CHECK(some.entities == 3);
+  // A miss among the candidates ranks last among them.
+  CHECK(OverallWithSkipped(some, 1).count == 4);
+  CHECK(OverallWithSkipped(some, 1).sum_rr == Approx(0.5 + 1.0 / 3 + 2.0 / 3));
+}
+
 TEST_CASE("calibration: the fitted temperature recovers the one the answers were drawn with", "[eval]") {
   // Queries whose top answer is true with exactly its softmax(score / T*)
   // probability: the fit must find T* again, and the Platt map of triples

@@ -24,8 +24,6 @@
 // Reported: the accuracy matrices a[i][j] (after session i, on the test of
 // session j), ACC = mean_j a[S][j], BWT = mean_{j<S} (a[S][j] - a[j][j]),
 // and the SGD updates and seconds each method used.
-#include <unistd.h>
-
 #include <algorithm>
 #include <array>
 #include <chrono>
@@ -40,6 +38,7 @@
 #include <string>
 #include <vector>
 
+#include "continual_run.h"
 #include "robocse/command.h"
 #include "robocse/experiment.h"
 #include "robocse/eval.h"
@@ -53,6 +52,11 @@ namespace {
 
 using namespace robocse;
 using json = nlohmann::json;
+using cli::Publisher;
+using cli::Seconds;
+using cli::TempStore;
+using cli::TrainSecondsOf;
+using cli::UpdatesOf;
 using Clock = std::chrono::steady_clock;
 
 struct ContinualArgs {
@@ -75,10 +79,6 @@ struct ContinualArgs {
 int Fail(const Status& s) {
   std::fprintf(stderr, "robocse experiment continual: %s\n", s.ToString().c_str());
   return cli::kExitFailure;
-}
-
-double Seconds(Clock::time_point a, Clock::time_point b) {
-  return std::chrono::duration<double>(b - a).count();
 }
 
 // The dataset in the tool's own (global) ids, with names for Observe.
@@ -141,71 +141,20 @@ void Evaluate(const Snapshot& snap, const Dataset& ds, const std::vector<std::ve
   }
 }
 
-// A store in a fresh temporary folder, removed with it (unless kept).
-struct TempStore {
-  std::string dir;
-  std::unique_ptr<Store> store;
-  bool keep = false;
-  ~TempStore() {
-    store.reset();
-    if (!keep && !dir.empty()) {
-      std::error_code ec;
-      std::filesystem::remove_all(dir, ec);
-    }
-  }
-};
-
-Result<std::unique_ptr<TempStore>> MakeStore(bool keep) {
-  std::string tmpl = (std::filesystem::temp_directory_path() / "robocse-continual-XXXXXX").string();
-  if (mkdtemp(tmpl.data()) == nullptr) return Status::IOError("cannot create a temporary folder");
-  auto ts = std::make_unique<TempStore>();
-  ts->dir = tmpl;
-  ts->keep = keep;
-  ROBOCSE_ASSIGN_OR_RETURN(ts->store, Store::Open(ts->dir + "/db", StoreOptions{}));
-  return ts;
+// The training triples of session `session` (1-based): order[begin..end).
+std::vector<Triple> SessionTriples(const Dataset& ds, const std::vector<uint32_t>& order, size_t begin,
+                                   size_t end) {
+  std::vector<Triple> xs;
+  xs.reserve(end - begin);
+  for (size_t j = begin; j < end; ++j) xs.push_back(ds.train[order[j]]);
+  return xs;
 }
 
-// Publishing as the daemon does it: persist, then serve (here: keep).
-struct Publisher {
-  Store* store = nullptr;
-  std::shared_ptr<const Snapshot> latest;
-  uint64_t version = 0;
-  OnlineTrainer::PublishFn Fn() {
-    return [this](std::shared_ptr<const Snapshot> s) -> Result<uint64_t> {
-      const uint64_t v = ++version;
-      std::shared_ptr<const Snapshot> snap = s;
-      if (s->meta().version != v) {
-        SnapshotMeta meta = s->meta();
-        meta.version = v;
-        snap = std::make_shared<const Snapshot>(meta, s->entities(), s->relations(), s->model());
-      }
-      ROBOCSE_RETURN_IF_ERROR(store->PutSnapshot(v, EncodeSnapshot(*snap), snap->meta().trained_through_seq));
-      latest = std::move(snap);
-      return v;
-    };
-  }
-};
-
-Status ObserveSession(Store* store, const Dataset& ds, const std::vector<uint32_t>& order,
-                      size_t begin, size_t end, size_t batch_size, uint32_t session) {
-  ObserveBatch batch;
-  batch.source = "continual";
-  size_t k = 0;
-  for (size_t i = begin; i < end; i += batch_size) {
-    batch.triples.clear();
-    for (size_t j = i; j < std::min(end, i + batch_size); ++j) {
-      const Triple& x = ds.train[order[j]];
-      batch.triples.push_back({ds.entities.Name(x.h), ds.relations.Name(x.r), ds.entities.Name(x.t)});
-    }
-    batch.batch_id = "s" + std::to_string(session) + "-b" + std::to_string(k++);
-    ROBOCSE_ASSIGN_OR_RETURN(ObserveResult r, store->Observe(batch));
-    (void)r;
-  }
-  return Status::OK();
+Status ObserveSession(Store* store, const Dataset& ds, const std::vector<uint32_t>& order, size_t begin,
+                      size_t end, size_t batch_size, uint32_t session) {
+  return cli::ObserveTriples(store, ds.entities, ds.relations, SessionTriples(ds, order, begin, end), batch_size,
+                        "s" + std::to_string(session));
 }
-
-uint64_t UpdatesOf(const OnlineStats& s) { return s.initial_pass_updates + s.sgd_updates; }
-double TrainSecondsOf(const OnlineStats& s) { return s.initial_pass_seconds + s.train_seconds; }
 
 json Matrix(const MethodResult& m, bool hits) {
   json rows = json::array();
@@ -434,7 +383,7 @@ Status RunRepeat(const ContinualArgs& a, const Dataset& ds, uint64_t seed, json*
       if (method == "retrain" || i == 0) {
         trainer.reset();
         ts.reset();
-        auto made = MakeStore(a.keep_stores);
+        auto made = cli::MakeTempStore("continual", a.keep_stores);
         if (!made.ok()) return made.status();
         ts = std::move(*made);
         pub = Publisher{};
