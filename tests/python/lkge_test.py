@@ -39,18 +39,25 @@ def write(path, triples):
 
 
 def make_cut(src, dst, snapshots=5):
+    """Valid and test triples are kept only when the cut's train 0..i names
+    their entities, so that more candidates can only lower a rank."""
     degree = collections.Counter()
     for i in range(snapshots):
         for h, _, t in read(os.path.join(src, str(i), "train.txt")):
             degree[h] += 1
             degree[t] += 1
     core = {e for e, _ in degree.most_common(DENSE_ENTITIES)}
+    seen = set()
     for i in range(snapshots):
         os.makedirs(os.path.join(dst, str(i)))
-        for name, cap in (("train.txt", TRAIN_PER_SNAPSHOT), ("valid.txt", TEST_PER_SNAPSHOT),
-                          ("test.txt", TEST_PER_SNAPSHOT)):
-            rows = [x for x in read(os.path.join(src, str(i), name)) if x[0] in core and x[2] in core]
-            write(os.path.join(dst, str(i), name), rows[:cap])
+        train = [x for x in read(os.path.join(src, str(i), "train.txt")) if x[0] in core and x[2] in core]
+        train = train[:TRAIN_PER_SNAPSHOT]
+        write(os.path.join(dst, str(i), "train.txt"), train)
+        for h, _, t in train:
+            seen.update((h, t))
+        for name in ("valid.txt", "test.txt"):
+            rows = [x for x in read(os.path.join(src, str(i), name)) if x[0] in seen and x[2] in seen]
+            write(os.path.join(dst, str(i), name), rows[:TEST_PER_SNAPSHOT])
 
 
 def run(*args, timeout=600):
@@ -95,7 +102,9 @@ class LkgeTest(unittest.TestCase):
             self.assertGreater(mrr, 0.0)
             self.assertLessEqual(mrr, 1.0)
             self.assertLessEqual(m["weighted_hits1"]["mean"], m["weighted_hits10"]["mean"])
+            # More candidates, the same filter: ranks can only go down.
             self.assertGreater(m["weighted_mrr_strict"]["mean"], 0.0)
+            self.assertLessEqual(m["weighted_mrr_strict"]["mean"], mrr + 1e-9)
             self.assertGreater(m["compute"]["updates"]["mean"], 0)
             s = r["seeds"][0]["methods"][method]
             # The weighted mean lies between the smallest and largest test set's.

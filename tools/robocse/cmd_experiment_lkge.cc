@@ -21,8 +21,8 @@
 // and pessimistic rank): the test triples of snapshot j are ranked
 //   - protocol: among the entities named in train 0..j, filtered by every
 //     train/valid/test triple of snapshots 0..j;
-//   - strict: among every entity named in train 0..N-1, filtered by every
-//     triple of every snapshot.
+//   - strict: among every entity named in train 0..N-1 (also those that
+//     came after snapshot j), with the same filter.
 // A test triple naming an entity that is not a candidate (or a name the
 // model lacks) counts as two misses ranked last among the candidates.
 // a[i][j] is the protocol MRR on test j after snapshot i. Reported after
@@ -288,7 +288,7 @@ Status RunMethod(const LkgeArgs& a, const Growing& g, const std::vector<std::vec
     if (i + 1 == N) {
       for (size_t j = 0; j < N; ++j) {
         run->final_protocol.push_back(j == i ? d : Evaluate(snap, g, tests[j], j, j, a.eval_threads));
-        run->final_strict.push_back(Evaluate(snap, g, tests[j], N - 1, N - 1, a.eval_threads));
+        run->final_strict.push_back(Evaluate(snap, g, tests[j], N - 1, j, a.eval_threads));
       }
     }
     run->per_snapshot.push_back({{"updates", updates},
@@ -440,7 +440,7 @@ int RunLkge(LkgeArgs& a) {
       "LKGE (Cui et al. 2023): each snapshot's new train triples observed in turn; after the last, filtered "
       "MRR / Hits@1 / Hits@10 (head + tail queries; ties: mean of optimistic and pessimistic rank) on every "
       "snapshot's test set. weighted_*: candidates the entities of train 0..j, filtered by the triples of "
-      "snapshots 0..j; weighted_*_strict: candidates every entity, filtered by every triple. Means weighted "
+      "snapshots 0..j; weighted_*_strict: candidates every entity of train 0..N-1, the same filter. Means weighted "
       "by test size. BWT: mean over j < N-1 of (MRR on test j at the end - right after j). FWT: mean over "
       "j >= 1 of MRR on test j before training on snapshot j. No method reads valid.txt.";
   const OnlineTrainerOptions& o = a.trainer;
