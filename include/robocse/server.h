@@ -142,6 +142,19 @@ struct ServiceOptions {
   // the last retain_seconds (default 60), within max_bytes (default
   // 256 MiB). Each costs about (|E| + |R|) x dim x 4 bytes of memory.
   RetentionOptions retention;
+  // Serve-first publishes (PublishServeFirst, the online trainer's) are
+  // persisted at most once every persist_every_seconds: the first at once,
+  // later ones when the period since the previous write is over, the
+  // newest served version then being written and those it superseded
+  // meanwhile served from memory only. This bounds the bytes written to one
+  // snapshot (about (|E| + |R|) x dim x 4 bytes) per period. A restart
+  // serves the newest persisted version and the trainer trains again on
+  // what the log holds after it, so nothing acknowledged is lost; a crash
+  // costs at most a period of training. FlushPersists (a clean stop) writes
+  // the newest at once; Publish (restore, import) always writes before it
+  // serves. 0: write each as soon as the previous write is done.
+  // Default: 60.
+  double persist_every_seconds = 60;
   // What ping reports as `server`. Default: kServerName.
   std::string server_name = kServerName;
 };
@@ -185,7 +198,8 @@ class Service : public Handler {
   static constexpr uint64_t kVersionReserve = 16;
 
   // Blocks until every snapshot handed to PublishServeFirst before the call
-  // was persisted (or superseded by a newer one that was). Returns the
+  // was persisted (or superseded by a newer one that was), without waiting
+  // for persist_every_seconds. Returns the
   // first persist error since the previous Flush, OK if none.
   Status FlushPersists();
   // Persists that failed since Open.
@@ -252,6 +266,7 @@ class Service : public Handler {
   std::shared_ptr<const Snapshot> pending_;  // guarded by queue_mu_: newest not yet written
   bool writing_ = false;                     // guarded by queue_mu_
   bool stop_persister_ = false;              // guarded by queue_mu_
+  uint32_t flush_waiters_ = 0;               // guarded by queue_mu_: FlushPersists in progress
   uint64_t persist_failures_ = 0;            // guarded by queue_mu_
   Status first_persist_error_;               // guarded by queue_mu_; since the last Flush
   std::thread persister_;
@@ -281,6 +296,8 @@ struct ServerOptions {
   // Published versions retained (ServiceOptions::retention) when the
   // server builds its own Service. Default: RetentionOptions' defaults.
   RetentionOptions retention;
+  // ServiceOptions::persist_every_seconds. Default: 60.
+  double persist_every_seconds = 60;
   // Stop(): how long requests in flight may take to finish, and then how
   // long their replies may take to be sent. Default: 5000 ms and 1000 ms.
   int drain_timeout_ms = 5000;

@@ -50,6 +50,7 @@ struct DaemonOptions {
   size_t retain = kServer.retention.retain;
   double retain_seconds = kServer.retention.retain_seconds;
   size_t retain_memory_mb = kServer.retention.max_bytes >> 20;
+  double persist_every_seconds = kServer.persist_every_seconds;
   int drain_timeout_ms = kServer.drain_timeout_ms;
   // HOST:PORT of the Prometheus endpoint (daemon/metrics.h); "" is off.
   std::string metrics_bind;
@@ -401,6 +402,7 @@ int Run(const DaemonOptions& o) {
   opts.retention.retain = o.retain;
   opts.retention.retain_seconds = o.retain_seconds;
   opts.retention.max_bytes = o.retain_memory_mb << 20;
+  opts.persist_every_seconds = o.persist_every_seconds;
   opts.drain_timeout_ms = o.drain_timeout_ms;
   opts.curve = std::move(curve);
   Result<std::unique_ptr<Server>> server = Server::Start(opts, store->get());
@@ -511,6 +513,11 @@ int main(int argc, char** argv) {
                  "Memory budget in MiB of the versions retained by --retain-seconds (the --retain newest stay)")
       ->capture_default_str()
       ->check(CLI::Range(0, 1 << 20));
+  app.add_option("--persist-every-seconds", o.persist_every_seconds,
+                 "Write the newest trained snapshot to the store at most once every S seconds "
+                 "(0: after every publish; a clean stop and restore always write)")
+      ->check(CLI::Range(0.0, 86400.0))
+      ->capture_default_str();
   app.add_option("--drain-timeout-ms", o.drain_timeout_ms, "On SIGINT/SIGTERM, how long requests in flight may take")
       ->capture_default_str()
       ->check(CLI::NonNegativeNumber);

@@ -536,6 +536,7 @@ void Server::Stop() {
 Result<std::unique_ptr<Server>> Server::Start(const ServerOptions& options, Store* store) {
   ServiceOptions so;
   so.retention = options.retention;
+  so.persist_every_seconds = options.persist_every_seconds;
   ROBOCSE_ASSIGN_OR_RETURN(std::unique_ptr<Service> service, Service::Open(store, so));
   Handler* h = service.get();
   auto server = StartWithHandler(options, h);

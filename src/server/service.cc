@@ -9,6 +9,7 @@
 #include <cstdio>
 #include <fstream>
 #include <functional>
+#include <optional>
 
 #include "robocse/model.h"
 #include "robocse/server.h"
@@ -176,13 +177,22 @@ void Service::PersisterLoop() {
   const auto tid = static_cast<id_t>(syscall(SYS_gettid));
   (void)setpriority(PRIO_PROCESS, tid, std::min(19, getpriority(PRIO_PROCESS, tid) + 10));
   std::unique_lock<std::mutex> lock(queue_mu_);
+  const auto period = std::chrono::duration_cast<std::chrono::steady_clock::duration>(
+      std::chrono::duration<double>(std::max(0.0, options_.persist_every_seconds)));
+  std::optional<std::chrono::steady_clock::time_point> last_write;
   for (;;) {
     queue_cv_.wait(lock, [this] { return pending_ != nullptr || stop_persister_; });
     if (pending_ == nullptr) return;  // stopping, nothing left to write
+    // The cadence: the newest version waits for the period to end, unless
+    // a flush or the stop wants it now.
+    if (last_write && period.count() > 0) {
+      queue_cv_.wait_until(lock, *last_write + period, [this] { return stop_persister_ || flush_waiters_ > 0; });
+    }
     std::shared_ptr<const Snapshot> snap = std::move(pending_);
     pending_.reset();
     writing_ = true;
     lock.unlock();
+    last_write = std::chrono::steady_clock::now();
     Status s = Persist(snap);
     if (!s.ok()) {
       spdlog::error("snapshot {} is served but was not persisted: {}", snap->meta().version, s.ToString());
@@ -200,7 +210,10 @@ void Service::PersisterLoop() {
 
 Status Service::FlushPersists() {
   std::unique_lock<std::mutex> lock(queue_mu_);
+  ++flush_waiters_;
+  queue_cv_.notify_all();
   queue_cv_.wait(lock, [this] { return pending_ == nullptr && !writing_; });
+  --flush_waiters_;
   Status s = first_persist_error_;
   first_persist_error_ = Status::OK();
   return s;

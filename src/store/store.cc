@@ -274,6 +274,11 @@ Status StoreImpl::Init(const std::string& dir, const StoreOptions& options) {
   dbo.manual_wal_flush = false;  // every synced write reaches the WAL file itself
   dbo.max_background_jobs = 2;
   dbo.keep_log_file_num = 5;
+  // A write-ahead-log file is deleted only once every column family with
+  // writes in it has flushed them; the quiet ones (vocabulary, snapshots,
+  // meta) would keep the busy log's files alive without a bound. Past it,
+  // RocksDB flushes the column families holding the oldest file.
+  dbo.max_total_wal_size = uint64_t{64} << 20;
   // One writer thread commits observations, so nothing is lost by inserting
   // into memtables from one thread; it lets the counts use a vector memtable.
   dbo.allow_concurrent_memtable_write = false;

@@ -4,6 +4,9 @@
 // version in place.
 #include <catch2/catch.hpp>
 
+#include <chrono>
+#include <thread>
+
 #include "server/test_util.h"
 #include "store/fault_fs.h"
 
@@ -73,6 +76,48 @@ TEST_CASE("a snapshot published serve-first is served at once and persisted by t
   Result<uint64_t> next = svc->Publish(MakeSnapshot(*store, 41));
   REQUIRE(next.ok());
   CHECK(*next == 41);
+}
+
+TEST_CASE("serve-first versions are persisted at most once a period, and a flush writes the newest at once") {
+  TempDir dir;
+  auto store = OpenStore(dir.path() + "/db");
+  ObserveHousehold(store.get());
+  auto wait_stored = [&](uint64_t version, double seconds) {
+    const auto end = std::chrono::steady_clock::now() + std::chrono::duration<double>(seconds);
+    while (std::chrono::steady_clock::now() < end) {
+      const auto v = store->SnapshotVersions();
+      if (!v.empty() && v.back() == version) return true;
+      std::this_thread::sleep_for(std::chrono::milliseconds(5));
+    }
+    return false;
+  };
+  SECTION("a long period: the first at once, the rest at the flush") {
+    ServiceOptions o;
+    o.persist_every_seconds = 3600;
+    auto svc = Service::Open(store.get(), o);
+    REQUIRE(svc.ok());
+    REQUIRE((*svc)->PublishServeFirst(MakeSnapshot(*store, 1)).ok());
+    CHECK(wait_stored(1, 10));
+    for (uint64_t i = 2; i <= 10; ++i) REQUIRE((*svc)->PublishServeFirst(MakeSnapshot(*store, i)).ok());
+    // Served at once, not written: the period is not over.
+    CHECK((*svc)->Latest()->meta().version == 10);
+    CHECK_FALSE(wait_stored(10, 0.3));
+    CHECK(store->SnapshotVersions() == std::vector<uint64_t>{1});
+    REQUIRE((*svc)->FlushPersists().ok());
+    CHECK(store->SnapshotVersions() == std::vector<uint64_t>{1, 10});
+  }
+  SECTION("a short period: the newest is written when it ends, without a flush") {
+    ServiceOptions o;
+    o.persist_every_seconds = 0.2;
+    auto svc = Service::Open(store.get(), o);
+    REQUIRE(svc.ok());
+    REQUIRE((*svc)->PublishServeFirst(MakeSnapshot(*store, 1)).ok());
+    CHECK(wait_stored(1, 10));
+    for (uint64_t i = 2; i <= 6; ++i) REQUIRE((*svc)->PublishServeFirst(MakeSnapshot(*store, i)).ok());
+    CHECK(wait_stored(6, 10));
+    // Versions 2..5 were superseded while waiting: never written.
+    CHECK(store->SnapshotVersions() == std::vector<uint64_t>{1, 6});
+  }
 }
 
 TEST_CASE("after a crash, versions that were served but not persisted are not reused") {
