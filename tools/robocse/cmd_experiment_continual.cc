@@ -458,6 +458,7 @@ Status RunRepeat(const ContinualArgs& a, const Dataset& ds, uint64_t seed, json*
                  {"replay_ratio", o.replay_ratio},
                  {"replay_weighting", std::string(ReplayWeightingName(o.replay_weighting))},
                  {"fresh_passes", o.fresh_passes},
+                 {"idle_epochs", o.idle_epochs},
                  {"finetune_passes", a.finetune_passes > 0 ? a.finetune_passes
                                      : static_cast<uint32_t>(std::lround(o.fresh_passes * (1.0 + o.replay_ratio)))},
                  {"seed", seed}};
@@ -555,6 +556,8 @@ cli::RegisterExperiment reg(
   c->add_option("--replay-ratio", o.replay_ratio, "Replayed positives per fresh one (replay method)")->capture_default_str();
   c->add_option("--replay-weighting", a->weighting, "observation or unique")->capture_default_str();
   c->add_option("--fresh-passes", o.fresh_passes, "Passes per fresh observation")->capture_default_str();
+  c->add_option("--idle-epochs", o.idle_epochs, "Replay-only consolidation after a session, in epochs")
+      ->capture_default_str();
   c->add_option("--seed", o.seed, "Seed of the session split and the trainers")->capture_default_str();
   c->add_option("--observe-batch", a->observe_batch, "Triples per Store::Observe batch")->capture_default_str();
   c->add_option("--eval-threads", a->eval_threads, "Threads for ranking")->capture_default_str();
