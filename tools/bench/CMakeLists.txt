@@ -31,9 +31,9 @@ if(TARGET bench_query AND TARGET robocse_loadgen)
     add_dependencies(bench_query robocsed)
   endif()
 endif()
-# bench_stream_mrr and bench_disk run build/bin/robocsed on a dataset of the
-# shared data folder.
-foreach(name stream_mrr disk)
+# bench_stream_mrr, bench_disk and bench_stream_curve run build/bin/robocsed on a
+# dataset of the shared data folder.
+foreach(name stream_mrr disk stream_curve)
   if(TARGET bench_${name} AND TARGET robocsed)
     add_dependencies(bench_${name} robocsed)
   endif()
