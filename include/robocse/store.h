@@ -24,6 +24,7 @@
 #include <array>
 #include <cstddef>
 #include <cstdint>
+#include <functional>
 #include <memory>
 #include <optional>
 #include <random>
@@ -83,6 +84,22 @@ struct StoreOptions {
   // Default: false (Open checks only cheap invariants: dense vocabulary
   // ids, sum of counts == number of log records, next seq == last seq + 1).
   bool verify_on_open = false;
+
+  // The deduplication window of ObserveBatch::batch_id: a (source,
+  // batch_id) record is kept while its batch was stored less than
+  // dedup_window_seconds ago and fewer than dedup_window_observations
+  // observations were stored after it. Past either bound it is pruned (by a
+  // background pass every dedup_prune_every_seconds, or PruneDedup()), and
+  // the same batch sent again is stored again, as new observations.
+  // 0 turns a bound off (both 0: records are kept forever). Records
+  // written before records carried their time are pruned by the count
+  // only. Default: a day, 100,000,000 observations, every 60 s.
+  double dedup_window_seconds = 86400;
+  uint64_t dedup_window_observations = 100000000;
+  double dedup_prune_every_seconds = 60;
+  // The dedup window's clock, milliseconds since the Unix epoch; empty:
+  // the system clock. A seam for tests.
+  std::function<int64_t()> clock_unix_ms;
 };
 
 // One observe request: triples of names, all observed in `env` by `source`.
@@ -130,6 +147,7 @@ struct StoreStats {
   double avg_batches_per_group = 0;   // batches_committed / commit_groups
   double avg_observations_per_group = 0;
   uint64_t write_errors = 0;          // failed WriteBatches (0 or 1: the error latches)
+  uint64_t dedup_pruned = 0;          // (source, batch_id) records pruned by the dedup window
   std::string latched_error;          // empty, or the error every write now returns
 };
 
@@ -239,6 +257,12 @@ class Store {
   // inside the vocabularies, the per-triple and per-(env, triple) counts
   // equal a recount of the log, and the metadata matches. OK, or
   // Corruption saying what differs. Reads the whole log: O(last_seq()).
+  // Deletes the (source, batch_id) records outside the dedup window
+  // (StoreOptions::dedup_window_*) now and returns how many. Runs beside
+  // Observe; a batch whose record is pruned while it is being retried is
+  // stored again. IOError when the deletes cannot be written.
+  virtual Result<uint64_t> PruneDedup() = 0;
+
   virtual Status Verify() const = 0;
 };
 

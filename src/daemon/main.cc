@@ -51,6 +51,8 @@ struct DaemonOptions {
   double retain_seconds = kServer.retention.retain_seconds;
   size_t retain_memory_mb = kServer.retention.max_bytes >> 20;
   double persist_every_seconds = kServer.persist_every_seconds;
+  double dedup_window_seconds = StoreOptions{}.dedup_window_seconds;
+  uint64_t dedup_window_observations = StoreOptions{}.dedup_window_observations;
   int drain_timeout_ms = kServer.drain_timeout_ms;
   // HOST:PORT of the Prometheus endpoint (daemon/metrics.h); "" is off.
   std::string metrics_bind;
@@ -383,6 +385,8 @@ int Run(const DaemonOptions& o) {
   }
   StoreOptions so;
   so.max_batch_triples = o.max_batch;
+  so.dedup_window_seconds = o.dedup_window_seconds;
+  so.dedup_window_observations = o.dedup_window_observations;
   Result<std::unique_ptr<Store>> store = Store::Open(o.db, so);
   if (!store.ok()) {
     spdlog::error("cannot open the store in {}: {}", o.db, store.status().ToString());
@@ -517,6 +521,15 @@ int main(int argc, char** argv) {
                  "Write the newest trained snapshot to the store at most once every S seconds "
                  "(0: after every publish; a clean stop and restore always write)")
       ->check(CLI::Range(0.0, 86400.0))
+      ->capture_default_str();
+  app.add_option("--dedup-window-seconds", o.dedup_window_seconds,
+                 "Remember an observe batch's (source, batch_id) this long; a retry after it is stored again (0: no "
+                 "age bound)")
+      ->check(CLI::Range(0.0, 1e9))
+      ->capture_default_str();
+  app.add_option("--dedup-window-observations", o.dedup_window_observations,
+                 "Remember an observe batch's (source, batch_id) while fewer than N observations came after it "
+                 "(0: no count bound)")
       ->capture_default_str();
   app.add_option("--drain-timeout-ms", o.drain_timeout_ms, "On SIGINT/SIGTERM, how long requests in flight may take")
       ->capture_default_str()

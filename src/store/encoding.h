@@ -41,7 +41,11 @@ inline constexpr std::string_view kMetaSnapshotPrefix = "snapshot:";
 // Size of a log record value.
 inline constexpr size_t kLogValueBytes = 28;
 // Size of a dedup record value.
+// A dedup record: first seq, last seq, accepted, and (since records carry
+// it) the Unix ms when it was stored; older records lack the time.
 inline constexpr size_t kDedupValueBytes = 20;
+inline constexpr size_t kDedupValueTimedBytes = 28;
+inline bool IsDedupValue(size_t size) { return size == kDedupValueBytes || size == kDedupValueTimedBytes; }
 
 inline void PutBE32(std::string* dst, uint32_t v) {
   char b[4] = {static_cast<char>(v >> 24), static_cast<char>(v >> 16), static_cast<char>(v >> 8),
@@ -181,11 +185,12 @@ inline std::string DedupKey(std::string_view source, std::string_view batch_id) 
   k.append(batch_id);
   return k;
 }
-inline std::string EncodeDedupValue(Seq first, Seq last, uint32_t accepted) {
+inline std::string EncodeDedupValue(Seq first, Seq last, uint32_t accepted, int64_t stored_unix_ms) {
   std::string v;
   PutLE64(&v, first);
   PutLE64(&v, last);
   PutLE32(&v, accepted);
+  PutLE64(&v, static_cast<uint64_t>(stored_unix_ms));
   return v;
 }
 

@@ -11,6 +11,7 @@
 
 #include <algorithm>
 #include <atomic>
+#include <chrono>
 #include <condition_variable>
 #include <deque>
 #include <filesystem>
@@ -191,6 +192,7 @@ class StoreImpl final : public Store {
   Status SetSnapshotVersionFloor(uint64_t version) override;
 
   StoreStats Stats() const override;
+  Result<uint64_t> PruneDedup() override;
   Status Verify() const override;
 
  private:
@@ -207,6 +209,8 @@ class StoreImpl final : public Store {
 
   Status Load();
   void WriterLoop();
+  void PrunerLoop();
+  int64_t NowUnixMs() const;
   void CommitGroup(const std::vector<Waiter*>& group);
   // Writes `wb` synced; on failure latches the error. REQUIRES: commit_mu_ held.
   Status WriteSynced(rocksdb::WriteBatch* wb, std::string_view what);
@@ -224,6 +228,7 @@ class StoreImpl final : public Store {
   rocksdb::ColumnFamilyHandle* dedup_cf_ = nullptr;
   std::vector<rocksdb::ColumnFamilyHandle*> handles_;
   std::thread writer_;
+  std::thread pruner_;  // the dedup window's background pass (when a bound is on)
 
   // Serialises every write to the database and the in-memory update that
   // follows it, so that a holder sees the database and memory agree.
@@ -244,10 +249,12 @@ class StoreImpl final : public Store {
   // Stats since open.
   uint64_t commit_groups_ = 0, batches_committed_ = 0, duplicates_ = 0, observations_committed_ = 0,
            write_errors_ = 0;
+  std::atomic<uint64_t> dedup_pruned_{0};
 
   // Guarded by queue_mu_.
   std::mutex queue_mu_;
   std::condition_variable queue_cv_;
+  std::condition_variable pruner_cv_;  // wakes the pruner to stop
   std::deque<Waiter*> queue_;
   bool stopping_ = false;
 };
@@ -258,7 +265,9 @@ StoreImpl::~StoreImpl() {
     stopping_ = true;
   }
   queue_cv_.notify_all();
+  pruner_cv_.notify_all();
   if (writer_.joinable()) writer_.join();
+  if (pruner_.joinable()) pruner_.join();
   if (db_ != nullptr) {
     for (auto* h : handles_) db_->DestroyColumnFamilyHandle(h).PermitUncheckedError();
     db_->Close().PermitUncheckedError();
@@ -316,6 +325,10 @@ Status StoreImpl::Init(const std::string& dir, const StoreOptions& options) {
   ROBOCSE_RETURN_IF_ERROR(Load().WithContext("open store " + dir));
   if (options.verify_on_open) ROBOCSE_RETURN_IF_ERROR(Verify().WithContext("open store " + dir));
   writer_ = std::thread([this] { WriterLoop(); });
+  if ((options.dedup_window_seconds > 0 || options.dedup_window_observations > 0) &&
+      options.dedup_prune_every_seconds > 0) {
+    pruner_ = std::thread([this] { PrunerLoop(); });
+  }
   return Status::OK();
 }
 
@@ -474,6 +487,68 @@ Result<ObserveResult> StoreImpl::Observe(const ObserveBatch& batch) {
   return std::move(*w.result);
 }
 
+int64_t StoreImpl::NowUnixMs() const {
+  if (options_.clock_unix_ms) return options_.clock_unix_ms();
+  return std::chrono::duration_cast<std::chrono::milliseconds>(std::chrono::system_clock::now().time_since_epoch())
+      .count();
+}
+
+void StoreImpl::PrunerLoop() {
+  const auto period = std::chrono::duration_cast<std::chrono::steady_clock::duration>(
+      std::chrono::duration<double>(options_.dedup_prune_every_seconds));
+  std::unique_lock l(queue_mu_);
+  for (;;) {
+    if (pruner_cv_.wait_for(l, period, [this] { return stopping_; })) return;
+    l.unlock();
+    // A failed pass is tried again at the next period; the records stay.
+    (void)PruneDedup();
+    l.lock();
+  }
+}
+
+Result<uint64_t> StoreImpl::PruneDedup() {
+  const bool by_time = options_.dedup_window_seconds > 0;
+  const uint64_t window = options_.dedup_window_observations;
+  if (!by_time && window == 0) return uint64_t{0};
+  const int64_t oldest_ms = NowUnixMs() - static_cast<int64_t>(options_.dedup_window_seconds * 1000.0);
+  Seq last;
+  {
+    std::shared_lock l(state_mu_);
+    last = last_seq_;
+  }
+  // A record expires once `window` or more observations came after its
+  // batch's last one.
+  const bool by_count = window > 0 && last >= window;
+  const Seq newest_expired = by_count ? last - window : 0;
+  uint64_t pruned = 0;
+  rocksdb::WriteBatch wb;
+  auto flush = [&]() -> Status {
+    if (wb.Count() == 0) return Status::OK();
+    rocksdb::WriteOptions wo;
+    wo.sync = true;
+    ROBOCSE_RETURN_IF_ERROR(FromRocks(db_->Write(wo, &wb), "prune dedup records"));
+    pruned += wb.Count();
+    wb.Clear();
+    return Status::OK();
+  };
+  std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(rocksdb::ReadOptions(), dedup_cf_));
+  for (it->SeekToFirst(); it->Valid(); it->Next()) {
+    const rocksdb::Slice v = it->value();
+    if (!store::IsDedupValue(v.size())) continue;  // Verify reports it
+    const Seq batch_last = store::GetLE64(v.data() + 8);
+    const bool timed = v.size() == store::kDedupValueTimedBytes;
+    const int64_t stored_ms = timed ? static_cast<int64_t>(store::GetLE64(v.data() + 20)) : 0;
+    const bool expired = (by_count && batch_last <= newest_expired) || (by_time && timed && stored_ms < oldest_ms);
+    if (!expired) continue;
+    wb.Delete(dedup_cf_, it->key());
+    if (wb.Count() >= 4096) ROBOCSE_RETURN_IF_ERROR(flush());
+  }
+  ROBOCSE_RETURN_IF_ERROR(FromRocks(it->status(), "prune dedup records: read"));
+  ROBOCSE_RETURN_IF_ERROR(flush());
+  dedup_pruned_.fetch_add(pruned, std::memory_order_relaxed);
+  return pruned;
+}
+
 void StoreImpl::WriterLoop() {
   std::vector<Waiter*> group;
   for (;;) {
@@ -577,6 +652,7 @@ void StoreImpl::CommitGroup(const std::vector<Waiter*>& group) {
   key.reserve(8);
   value.reserve(store::kLogValueBytes);
   store::LogRecord rec;
+  const int64_t now_ms = NowUnixMs();
 
   for (size_t gi = 0; gi < group.size(); ++gi) {
     Waiter* w = group[gi];
@@ -593,7 +669,7 @@ void StoreImpl::CommitGroup(const std::vector<Waiter*>& group) {
       std::string old;
       rocksdb::Status s = db_->Get(rocksdb::ReadOptions(), dedup_cf_, dkey, &old);
       if (s.ok()) {
-        if (old.size() != store::kDedupValueBytes) {
+        if (!store::IsDedupValue(old.size())) {
           w->result.emplace(Status::Corruption("observe: dedup record damaged"));
           continue;
         }
@@ -640,7 +716,7 @@ void StoreImpl::CommitGroup(const std::vector<Waiter*>& group) {
     r.accepted = static_cast<uint32_t>(b.triples.size());
     r.duplicate = false;
     if (!dkey.empty()) {
-      wb.Put(dedup_cf_, dkey, store::EncodeDedupValue(r.first_seq, r.last_seq, r.accepted));
+      wb.Put(dedup_cf_, dkey, store::EncodeDedupValue(r.first_seq, r.last_seq, r.accepted, now_ms));
       dedup_in_group.emplace(std::move(dkey), r);
     }
     w->result.emplace(r);
@@ -848,6 +924,7 @@ StoreStats StoreImpl::Stats() const {
     st.duplicates = duplicates_;
     st.observations_committed = observations_committed_;
     st.write_errors = write_errors_;
+    st.dedup_pruned = dedup_pruned_.load(std::memory_order_relaxed);
     st.latched_error = latched_.ok() ? std::string() : latched_.ToString();
   }
   if (st.commit_groups > 0) {
@@ -942,7 +1019,7 @@ Status StoreImpl::Verify() const {
     std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(ro, dedup_cf_));
     for (it->SeekToFirst(); it->Valid(); it->Next()) {
       const rocksdb::Slice v = it->value();
-      if (v.size() != store::kDedupValueBytes) return Status::Corruption("dedup: value damaged");
+      if (!store::IsDedupValue(v.size())) return Status::Corruption("dedup: value damaged");
       const Seq a = store::GetLE64(v.data()), b = store::GetLE64(v.data() + 8);
       const uint32_t n = store::GetLE32(v.data() + 16);
       if (a < 1 || b > last || a > b || b - a + 1 != n) return Status::Corruption("dedup: range outside the log");

@@ -3,6 +3,8 @@
 #include <rocksdb/db.h>
 
 #include <catch2/catch.hpp>
+#include <atomic>
+#include <chrono>
 #include <map>
 #include <set>
 #include <thread>
@@ -175,6 +177,77 @@ TEST_CASE("Store acknowledges a re-sent (source, batch_id) with its original seq
   CHECK(again->last_seq == last);
   CHECK(s->last_seq() == 6);
   CHECK(s->Verify().ok());
+}
+
+TEST_CASE("Store prunes (source, batch_id) records past the dedup window, by age and by count") {
+  TempDir tmp("store_dedup_window");
+  auto now_ms = std::make_shared<std::atomic<int64_t>>(1'700'000'000'000);
+  StoreOptions o;
+  o.clock_unix_ms = [now_ms] { return now_ms->load(); };
+  o.dedup_prune_every_seconds = 0;  // no background pass: PruneDedup only
+  auto batch = [](const std::string& id, int n) {
+    ObserveBatch b = MakeBatch({}, "", "robot", id);
+    for (int i = 0; i < n; ++i) b.triples.push_back({"e" + std::to_string(i), "r", "e" + std::to_string(i + 1)});
+    return b;
+  };
+  SECTION("by age") {
+    o.dedup_window_seconds = 10;
+    o.dedup_window_observations = 0;
+    auto s = OpenOrDie(tmp.db(), o);
+    REQUIRE(s->Observe(batch("b1", 2)).ok());
+    *now_ms += 5'000;
+    REQUIRE(s->Observe(batch("b2", 2)).ok());
+    *now_ms += 4'000;  // b1 is 9 s old: inside the window
+    CHECK(s->PruneDedup().value() == 0);
+    CHECK(s->Observe(batch("b1", 2))->duplicate);
+    *now_ms += 2'000;  // b1 11 s, b2 6 s
+    CHECK(s->PruneDedup().value() == 1);
+    CHECK(s->Stats().dedup_pruned == 1);
+    CHECK(s->Observe(batch("b2", 2))->duplicate);
+    // Past the window the same batch is new observations.
+    auto again = s->Observe(batch("b1", 2));
+    REQUIRE(again.ok());
+    CHECK_FALSE(again->duplicate);
+    CHECK(again->first_seq == 5);
+    CHECK(s->last_seq() == 6);
+    CHECK(s->Verify().ok());
+  }
+  SECTION("by count") {
+    o.dedup_window_seconds = 0;
+    o.dedup_window_observations = 10;
+    auto s = OpenOrDie(tmp.db(), o);
+    for (int i = 1; i <= 5; ++i) REQUIRE(s->Observe(batch("b" + std::to_string(i), 3)).ok());
+    // 15 observations: b1 (1-3) has 12 after it, b2 (4-6) 9, so only b1 goes.
+    CHECK(s->PruneDedup().value() == 1);
+    CHECK(s->Observe(batch("b2", 3))->duplicate);
+    CHECK_FALSE(s->Observe(batch("b1", 3))->duplicate);
+    CHECK(s->Verify().ok());
+  }
+  SECTION("no bound keeps every record") {
+    o.dedup_window_seconds = 0;
+    o.dedup_window_observations = 0;
+    auto s = OpenOrDie(tmp.db(), o);
+    REQUIRE(s->Observe(batch("b1", 2)).ok());
+    *now_ms += 1'000'000'000;
+    CHECK(s->PruneDedup().value() == 0);
+    CHECK(s->Observe(batch("b1", 2))->duplicate);
+  }
+}
+
+TEST_CASE("Store's background pass prunes the dedup window on its own") {
+  TempDir tmp("store_dedup_pruner");
+  StoreOptions o;
+  o.dedup_window_seconds = 0;
+  o.dedup_window_observations = 1;
+  o.dedup_prune_every_seconds = 0.05;
+  auto s = OpenOrDie(tmp.db(), o);
+  REQUIRE(s->Observe(MakeBatch({{"a", "r", "b"}}, "", "robot", "old")).ok());
+  REQUIRE(s->Observe(MakeBatch({{"a", "r", "c"}}, "", "robot", "new")).ok());
+  for (int i = 0; i < 400 && s->Stats().dedup_pruned == 0; ++i) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(10));
+  }
+  CHECK(s->Stats().dedup_pruned == 1);
+  CHECK_FALSE(s->Observe(MakeBatch({{"a", "r", "b"}}, "", "robot", "old"))->duplicate);
 }
 
 TEST_CASE("Store group-commits concurrent writers and gives each a disjoint seq range") {
