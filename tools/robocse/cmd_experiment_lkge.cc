@@ -296,7 +296,7 @@ Status RunMethod(const LkgeArgs& a, const Growing& g, const std::vector<std::vec
                                  {"wall_seconds", cli::Seconds(t0, t1)},
                                  {"entities", snap.meta().num_entities},
                                  {"mrr_own_test", d.m.mrr()}});
-    if (!a.json_out) {
+    {  // progress on stderr (with --json too: the JSON goes to stdout)
       std::fprintf(stderr, "  %-8s snapshot %zu: %.2fM updates %.1fs, %llu entities; MRR on its test %.4f", method.c_str(),
                    i, updates / 1e6, secs, static_cast<unsigned long long>(snap.meta().num_entities), d.m.mrr());
       if (i + 1 < N) std::fprintf(stderr, ", on the next one's %.4f", run->forward.back().m.mrr());
@@ -393,7 +393,7 @@ int RunLkge(LkgeArgs& a) {
   if (a.max_test > 0) {
     for (auto& t : tests) t.resize(std::min(t.size(), a.max_test));
   }
-  if (!a.json_out) {
+  {
     std::fprintf(stderr, "lkge: %s, %zu snapshots, %zu entities, %zu relations; train / test per snapshot:",
                  a.data.c_str(), N, g.entities.size(), g.relations.size());
     for (size_t i = 0; i < N; ++i) std::fprintf(stderr, " %zu/%zu", g.train[i].size(), tests[i].size());
@@ -408,7 +408,7 @@ int RunLkge(LkgeArgs& a) {
     s["seed"] = seed;
     s["methods"] = json::object();
     for (const std::string& m : methods) {
-      if (!a.json_out) std::fprintf(stderr, "seed %llu, %s\n", static_cast<unsigned long long>(seed), m.c_str());
+      std::fprintf(stderr, "seed %llu, %s\n", static_cast<unsigned long long>(seed), m.c_str());
       MethodRun run;
       if (Status st = RunMethod(a, g, tests, m, seed, &run); !st.ok()) return Fail(st);
       s["methods"][m] = MethodJson(run);
