@@ -79,6 +79,8 @@ if(ROBOCSE_DEBIAN_PYTHON AND TARGET robocsed)
               ${CMAKE_RUNTIME_OUTPUT_DIRECTORY} ${PROJECT_SOURCE_DIR})
     set_tests_properties(python/${pytest} PROPERTIES TIMEOUT 300)
   endforeach()
+  # Trains three methods over five snapshots: minutes under the sanitizers.
+  set_tests_properties(python/lkge PROPERTIES TIMEOUT 900)
 endif()
 
 # robocsed's Prometheus endpoint: promtool checks the exposition and a real

@@ -690,7 +690,12 @@ inline KillReport RunKills(const KillOptions& o) {
   // Versions in (persisted.version, no_reuse_through] were served before a
   // kill and lost with it: no later reply may name one.
   uint64_t no_reuse_through = 0;
-  std::atomic<uint64_t> max_through_seen{0};  // trained-through seq of the newest version `snapshots` named
+  // Trained-through seq of the newest version `snapshots` named, by the
+  // daemon of this epoch: after a kill -9 the next one resumes from the
+  // newest persisted snapshot, which may be trained through less (the
+  // trainer persists at most once a period), but what a daemon served it
+  // persists at a clean stop.
+  std::atomic<uint64_t> max_through_seen{0};
   std::atomic<uint64_t> queries_answered{0}, query_errors{0};
 
   auto fail = [&](std::string e) {
@@ -794,6 +799,7 @@ inline KillReport RunKills(const KillOptions& o) {
     const bool last = epoch >= o.kills || (o.max_seconds > 0 && SecondsSince(t0) >= o.max_seconds);
     const std::string log = o.dir + "/robocsed-" + std::to_string(epoch) + ".log";
     DaemonProcess d;
+    max_through_seen = 0;
     if (std::string e = d.Start(o.daemon, DaemonArgs(db, o.extra_args), log); !e.empty()) return fail(e);
     const double dice = std::uniform_real_distribution<double>(0, 1)(rng);
     const bool early = !last && dice < o.early_kill_fraction;

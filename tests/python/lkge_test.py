@@ -23,7 +23,7 @@ LKGE_FACT = os.path.join(SOURCE_DIR, "..", "shared", "data", "lkge-fact")
 # (a dense core learns in seconds), at most TRAIN_PER_SNAPSHOT train and
 # TEST_PER_SNAPSHOT valid and test triples per snapshot.
 DENSE_ENTITIES = 800
-TRAIN_PER_SNAPSHOT = 1000
+TRAIN_PER_SNAPSHOT = 600
 TEST_PER_SNAPSHOT = 150
 
 
@@ -71,7 +71,7 @@ class LkgeTest(unittest.TestCase):
         cls.tmp = tempfile.TemporaryDirectory()
         cls.cut = os.path.join(cls.tmp.name, "cut")
         make_cut(LKGE_FACT, cls.cut)
-        rc, out, err = run("--data", cls.cut, "--json", "--seeds", "1", "--dim", "32", "--epochs", "30",
+        rc, out, err = run("--data", cls.cut, "--json", "--seeds", "1", "--dim", "24", "--epochs", "20",
                            "--threads", "2")
         if rc != 0:
             raise AssertionError(f"robocse experiment lkge failed ({rc}): {err}")
