@@ -98,4 +98,22 @@ Result<TripleFile> ReadTripleFile(const std::string& path, Vocabulary* entities,
                                   Vocabulary* relations, UnknownNames unknown,
                                   bool counts_column = false);
 
+// Carries triples from the ids of one pair of vocabularies (entities,
+// relations) to those of another by name: e.g. test triples read with a
+// dataset's own vocabularies, into a snapshot's ids.
+class TripleMapper {
+ public:
+  TripleMapper(const Vocabulary& from_entities, const Vocabulary& from_relations,
+               const Vocabulary& to_entities, const Vocabulary& to_relations);
+  // `x` in the target's ids, or nullopt when the target lacks one of its
+  // names. REQUIRES: x's ids are within the source vocabularies.
+  std::optional<Triple> Map(const Triple& x) const;
+  // The target's id of source entity `e`, or nullopt.
+  std::optional<EntityId> Entity(EntityId e) const;
+
+ private:
+  static constexpr uint32_t kMissing = UINT32_MAX;
+  std::vector<uint32_t> entities_, relations_;  // by source id; kMissing where absent
+};
+
 }  // namespace robocse

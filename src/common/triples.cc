@@ -163,4 +163,30 @@ Result<TripleFile> ReadTripleFile(const std::string& path, Vocabulary* entities,
   return out;
 }
 
+namespace {
+std::vector<uint32_t> MapNames(const Vocabulary& from, const Vocabulary& to, uint32_t missing) {
+  std::vector<uint32_t> out(from.size(), missing);
+  for (size_t i = 0; i < out.size(); ++i) {
+    if (auto id = to.Find(from.Name(static_cast<uint32_t>(i)))) out[i] = *id;
+  }
+  return out;
+}
+}  // namespace
+
+TripleMapper::TripleMapper(const Vocabulary& from_entities, const Vocabulary& from_relations,
+                           const Vocabulary& to_entities, const Vocabulary& to_relations)
+    : entities_(MapNames(from_entities, to_entities, kMissing)),
+      relations_(MapNames(from_relations, to_relations, kMissing)) {}
+
+std::optional<Triple> TripleMapper::Map(const Triple& x) const {
+  const uint32_t h = entities_[x.h], r = relations_[x.r], t = entities_[x.t];
+  if (h == kMissing || r == kMissing || t == kMissing) return std::nullopt;
+  return Triple{h, r, t};
+}
+
+std::optional<EntityId> TripleMapper::Entity(EntityId e) const {
+  if (entities_[e] == kMissing) return std::nullopt;
+  return entities_[e];
+}
+
 }  // namespace robocse

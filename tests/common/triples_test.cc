@@ -118,3 +118,26 @@ TEST_CASE("Vocabulary finds every name through rehashes, and copies keep the ind
   CHECK(!v.Find("").has_value());
   CHECK(copy == v);
 }
+
+TEST_CASE("TripleMapper carries triples to another vocabulary by name, and refuses what it lacks") {
+  Vocabulary fe, fr, te, tr;
+  for (const char* n : {"mug", "kitchen", "towel"}) fe.Add(n);
+  fr.Add("atLocation");
+  fr.Add("hasMaterial");
+  for (const char* n : {"towel", "bathroom", "kitchen", "mug"}) te.Add(n);
+  tr.Add("hasMaterial");
+  tr.Add("atLocation");
+  const TripleMapper m(fe, fr, te, tr);
+  const auto y = m.Map({0, 0, 1});  // mug atLocation kitchen
+  REQUIRE(y.has_value());
+  CHECK(y->h == 3);
+  CHECK(y->r == 1);
+  CHECK(y->t == 2);
+  CHECK(m.Entity(2) == std::optional<EntityId>{0});
+  Vocabulary small;
+  small.Add("mug");
+  const TripleMapper partial(fe, fr, small, tr);
+  CHECK_FALSE(partial.Map({0, 0, 1}).has_value());  // no kitchen
+  CHECK_FALSE(partial.Entity(1).has_value());
+  CHECK(partial.Entity(0) == std::optional<EntityId>{0});
+}

@@ -81,32 +81,19 @@ Dataset Read(const std::string& dir) {
 // The filtered figures of `snap` on the test triples (names mapped to the
 // snapshot's ids; a triple naming what it lacks is a miss at the last rank).
 RankMetrics Evaluate(const Snapshot& snap, const Dataset& d, size_t test_max, uint32_t threads) {
-  std::vector<int64_t> emap(d.entities.size(), -1), rmap(d.relations.size(), -1);
-  for (size_t i = 0; i < emap.size(); ++i) {
-    if (auto id = snap.entities().Find(d.entities.Name(static_cast<uint32_t>(i)))) emap[i] = *id;
-  }
-  for (size_t i = 0; i < rmap.size(); ++i) {
-    if (auto id = snap.relations().Find(d.relations.Name(static_cast<uint32_t>(i)))) rmap[i] = *id;
-  }
-  auto map = [&](const Triple& x, Triple* y) {
-    if (emap[x.h] < 0 || emap[x.t] < 0 || rmap[x.r] < 0) return false;
-    *y = {static_cast<EntityId>(emap[x.h]), static_cast<RelationId>(rmap[x.r]), static_cast<EntityId>(emap[x.t])};
-    return true;
-  };
+  const TripleMapper map(d.entities, d.relations, snap.entities(), snap.relations());
   KnownTriples known;
   for (const auto* set : {&d.train, &d.valid, &d.test}) {
     for (const Triple& x : *set) {
-      Triple y;
-      if (map(x, &y)) known.Add(y);
+      if (auto y = map.Map(x)) known.Add(*y);
     }
   }
   const size_t n = test_max ? std::min(test_max, d.test.size()) : d.test.size();
   std::vector<Triple> mapped;
   size_t skipped = 0;
   for (size_t i = 0; i < n; ++i) {
-    Triple y;
-    if (map(d.test[i], &y)) {
-      mapped.push_back(y);
+    if (auto y = map.Map(d.test[i])) {
+      mapped.push_back(*y);
     } else {
       ++skipped;
     }

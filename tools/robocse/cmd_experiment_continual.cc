@@ -104,26 +104,11 @@ struct MethodResult {
 // snapshot's by name.
 void Evaluate(const Snapshot& snap, const Dataset& ds, const std::vector<std::vector<Triple>>& tests,
               size_t upto, uint32_t threads, SessionResult* out) {
-  std::vector<int64_t> emap(ds.entities.size(), -1), rmap(ds.relations.size(), -1);
-  for (size_t i = 0; i < emap.size(); ++i) {
-    auto id = snap.entities().Find(ds.entities.Name(static_cast<uint32_t>(i)));
-    if (id) emap[i] = *id;
-  }
-  for (size_t i = 0; i < rmap.size(); ++i) {
-    auto id = snap.relations().Find(ds.relations.Name(static_cast<uint32_t>(i)));
-    if (id) rmap[i] = *id;
-  }
-  auto map = [&](const Triple& x, Triple* y) {
-    if (emap[x.h] < 0 || emap[x.t] < 0 || rmap[x.r] < 0) return false;
-    *y = {static_cast<EntityId>(emap[x.h]), static_cast<RelationId>(rmap[x.r]),
-          static_cast<EntityId>(emap[x.t])};
-    return true;
-  };
+  const TripleMapper map(ds.entities, ds.relations, snap.entities(), snap.relations());
   KnownTriples known;
   for (const auto* set : {&ds.train, &ds.valid, &ds.test}) {
     for (const Triple& x : *set) {
-      Triple y;
-      if (map(x, &y)) known.Add(y);
+      if (auto y = map.Map(x)) known.Add(*y);
     }
   }
   RankingOptions ro;
@@ -132,8 +117,7 @@ void Evaluate(const Snapshot& snap, const Dataset& ds, const std::vector<std::ve
   for (size_t j = 0; j < upto; ++j) {
     std::vector<Triple> mapped;
     for (const Triple& x : tests[j]) {
-      Triple y;
-      if (map(x, &y)) mapped.push_back(y);
+      if (auto y = map.Map(x)) mapped.push_back(*y);
     }
     RankingReport r = EvaluateRanking(snap.model(), mapped, known, ro);
     out->mrr.push_back(r.overall.mrr());
@@ -344,17 +328,7 @@ Status RunRepeat(const ContinualArgs& a, const Dataset& ds, uint64_t seed, json*
     std::fprintf(stderr, "\n");
   }
 
-  std::vector<std::string> methods;
-  {
-    std::string m = a.methods;
-    size_t p = 0;
-    while (p <= m.size()) {
-      size_t q = m.find(',', p);
-      if (q == std::string::npos) q = m.size();
-      if (q > p) methods.push_back(m.substr(p, q - p));
-      p = q + 1;
-    }
-  }
+  const std::vector<std::string> methods = cli::SplitComma(a.methods);
   std::vector<MethodResult> results;
   for (const std::string& method : methods) {
     if (method != "replay" && method != "finetune" && method != "retrain") {
@@ -368,9 +342,7 @@ Status RunRepeat(const ContinualArgs& a, const Dataset& ds, uint64_t seed, json*
     if (method == "finetune") {
       // Equal compute by default: the passes replay spends on fresh and
       // replayed positives all go to the fresh ones.
-      o.fresh_passes = a.finetune_passes > 0
-                           ? a.finetune_passes
-                           : static_cast<uint32_t>(std::lround(o.fresh_passes * (1.0 + o.replay_ratio)));
+      o.fresh_passes = cli::FinetunePasses(o, a.finetune_passes);
       o.replay_ratio = 0;
     }
     std::unique_ptr<TempStore> ts;
@@ -459,8 +431,7 @@ Status RunRepeat(const ContinualArgs& a, const Dataset& ds, uint64_t seed, json*
                  {"replay_weighting", std::string(ReplayWeightingName(o.replay_weighting))},
                  {"fresh_passes", o.fresh_passes},
                  {"idle_epochs", o.idle_epochs},
-                 {"finetune_passes", a.finetune_passes > 0 ? a.finetune_passes
-                                     : static_cast<uint32_t>(std::lround(o.fresh_passes * (1.0 + o.replay_ratio)))},
+                 {"finetune_passes", cli::FinetunePasses(o, a.finetune_passes)},
                  {"seed", seed}};
   j["methods"] = json::object();
   for (const auto& m : results) {

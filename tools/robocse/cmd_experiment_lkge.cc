@@ -152,38 +152,26 @@ struct Figure {
 // triple of snapshots 0..filter_upto.
 Figure Evaluate(const Snapshot& snap, const Growing& g, const std::vector<Triple>& test, size_t cand_upto,
                 size_t filter_upto, uint32_t threads) {
-  std::vector<int64_t> emap(g.entities.size(), -1), rmap(g.relations.size(), -1);
-  for (size_t i = 0; i < emap.size(); ++i) {
-    if (auto id = snap.entities().Find(g.entities.Name(static_cast<uint32_t>(i)))) emap[i] = *id;
-  }
-  for (size_t i = 0; i < rmap.size(); ++i) {
-    if (auto id = snap.relations().Find(g.relations.Name(static_cast<uint32_t>(i)))) rmap[i] = *id;
-  }
+  const TripleMapper map(g.entities, g.relations, snap.entities(), snap.relations());
   const std::vector<uint8_t>& known = g.known[cand_upto];
   std::vector<uint8_t> cand(snap.model().num_entities(), 0);
   for (size_t e = 0; e < known.size(); ++e) {
-    if (known[e] && emap[e] >= 0) cand[static_cast<size_t>(emap[e])] = 1;
+    if (auto id = map.Entity(static_cast<EntityId>(e)); known[e] && id) cand[*id] = 1;
   }
-  auto map = [&](const Triple& x, Triple* y) {
-    if (emap[x.h] < 0 || emap[x.t] < 0 || rmap[x.r] < 0) return false;
-    *y = {static_cast<EntityId>(emap[x.h]), static_cast<RelationId>(rmap[x.r]), static_cast<EntityId>(emap[x.t])};
-    return true;
-  };
   KnownTriples filter;
   for (size_t i = 0; i <= filter_upto; ++i) {
     for (const auto* set : {&g.train[i], &g.valid[i], &g.test[i]}) {
       for (const Triple& x : *set) {
-        Triple y;
-        if (map(x, &y)) filter.Add(y);
+        if (auto y = map.Map(x)) filter.Add(*y);
       }
     }
   }
   Figure f;
   std::vector<Triple> mapped;
   for (const Triple& x : test) {
-    Triple y;
-    if (map(x, &y) && cand[y.h] && cand[y.t]) {
-      mapped.push_back(y);
+    const auto y = map.Map(x);
+    if (y && cand[y->h] && cand[y->t]) {
+      mapped.push_back(*y);
     } else {
       ++f.missed;
     }
@@ -230,9 +218,7 @@ Status RunMethod(const LkgeArgs& a, const Growing& g, const std::vector<std::vec
   o.seed = seed;
   o.initial.seed = seed;
   if (method == "finetune") {
-    o.fresh_passes = a.finetune_passes > 0
-                         ? a.finetune_passes
-                         : static_cast<uint32_t>(std::lround(o.fresh_passes * (1.0 + o.replay_ratio)));
+    o.fresh_passes = cli::FinetunePasses(o, a.finetune_passes);
     o.replay_ratio = 0;
     o.idle_epochs = 0;
   }
@@ -340,18 +326,6 @@ json MethodJson(const MethodRun& r) {
   return j;
 }
 
-std::vector<std::string> SplitComma(const std::string& s) {
-  std::vector<std::string> out;
-  size_t p = 0;
-  while (p <= s.size()) {
-    size_t q = s.find(',', p);
-    if (q == std::string::npos) q = s.size();
-    if (q > p) out.push_back(s.substr(p, q - p));
-    p = q + 1;
-  }
-  return out;
-}
-
 // Mean and standard deviation of the value at `key` (a JSON pointer) over
 // the seeds' results of one method; nothing when a seed lacks it.
 json MeanSd(const json& seeds, const std::string& method, const std::string& pointer) {
@@ -372,7 +346,7 @@ json MeanSd(const json& seeds, const std::string& method, const std::string& poi
 
 int RunLkge(LkgeArgs& a) {
   if (a.seeds < 1) return Fail(Status::InvalidArgument("--seeds must be >= 1"));
-  const std::vector<std::string> methods = SplitComma(a.methods);
+  const std::vector<std::string> methods = cli::SplitComma(a.methods);
   if (methods.empty()) return Fail(Status::InvalidArgument("--methods names no method"));
   for (const std::string& m : methods) {
     if (m != "online" && m != "finetune" && m != "retrain") {
@@ -454,8 +428,7 @@ int RunLkge(LkgeArgs& a) {
                    {"replay_ratio", o.replay_ratio},
                    {"fresh_passes", o.fresh_passes},
                    {"idle_epochs", o.idle_epochs},
-                   {"finetune_passes", a.finetune_passes > 0 ? a.finetune_passes
-                                       : static_cast<uint32_t>(std::lround(o.fresh_passes * (1.0 + o.replay_ratio)))},
+                   {"finetune_passes", cli::FinetunePasses(o, a.finetune_passes)},
                    {"observe_batch", a.observe_batch},
                    {"max_test", a.max_test},
                    {"first_seed", o.seed},

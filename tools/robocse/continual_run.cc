@@ -59,4 +59,16 @@ Status ObserveTriples(Store* store, const Vocabulary& entities, const Vocabulary
   return Status::OK();
 }
 
+std::vector<std::string> SplitComma(const std::string& s) {
+  std::vector<std::string> out;
+  size_t p = 0;
+  while (p <= s.size()) {
+    size_t q = s.find(',', p);
+    if (q == std::string::npos) q = s.size();
+    if (q > p) out.push_back(s.substr(p, q - p));
+    p = q + 1;
+  }
+  return out;
+}
+
 }  // namespace robocse::cli

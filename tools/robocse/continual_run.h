@@ -7,11 +7,13 @@
 #pragma once
 
 #include <chrono>
+#include <cmath>
 #include <cstdint>
 #include <memory>
 #include <span>
 #include <string>
 #include <string_view>
+#include <vector>
 
 #include "robocse/online.h"
 #include "robocse/snapshot.h"
@@ -50,6 +52,17 @@ Status ObserveTriples(Store* store, const Vocabulary& entities, const Vocabulary
 // included.
 inline uint64_t UpdatesOf(const OnlineStats& s) { return s.initial_pass_updates + s.sgd_updates; }
 inline double TrainSecondsOf(const OnlineStats& s) { return s.initial_pass_seconds + s.train_seconds; }
+
+// Passes per fresh observation of the finetune method: `override` when
+// given, else the replay method's passes per fresh observation counted
+// with its replayed ones (fresh_passes x (1 + replay_ratio)), so both
+// spend the same compute per new triple.
+inline uint32_t FinetunePasses(const OnlineTrainerOptions& o, uint32_t override) {
+  return override > 0 ? override : static_cast<uint32_t>(std::lround(o.fresh_passes * (1.0 + o.replay_ratio)));
+}
+
+// The non-empty comma-separated items of `s`, in order.
+std::vector<std::string> SplitComma(const std::string& s);
 
 inline double Seconds(std::chrono::steady_clock::time_point a, std::chrono::steady_clock::time_point b) {
   return std::chrono::duration<double>(b - a).count();
