@@ -47,6 +47,7 @@
 #include <memory>
 #include <mutex>
 #include <optional>
+#include <span>
 #include <string>
 #include <thread>
 #include <vector>
@@ -73,12 +74,28 @@ class Handler {
   virtual Result<protocol::PingReply> Ping(const protocol::PingRequest& request) = 0;
   virtual Result<protocol::ObserveReply> Observe(const protocol::ObserveRequest& request) = 0;
   virtual Result<protocol::QueryReply> Query(const protocol::QueryRequest& request) = 0;
+  // Several queries at once, one result per request in their order, each
+  // the one Query(request) gives alone. The server calls it with the queries
+  // a worker takes off its queue together. The default calls Query for each.
+  virtual std::vector<Result<protocol::QueryReply>> QueryBatch(
+      std::span<const protocol::QueryRequest* const> requests) {
+    std::vector<Result<protocol::QueryReply>> out;
+    out.reserve(requests.size());
+    for (const auto* r : requests) out.push_back(Query(*r));
+    return out;
+  }
   virtual Result<protocol::ScoreReply> Score(const protocol::ScoreRequest& request) = 0;
   virtual Result<protocol::SnapshotsReply> Snapshots(const protocol::SnapshotsRequest& request) = 0;
   virtual Result<protocol::ExportReply> Export(const protocol::ExportRequest& request) = 0;
   virtual Result<protocol::RestoreReply> Restore(const protocol::RestoreRequest& request) = 0;
   // The Server fills in the fields it knows (in_flight, workers, ops, uptime).
   virtual Result<protocol::StatsReply> Stats(const protocol::StatsRequest& request) = 0;
+  // The multiply-adds answering `request` takes, when that is known and the
+  // answer waits for no I/O and no lock held across I/O; nullopt otherwise.
+  // The server answers requests of little work on its front end's thread,
+  // with no hand-off (ServerOptions::inline_work). The default: nullopt
+  // (every request goes to a worker).
+  virtual std::optional<uint64_t> Work(const protocol::Request&) const { return std::nullopt; }
 };
 
 // Who sent a request, as the front end authenticated it.
@@ -157,6 +174,9 @@ struct ServiceOptions {
   double persist_every_seconds = 60;
   // What ping reports as `server`. Default: kServerName.
   std::string server_name = kServerName;
+  // When entity queries are answered from the compact scan
+  // (robocse/scan.h); the answers are the same either way.
+  ScanOptions scan;
 };
 
 // The ops of protocol v1 over a Store and a SnapshotRegistry.
@@ -220,6 +240,11 @@ class Service : public Handler {
   Result<protocol::PingReply> Ping(const protocol::PingRequest& request) override;
   Result<protocol::ObserveReply> Observe(const protocol::ObserveRequest& request) override;
   Result<protocol::QueryReply> Query(const protocol::QueryRequest& request) override;
+  std::vector<Result<protocol::QueryReply>> QueryBatch(
+      std::span<const protocol::QueryRequest* const> requests) override;
+  // Ping: 0; a query: its candidates x dim on the latest snapshot; score:
+  // 2 x triples x dim; nullopt for the other ops.
+  std::optional<uint64_t> Work(const protocol::Request& request) const override;
   Result<protocol::ScoreReply> Score(const protocol::ScoreRequest& request) override;
   Result<protocol::SnapshotsReply> Snapshots(const protocol::SnapshotsRequest& request) override;
   Result<protocol::ExportReply> Export(const protocol::ExportRequest& request) override;
@@ -282,6 +307,29 @@ struct ServerOptions {
   // a few more workers than cores help ingest. Default: 4 (measured best
   // on 2 cores, see schemas/config.md).
   uint32_t workers = 4;
+  // Queries waiting when a worker is free are handed to it together, up to
+  // this many, and answered in one pass over the snapshot's entity table
+  // (Handler::QueryBatch); a query waits for no other to arrive. 1: one at
+  // a time. Default: 32.
+  uint32_t max_batch = 32;
+  // At most this many workers answer queries at once; queries arriving
+  // meanwhile wait and are answered together next. 0: one fewer than the
+  // machine's cores (at least 1), the front end and ZeroMQ's I/O thread
+  // taking the last. Default: 0.
+  uint32_t query_threads = 0;
+  // Requests of at most this many bytes are decoded by the front end's
+  // thread, which answers some itself, with no hand-off to a worker (two
+  // thread wake-ups saved): those of at most inline_work multiply-adds
+  // (Handler::Work: ping, queries and scores on small snapshots) always,
+  // and those of at most idle_inline_work when nothing else waits and every
+  // worker is idle (a lone client's query). Larger requests (an observe of
+  // many triples) are decoded by a worker. front_decode_bytes 0: every
+  // request goes to a worker. Defaults: 4096 bytes; 65,536 multiply-adds
+  // (300 entities at d = 200, a few microseconds); 4,194,304 (20,000
+  // entities at d = 200, under 100 microseconds with the compact scan).
+  size_t front_decode_bytes = 4096;
+  uint64_t inline_work = 65536;
+  uint64_t idle_inline_work = uint64_t{1} << 22;
   // ZMQ_SNDHWM and ZMQ_RCVHWM of every socket, in messages. Beyond it the
   // front end stops reading (clients see backpressure) and replies to
   // vanished peers are dropped. Default: 1000.
@@ -315,6 +363,8 @@ struct ServerCounters {
   uint64_t errors = 0;       // replied to with an error
   uint64_t in_flight = 0;    // received, not yet replied to
   uint64_t rejected_while_stopping = 0;
+  // Queries answered in a batch of two or more (ServerOptions::max_batch).
+  uint64_t batched_queries = 0;
 };
 
 // Number of StatusCode values (kOk .. kUnavailable), the size of the

@@ -20,6 +20,7 @@
 #include <vector>
 
 #include "robocse/model.h"
+#include "robocse/scan.h"
 #include "robocse/status.h"
 #include "robocse/triples.h"
 
@@ -77,9 +78,15 @@ class Snapshot {
   const Vocabulary& entities() const { return entities_; }
   const Vocabulary& relations() const { return relations_; }
   const Model& model() const { return model_; }
+  // The compact copy of the entity table that entity queries scan first
+  // (robocse/scan.h), built on the first call (thread-safe; later calls
+  // return the same table). A daemon builds it before it serves the
+  // snapshot, so no query waits for it.
+  const CompactTable& compact() const;
 
-  // Approximate resident size: the parameters plus the vocabularies' names
-  // and index overhead.
+  // Approximate resident size when served: the parameters, the
+  // vocabularies' names and index overhead, and the compact table (counted
+  // before it is built too).
   size_t MemoryBytes() const;
 
  private:
@@ -88,6 +95,9 @@ class Snapshot {
   Vocabulary entities_;
   Vocabulary relations_;
   Model model_;
+  // Built once by compact().
+  mutable std::once_flag compact_once_;
+  mutable CompactTable compact_;
 };
 
 // The snapshot file format version written. Version 1 files (no inverse

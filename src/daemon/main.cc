@@ -43,6 +43,8 @@ struct DaemonOptions {
   // The server (robocse/server.h) and its decoding bounds: their defaults.
   std::string bind = kServer.bind;
   uint32_t workers = kServer.workers;
+  uint32_t query_batch = kServer.max_batch;
+  uint32_t query_threads = kServer.query_threads;
   int hwm = kServer.send_hwm;
   size_t max_message_mb = kServer.max_message_bytes >> 20;
   size_t max_batch = kServer.limits.max_batch_triples;
@@ -398,6 +400,8 @@ int Run(const DaemonOptions& o) {
   ServerOptions opts;
   opts.bind = o.bind;
   opts.workers = o.workers;
+  opts.max_batch = o.query_batch;
+  opts.query_threads = o.query_threads;
   opts.send_hwm = o.hwm;
   opts.receive_hwm = o.hwm;
   opts.max_message_bytes = o.max_message_mb << 20;
@@ -496,6 +500,17 @@ int main(int argc, char** argv) {
                  "HOST:PORT of a Prometheus endpoint serving GET /metrics (schemas/metrics.md); off when empty")
       ->capture_default_str();
   app.add_option("--workers", o.workers, "Worker threads")->capture_default_str()->check(CLI::Range(1, 256));
+  app.add_option("--query-batch", o.query_batch,
+                 "Queries waiting for a worker are answered together, up to this many in one pass over the "
+                 "entity table (1: one at a time)")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 4096));
+  app.add_option("--query-threads", o.query_threads,
+                 "Workers that answer queries at once (0: one fewer than the cores, at least 1); queries arriving "
+                 "meanwhile form the "
+                 "next batch")
+      ->capture_default_str()
+      ->check(CLI::Range(0, 256));
   app.add_option("--hwm", o.hwm, "ZMQ_SNDHWM and ZMQ_RCVHWM of every socket, in messages")
       ->capture_default_str()
       ->check(CLI::NonNegativeNumber);

@@ -8,9 +8,11 @@
 #include <atomic>
 #include <chrono>
 #include <cmath>
+#include <cstring>
 #include <deque>
 #include <fstream>
 #include <set>
+#include <span>
 #include <thread>
 #include <vector>
 #include <msgpack.hpp>
@@ -134,14 +136,11 @@ double LatencyCounts::UpperBoundSeconds(int i) { return std::exp2((i + 1) / 4.0)
 
 bool IsAdminOp(protocol::Op op) { return op == protocol::Op::kRestore; }
 
-std::string HandleRequest(Handler& handler, const char* data, size_t size, const protocol::DecodeLimits& limits,
-                          std::optional<protocol::Op>* op, bool* failed, const Caller& caller) {
-  protocol::Request req;
-  Status s = protocol::DecodeRequest(data, size, limits, &req, op);
-  if (!s.ok()) {
-    *failed = true;
-    return protocol::EncodeError(req.id, s);
-  }
+namespace {
+
+// The reply to a decoded request: the admin check, then the handler, its
+// exceptions turned into error replies.
+std::string HandleDecoded(Handler& handler, const protocol::Request& req, bool* failed, const Caller& caller) {
   if (IsAdminOp(req.op()) && !caller.admin) {
     spdlog::warn("refused {} from key {}: not an admin key", protocol::OpName(req.op()), caller.key);
     *failed = true;
@@ -161,7 +160,48 @@ std::string HandleRequest(Handler& handler, const char* data, size_t size, const
   }
 }
 
+}  // namespace
+
+std::string HandleRequest(Handler& handler, const char* data, size_t size, const protocol::DecodeLimits& limits,
+                          std::optional<protocol::Op>* op, bool* failed, const Caller& caller) {
+  protocol::Request req;
+  Status s = protocol::DecodeRequest(data, size, limits, &req, op);
+  if (!s.ok()) {
+    *failed = true;
+    return protocol::EncodeError(req.id, s);
+  }
+  return HandleDecoded(handler, req, failed, caller);
+}
+
 // ---- Server ------------------------------------------------------------------
+
+namespace {
+
+// One request on its way through the server: the client's frames as the
+// front end received them, its caller, and (decoded by the front end when
+// small) the request; then its reply.
+struct Item {
+  std::vector<zmq::message_t> frames;  // [peer routing id, client frames...]
+  Caller caller;
+  // Set by the front end for requests of at most front_decode_bytes: the
+  // decode status, the request and its op.
+  bool decoded = false;
+  Status decode_status;
+  protocol::Request request;
+  std::optional<Op> op;
+  // The reply, once handled.
+  std::string reply;
+  bool failed = true;
+};
+
+// What the front end hands a worker (by pointer over the inproc socket) and
+// the worker hands back with the replies filled in.
+struct Batch {
+  std::vector<Item> items;
+  bool queries = false;  // a batch of queries (counted against query_threads)
+};
+
+}  // namespace
 
 struct Server::Impl : public Handler {
   // Constant after construction.
@@ -194,6 +234,7 @@ struct Server::Impl : public Handler {
   std::atomic<int64_t> drain_deadline_ns{0};
   std::atomic<uint64_t> in_flight{0};
   std::atomic<uint64_t> rejected{0};
+  std::atomic<uint64_t> batched_queries{0};
   std::array<OpCounters, protocol::kOpCount> ops;
   std::atomic<uint64_t> undecoded_requests{0};
   std::atomic<uint64_t> undecoded_errors{0};
@@ -204,11 +245,20 @@ struct Server::Impl : public Handler {
   void ZapLoop();
   void WorkerLoop(uint32_t index);
   void Reject(std::vector<zmq::message_t>& frames);
+  // Handles items (queries among them answered together by QueryBatch),
+  // filling in each reply and the per-op counters.
+  void Handle(std::span<Item> items);
+  // Sends an item's reply to its client on the front end.
+  void SendReply(Item& item);
 
   // Handler: forwards to `handler`, adding the server's own figures to stats.
   Result<protocol::PingReply> Ping(const protocol::PingRequest& r) override { return handler->Ping(r); }
   Result<protocol::ObserveReply> Observe(const protocol::ObserveRequest& r) override { return handler->Observe(r); }
   Result<protocol::QueryReply> Query(const protocol::QueryRequest& r) override { return handler->Query(r); }
+  std::vector<Result<protocol::QueryReply>> QueryBatch(std::span<const protocol::QueryRequest* const> r) override {
+    return handler->QueryBatch(r);
+  }
+  std::optional<uint64_t> Work(const protocol::Request& r) const override { return handler->Work(r); }
   Result<protocol::ScoreReply> Score(const protocol::ScoreRequest& r) override { return handler->Score(r); }
   Result<protocol::SnapshotsReply> Snapshots(const protocol::SnapshotsRequest& r) override {
     return handler->Snapshots(r);
@@ -292,11 +342,50 @@ void Server::Impl::Reject(std::vector<zmq::message_t>& frames) {
   rejected.fetch_add(1);
 }
 
+namespace {
+// Whether another message is ready to be read on `s`.
+bool PendingInput(zmq::socket_t& s) { return (s.get(zmq::sockopt::events) & ZMQ_POLLIN) != 0; }
+}  // namespace
+
 void Server::Impl::FrontLoop() {
-  // Identities of idle workers, oldest first. A request is handed only to
-  // an idle worker; while none is, requests stay queued in the front end.
+  // Identities of idle workers, oldest first. Requests wait in `queries`
+  // and `others` while no worker is idle; past max_waiting they stay queued
+  // in ZeroMQ instead (the front end stops reading), so a flood is bounded.
   std::deque<std::string> idle;
+  std::deque<Item> queries, others;
+  const size_t max_waiting = size_t{options.workers} * std::max<uint32_t>(options.max_batch, 1) * 2;
+  // At most query_threads workers scan at once: the queries that arrive
+  // meanwhile wait and form the next batch (a dynamic batcher with no
+  // timeout), instead of spreading over more threads than cores.
+  const size_t cores = std::thread::hardware_concurrency();
+  const size_t query_threads = options.query_threads > 0 ? options.query_threads : std::max<size_t>(1, cores - (cores > 1));
+  size_t scanning = 0;
   std::vector<zmq::message_t> frames;
+  // Hands waiting requests to idle workers: any other op alone, queries
+  // together, up to max_batch a batch.
+  auto dispatch = [&] {
+    while (!idle.empty() && (!others.empty() || (!queries.empty() && scanning < query_threads))) {
+      auto batch = std::make_unique<Batch>();
+      if (!others.empty()) {
+        batch->items.push_back(std::move(others.front()));
+        others.pop_front();
+      } else {
+        const size_t take = std::min<size_t>(queries.size(), std::max<uint32_t>(options.max_batch, 1));
+        for (size_t i = 0; i < take; ++i) {
+          batch->items.push_back(std::move(queries.front()));
+          queries.pop_front();
+        }
+        batch->queries = true;
+        ++scanning;
+      }
+      Batch* raw = batch.release();
+      std::array<zmq::message_t, 2> out;
+      out[0] = zmq::message_t(idle.front().data(), idle.front().size());
+      out[1] = zmq::message_t(&raw, sizeof(raw));
+      idle.pop_front();
+      (void)zmq::send_multipart(backend, out);
+    }
+  };
   try {
     while (true) {
       const bool is_stopping = stopping.load();
@@ -308,52 +397,170 @@ void Server::Impl::FrontLoop() {
         }
       }
       zmq::pollitem_t items[2] = {{backend.handle(), 0, ZMQ_POLLIN, 0}, {frontend.handle(), 0, ZMQ_POLLIN, 0}};
-      const size_t n = (!idle.empty() || is_stopping) ? 2 : 1;
+      const size_t n = (queries.size() + others.size() < max_waiting || is_stopping) ? 2 : 1;
       zmq::poll(items, n, std::chrono::milliseconds(is_stopping ? 10 : 100));
 
       if (items[0].revents & ZMQ_POLLIN) {
-        frames.clear();
-        if (!zmq::recv_multipart(backend, std::back_inserter(frames))) continue;
-        if (frames.empty()) continue;
-        idle.emplace_back(static_cast<const char*>(frames[0].data()), frames[0].size());
-        if (frames.size() > 2) {  // a reply; a 2-frame message is a worker saying it is ready
-          in_flight.fetch_sub(1);
-          std::vector<zmq::message_t> out;
-          out.reserve(frames.size() - 1);
-          for (size_t i = 1; i < frames.size(); ++i) out.push_back(std::move(frames[i]));
-          (void)zmq::send_multipart(frontend, out, zmq::send_flags::dontwait);
+        // Every message a worker has sent: "R" when it starts, then its
+        // batches back with their replies.
+        while (true) {
+          frames.clear();
+          if (!zmq::recv_multipart(backend, std::back_inserter(frames), zmq::recv_flags::dontwait)) break;
+          if (frames.size() != 2) continue;
+          idle.emplace_back(static_cast<const char*>(frames[0].data()), frames[0].size());
+          if (frames[1].size() == sizeof(Batch*)) {
+            Batch* raw = nullptr;
+            std::memcpy(&raw, frames[1].data(), sizeof(raw));
+            std::unique_ptr<Batch> batch(raw);
+            if (batch->queries) --scanning;
+            for (Item& item : batch->items) SendReply(item);
+            in_flight.fetch_sub(batch->items.size());
+          }
         }
       }
       if (n == 2 && (items[1].revents & ZMQ_POLLIN)) {
-        frames.clear();
-        if (!zmq::recv_multipart(frontend, std::back_inserter(frames))) continue;
-        if (frames.empty()) continue;
-        if (is_stopping) {
-          Reject(frames);
-          continue;
-        }
-        // The worker gets [worker, caller key, client frames...]; the key is
-        // the ZAP User-Id of the connection (empty without CURVE).
-        std::string user;
-        if (options.curve) {
-          try {
-            user = frames.back().gets("User-Id");
-          } catch (const zmq::error_t&) {
-            user.clear();
+        // What has arrived, a bounded number at a time so that replies keep
+        // flowing under a flood.
+        for (int taken = 0; taken < 256 && queries.size() + others.size() < max_waiting; ++taken) {
+          frames.clear();
+          if (!zmq::recv_multipart(frontend, std::back_inserter(frames), zmq::recv_flags::dontwait)) break;
+          if (frames.empty()) continue;
+          if (is_stopping) {
+            Reject(frames);
+            continue;
+          }
+          Item item;
+          // The caller's key is the ZAP User-Id of the connection (empty
+          // without CURVE).
+          if (options.curve) {
+            try {
+              item.caller.key = frames.back().gets("User-Id");
+            } catch (const zmq::error_t&) {
+              item.caller.key.clear();
+            }
+          }
+          item.caller.admin = !options.curve || admin_keys.count(item.caller.key) > 0;
+          item.frames = std::move(frames);
+          frames.clear();
+          size_t payload = 0;
+          (void)EnvelopeEnd(item.frames, &payload);
+          if (payload < item.frames.size() && item.frames[payload].size() <= options.front_decode_bytes) {
+            item.decoded = true;
+            item.decode_status = protocol::DecodeRequest(static_cast<const char*>(item.frames[payload].data()),
+                                                         item.frames[payload].size(), limits, &item.request,
+                                                         &item.op);
+            // Undecodable requests and those of little work are answered
+            // here (ServerOptions::inline_work, idle_inline_work).
+            const std::optional<uint64_t> work =
+                item.decode_status.ok() ? handler->Work(item.request) : std::optional<uint64_t>(0);
+            const bool alone = queries.empty() && others.empty() && idle.size() == options.workers &&
+                               !PendingInput(frontend);
+            if (work && (*work <= options.inline_work || (alone && *work <= options.idle_inline_work))) {
+              Handle(std::span<Item>(&item, 1));
+              SendReply(item);
+              continue;
+            }
+          }
+          in_flight.fetch_add(1);
+          if (item.decoded && item.request.op() == Op::kQuery) {
+            queries.push_back(std::move(item));
+          } else {
+            others.push_back(std::move(item));
           }
         }
-        std::vector<zmq::message_t> out;
-        out.reserve(frames.size() + 2);
-        out.emplace_back(idle.front().data(), idle.front().size());
-        idle.pop_front();
-        out.emplace_back(user.data(), user.size());
-        for (auto& f : frames) out.push_back(std::move(f));
-        in_flight.fetch_add(1);
-        (void)zmq::send_multipart(backend, out);
       }
+      dispatch();
     }
   } catch (const zmq::error_t& e) {
     spdlog::error("server front loop stopped: {}", e.what());
+  }
+}
+
+void Server::Impl::SendReply(Item& item) {
+  size_t payload = 0;
+  const size_t env_end = EnvelopeEnd(item.frames, &payload);
+  std::vector<zmq::message_t> out;
+  out.reserve(env_end + 1);
+  for (size_t i = 0; i < env_end; ++i) out.push_back(std::move(item.frames[i]));
+  out.emplace_back(item.reply.data(), item.reply.size());
+  (void)zmq::send_multipart(frontend, out, zmq::send_flags::dontwait);
+}
+
+void Server::Impl::Handle(std::span<Item> items) {
+  auto record = [this](Item& item, Clock::time_point t0) {
+    const double us = std::chrono::duration<double, std::micro>(Clock::now() - t0).count();
+    if (item.op) {
+      auto& c = ops[static_cast<int>(*item.op)];
+      c.requests.fetch_add(1, std::memory_order_relaxed);
+      if (item.failed) c.errors.fetch_add(1, std::memory_order_relaxed);
+      c.latency.Record(us);
+    } else {
+      undecoded_requests.fetch_add(1, std::memory_order_relaxed);
+      undecoded_errors.fetch_add(1, std::memory_order_relaxed);
+      undecoded_latency.Record(us);
+    }
+    // For metrics(): errors by code.
+    if (item.failed) {
+      CodeCounters& codes = item.op ? ops[static_cast<int>(*item.op)].errors_by_code : undecoded_errors_by_code;
+      codes[static_cast<int>(ErrorCodeOf(item.reply))].fetch_add(1, std::memory_order_relaxed);
+    }
+  };
+  std::vector<size_t> batched;
+  for (size_t i = 0; i < items.size(); ++i) {
+    Item& item = items[i];
+    const auto t0 = Clock::now();
+    size_t payload = 0;
+    const size_t env_end = EnvelopeEnd(item.frames, &payload);
+    if (payload >= item.frames.size()) {
+      item.op.reset();
+      item.failed = true;
+      item.reply = protocol::EncodeError(
+          {}, Status::InvalidArgument("a request is exactly one frame holding one msgpack map, after an "
+                                      "optional empty delimiter frame; got " +
+                                      std::to_string(item.frames.size() - env_end) + " frames"));
+    } else if (!item.decoded) {
+      item.reply = HandleRequest(*this, static_cast<const char*>(item.frames[payload].data()),
+                                 item.frames[payload].size(), limits, &item.op, &item.failed, item.caller);
+    } else if (!item.decode_status.ok()) {
+      item.failed = true;
+      item.reply = protocol::EncodeError(item.request.id, item.decode_status);
+    } else if (item.request.op() == Op::kQuery) {
+      batched.push_back(i);
+      continue;
+    } else {
+      item.reply = HandleDecoded(*this, item.request, &item.failed, item.caller);
+    }
+    record(item, t0);
+  }
+  if (batched.empty()) return;
+  if (batched.size() > 1) batched_queries.fetch_add(batched.size(), std::memory_order_relaxed);
+  const auto t0 = Clock::now();
+  std::vector<const protocol::QueryRequest*> requests;
+  requests.reserve(batched.size());
+  for (size_t i : batched) requests.push_back(&std::get<protocol::QueryRequest>(items[i].request.body));
+  std::vector<Result<protocol::QueryReply>> results;
+  Status thrown;
+  try {
+    results = QueryBatch(requests);
+  } catch (const std::bad_alloc&) {
+    thrown = Status::TooLarge("the request needs more memory than is available");
+  } catch (const std::exception& e) {
+    spdlog::error("query request failed with an exception: {}", e.what());
+    thrown = Status::Internal(std::string("unexpected exception: ") + e.what());
+  }
+  for (size_t j = 0; j < batched.size(); ++j) {
+    Item& item = items[batched[j]];
+    if (!thrown.ok() || j >= results.size()) {
+      item.failed = true;
+      item.reply = protocol::EncodeError(item.request.id, thrown.ok() ? Status::Internal("no reply") : thrown);
+    } else if (!results[j].ok()) {
+      item.failed = true;
+      item.reply = protocol::EncodeError(item.request.id, results[j].status());
+    } else {
+      item.failed = false;
+      item.reply = protocol::EncodeQueryReply(item.request.id, *results[j]);
+    }
+    record(item, t0);
   }
 }
 
@@ -412,54 +619,24 @@ void Server::Impl::WorkerLoop(uint32_t index) {
     SetCommon(sock, options);
     sock.connect(backend_endpoint);
     sock.send(zmq::str_buffer("R"), zmq::send_flags::none);
-    std::vector<zmq::message_t> frames;
+    zmq::message_t msg;
     while (!workers_stop.load()) {
       zmq::pollitem_t item{sock.handle(), 0, ZMQ_POLLIN, 0};
       zmq::poll(&item, 1, std::chrono::milliseconds(100));
       if (!(item.revents & ZMQ_POLLIN)) continue;
-      frames.clear();
-      if (!zmq::recv_multipart(sock, std::back_inserter(frames))) continue;
-      if (frames.size() < 2) continue;
-      const auto t0 = Clock::now();
-      Caller caller;
-      caller.key = frames[0].to_string();
-      caller.admin = !options.curve || admin_keys.count(caller.key) > 0;
-      frames.erase(frames.begin());
-      size_t payload = 0;
-      const size_t env_end = EnvelopeEnd(frames, &payload);
-      std::string reply;
-      bool failed = true;
-      std::optional<Op> op;
-      if (payload < frames.size()) {
-        reply = HandleRequest(*this, static_cast<const char*>(frames[payload].data()), frames[payload].size(),
-                              limits, &op, &failed, caller);
-      } else {
-        reply = protocol::EncodeError(
-            {}, Status::InvalidArgument("a request is exactly one frame holding one msgpack map, after an "
-                                        "optional empty delimiter frame; got " +
-                                        std::to_string(frames.size() - env_end) + " frames"));
-      }
-      const double us = std::chrono::duration<double, std::micro>(Clock::now() - t0).count();
-      if (op) {
-        auto& c = ops[static_cast<int>(*op)];
-        c.requests.fetch_add(1, std::memory_order_relaxed);
-        if (failed) c.errors.fetch_add(1, std::memory_order_relaxed);
-        c.latency.Record(us);
-      } else {
-        undecoded_requests.fetch_add(1, std::memory_order_relaxed);
-        undecoded_errors.fetch_add(1, std::memory_order_relaxed);
-      }
-      // For metrics(): errors by code, and the latency of undecoded requests.
-      if (failed) {
-        CodeCounters& codes = op ? ops[static_cast<int>(*op)].errors_by_code : undecoded_errors_by_code;
-        codes[static_cast<int>(ErrorCodeOf(reply))].fetch_add(1, std::memory_order_relaxed);
-      }
-      if (!op) undecoded_latency.Record(us);
-      std::vector<zmq::message_t> out;
-      out.reserve(env_end + 1);
-      for (size_t i = 0; i < env_end; ++i) out.push_back(std::move(frames[i]));
-      out.emplace_back(reply.data(), reply.size());
-      (void)zmq::send_multipart(sock, out);
+      if (!sock.recv(msg, zmq::recv_flags::dontwait)) continue;
+      if (msg.size() != sizeof(Batch*)) continue;
+      Batch* batch = nullptr;
+      std::memcpy(&batch, msg.data(), sizeof(batch));
+      Handle(batch->items);
+      (void)sock.send(zmq::message_t(&batch, sizeof(batch)), zmq::send_flags::none);
+    }
+    // Batches handed over after the front end stopped waiting for them.
+    while (sock.recv(msg, zmq::recv_flags::dontwait)) {
+      if (msg.size() != sizeof(Batch*)) continue;
+      Batch* batch = nullptr;
+      std::memcpy(&batch, msg.data(), sizeof(batch));
+      delete batch;
     }
   } catch (const zmq::error_t& e) {
     if (e.num() != ETERM) spdlog::error("server worker {} stopped: {}", index, e.what());
@@ -489,6 +666,7 @@ ServerCounters Server::counters() const {
   c.errors += impl_->undecoded_errors.load();
   c.in_flight = impl_->in_flight.load();
   c.rejected_while_stopping = impl_->rejected.load();
+  c.batched_queries = impl_->batched_queries.load();
   return c;
 }
 
@@ -524,6 +702,16 @@ void Server::Stop() {
   impl_->workers_stop.store(true);
   for (auto& w : impl_->workers) {
     if (w.joinable()) w.join();
+  }
+  // Batches the workers handed back after the front end stopped.
+  std::vector<zmq::message_t> frames;
+  while (zmq::recv_multipart(impl_->backend, std::back_inserter(frames), zmq::recv_flags::dontwait)) {
+    if (frames.size() == 2 && frames[1].size() == sizeof(Batch*)) {
+      Batch* batch = nullptr;
+      std::memcpy(&batch, frames[1].data(), sizeof(batch));
+      delete batch;
+    }
+    frames.clear();
   }
   impl_->frontend.set(zmq::sockopt::linger, impl_->options.linger_ms);
   impl_->frontend.close();

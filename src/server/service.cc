@@ -12,6 +12,7 @@
 #include <optional>
 
 #include "robocse/model.h"
+#include "robocse/scan.h"
 #include "robocse/server.h"
 #include "robocse/snapshot.h"
 #include "robocse/store.h"
@@ -295,90 +296,164 @@ Result<protocol::ObserveReply> Service::Observe(const protocol::ObserveRequest& 
   return r;
 }
 
+std::optional<uint64_t> Service::Work(const protocol::Request& request) const {
+  switch (request.op()) {
+    case protocol::Op::kPing: return 0;
+    case protocol::Op::kQuery: {
+      const auto& q = std::get<protocol::QueryRequest>(request.body);
+      std::shared_ptr<const Snapshot> latest = registry_->Latest();
+      if (!latest) return 0;  // answered not_ready
+      const uint64_t candidates =
+          q.missing == Slot::kRelation ? latest->relations().size() : latest->entities().size();
+      return candidates * latest->model().dim();
+    }
+    case protocol::Op::kScore: {
+      const auto& q = std::get<protocol::ScoreRequest>(request.body);
+      std::shared_ptr<const Snapshot> latest = registry_->Latest();
+      if (!latest) return 0;
+      return 2 * q.triples.size() * latest->model().dim();
+    }
+    default: return std::nullopt;
+  }
+}
+
 Result<protocol::QueryReply> Service::Query(const protocol::QueryRequest& q) {
-  ROBOCSE_ASSIGN_OR_RETURN(std::shared_ptr<const Snapshot> snap, Resolve(q.version));
-  const Model& model = snap->model();
-  const Vocabulary& entities = snap->entities();
-  const Vocabulary& relations = snap->relations();
-  // One scratch buffer per worker thread; it only grows.
-  thread_local std::vector<float> scores;
+  const protocol::QueryRequest* one[] = {&q};
+  return std::move(QueryBatch(one)[0]);
+}
 
-  // With exclude_known, a candidate is dropped when the completed triple is
-  // known to the store, which includes every acknowledged observe (the
-  // snapshot may be older). The store's ids are looked up by name, since a
-  // restored snapshot may number its vocabulary differently.
-  std::function<bool(uint32_t)> exclude;
-  std::optional<EntityId> sh, st;
-  std::optional<RelationId> sr;
-  if (q.exclude_known) {
-    if (q.h) sh = store_->FindEntity(*q.h);
-    if (q.r) sr = store_->FindRelation(*q.r);
-    if (q.t) st = store_->FindEntity(*q.t);
-  }
-
-  size_t n = 0;
-  switch (q.missing) {
-    case Slot::kTail: {
-      ROBOCSE_ASSIGN_OR_RETURN(uint32_t h, Lookup(*snap, *store_, *q.h, false, "query.h"));
-      ROBOCSE_ASSIGN_OR_RETURN(uint32_t r, Lookup(*snap, *store_, *q.r, true, "query.r"));
-      n = entities.size();
-      scores.resize(n);
-      model.ScoreTails(h, r, scores.data());
-      if (sh && sr) {
-        exclude = [&](uint32_t id) {
-          auto e = store_->FindEntity(entities.Name(id));
-          return e && store_->IsKnown(Triple{*sh, *sr, *e});
-        };
-      }
-      break;
+std::vector<Result<protocol::QueryReply>> Service::QueryBatch(
+    std::span<const protocol::QueryRequest* const> requests) {
+  // Each request is resolved and checked alone; the entity queries on the
+  // same snapshot are then answered together by one pass over its compact
+  // table (robocse/scan.h), each answer the one it gets alone.
+  struct Pending {
+    std::shared_ptr<const Snapshot> snap;
+    EntityQuery query;
+    // With exclude_known: the store's ids of the known slots.
+    std::optional<EntityId> sh, st;
+    std::optional<RelationId> sr;
+    EntityAnswer answer;
+  };
+  std::vector<std::optional<Result<protocol::QueryReply>>> out(requests.size());
+  std::vector<std::optional<Pending>> pending(requests.size());
+  auto reply_of = [](const Snapshot& snap, const protocol::QueryRequest& q, const std::vector<ScoredId>& top,
+                     double log_normalizer) {
+    protocol::QueryReply reply;
+    reply.version = snap.meta().version;
+    reply.missing = q.missing;
+    reply.results.reserve(top.size());
+    const Vocabulary& names = q.missing == Slot::kRelation ? snap.relations() : snap.entities();
+    // Probabilities among every candidate of the snapshot, known answers
+    // included (schemas/query.reply.json).
+    const Calibration& cal = snap.meta().calibration;
+    const float temperature = q.missing == Slot::kRelation ? cal.relation_temperature : cal.temperature;
+    for (const ScoredId& s : top) {
+      reply.results.push_back({names.Name(s.id), s.score, protocol::Confidence(s.score),
+                               SoftmaxProbability(s.score, temperature, log_normalizer)});
     }
-    case Slot::kHead: {
-      ROBOCSE_ASSIGN_OR_RETURN(uint32_t r, Lookup(*snap, *store_, *q.r, true, "query.r"));
-      ROBOCSE_ASSIGN_OR_RETURN(uint32_t t, Lookup(*snap, *store_, *q.t, false, "query.t"));
-      n = entities.size();
-      scores.resize(n);
-      model.ScoreHeads(r, t, scores.data());
-      if (sr && st) {
-        exclude = [&](uint32_t id) {
-          auto e = store_->FindEntity(entities.Name(id));
-          return e && store_->IsKnown(Triple{*e, *sr, *st});
-        };
+    return reply;
+  };
+  for (size_t i = 0; i < requests.size(); ++i) {
+    const protocol::QueryRequest& q = *requests[i];
+    auto prepared = [&]() -> Status {
+      ROBOCSE_ASSIGN_OR_RETURN(std::shared_ptr<const Snapshot> snap, Resolve(q.version));
+      const Model& model = snap->model();
+      // With exclude_known, a candidate is dropped when the completed triple
+      // is known to the store, which includes every acknowledged observe (the
+      // snapshot may be older). The store's ids are looked up by name, since
+      // a restored snapshot may number its vocabulary differently.
+      std::optional<EntityId> sh, st;
+      std::optional<RelationId> sr;
+      if (q.exclude_known) {
+        if (q.h) sh = store_->FindEntity(*q.h);
+        if (q.r) sr = store_->FindRelation(*q.r);
+        if (q.t) st = store_->FindEntity(*q.t);
       }
-      break;
-    }
-    case Slot::kRelation: {
-      ROBOCSE_ASSIGN_OR_RETURN(uint32_t h, Lookup(*snap, *store_, *q.h, false, "query.h"));
-      ROBOCSE_ASSIGN_OR_RETURN(uint32_t t, Lookup(*snap, *store_, *q.t, false, "query.t"));
-      n = relations.size();
-      scores.resize(n);
-      model.ScoreRelations(h, t, scores.data());
-      if (sh && st) {
-        exclude = [&](uint32_t id) {
-          auto r = store_->FindRelation(relations.Name(id));
-          return r && store_->IsKnown(Triple{*sh, *r, *st});
-        };
+      if (q.missing == Slot::kRelation) {
+        ROBOCSE_ASSIGN_OR_RETURN(uint32_t h, Lookup(*snap, *store_, *q.h, false, "query.h"));
+        ROBOCSE_ASSIGN_OR_RETURN(uint32_t t, Lookup(*snap, *store_, *q.t, false, "query.t"));
+        thread_local std::vector<float> scores;
+        const size_t n = snap->relations().size();
+        scores.resize(n);
+        model.ScoreRelations(h, t, scores.data());
+        std::function<bool(uint32_t)> exclude;
+        if (sh && st) {
+          exclude = [&](uint32_t id) {
+            auto r = store_->FindRelation(snap->relations().Name(id));
+            return r && store_->IsKnown(Triple{*sh, *r, *st});
+          };
+        }
+        std::vector<ScoredId> top = TopK(scores.data(), n, q.k, exclude);
+        const double lse =
+            top.empty() ? 0.0 : LogSumExp(scores.data(), n, snap->meta().calibration.relation_temperature);
+        out[i] = reply_of(*snap, q, top, lse);
+        return Status::OK();
       }
-      break;
+      Pending p;
+      p.query.head = q.missing == Slot::kHead;
+      if (p.query.head) {
+        ROBOCSE_ASSIGN_OR_RETURN(p.query.r, Lookup(*snap, *store_, *q.r, true, "query.r"));
+        ROBOCSE_ASSIGN_OR_RETURN(p.query.t, Lookup(*snap, *store_, *q.t, false, "query.t"));
+      } else {
+        ROBOCSE_ASSIGN_OR_RETURN(p.query.h, Lookup(*snap, *store_, *q.h, false, "query.h"));
+        ROBOCSE_ASSIGN_OR_RETURN(p.query.r, Lookup(*snap, *store_, *q.r, true, "query.r"));
+      }
+      p.query.k = q.k;
+      p.query.temperature = snap->meta().calibration.temperature;
+      p.sh = sh;
+      p.sr = sr;
+      p.st = st;
+      p.snap = std::move(snap);
+      pending[i] = std::move(p);
+      return Status::OK();
+    }();
+    if (!prepared.ok()) out[i] = prepared;
+  }
+  // The exclude functions point into `pending`, which no longer moves.
+  for (auto& slot : pending) {
+    if (!slot) continue;
+    Pending& p = *slot;
+    const Vocabulary& entities = p.snap->entities();
+    if (p.query.head && p.sr && p.st) {
+      p.query.exclude = [this, &p, &entities](uint32_t id) {
+        auto e = store_->FindEntity(entities.Name(id));
+        return e && store_->IsKnown(Triple{*e, *p.sr, *p.st});
+      };
+    } else if (!p.query.head && p.sh && p.sr) {
+      p.query.exclude = [this, &p, &entities](uint32_t id) {
+        auto e = store_->FindEntity(entities.Name(id));
+        return e && store_->IsKnown(Triple{*p.sh, *p.sr, *e});
+      };
     }
   }
-
-  std::vector<ScoredId> top = TopK(scores.data(), n, q.k, exclude);
-  protocol::QueryReply reply;
-  reply.version = snap->meta().version;
-  reply.missing = q.missing;
-  reply.results.reserve(top.size());
-  const Vocabulary& names = q.missing == Slot::kRelation ? relations : entities;
-  // Probabilities among every candidate of the snapshot, known answers
-  // included (schemas/query.reply.json).
-  const Calibration& cal = snap->meta().calibration;
-  const float temperature =
-      q.missing == Slot::kRelation ? cal.relation_temperature : cal.temperature;
-  const double log_normalizer = top.empty() ? 0.0 : LogSumExp(scores.data(), n, temperature);
-  for (const ScoredId& s : top) {
-    reply.results.push_back({names.Name(s.id), s.score, protocol::Confidence(s.score),
-                             SoftmaxProbability(s.score, temperature, log_normalizer)});
+  // Groups by snapshot, in request order.
+  std::vector<bool> done(requests.size(), false);
+  std::vector<EntityQuery> group;
+  std::vector<size_t> members;
+  std::vector<EntityAnswer> answers;
+  for (size_t i = 0; i < requests.size(); ++i) {
+    if (!pending[i] || done[i]) continue;
+    const Snapshot* snap = pending[i]->snap.get();
+    group.clear();
+    members.clear();
+    for (size_t j = i; j < requests.size(); ++j) {
+      if (pending[j] && !done[j] && pending[j]->snap.get() == snap) {
+        group.push_back(pending[j]->query);
+        members.push_back(j);
+        done[j] = true;
+      }
+    }
+    answers.assign(group.size(), EntityAnswer{});
+    AnswerEntityQueries(snap->model(), snap->compact(), group, answers, options_.scan);
+    for (size_t g = 0; g < members.size(); ++g) {
+      out[members[g]] = reply_of(*snap, *requests[members[g]], answers[g].top, answers[g].log_normalizer);
+    }
   }
-  return reply;
+  std::vector<Result<protocol::QueryReply>> results;
+  results.reserve(out.size());
+  for (auto& r : out) results.push_back(std::move(*r));
+  return results;
 }
 
 Result<protocol::ScoreReply> Service::Score(const protocol::ScoreRequest& req) {

@@ -273,7 +273,17 @@ size_t Snapshot::MemoryBytes() const {
   for (const auto* v : {&entities_, &relations_}) {
     for (const auto& n : v->names()) names += 2 * n.size() + 64;
   }
-  return sizeof(*this) + model_.ParameterBytes() + names;
+  // The compact table counts whether or not it is built yet: every served
+  // snapshot has one (SnapshotRegistry::Publish builds it).
+  const size_t compact = CompactTable::BytesFor(model_.num_entities(), model_.dim());
+  return sizeof(*this) + model_.ParameterBytes() + names + compact;
+}
+
+const CompactTable& Snapshot::compact() const {
+  std::call_once(compact_once_, [this] {
+    compact_ = CompactTable::Build(model_);
+  });
+  return compact_;
 }
 
 // ---- Encoding ----
@@ -540,6 +550,9 @@ void SnapshotRegistry::Publish(std::shared_ptr<const Snapshot> snapshot) {
     std::fprintf(stderr, "robocse: SnapshotRegistry::Publish(nullptr)\n");
     std::abort();
   }
+  // The compact table is built here, by the publishing thread, so that no
+  // query waits for it and the memory budget counts it.
+  (void)snapshot->compact();
   const size_t bytes = snapshot->MemoryBytes();
   const Clock::time_point now = Now();
   std::vector<std::shared_ptr<const Snapshot>> dropped;  // released outside the lock

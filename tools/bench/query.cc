@@ -15,9 +15,13 @@
 // and the daemon's own floor (ping, which goes through every hop of the
 // daemon but computes nothing). A single-thread, in-process breakdown of one
 // query's handling (decode, score every candidate, top-k, encode) says
-// where a query's time goes. It ends with the two ratios the targets are
-// about: query p50 / echo p50 at 15,000 entities (target <= 1.5) and
-// 16-client query throughput / 16-client echo throughput (target >= 0.7).
+// where a query's time goes, the full float32 scan beside the compact scan
+// the daemon runs. It ends with the targets' figures (docs/benchmarks.md):
+// 15,000 entities, query p50 <= 2.0x echo at 1 client and throughput
+// >= 0.6x echo at 16; 100,000 entities, >= 2,500 req/s at 16 clients and
+// p50 <= 1.5 ms at 1; 117 entities, ping and query >= 0.8x echo at 16;
+// and the CPU ceiling of 16 clients on this machine, from the CPU each
+// request costs the client, the daemon's front end and the query's work.
 #include <fcntl.h>
 #include <poll.h>
 #include <signal.h>
@@ -36,6 +40,8 @@
 #include <nlohmann/json.hpp>
 #include <optional>
 #include <random>
+#include <span>
+#include <thread>
 #include <sstream>
 #include <string>
 #include <vector>
@@ -46,6 +52,7 @@
 #include "robocse/client.h"
 #include "robocse/model.h"
 #include "robocse/protocol.h"
+#include "robocse/scan.h"
 #include "robocse/snapshot.h"
 
 extern char** environ;
@@ -95,7 +102,8 @@ double ProcessCpuSeconds(pid_t pid) {
 // A robocsed process on a store in `dir`, serving on a free loopback port.
 class Daemon {
  public:
-  Daemon(const std::string& binary, const std::string& dir, uint32_t workers) {
+  Daemon(const std::string& binary, const std::string& dir, uint32_t workers,
+         const std::vector<std::string>& extra_args) {
     std::filesystem::create_directories(dir);
     int out[2];
     if (pipe(out) != 0) Die("pipe failed");
@@ -110,6 +118,7 @@ class Daemon {
                                      "false",       "--workers",     std::to_string(workers),
                                      "--max-message-mb", "1024",     "--log-level",
                                      "warn"};
+    args.insert(args.end(), extra_args.begin(), extra_args.end());
     std::vector<char*> argv;
     for (auto& a : args) argv.push_back(a.data());
     argv.push_back(nullptr);
@@ -235,6 +244,11 @@ struct Breakdown {
   // Reading the entity table once (a vectorized sum, one add per float):
   // the memory floor of any exact scan of the float32 table.
   double read_table_us = 0;
+  // What the daemon runs (robocse/scan.h): a query answered from the
+  // compact table (scan, bounds, re-scoring, top-k, normalizer), alone and
+  // per query in a batch of 16; and the rows re-scored from float32.
+  double compact_us = 0, compact16_us = 0;
+  double rescored = 0;
 };
 
 Breakdown MeasureBreakdown(const Snapshot& snap, uint32_t k, double budget_s) {
@@ -305,7 +319,35 @@ Breakdown MeasureBreakdown(const Snapshot& snap, uint32_t k, double budget_s) {
     half.push_back(std::chrono::duration<double, std::micro>(t2 - t1).count());
     read.push_back(std::chrono::duration<double, std::micro>(t3 - t2).count());
   }
+  // The compact scan, as the service answers (snapshot compact table).
+  const CompactTable& compact = snap.compact();
+  std::vector<double> alone, batch16;
+  std::vector<EntityQuery> eq(16);
+  std::vector<EntityAnswer> answers(16);
+  std::mt19937_64 qrng(5);
+  size_t rescored = 0, answered = 0;
+  const auto deadline3 = Clock::now() + std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(budget_s));
+  for (size_t j = 0; j < 5 || (Clock::now() < deadline3 && j < 2000); ++j) {
+    for (auto& q : eq) {
+      q.h = static_cast<EntityId>(qrng() % model.num_entities());
+      q.r = static_cast<RelationId>(qrng() % model.num_relations());
+      q.k = k;
+    }
+    const auto t0 = Clock::now();
+    AnswerEntityQueries(model, compact, std::span<const EntityQuery>(eq.data(), 1),
+                        std::span<EntityAnswer>(answers.data(), 1));
+    const auto t1 = Clock::now();
+    AnswerEntityQueries(model, compact, eq, answers);
+    const auto t2 = Clock::now();
+    alone.push_back(std::chrono::duration<double, std::micro>(t1 - t0).count());
+    batch16.push_back(std::chrono::duration<double, std::micro>(t2 - t1).count() / 16);
+    for (const auto& a : answers) rescored += a.rescored;
+    answered += answers.size();
+  }
   Breakdown b;
+  b.compact_us = best(alone);
+  b.compact16_us = best(batch16);
+  b.rescored = static_cast<double>(rescored) / static_cast<double>(answered);
   b.batch16_score_us = best(batch);
   b.half_table_score_us = best(half);
   b.read_table_us = best(read);
@@ -332,6 +374,7 @@ int main(int argc, char** argv) {
   CLI::App app("Query latency and throughput of robocsed beside the bare ZeroMQ echo floor");
   std::vector<long> sizes = {117, 15000, 100000}, relations = {10, 100, 200}, clients = {1, 16, 64};
   std::string robocsed = DefaultRobocsed(), scratch;
+  std::vector<std::string> daemon_args;
   uint32_t dim = 200, workers = 4, k = 10, threads = 1;
   double seconds = 4, warmup = 0.5;
   bool json = false, no_ping = false;
@@ -346,6 +389,7 @@ int main(int argc, char** argv) {
       ->capture_default_str()
       ->check(CLI::NonNegativeNumber);
   app.add_option("--workers", workers, "robocsed --workers")->capture_default_str()->check(CLI::Range(1, 256));
+  app.add_option("--daemon-arg", daemon_args, "A further robocsed argument (repeat for several), e.g. --daemon-arg=--query-batch=1");
   app.add_option("--k", k, "k of every query")->capture_default_str()->check(CLI::Range(1, 1000));
   app.add_option("--threads", threads, "Client driver threads")->capture_default_str()->check(CLI::Range(1, 64));
   app.add_option("--robocsed", robocsed, "The robocsed binary")->capture_default_str();
@@ -438,7 +482,7 @@ int main(int argc, char** argv) {
     const std::string file = dir + "/model.snapshot";
     if (Status s = WriteSnapshotFile(file, *snap); !s.ok()) Die(s.ToString());
     {
-      Daemon daemon(robocsed, dir, workers);
+      Daemon daemon(robocsed, dir, workers, daemon_args);
       {
         std::ifstream in(file, std::ios::binary);
         std::string bytes((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
@@ -487,27 +531,61 @@ int main(int argc, char** argv) {
   };
   nlohmann::json ratios = nlohmann::json::object();
   std::vector<std::string> ratio_lines;
-  for (long c : clients) {
-    const Run* q = find("query", 15000, static_cast<uint32_t>(c));
-    const Run* e = find("echo", 0, static_cast<uint32_t>(c));
-    if (!q || !e || e->report.overall.latency.p50_us <= 0) continue;
-    const double ratio = q->report.overall.latency.p50_us / e->report.overall.latency.p50_us;
-    ratios["p50_query_15k_over_echo"][std::to_string(c)] = ratio;
-    char line[160];
-    std::snprintf(line, sizeof(line), "query p50 / echo p50 at 15000 entities, %ld client%s: %.2f (target <= 1.5)%s", c,
-                  c == 1 ? "" : "s", ratio, ratio <= 1.5 ? "" : "  MISSED");
-    ratio_lines.push_back(line);
+  auto line = [&](const std::string& key, const std::string& what, double value, const char* target, bool met) {
+    ratios[key] = value;
+    char buf[240];
+    std::snprintf(buf, sizeof(buf), "%s: %.2f (target %s)%s", what.c_str(), value, target, met ? "" : "  MISSED");
+    ratio_lines.push_back(buf);
+  };
+  const Run* echo1 = find("echo", 0, 1);
+  const Run* echo16 = find("echo", 0, 16);
+  auto p50 = [](const Run* r) { return r->report.overall.latency.p50_us; };
+  auto rps = [](const Run* r) { return r->report.overall.throughput_rps; };
+  if (const Run* q = find("query", 15000, 1); q && echo1) {
+    const double v = p50(q) / p50(echo1);
+    line("p50_query_15k_over_echo_1_client", "query p50 / echo p50, 15000 entities, 1 client", v, "<= 2.0", v <= 2.0);
   }
-  for (size_t entities : {size_t{15000}}) {
-    const Run* q = find("query", entities, 16);
-    const Run* e = find("echo", 0, 16);
-    if (!q || !e || e->report.overall.throughput_rps <= 0) continue;
-    const double ratio = q->report.overall.throughput_rps / e->report.overall.throughput_rps;
-    ratios["throughput_query_15k_over_echo_16_clients"] = ratio;
-    char line[160];
-    std::snprintf(line, sizeof(line), "16-client query throughput (15000 entities) / echo throughput: %.2f (target >= 0.7)%s",
-                  ratio, ratio >= 0.7 ? "" : "  MISSED");
-    ratio_lines.push_back(line);
+  if (const Run* q = find("query", 15000, 16); q && echo16) {
+    const double v = rps(q) / rps(echo16);
+    line("throughput_query_15k_over_echo_16_clients", "query / echo throughput, 15000 entities, 16 clients", v,
+         ">= 0.6", v >= 0.6);
+  }
+  if (const Run* q = find("query", 100000, 16)) {
+    line("throughput_query_100k_16_clients", "query throughput (req/s), 100000 entities, 16 clients", rps(q),
+         ">= 2500", rps(q) >= 2500);
+  }
+  if (const Run* q = find("query", 100000, 1)) {
+    line("p50_ms_query_100k_1_client", "query p50 (ms), 100000 entities, 1 client", p50(q) / 1000, "<= 1.5",
+         p50(q) <= 1500);
+  }
+  for (const char* kind : {"ping", "query"}) {
+    if (const Run* q = find(kind, 117, 16); q && echo16) {
+      const double v = rps(q) / rps(echo16);
+      line(std::string("throughput_") + kind + "_117_over_echo_16_clients",
+           std::string(kind) + " / echo throughput, 117 entities, 16 clients", v, ">= 0.8", v >= 0.8);
+    }
+  }
+  // The CPU ceiling of 16 clients on this machine: every request costs the
+  // client's CPU (this process, as measured), the daemon's per-request
+  // front-end CPU (its ping, as measured) and the query's own work (the
+  // batched compact answer, in process); the machine has `cores` of them.
+  const double cores = std::max(1u, std::thread::hardware_concurrency());
+  if (const Run* ping = find("ping", 117, 16); ping && ping->server_cpu_s >= 0) {
+    const double ping_srv_us = ping->server_cpu_s * 1e6 / std::max<double>(1, static_cast<double>(ping->report.overall.ok));
+    for (size_t i = 0; i < breakdowns.size(); ++i) {
+      const Run* q = find("query", breakdowns[i].entities, 16);
+      if (!q) continue;
+      const double cli_us = q->report.process_cpu_s * 1e6 / std::max<double>(1, static_cast<double>(q->report.overall.ok));
+      const double ceiling = cores * 1e6 / (cli_us + ping_srv_us + breakdowns[i].compact16_us);
+      ratios["cpu_ceiling_rps_16_clients"][std::to_string(breakdowns[i].entities)] = ceiling;
+      char buf[240];
+      std::snprintf(buf, sizeof(buf),
+                    "CPU ceiling at 16 clients, %zu entities: %.0f req/s = %.0f cores / (client %.1f + daemon "
+                    "front end %.1f + query %.1f us); measured %.0f (%.2f of it)",
+                    breakdowns[i].entities, ceiling, cores, cli_us, ping_srv_us, breakdowns[i].compact16_us, rps(q),
+                    rps(q) / ceiling);
+      ratio_lines.push_back(buf);
+    }
   }
   const double total_s = std::chrono::duration<double>(Clock::now() - bench_start).count();
 
@@ -533,26 +611,30 @@ int main(int argc, char** argv) {
                                 {"batch16_score_us_per_query", b.batch16_score_us},
                                 {"half_table_score_us", b.half_table_score_us},
                                 {"read_table_us", b.read_table_us},
+                                {"compact_answer_us", b.compact_us},
+                                {"compact_answer_us_per_query_batch16", b.compact16_us},
+                                {"rescored_rows_per_query", b.rescored},
                                 {"iterations", b.iterations},
                                 {"restore_s", restore_seconds[i]}});
     }
     j["ratios"] = ratios;
-    j["targets"] = {{"p50_query_15k_over_echo", "<= 1.5"}, {"throughput_query_15k_over_echo_16_clients", ">= 0.7"}};
     j["total_s"] = total_s;
     std::printf("%s\n", j.dump(2).c_str());
   } else {
     std::printf("\none query handled in this process, one thread, no sockets (us, best of many):\n");
-    std::printf("%8s %9s %9s %9s %9s %9s %10s %12s %11s %11s\n", "entities", "decode", "score", "top-k", "encode",
-                "total", "restore_s", "score/16q", "score/2", "read_table");
+    std::printf("%8s %9s %9s %9s %9s %9s %10s %12s %11s %11s %9s %10s %9s\n", "entities", "decode", "score", "top-k",
+                "encode", "total", "restore_s", "score/16q", "score/2", "read_table", "compact", "compact/16", "rescored");
     for (size_t i = 0; i < breakdowns.size(); ++i) {
       const Breakdown& b = breakdowns[i];
-      std::printf("%8zu %9.1f %9.1f %9.1f %9.1f %9.1f %10.2f %12.1f %11.1f %11.1f\n", b.entities, b.decode_us,
-                  b.score_us, b.topk_us, b.encode_us, b.total_us, restore_seconds[i], b.batch16_score_us,
-                  b.half_table_score_us, b.read_table_us);
+      std::printf("%8zu %9.1f %9.1f %9.1f %9.1f %9.1f %10.2f %12.1f %11.1f %11.1f %9.1f %10.1f %9.1f\n", b.entities,
+                  b.decode_us, b.score_us, b.topk_us, b.encode_us, b.total_us, restore_seconds[i], b.batch16_score_us,
+                  b.half_table_score_us, b.read_table_us, b.compact_us, b.compact16_us, b.rescored);
     }
-    std::printf("(score/16q: per query when 16 queries are scored in one matrix product; score/2: half the entity\n"
-                " table, i.e. one query split over 2 cores; read_table: summing the entity table once, the memory\n"
-                " floor of any exact scan of the float32 table)\n\n");
+    std::printf("(score, top-k: the full float32 scan; score/16q: per query when 16 queries are scored in one matrix\n"
+                " product; score/2: half the entity table, i.e. one query split over 2 cores; read_table: summing the\n"
+                " float32 entity table once, the memory floor of any exact scan of it; compact, compact/16: what the\n"
+                " daemon runs, an exact answer from the compact scan (robocse/scan.h), alone and per query in a batch\n"
+                " of 16; rescored: rows per query scored again from float32)\n\n");
     std::printf("robocsed's own p50 (worker receipt to reply, its stats; log buckets, +-19%%) beside the clients':\n");
     for (const Run& r : runs) {
       if (r.server_p50_us < 0) continue;

@@ -1,0 +1,137 @@
+// Exact answers to entity queries from a compact scan of the entity table.
+//
+// A CompactTable is an int8 copy of a model's entity table: each row v_e is
+// stored as codes c_e in [-127, 127] with one scale s_e (v_e ~ s_e c_e),
+// beside two error terms, ||v_e - s_e c_e|| and ||v_e||. A query vector q is
+// quantized the same way (q ~ s_q c_q). The compact score s_q s_e <c_q, c_e>
+// is then within
+//   err_e = ||s_q c_q|| ||v_e - s_e c_e|| + ||q - s_q c_q|| ||v_e||
+//           + (float rounding of both scores, bounded through ||v_e||)
+// of the served float32 score <q, v_e> (Cauchy-Schwarz on the two
+// quantization residuals). The bound is each row's own, so a table built
+// for a snapshot holds for every row of it, and rows of a newer snapshot get
+// their terms when its table is built.
+//
+// AnswerEntityQueries ranks with it exactly: with tau the k-th best lower
+// bound (compact - err) among the rows `exclude` keeps, no row whose upper
+// bound (compact + err) is below tau can be in the top k (k kept rows beat
+// it strictly), so only the rows at or above tau are re-scored from float32
+// by the same code as Model::ScoreTails / ScoreHeads, and the top k among
+// them is the top k of the full scan: the same ids, order and scores, bit for
+// bit, ties broken by the smaller id as TopK does.
+//
+// Thread-safety: a CompactTable is immutable after Build; concurrent const use
+// is safe.
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <functional>
+#include <memory>
+#include <span>
+#include <vector>
+
+#include "robocse/model.h"
+
+namespace robocse {
+
+class CompactTable {
+ public:
+  CompactTable() = default;
+  // Quantizes the n x dim row-major table `rows`. A row holding a non-finite
+  // value (or values so large that its norm overflows) gets an infinite error
+  // term, so it is always re-scored.
+  static CompactTable Build(const float* rows, size_t n, uint32_t dim);
+  // The compact copy of a model's entity table.
+  static CompactTable Build(const Model& model) {
+    return Build(model.entity_table(), model.num_entities(), model.dim());
+  }
+
+  size_t rows() const { return rows_; }
+  uint32_t dim() const { return dim_; }
+  // Codes per row, dim rounded up to a multiple of 32 (zero padded).
+  uint32_t stride() const { return stride_; }
+  // Resident bytes: the codes and the per-row terms.
+  size_t MemoryBytes() const { return BytesFor(rows_, dim_); }
+  // What Build(rows, n, dim) takes.
+  static size_t BytesFor(size_t n, uint32_t dim);
+
+  // Per-row terms (exposed for the scan and for tests).
+  struct Row {
+    float scale = 0;      // s_e
+    int32_t code_sum = 0; // sum of c_e (the scan's unsigned offset is taken off with it)
+    float residual = 0;   // ||v_e - s_e c_e||, rounded up; +inf for a non-finite row
+    float norm = 0;       // ||v_e||, rounded up; +inf for a non-finite row
+  };
+  const int8_t* codes(size_t row) const { return codes_.get() + row * stride_; }
+  Row row(size_t i) const { return Row{scales_[i], code_sums_[i], residuals_[i], norms_[i]}; }
+  // The terms of every row, one array each (the scan reads them 8 rows at
+  // a time).
+  const float* scales() const { return scales_.data(); }
+  const int32_t* code_sums() const { return code_sums_.data(); }
+  const float* residuals() const { return residuals_.data(); }
+  const float* norms() const { return norms_.data(); }
+
+ private:
+  struct Free {
+    void operator()(int8_t* p) const;
+  };
+  size_t rows_ = 0;
+  uint32_t dim_ = 0;
+  uint32_t stride_ = 0;
+  std::unique_ptr<int8_t[], Free> codes_;  // rows_ x stride_, 64-byte aligned
+  // rows_ + 8 entries each (the padding rows' terms are zero).
+  std::vector<float> scales_;
+  std::vector<int32_t> code_sums_;
+  std::vector<float> residuals_;
+  std::vector<float> norms_;
+};
+
+// A completion query over every entity: (h, r, ?) or (?, r, t).
+struct EntityQuery {
+  // true: (?, r, t), answered as Model::ScoreHeads scores; false: (h, r, ?),
+  // as Model::ScoreTails.
+  bool head = false;
+  EntityId h = 0;  // the known head of a tail query
+  RelationId r = 0;
+  EntityId t = 0;  // the known tail of a head query
+  size_t k = 10;
+  // Rows to leave out of the top k, as TopK's `exclude` (empty: none). It
+  // may be called from the calling thread only.
+  std::function<bool(uint32_t)> exclude;
+  // The softmax temperature of log_normalizer. REQUIRES: > 0.
+  float temperature = 1.0f;
+};
+
+struct EntityAnswer {
+  // TopK(scores, n, k, exclude) of the full float32 scores, bit for bit.
+  std::vector<ScoredId> top;
+  // log sum_e exp(score_e / temperature) over every entity, excluded ones
+  // included: the exact scores of the re-scored rows and the compact scores
+  // of the others (within err_e of theirs, so within max err_e / temperature
+  // of the full scan's figure); the exact figure when the whole table was
+  // scored.
+  double log_normalizer = 0;
+  // Rows scored from float32 (all of them when the compact scan was not used).
+  size_t rescored = 0;
+  // Whether the compact scan was used.
+  bool compact = false;
+};
+
+struct ScanOptions {
+  // Tables with fewer rows are scored whole from float32 (the compact scan
+  // gains nothing there). Default: 2048.
+  size_t min_compact_rows = 2048;
+  // Queries with k above rows / this are scored whole. Default: 16.
+  size_t max_k_fraction = 16;
+};
+
+// Answers `queries` against `model` (out: one answer per query, same order),
+// scanning `table` once for all of them in blocks of rows. `table` must be
+// CompactTable::Build(model) (or have no rows: then every query is scored
+// whole). Each answer equals the one the query gets alone. REQUIRES: ids in
+// range, out.size() == queries.size().
+void AnswerEntityQueries(const Model& model, const CompactTable& table, std::span<const EntityQuery> queries,
+                         std::span<EntityAnswer> out, const ScanOptions& options = {});
+
+}  // namespace robocse

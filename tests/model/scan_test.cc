@@ -1,0 +1,241 @@
+#include "robocse/scan.h"
+
+#include <catch2/catch.hpp>
+#include <cmath>
+#include <cstdio>
+#include <cstring>
+#include <limits>
+#include <random>
+#include <vector>
+
+#include "robocse/model.h"
+
+using namespace robocse;
+
+namespace {
+
+Model MakeModel(ModelKind kind, uint32_t dim, size_t ne, size_t nr, bool reciprocal, uint64_t seed) {
+  ModelOptions o;
+  o.kind = kind;
+  o.dim = dim;
+  o.init_scale = 0.5f;
+  o.reciprocal = reciprocal;
+  auto m = Model::Create(o, ne, nr, seed);
+  REQUIRE(m.ok());
+  return std::move(m).value();
+}
+
+// Copies rows so that ties occur: every `every`-th row repeats an earlier
+// one, and the first row is repeated `copies_of_first` times from the end.
+void Duplicate(Model* m, size_t every, size_t copies_of_first, std::mt19937_64* rng) {
+  const size_t n = m->num_entities();
+  const uint32_t d = m->dim();
+  for (size_t e = every; e < n; e += every) {
+    const size_t from = (*rng)() % e;
+    std::memcpy(m->entity(static_cast<EntityId>(e)), m->entity(static_cast<EntityId>(from)), d * sizeof(float));
+  }
+  for (size_t i = 0; i < copies_of_first && i + 1 < n; ++i) {
+    std::memcpy(m->entity(static_cast<EntityId>(n - 1 - i)), m->entity(0), d * sizeof(float));
+  }
+}
+
+// The full float32 scan, as the service computed it before the compact scan.
+std::vector<ScoredId> FullTop(const Model& m, const EntityQuery& q, double* lse) {
+  std::vector<float> s(m.num_entities());
+  if (q.head) {
+    m.ScoreHeads(q.r, q.t, s.data());
+  } else {
+    m.ScoreTails(q.h, q.r, s.data());
+  }
+  auto top = TopK(s.data(), s.size(), q.k, q.exclude);
+  *lse = LogSumExp(s.data(), s.size(), q.temperature);
+  return top;
+}
+
+bool SameBits(const std::vector<ScoredId>& a, const std::vector<ScoredId>& b) {
+  if (a.size() != b.size()) return false;
+  for (size_t i = 0; i < a.size(); ++i) {
+    if (a[i].id != b[i].id) return false;
+    if (std::memcmp(&a[i].score, &b[i].score, sizeof(float)) != 0) return false;
+  }
+  return true;
+}
+
+std::string Show(const std::vector<ScoredId>& v) {
+  std::string s;
+  for (const auto& x : v) { char b[64]; std::snprintf(b, sizeof b, "%u:%a ", x.id, x.score); s += b; }
+  return s;
+}
+
+ScanOptions AlwaysCompact() {
+  ScanOptions o;
+  o.min_compact_rows = 8;
+  o.max_k_fraction = 1;
+  return o;
+}
+
+}  // namespace
+
+TEST_CASE("the compact scan's top k equals the full float32 scan's on random models with ties", "[scan]") {
+  std::mt19937_64 rng(7);
+  const ModelKind kinds[] = {ModelKind::kAnalogy, ModelKind::kDistMult, ModelKind::kComplEx};
+  size_t checked = 0, compact_used = 0, rescored = 0, rows = 0;
+  for (const ModelKind kind : kinds) {
+    for (const bool reciprocal : {false, true}) {
+      for (const uint32_t dim : {2u, 8u, 34u, 200u}) {
+        for (const size_t n : {40ul, 700ul, 3000ul}) {
+          Model m = MakeModel(kind, dim, n, 5, reciprocal, rng());
+          Duplicate(&m, 5, n / 10, &rng);
+          const CompactTable table = CompactTable::Build(m);
+          REQUIRE(table.rows() == n);
+          std::vector<EntityQuery> queries;
+          for (int i = 0; i < 12; ++i) {
+            EntityQuery q;
+            q.head = i % 2 == 1;
+            q.h = static_cast<EntityId>(rng() % n);
+            q.t = static_cast<EntityId>(rng() % n);
+            q.r = static_cast<RelationId>(rng() % 5);
+            const size_t ks[] = {1, 3, 10, 40};
+            q.k = ks[i % 4];
+            q.temperature = i % 3 == 0 ? 0.5f : 1.0f;
+            if (i % 3 == 2) {
+              const uint64_t salt = rng();
+              q.exclude = [salt](uint32_t id) { return (id * 2654435761u + salt) % 3 == 0; };
+            }
+            queries.push_back(q);
+          }
+          // Tie-heavy queries: the head is the row copied n / 10 times.
+          EntityQuery tie;
+          tie.h = 0;
+          tie.r = 1;
+          tie.k = 10;
+          queries.push_back(tie);
+          std::vector<EntityAnswer> answers(queries.size());
+          AnswerEntityQueries(m, table, queries, answers, AlwaysCompact());
+          for (size_t i = 0; i < queries.size(); ++i) {
+            double lse = 0;
+            const auto full = FullTop(m, queries[i], &lse);
+            INFO("kind " << static_cast<int>(kind) << " reciprocal " << reciprocal << " dim " << dim << " n " << n
+                         << " query " << i << " head " << queries[i].head << " k " << queries[i].k);
+            INFO("compact " << Show(answers[i].top) << " full " << Show(full) << " rescored " << answers[i].rescored);
+            REQUIRE(SameBits(answers[i].top, full));
+            // The normalizer mixes exact and compact scores: close, not equal.
+            REQUIRE(std::fabs(answers[i].log_normalizer - lse) <= 0.05 * std::max(1.0, std::fabs(lse)));
+            ++checked;
+            compact_used += answers[i].compact;
+            rescored += answers[i].rescored;
+            rows += n;
+          }
+        }
+      }
+    }
+  }
+  CHECK(compact_used == checked);
+  // The point of the scan: most rows are never scored from float32.
+  CHECK(static_cast<double>(rescored) < 0.25 * static_cast<double>(rows));
+}
+
+TEST_CASE("a batched answer equals the same query answered alone, bit for bit", "[scan]") {
+  std::mt19937_64 rng(11);
+  Model m = MakeModel(ModelKind::kAnalogy, 64, 2500, 4, true, 3);
+  Duplicate(&m, 7, 30, &rng);
+  const CompactTable table = CompactTable::Build(m);
+  std::vector<EntityQuery> queries;
+  for (int i = 0; i < 17; ++i) {
+    EntityQuery q;
+    q.head = i % 3 == 0;
+    q.h = static_cast<EntityId>(rng() % 2500);
+    q.t = static_cast<EntityId>(rng() % 2500);
+    q.r = static_cast<RelationId>(rng() % 4);
+    q.k = 1 + i % 12;
+    if (i % 4 == 1) q.exclude = [](uint32_t id) { return id % 2 == 0; };
+    queries.push_back(q);
+  }
+  std::vector<EntityAnswer> batch(queries.size());
+  AnswerEntityQueries(m, table, queries, batch);
+  for (size_t i = 0; i < queries.size(); ++i) {
+    std::vector<EntityAnswer> alone(1);
+    AnswerEntityQueries(m, table, std::span<const EntityQuery>(&queries[i], 1), alone);
+    INFO("query " << i << " batch " << Show(batch[i].top) << " alone " << Show(alone[0].top));
+    CHECK(batch[i].compact);
+    REQUIRE(SameBits(batch[i].top, alone[0].top));
+    REQUIRE(std::memcmp(&batch[i].log_normalizer, &alone[0].log_normalizer, sizeof(double)) == 0);
+    REQUIRE(batch[i].rescored == alone[0].rescored);
+  }
+}
+
+TEST_CASE("rows with non-finite values are always re-scored, so they rank as in the full scan", "[scan]") {
+  Model m = MakeModel(ModelKind::kAnalogy, 16, 600, 2, false, 5);
+  const float inf = std::numeric_limits<float>::infinity();
+  m.entity(3)[0] = std::numeric_limits<float>::quiet_NaN();
+  m.entity(9)[4] = inf;
+  m.entity(10)[5] = -inf;
+  const CompactTable table = CompactTable::Build(m);
+  CHECK(std::isinf(table.row(3).residual));
+  CHECK(std::isinf(table.row(9).norm));
+  CHECK(std::isfinite(table.row(4).residual));
+  for (const bool head : {false, true}) {
+    for (const EntityId known : {EntityId{1}, EntityId{9}}) {
+      EntityQuery q;
+      q.head = head;
+      q.h = known;
+      q.t = known;
+      q.r = 1;
+      q.k = 20;
+      std::vector<EntityAnswer> a(1);
+      AnswerEntityQueries(m, table, std::span<const EntityQuery>(&q, 1), a, AlwaysCompact());
+      double lse = 0;
+      const auto full = FullTop(m, q, &lse);
+      INFO("head " << head << " known " << known);
+      REQUIRE(SameBits(a[0].top, full));
+    }
+  }
+}
+
+TEST_CASE("a query of a zero vector ties every row and keeps the smallest ids", "[scan]") {
+  Model m = MakeModel(ModelKind::kDistMult, 32, 900, 2, false, 9);
+  std::fill(m.entity(0), m.entity(0) + 32, 0.0f);
+  const CompactTable table = CompactTable::Build(m);
+  EntityQuery q;
+  q.h = 0;
+  q.r = 0;
+  q.k = 5;
+  q.exclude = [](uint32_t id) { return id == 1 || id == 3; };
+  std::vector<EntityAnswer> a(1);
+  AnswerEntityQueries(m, table, std::span<const EntityQuery>(&q, 1), a, AlwaysCompact());
+  REQUIRE(a[0].top.size() == 5);
+  const uint32_t want[] = {0, 2, 4, 5, 6};
+  for (size_t i = 0; i < 5; ++i) {
+    CHECK(a[0].top[i].id == want[i]);
+    CHECK(a[0].top[i].score == 0.0f);
+  }
+}
+
+TEST_CASE("small tables and large k are scored whole; the compact table costs about a quarter of the floats",
+          "[scan]") {
+  Model m = MakeModel(ModelKind::kAnalogy, 200, 3000, 3, false, 1);
+  const CompactTable table = CompactTable::Build(m);
+  // 224 code bytes (200 rounded up to 32) and 16 bytes of terms per row.
+  CHECK(table.stride() == 224);
+  CHECK(table.MemoryBytes() == (3000 + 8) * (224 + 16));
+  EntityQuery q;
+  q.h = 4;
+  q.r = 2;
+  q.k = 10;
+  std::vector<EntityAnswer> a(1);
+  AnswerEntityQueries(m, table, std::span<const EntityQuery>(&q, 1), a);  // defaults: compact at 3000 rows
+  CHECK(a[0].compact);
+  CHECK(a[0].rescored < 300);
+  q.k = 1000;  // above rows / 16
+  AnswerEntityQueries(m, table, std::span<const EntityQuery>(&q, 1), a);
+  CHECK_FALSE(a[0].compact);
+  CHECK(a[0].rescored == 3000);
+  double lse = 0;
+  CHECK(SameBits(a[0].top, FullTop(m, q, &lse)));
+  CHECK(a[0].log_normalizer == lse);
+  // A table that is not the model's (a different row count) is never used.
+  const CompactTable other = CompactTable::Build(m.entity_table(), 2999, 200);
+  q.k = 10;
+  AnswerEntityQueries(m, other, std::span<const EntityQuery>(&q, 1), a);
+  CHECK_FALSE(a[0].compact);
+}
