@@ -1,8 +1,9 @@
 // Exact answers to entity queries from a compact scan of the entity table.
 //
-// A CompactTable is an int8 copy of a model's entity table: each row v_e is
-// stored as codes c_e in [-127, 127] with one scale s_e (v_e ~ s_e c_e),
-// beside two error terms, ||v_e - s_e c_e|| and ||v_e||. A query vector q is
+// A CompactTable is an 8-bit copy of a model's entity table: each row v_e
+// is stored as codes c_e in [-127, 127] (kept offset by +128, as bytes) with
+// one scale s_e (v_e ~ s_e c_e), beside two error terms, ||v_e - s_e c_e||
+// and ||v_e||: dim + 12 bytes a row (dim rounded up to 8), against 4 dim. A query vector q is
 // quantized the same way (q ~ s_q c_q). The compact score s_q s_e <c_q, c_e>
 // is then within
 //   err_e = ||s_q c_q|| ||v_e - s_e c_e|| + ||q - s_q c_q|| ||v_e||
@@ -49,7 +50,7 @@ class CompactTable {
 
   size_t rows() const { return rows_; }
   uint32_t dim() const { return dim_; }
-  // Codes per row, dim rounded up to a multiple of 32 (zero padded).
+  // Bytes per row: dim rounded up to a multiple of 8.
   uint32_t stride() const { return stride_; }
   // Resident bytes: the codes and the per-row terms.
   size_t MemoryBytes() const { return BytesFor(rows_, dim_); }
@@ -59,30 +60,30 @@ class CompactTable {
   // Per-row terms (exposed for the scan and for tests).
   struct Row {
     float scale = 0;      // s_e
-    int32_t code_sum = 0; // sum of c_e (the scan's unsigned offset is taken off with it)
     float residual = 0;   // ||v_e - s_e c_e||, rounded up; +inf for a non-finite row
     float norm = 0;       // ||v_e||, rounded up; +inf for a non-finite row
   };
-  const int8_t* codes(size_t row) const { return codes_.get() + row * stride_; }
-  Row row(size_t i) const { return Row{scales_[i], code_sums_[i], residuals_[i], norms_[i]}; }
+  // Row `row`'s codes plus 128, then the next row's (the scan reads 32
+  // bytes at a time past a row's end and multiplies what it reads there by
+  // zero).
+  const uint8_t* codes(size_t row) const { return codes_.get() + row * stride_; }
+  Row row(size_t i) const { return Row{scales_[i], residuals_[i], norms_[i]}; }
   // The terms of every row, one array each (the scan reads them 8 rows at
   // a time).
   const float* scales() const { return scales_.data(); }
-  const int32_t* code_sums() const { return code_sums_.data(); }
   const float* residuals() const { return residuals_.data(); }
   const float* norms() const { return norms_.data(); }
 
  private:
   struct Free {
-    void operator()(int8_t* p) const;
+    void operator()(uint8_t* p) const;
   };
   size_t rows_ = 0;
   uint32_t dim_ = 0;
   uint32_t stride_ = 0;
-  std::unique_ptr<int8_t[], Free> codes_;  // rows_ x stride_, 64-byte aligned
+  std::unique_ptr<uint8_t[], Free> codes_;  // (rows_ + 8) x stride_ + 64 bytes, 64-byte aligned
   // rows_ + 8 entries each (the padding rows' terms are zero).
   std::vector<float> scales_;
-  std::vector<int32_t> code_sums_;
   std::vector<float> residuals_;
   std::vector<float> norms_;
 };

@@ -18,7 +18,8 @@
 namespace robocse {
 namespace {
 
-constexpr uint32_t kStrideAlign = 32;  // one 256-bit chunk of codes
+constexpr uint32_t kStrideAlign = 32;  // one 256-bit chunk of codes: the scan's step
+constexpr uint32_t kRowAlign = 8;      // a row's bytes are rounded up to this
 constexpr float kInf = std::numeric_limits<float>::infinity();
 // The unit roundoff of float.
 constexpr double kU = 0x1p-24;
@@ -29,45 +30,47 @@ float RoundUp(double x) {
   return static_cast<float>(x * (1.0 + 1e-6)) * (1.0f + 1e-6f);
 }
 
-// The compact scores of 8 rows e..e+7: scale * s_e * (sum_i q[i] c_e[i] -
-// 128 code_sum_e) (the query's codes are offset by +128 to be unsigned).
-inline void Approx8(const uint8_t* q, float scale, const CompactTable& t, size_t e, uint32_t chunks, float* out) {
+// The compact scores of 8 rows e..e+7: scale * s_e * (sum_i q[i] (c_e[i] +
+// 128) - 128 code_sum): the rows' codes are offset by +128 to be unsigned,
+// the query's signed (zero past dim, so whatever a row's last load reads
+// beyond its end counts nothing).
+inline void Approx8(const int8_t* q, float scale, int32_t offset, const CompactTable& t, size_t e, uint32_t chunks,
+                    float* out) {
   const size_t stride = t.stride();
-  const int8_t* rows = t.codes(e);
+  const uint8_t* rows = t.codes(e);
 #ifdef ROBOCSE_SCAN_VNNI
   // Eight named accumulators (an array of them makes GCC copy registers
   // around every step).
   __m256i a0 = _mm256_setzero_si256(), a1 = a0, a2 = a0, a3 = a0, a4 = a0, a5 = a0, a6 = a0, a7 = a0;
   auto row = [&](int r, uint32_t c) {
-    return _mm256_load_si256(reinterpret_cast<const __m256i*>(rows + r * stride + 32 * c));
+    return _mm256_loadu_si256(reinterpret_cast<const __m256i*>(rows + r * stride + 32 * c));
   };
   for (uint32_t c = 0; c < chunks; ++c) {
     const __m256i qv = _mm256_load_si256(reinterpret_cast<const __m256i*>(q + 32 * c));
-    a0 = _mm256_dpbusd_epi32(a0, qv, row(0, c));
-    a1 = _mm256_dpbusd_epi32(a1, qv, row(1, c));
-    a2 = _mm256_dpbusd_epi32(a2, qv, row(2, c));
-    a3 = _mm256_dpbusd_epi32(a3, qv, row(3, c));
-    a4 = _mm256_dpbusd_epi32(a4, qv, row(4, c));
-    a5 = _mm256_dpbusd_epi32(a5, qv, row(5, c));
-    a6 = _mm256_dpbusd_epi32(a6, qv, row(6, c));
-    a7 = _mm256_dpbusd_epi32(a7, qv, row(7, c));
+    a0 = _mm256_dpbusd_epi32(a0, row(0, c), qv);
+    a1 = _mm256_dpbusd_epi32(a1, row(1, c), qv);
+    a2 = _mm256_dpbusd_epi32(a2, row(2, c), qv);
+    a3 = _mm256_dpbusd_epi32(a3, row(3, c), qv);
+    a4 = _mm256_dpbusd_epi32(a4, row(4, c), qv);
+    a5 = _mm256_dpbusd_epi32(a5, row(5, c), qv);
+    a6 = _mm256_dpbusd_epi32(a6, row(6, c), qv);
+    a7 = _mm256_dpbusd_epi32(a7, row(7, c), qv);
   }
   const __m256i t01 = _mm256_hadd_epi32(a0, a1), t23 = _mm256_hadd_epi32(a2, a3);
   const __m256i t45 = _mm256_hadd_epi32(a4, a5), t67 = _mm256_hadd_epi32(a6, a7);
   const __m256i u0 = _mm256_hadd_epi32(t01, t23), u1 = _mm256_hadd_epi32(t45, t67);
   const __m256i dots =
       _mm256_add_epi32(_mm256_permute2x128_si256(u0, u1, 0x20), _mm256_permute2x128_si256(u0, u1, 0x31));
-  const __m256i sums = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(t.code_sums() + e));
-  const __m256 adj = _mm256_cvtepi32_ps(_mm256_sub_epi32(dots, _mm256_slli_epi32(sums, 7)));
+  const __m256 adj = _mm256_cvtepi32_ps(_mm256_sub_epi32(dots, _mm256_set1_epi32(offset)));
   const __m256 scales = _mm256_mul_ps(_mm256_set1_ps(scale), _mm256_loadu_ps(t.scales() + e));
   _mm256_storeu_ps(out, _mm256_mul_ps(scales, adj));
 #else
   const uint32_t n = chunks * kStrideAlign;
   for (int r = 0; r < 8; ++r) {
-    const int8_t* row = rows + r * stride;
+    const uint8_t* row = rows + r * stride;
     int32_t acc = 0;
-    for (uint32_t i = 0; i < n; ++i) acc += static_cast<int32_t>(q[i]) * static_cast<int32_t>(row[i]);
-    out[r] = (scale * t.scales()[e + r]) * static_cast<float>(acc - 128 * t.code_sums()[e + r]);
+    for (uint32_t i = 0; i < n; ++i) acc += static_cast<int32_t>(row[i]) * static_cast<int32_t>(q[i]);
+    out[r] = (scale * t.scales()[e + r]) * static_cast<float>(acc - offset);
   }
 #endif
 }
@@ -79,11 +82,16 @@ struct PreparedQuery {
   // way) for equally aligned buffers, so the re-scored floats are bit for
   // bit the full scan's.
   Eigen::VectorXf q;
-  uint8_t* codes = nullptr;  // stride bytes, c_q + 128
+  int8_t* codes = nullptr;   // c_q, zero padded to a multiple of 32 bytes
+  int32_t offset = 0;        // 128 * sum of c_q, what the rows' +128 adds
   float scale = 1;           // s_q
   float coef_residual = 0;   // multiplies a row's residual in err_e
   float coef_norm = 0;       // multiplies a row's norm in err_e
   bool compact = false;      // false: score the whole table from float32
+  // During the scan: the k best lower bounds seen among the rows kept (a
+  // min-heap), and tau, the k-th of them once there are k (else -inf).
+  std::vector<float> floor;
+  float tau = 0;
 };
 
 double Norm(const float* x, uint32_t n) {
@@ -95,20 +103,23 @@ double Norm(const float* x, uint32_t n) {
 // Quantizes p->q into p->codes and sets the error coefficients; `rounding`
 // bounds |served score - real <q, v_e>| + |real <q, v_e> - f| per unit of
 // ||v_e|| (see scan.h). Leaves p->compact false when the vector is not finite.
-void Prepare(PreparedQuery* p, uint32_t dim, uint32_t stride, double rounding) {
+void Prepare(PreparedQuery* p, uint32_t dim, uint32_t padded, double rounding) {
   double maxabs = 0;
   for (uint32_t i = 0; i < dim; ++i) maxabs = std::max(maxabs, std::fabs(static_cast<double>(p->q[i])));
   if (!std::isfinite(maxabs) || !std::isfinite(rounding) || maxabs > 1e30) return;
   const double s = maxabs > 0 ? maxabs / 127.0 : 1.0;
   double code_norm2 = 0, residual2 = 0;
+  int32_t sum = 0;
   for (uint32_t i = 0; i < dim; ++i) {
     const double c = std::clamp(std::nearbyint(p->q[i] / s), -127.0, 127.0);
-    p->codes[i] = static_cast<uint8_t>(static_cast<int>(c) + 128);
+    p->codes[i] = static_cast<int8_t>(c);
+    sum += static_cast<int32_t>(c);
     code_norm2 += c * c;
     const double r = p->q[i] - s * c;
     residual2 += r * r;
   }
-  for (uint32_t i = dim; i < stride; ++i) p->codes[i] = 128;
+  for (uint32_t i = dim; i < padded; ++i) p->codes[i] = 0;
+  p->offset = 128 * sum;
   p->scale = static_cast<float>(s);
   // The scan computes scale * s_e * <c_q, c_e>, and scale is s rounded to
   // float: the scale's own rounding is a relative u of the compact score,
@@ -127,30 +138,60 @@ inline float RowError(float coef_residual, float coef_norm, float residual, floa
   return e * (1.0f + 1e-6f) + std::numeric_limits<float>::min();
 }
 
+// The bounds of 8 rows from their compact scores x: lower (lo) and upper
+// (up) = x -+ err_e. A NaN bound (an infinite error of a non-finite row) is
+// no bound: the row's lower bound is -inf and its upper +inf, so it is always
+// a candidate and never sets tau. Returns whether a lower bound is above tau.
+inline bool Bounds8(float cr, float cn, const float* residuals, const float* norms, const float* x, float tau,
+                    float* lo, float* up) {
+#ifdef ROBOCSE_SCAN_VNNI
+  const __m256 v = _mm256_loadu_ps(x);
+  const __m256 absv = _mm256_andnot_ps(_mm256_set1_ps(-0.0f), v);
+  __m256 err = _mm256_fmadd_ps(_mm256_set1_ps(cr), _mm256_loadu_ps(residuals),
+                               _mm256_mul_ps(_mm256_set1_ps(cn), _mm256_loadu_ps(norms)));
+  err = _mm256_fmadd_ps(_mm256_set1_ps(5e-7f), absv, err);
+  err = _mm256_fmadd_ps(err, _mm256_set1_ps(1.0f + 1e-6f), _mm256_set1_ps(std::numeric_limits<float>::min()));
+  __m256 l = _mm256_sub_ps(v, err), h = _mm256_add_ps(v, err);
+  l = _mm256_blendv_ps(l, _mm256_set1_ps(-kInf), _mm256_cmp_ps(l, l, _CMP_UNORD_Q));
+  h = _mm256_blendv_ps(h, _mm256_set1_ps(kInf), _mm256_cmp_ps(h, h, _CMP_UNORD_Q));
+  _mm256_store_ps(lo, l);
+  _mm256_storeu_ps(up, h);
+  return _mm256_movemask_ps(_mm256_cmp_ps(l, _mm256_set1_ps(tau), _CMP_GT_OQ)) != 0;
+#else
+  bool any = false;
+  for (int r = 0; r < 8; ++r) {
+    const float err = RowError(cr, cn, residuals[r], norms[r], x[r]);
+    const float l = x[r] - err, h = x[r] + err;
+    lo[r] = std::isnan(l) ? -kInf : l;
+    up[r] = std::isnan(h) ? kInf : h;
+    any |= lo[r] > tau;
+  }
+  return any;
+#endif
+}
+
 }  // namespace
 
-void CompactTable::Free::operator()(int8_t* p) const { std::free(p); }
+void CompactTable::Free::operator()(uint8_t* p) const { std::free(p); }
 
 CompactTable CompactTable::Build(const float* rows, size_t n, uint32_t dim) {
   CompactTable t;
   t.rows_ = n;
   t.dim_ = dim;
-  t.stride_ = (dim + kStrideAlign - 1) / kStrideAlign * kStrideAlign;
-  if (t.stride_ == 0) t.stride_ = kStrideAlign;
+  t.stride_ = std::max<uint32_t>(kRowAlign, (dim + kRowAlign - 1) / kRowAlign * kRowAlign);
   // Eight rows of padding at the end so that the scan's 8-row kernel never
-  // needs a separate tail.
-  const size_t bytes = (n + 8) * t.stride_;
-  auto* mem = static_cast<int8_t*>(std::aligned_alloc(64, (bytes + 63) / 64 * 64));
+  // needs a separate tail, and 64 bytes for its last loads past a row's end.
+  const size_t bytes = (n + 8) * t.stride_ + 64;
+  auto* mem = static_cast<uint8_t*>(std::aligned_alloc(64, (bytes + 63) / 64 * 64));
   if (mem == nullptr) throw std::bad_alloc();
   t.codes_.reset(mem);
-  std::memset(mem, 0, bytes);
+  std::memset(mem, 128, bytes);
   t.scales_.assign(n + 8, 0.0f);
-  t.code_sums_.assign(n + 8, 0);
   t.residuals_.assign(n + 8, 0.0f);
   t.norms_.assign(n + 8, 0.0f);
   for (size_t e = 0; e < n; ++e) {
     const float* v = rows + e * dim;
-    int8_t* c = mem + e * t.stride_;
+    uint8_t* c = mem + e * t.stride_;
     double maxabs = 0, norm2 = 0;
     bool finite = true;
     for (uint32_t i = 0; i < dim; ++i) {
@@ -167,17 +208,14 @@ CompactTable CompactTable::Build(const float* rows, size_t n, uint32_t dim) {
     const double s = maxabs > 0 ? maxabs / 127.0 : 1.0;
     const float sf = static_cast<float>(s);
     double residual2 = 0;
-    int32_t sum = 0;
     for (uint32_t i = 0; i < dim; ++i) {
       const double q = std::clamp(std::nearbyint(v[i] / s), -127.0, 127.0);
-      c[i] = static_cast<int8_t>(q);
-      sum += static_cast<int32_t>(q);
+      c[i] = static_cast<uint8_t>(static_cast<int>(q) + 128);
       // The residual against the float scale the scan multiplies by.
       const double r = v[i] - static_cast<double>(sf) * q;
       residual2 += r * r;
     }
     t.scales_[e] = sf;
-    t.code_sums_[e] = sum;
     t.residuals_[e] = RoundUp(std::sqrt(residual2));
     t.norms_[e] = RoundUp(std::sqrt(norm2));
   }
@@ -185,8 +223,8 @@ CompactTable CompactTable::Build(const float* rows, size_t n, uint32_t dim) {
 }
 
 size_t CompactTable::BytesFor(size_t n, uint32_t dim) {
-  const size_t stride = std::max<size_t>(kStrideAlign, (dim + kStrideAlign - 1) / kStrideAlign * kStrideAlign);
-  return (n + 8) * (stride + sizeof(Row));
+  const size_t stride = std::max<size_t>(kRowAlign, (dim + kRowAlign - 1) / kRowAlign * kRowAlign);
+  return (n + 8) * (stride + 3 * sizeof(float)) + 64;
 }
 
 namespace {
@@ -215,35 +253,18 @@ inline float ExactScore(const Model& model, const EntityQuery& q, const float* q
   return model.ScoreHead(Triple{e, q.r, q.t});
 }
 
+// The answer once the scan has set the query's compact scores (approx),
+// upper bounds and tau, the k-th best lower bound among the rows kept.
 void Finish(const Model& model, const CompactTable& table, const EntityQuery& q, const PreparedQuery& p,
-            float* approx, EntityAnswer* out) {
+            float tau, const float* upper, float* approx, EntityAnswer* out) {
   const size_t n = table.rows();
-  thread_local std::vector<float> lower, upper, cand_scores;
+  thread_local std::vector<float> cand_scores;
   thread_local std::vector<uint32_t> cands;
-  lower.resize(n);
-  upper.resize(n);
-  const float* residuals = table.residuals();
-  const float* norms = table.norms();
-  const float cr = p.coef_residual, cn = p.coef_norm;
-  for (size_t e = 0; e < n; ++e) {
-    const float err = RowError(cr, cn, residuals[e], norms[e], approx[e]);
-    // A NaN bound (an infinite error of a non-finite row) is no bound: the
-    // row is always a candidate and never sets tau.
-    const float lo = approx[e] - err, hi = approx[e] + err;
-    lower[e] = std::isnan(lo) ? -kInf : lo;
-    upper[e] = std::isnan(hi) ? kInf : hi;
-  }
-  // tau: the k-th best lower bound among the rows kept.
-  const std::vector<ScoredId> floor = TopK(lower.data(), n, q.k, q.exclude);
-  float tau = -kInf;
-  if (floor.size() == std::min(q.k, n) && !floor.empty() && !std::isnan(floor.back().score)) {
-    tau = floor.back().score;
-  }
   // Blocks of 16 rows whose upper bounds are all below tau are skipped
   // whole (a plain maximum that vectorizes).
   cands.resize(n);
   uint32_t* cand = cands.data();
-  const float* up = upper.data();
+  const float* up = upper;
   size_t count = 0;
   constexpr size_t kBlock = 16;
   size_t e = 0;
@@ -293,8 +314,9 @@ void AnswerEntityQueries(const Model& model, const CompactTable& table, std::spa
   thread_local std::vector<size_t> which;
   which.clear();
   if (prepared.size() < queries.size()) prepared.resize(queries.size());
-  const uint32_t stride = usable ? table.stride() : 0;
-  code_storage.resize(queries.size() * stride + 64);
+  // Each query's codes: dim rounded up to the scan's 32-byte step.
+  const uint32_t qbytes = usable ? (dim + kStrideAlign - 1) / kStrideAlign * kStrideAlign : 0;
+  code_storage.resize(queries.size() * qbytes + 64);
   // 32-byte alignment for the scan's aligned loads.
   uint8_t* code_base = reinterpret_cast<uint8_t*>((reinterpret_cast<uintptr_t>(code_storage.data()) + 63) & ~uintptr_t{63});
   for (size_t i = 0; i < queries.size(); ++i) {
@@ -307,7 +329,7 @@ void AnswerEntityQueries(const Model& model, const CompactTable& table, std::spa
     PreparedQuery& p = prepared[i];
     p.q.resize(static_cast<Eigen::Index>(dim));
     p.compact = false;
-    p.codes = code_base + which.size() * stride;
+    p.codes = reinterpret_cast<int8_t*>(code_base + which.size() * qbytes);
     // The rounding term per unit of ||v_e|| (scan.h): the served score
     // <q, v_e> summed in float is within d u sum |q_i v_i| <= d u ||q|| ||v_e||
     // of the real product; for a head query without reciprocal relations the
@@ -328,7 +350,7 @@ void AnswerEntityQueries(const Model& model, const CompactTable& table, std::spa
     } else {
       rounding = 2.0 * (dim + 8) * kU * Norm(p.q.data(), dim);
     }
-    Prepare(&p, dim, stride, rounding);
+    Prepare(&p, dim, qbytes, rounding);
     if (!p.compact) {
       AnswerWhole(model, q, &out[i]);
       continue;
@@ -339,27 +361,56 @@ void AnswerEntityQueries(const Model& model, const CompactTable& table, std::spa
 
   // One pass over the table for every compact query: blocks of rows small
   // enough to stay in the first-level cache while each query passes over
-  // them.
+  // them. For each 8 rows: the compact scores, their bounds, and tau kept
+  // up to date (rows whose lower bound beats it enter the query's floor).
   const size_t m = which.size();
-  thread_local std::vector<float> approx;
+  thread_local std::vector<float> approx, upper;
   // Each query's scores padded to a multiple of 8 rows.
   const size_t n_pad = (n + 7) / 8 * 8;
   approx.resize(m * n_pad);
-  const uint32_t chunks = stride / kStrideAlign;
+  upper.resize(m * n_pad);
+  for (size_t j = 0; j < m; ++j) {
+    PreparedQuery& p = prepared[which[j]];
+    p.floor.clear();
+    p.tau = -kInf;
+  }
+  const uint32_t chunks = qbytes / kStrideAlign;
+  const float* residuals = table.residuals();
+  const float* norms = table.norms();
   constexpr size_t kBlock = 64;
   for (size_t base = 0; base < n; base += kBlock) {
     const size_t end = std::min(n, base + kBlock);
     for (size_t j = 0; j < m; ++j) {
-      const PreparedQuery& p = prepared[which[j]];
+      PreparedQuery& p = prepared[which[j]];
+      const EntityQuery& q = queries[which[j]];
       float* a = approx.data() + j * n_pad;
+      float* up = upper.data() + j * n_pad;
+      const float cr = p.coef_residual, cn = p.coef_norm;
       // Rows past n are the table's zero padding; their scores land in
       // the query's slack and are never read.
-      for (size_t e = base; e < end; e += 8) Approx8(p.codes, p.scale, table, e, chunks, a + e);
+      for (size_t e = base; e < end; e += 8) {
+        Approx8(p.codes, p.scale, p.offset, table, e, chunks, a + e);
+        alignas(32) float lo[8];
+        if (!Bounds8(cr, cn, residuals + e, norms + e, a + e, p.tau, lo, up + e)) continue;
+        for (int r = 0; r < 8; ++r) {
+          const size_t id = e + static_cast<size_t>(r);
+          if (!(lo[r] > p.tau) || id >= n) continue;
+          if (q.exclude && q.exclude(static_cast<uint32_t>(id))) continue;
+          p.floor.push_back(lo[r]);
+          std::push_heap(p.floor.begin(), p.floor.end(), std::greater<float>());
+          if (p.floor.size() > q.k) {
+            std::pop_heap(p.floor.begin(), p.floor.end(), std::greater<float>());
+            p.floor.pop_back();
+          }
+          if (p.floor.size() == q.k) p.tau = p.floor.front();
+        }
+      }
     }
   }
   for (size_t j = 0; j < m; ++j) {
     const size_t i = which[j];
-    Finish(model, table, queries[i], prepared[i], approx.data() + j * n_pad, &out[i]);
+    Finish(model, table, queries[i], prepared[i], prepared[i].tau, upper.data() + j * n_pad,
+           approx.data() + j * n_pad, &out[i]);
   }
 }
 

@@ -215,9 +215,9 @@ TEST_CASE("small tables and large k are scored whole; the compact table costs ab
           "[scan]") {
   Model m = MakeModel(ModelKind::kAnalogy, 200, 3000, 3, false, 1);
   const CompactTable table = CompactTable::Build(m);
-  // 224 code bytes (200 rounded up to 32) and 16 bytes of terms per row.
-  CHECK(table.stride() == 224);
-  CHECK(table.MemoryBytes() == (3000 + 8) * (224 + 16));
+  // 200 code bytes and 12 bytes of terms per row (and 8 rows of padding).
+  CHECK(table.stride() == 200);
+  CHECK(table.MemoryBytes() == (3000 + 8) * (200 + 12) + 64);
   EntityQuery q;
   q.h = 4;
   q.r = 2;

@@ -19,7 +19,9 @@
 //   window     after --retain publishes, the growth per retained version;
 //   decoded    a snapshot decoded from the bytes persisted in the store, as
 //              a restarted daemon loads it (Service::Open).
-// The ratio against the formula is the figure the design bounds (<= 1.2).
+// The ratio against the formula is the figure the design bounds (<= 1.35,
+// the served snapshot including the compact copy of its entity table that
+// queries scan first, robocse/scan.h).
 // It also prints the mean time of one Service::Publish (encoding, the
 // synced write into the store, the swap), which the trainer pays at every
 // publish.
@@ -175,6 +177,9 @@ Row Measure(size_t ne, size_t nr, uint32_t dim, size_t name_bytes, size_t retain
     const int64_t before = HeapInUse();
     SelfMemory(&rss0, &hwm);
     std::shared_ptr<const Snapshot> snap = build();
+    // As served: with the compact table queries scan (robocse/scan.h),
+    // which publishing builds.
+    (void)snap->compact();
     row.snapshot = HeapInUse() - before;
     SelfMemory(&rss1, &hwm);
     row.snapshot_rss = rss1 - rss0;
@@ -297,9 +302,9 @@ int main(int argc, char** argv) {
   }
   for (const Row& r : rows) {
     const double ratio = Ratio(r.snapshot, r.formula);
-    met = met && ratio <= 1.2;
-    std::fprintf(f, "  %zu entities, names of %zu bytes: snapshot / formula = %.3f [target <= 1.2: %s]; daemon's model_bytes estimate %lld (%.3f of measured)\n",
-                 r.entities, r.name_bytes, ratio, ratio <= 1.2 ? "met" : "MISSED", static_cast<long long>(r.memory_bytes_estimate),
+    met = met && ratio <= 1.35;
+    std::fprintf(f, "  %zu entities, names of %zu bytes: snapshot / formula = %.3f [target <= 1.35: %s]; daemon's model_bytes estimate %lld (%.3f of measured)\n",
+                 r.entities, r.name_bytes, ratio, ratio <= 1.35 ? "met" : "MISSED", static_cast<long long>(r.memory_bytes_estimate),
                  Ratio(r.memory_bytes_estimate, r.snapshot));
   }
   if (json) {
