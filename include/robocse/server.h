@@ -313,10 +313,14 @@ struct ServerOptions {
   // a time. Default: 32.
   uint32_t max_batch = 32;
   // At most this many workers answer queries at once; queries arriving
-  // meanwhile wait and are answered together next. 0: one fewer than the
-  // machine's cores (at least 1), the front end and ZeroMQ's I/O thread
-  // taking the last. Default: 0.
+  // meanwhile wait and are answered together next. 0: automatic: every
+  // core for queries of at least parallel_scan_work multiply-adds (a scan
+  // long enough to dwarf the front end's work per request), one fewer than
+  // the cores (at least 1) for smaller ones, leaving the front end and
+  // ZeroMQ's I/O thread a core. Defaults: 0; 8,388,608 (about 40,000
+  // entities at d = 200).
   uint32_t query_threads = 0;
+  uint64_t parallel_scan_work = uint64_t{1} << 23;
   // Requests of at most this many bytes are decoded by the front end's
   // thread, which answers some itself, with no hand-off to a worker (two
   // thread wake-ups saved): those of at most inline_work multiply-adds

@@ -506,8 +506,8 @@ int main(int argc, char** argv) {
       ->capture_default_str()
       ->check(CLI::Range(1, 4096));
   app.add_option("--query-threads", o.query_threads,
-                 "Workers that answer queries at once (0: one fewer than the cores, at least 1); queries arriving "
-                 "meanwhile form the "
+                 "Workers that answer queries at once (0: every core for queries on 40,000 entities x 200 dims "
+                 "or more, one fewer than the cores for smaller ones); queries arriving meanwhile form the "
                  "next batch")
       ->capture_default_str()
       ->check(CLI::Range(0, 256));

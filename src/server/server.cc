@@ -189,6 +189,8 @@ struct Item {
   Status decode_status;
   protocol::Request request;
   std::optional<Op> op;
+  // Handler::Work of the decoded request (nullopt: unknown).
+  std::optional<uint64_t> work;
   // The reply, once handled.
   std::string reply;
   bool failed = true;
@@ -348,7 +350,7 @@ bool PendingInput(zmq::socket_t& s) { return (s.get(zmq::sockopt::events) & ZMQ_
 }  // namespace
 
 void Server::Impl::FrontLoop() {
-  // Identities of idle workers, oldest first. Requests wait in `queries`
+  // Identities of idle workers, in the order they became idle. Requests wait in `queries`
   // and `others` while no worker is idle; past max_waiting they stay queued
   // in ZeroMQ instead (the front end stops reading), so a flood is bounded.
   std::deque<std::string> idle;
@@ -357,14 +359,21 @@ void Server::Impl::FrontLoop() {
   // At most query_threads workers scan at once: the queries that arrive
   // meanwhile wait and form the next batch (a dynamic batcher with no
   // timeout), instead of spreading over more threads than cores.
-  const size_t cores = std::thread::hardware_concurrency();
-  const size_t query_threads = options.query_threads > 0 ? options.query_threads : std::max<size_t>(1, cores - (cores > 1));
+  // Automatic: every core scans when each query's scan is long enough to
+  // dwarf the front end's per-request work it takes CPU from; otherwise one
+  // core is left to the front end and ZeroMQ's I/O thread.
+  const size_t cores = std::max<size_t>(1, std::thread::hardware_concurrency());
+  auto query_threads = [&](const Item& next) -> size_t {
+    if (options.query_threads > 0) return options.query_threads;
+    if (next.work && *next.work >= options.parallel_scan_work) return cores;
+    return std::max<size_t>(1, cores - 1);
+  };
   size_t scanning = 0;
   std::vector<zmq::message_t> frames;
   // Hands waiting requests to idle workers: any other op alone, queries
   // together, up to max_batch a batch.
   auto dispatch = [&] {
-    while (!idle.empty() && (!others.empty() || (!queries.empty() && scanning < query_threads))) {
+    while (!idle.empty() && (!others.empty() || (!queries.empty() && scanning < query_threads(queries.front())))) {
       auto batch = std::make_unique<Batch>();
       if (!others.empty()) {
         batch->items.push_back(std::move(others.front()));
@@ -378,11 +387,13 @@ void Server::Impl::FrontLoop() {
         batch->queries = true;
         ++scanning;
       }
+      // The worker idle the shortest time: its caches and scratch buffers
+      // are the warmest.
       Batch* raw = batch.release();
       std::array<zmq::message_t, 2> out;
-      out[0] = zmq::message_t(idle.front().data(), idle.front().size());
+      out[0] = zmq::message_t(idle.back().data(), idle.back().size());
       out[1] = zmq::message_t(&raw, sizeof(raw));
-      idle.pop_front();
+      idle.pop_back();
       (void)zmq::send_multipart(backend, out);
     }
   };
@@ -451,8 +462,8 @@ void Server::Impl::FrontLoop() {
                                                          &item.op);
             // Undecodable requests and those of little work are answered
             // here (ServerOptions::inline_work, idle_inline_work).
-            const std::optional<uint64_t> work =
-                item.decode_status.ok() ? handler->Work(item.request) : std::optional<uint64_t>(0);
+            item.work = item.decode_status.ok() ? handler->Work(item.request) : std::optional<uint64_t>(0);
+            const std::optional<uint64_t>& work = item.work;
             const bool alone = queries.empty() && others.empty() && idle.size() == options.workers &&
                                !PendingInput(frontend);
             if (work && (*work <= options.inline_work || (alone && *work <= options.idle_inline_work))) {
