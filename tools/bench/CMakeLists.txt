@@ -41,3 +41,16 @@ foreach(name stream_mrr disk stream_curve)
     target_compile_definitions(bench_${name} PRIVATE ROBOCSE_DATA_DIR="${ROBOCSE_DATA_DIR}")
   endif()
 endforeach()
+
+# bench_scan_faiss: only where faiss is installed (it is not a dependency).
+find_path(FAISS_INCLUDE_DIR faiss/IndexFlat.h)
+find_library(FAISS_LIBRARY faiss)
+find_package(OpenMP QUIET)
+find_package(BLAS QUIET)
+find_package(LAPACK QUIET)
+if(FAISS_INCLUDE_DIR AND FAISS_LIBRARY AND OpenMP_CXX_FOUND AND BLAS_FOUND AND LAPACK_FOUND)
+  add_executable(bench_scan_faiss ${CMAKE_CURRENT_SOURCE_DIR}/faiss/scan_faiss.cc)
+  target_include_directories(bench_scan_faiss SYSTEM PRIVATE ${FAISS_INCLUDE_DIR})
+  target_link_libraries(bench_scan_faiss PRIVATE robocse_model CLI11::CLI11 ${FAISS_LIBRARY} OpenMP::OpenMP_CXX
+    ${LAPACK_LIBRARIES} ${BLAS_LIBRARIES} robocse_build_flags)
+endif()
