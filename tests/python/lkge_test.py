@@ -71,8 +71,10 @@ class LkgeTest(unittest.TestCase):
         cls.tmp = tempfile.TemporaryDirectory()
         cls.cut = os.path.join(cls.tmp.name, "cut")
         make_cut(LKGE_FACT, cls.cut)
+        # One training thread: the run is then the same on every run (Hogwild
+        # threads race), so the comparison below cannot flip with the load.
         rc, out, err = run("--data", cls.cut, "--json", "--seeds", "1", "--dim", "24", "--epochs", "20",
-                           "--threads", "2")
+                           "--threads", "1")
         if rc != 0:
             raise AssertionError(f"robocse experiment lkge failed ({rc}): {err}")
         cls.result = json.loads(out)
@@ -81,12 +83,17 @@ class LkgeTest(unittest.TestCase):
     def tearDownClass(cls):
         cls.tmp.cleanup()
 
-    def test_online_keeps_the_first_snapshot_better_than_finetuning(self):
+    def test_online_remembers_better_than_finetuning(self):
+        # Replay keeps what earlier snapshots taught: after the last snapshot
+        # the online method ranks better over every snapshot's test and has
+        # the better backward transfer (seeds 1-4: weighted MRR 0.105-0.122
+        # against 0.085-0.100, BWT 0.036-0.052 against 0.015-0.033).
         seed = self.result["seeds"][0]["methods"]
-        online = seed["online"]["per_test"][0]["mrr"]
-        finetune = seed["finetune"]["per_test"][0]["mrr"]
-        self.assertGreater(online, finetune, f"first snapshot's test after the last: online {online}, "
-                           f"finetune {finetune}")
+        online, finetune = seed["online"], seed["finetune"]
+        self.assertGreater(online["weighted"]["mrr"], finetune["weighted"]["mrr"],
+                           f"weighted MRR: online {online['weighted']['mrr']}, finetune {finetune['weighted']['mrr']}")
+        self.assertGreater(online["bwt"], finetune["bwt"],
+                           f"BWT: online {online['bwt']}, finetune {finetune['bwt']}")
 
     def test_the_json_holds_every_figure_of_the_protocol(self):
         r = self.result
