@@ -182,11 +182,13 @@ struct ServiceOptions {
 // The ops of protocol v1 over a Store and a SnapshotRegistry.
 class Service : public Handler {
  public:
-  // Loads the newest `retention.retain` snapshots persisted in `store`, so
-  // the newest is served at once; one that fails to decode is skipped with
-  // a warning in the log (it stays in the store). `store` is not owned and
-  // must outlive the Service. Fails only when a stored snapshot cannot be
-  // read at all (IOError).
+  // Loads the newest snapshot persisted in `store` (the newest that
+  // decodes: one that fails is skipped with a warning in the log and stays
+  // in the store), so it is served at once, whatever the history's length;
+  // the older persisted versions of the retained window are read back on
+  // first use (a pinned request, `snapshots`). `store` is not owned and must
+  // outlive the Service. Fails only when a stored snapshot cannot be read at
+  // all (IOError).
   static Result<std::unique_ptr<Service>> Open(Store* store, const ServiceOptions& options);
   ~Service() override;
 
@@ -253,8 +255,13 @@ class Service : public Handler {
 
  private:
   Service(Store* store, const ServiceOptions& options);
-  // The snapshot a request asks for: the pinned version or the latest.
+  // The snapshot a request asks for: the pinned version or the latest. A
+  // pinned version persisted but not in memory is read back from the store.
   Result<std::shared_ptr<const Snapshot>> Resolve(const std::optional<uint64_t>& version) const;
+  // Reads persisted version v back into the registry (as an older version);
+  // NotFound when the store does not hold it, Corruption when it does not
+  // decode. Takes load_mu_.
+  Result<std::shared_ptr<const Snapshot>> LoadStored(uint64_t v) const;
 
   // Constant after construction.
   Store* const store_;
@@ -267,6 +274,7 @@ class Service : public Handler {
   mutable std::mutex hooks_mu_;
   std::shared_ptr<const ServiceHooks> hooks_;  // guarded by hooks_mu_; never null
   std::mutex restore_mu_;                      // serialises Restore
+  mutable std::mutex load_mu_;                 // serialises LoadStored
 
   // Writes `snapshot` (version v = meta().version) into the store and
   // deletes persisted versions beyond the retained window. A version older

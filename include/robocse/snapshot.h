@@ -162,6 +162,11 @@ class SnapshotRegistry {
   // Makes `snapshot` the latest, then drops the versions `options` no
   // longer retains. REQUIRES: snapshot != nullptr.
   void Publish(std::shared_ptr<const Snapshot> snapshot);
+  // Adds an older version (one read back from the store on first use)
+  // without changing the latest: it takes its place in version order and
+  // counts as used now. A version already retained is left as it is.
+  // REQUIRES: snapshot != nullptr.
+  void Adopt(std::shared_ptr<const Snapshot> snapshot);
   // The latest published snapshot, or nullptr before the first Publish.
   std::shared_ptr<const Snapshot> Latest() const;
   // The retained snapshot with meta().version == version, else

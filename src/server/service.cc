@@ -10,6 +10,7 @@
 #include <fstream>
 #include <functional>
 #include <optional>
+#include <set>
 
 #include "robocse/model.h"
 #include "robocse/scan.h"
@@ -84,7 +85,8 @@ Result<std::unique_ptr<Service>> Service::Open(Store* store, const ServiceOption
   svc->max_persisted_ = versions.back();
   const size_t retain = svc->registry_->retain();
   const size_t first = versions.size() > retain ? versions.size() - retain : 0;
-  for (size_t i = first; i < versions.size(); ++i) {
+  // The newest that decodes; the older ones wait for their first use.
+  for (size_t i = versions.size(); i-- > first;) {
     const uint64_t v = versions[i];
     Result<std::string> bytes = store->GetSnapshot(v);
     if (!bytes.ok()) {
@@ -102,6 +104,7 @@ Result<std::unique_ptr<Service>> Service::Open(Store* store, const ServiceOption
     std::shared_ptr<const Snapshot> s = std::move(snap).value();
     if (s->meta().version != v) s = WithVersion(*s, v);
     svc->registry_->Publish(std::move(s));
+    break;
   }
   if (auto latest = svc->registry_->Latest()) {
     spdlog::info("serving snapshot {} ({} entities, {} relations, trained through seq {})",
@@ -229,10 +232,35 @@ uint64_t Service::publishes() const { return publishes_.load(std::memory_order_r
 
 std::shared_ptr<const Snapshot> Service::Latest() const { return registry_->Latest(); }
 
+Result<std::shared_ptr<const Snapshot>> Service::LoadStored(uint64_t v) const {
+  std::lock_guard<std::mutex> lock(load_mu_);
+  // Another request may have loaded it meanwhile.
+  if (Result<std::shared_ptr<const Snapshot>> s = registry_->Get(v); s.ok()) return s;
+  ROBOCSE_ASSIGN_OR_RETURN(std::string bytes, store_->GetSnapshot(v));
+  Result<std::shared_ptr<const Snapshot>> snap = DecodeSnapshot(bytes);
+  if (!snap.ok()) {
+    spdlog::warn("stored snapshot {} is damaged and not served: {}", v, snap.status().ToString());
+    return snap.status();
+  }
+  std::shared_ptr<const Snapshot> s = std::move(snap).value();
+  if (s->meta().version != v) s = WithVersion(*s, v);
+  spdlog::info("loaded stored snapshot {} on first use", v);
+  registry_->Adopt(s);
+  return s;
+}
+
 Result<std::shared_ptr<const Snapshot>> Service::Resolve(const std::optional<uint64_t>& version) const {
   if (version) {
     Result<std::shared_ptr<const Snapshot>> s = registry_->Get(*version);
     if (!s.ok()) {
+      // Persisted and older than the latest, but not in memory (after a
+      // restart): read it back.
+      std::shared_ptr<const Snapshot> latest = registry_->Latest();
+      if (latest && *version < latest->meta().version) {
+        Result<std::shared_ptr<const Snapshot>> stored = LoadStored(*version);
+        if (stored.ok()) return stored;
+        if (stored.status().code() == StatusCode::kIOError) return stored.status();
+      }
       std::string retained;
       for (const auto& m : registry_->List()) {
         if (!retained.empty()) retained += ", ";
@@ -481,6 +509,21 @@ Result<protocol::ScoreReply> Service::Score(const protocol::ScoreRequest& req) {
 }
 
 Result<protocol::SnapshotsReply> Service::Snapshots(const protocol::SnapshotsRequest&) {
+  // The persisted versions of the retained window that are not in memory
+  // yet (after a restart) are read back, so the list is the same as before
+  // the restart.
+  if (std::shared_ptr<const Snapshot> latest = registry_->Latest()) {
+    const std::vector<uint64_t> versions = store_->SnapshotVersions();
+    const size_t retain = registry_->retain();
+    const size_t first = versions.size() > retain ? versions.size() - retain : 0;
+    std::set<uint64_t> in_memory;
+    for (const SnapshotMeta& m : registry_->List()) in_memory.insert(m.version);
+    for (size_t i = first; i < versions.size(); ++i) {
+      if (versions[i] >= latest->meta().version || in_memory.count(versions[i])) continue;
+      Result<std::shared_ptr<const Snapshot>> s = LoadStored(versions[i]);
+      if (!s.ok() && s.status().code() == StatusCode::kIOError) return s.status();
+    }
+  }
   protocol::SnapshotsReply reply;
   if (auto latest = registry_->Latest()) reply.latest = latest->meta().version;
   for (const SnapshotMeta& m : registry_->List()) {

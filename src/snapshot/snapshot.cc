@@ -562,6 +562,26 @@ void SnapshotRegistry::Publish(std::shared_ptr<const Snapshot> snapshot) {
   PruneLocked(now, &dropped);
 }
 
+void SnapshotRegistry::Adopt(std::shared_ptr<const Snapshot> snapshot) {
+  if (!snapshot) {
+    std::fprintf(stderr, "robocse: SnapshotRegistry::Adopt(nullptr)\n");
+    std::abort();
+  }
+  (void)snapshot->compact();
+  const size_t bytes = snapshot->MemoryBytes();
+  const Clock::time_point now = Now();
+  const uint64_t v = snapshot->meta().version;
+  std::vector<std::shared_ptr<const Snapshot>> dropped;
+  std::lock_guard<std::mutex> lock(mu_);
+  auto it = retained_.begin();
+  while (it != retained_.end() && it->snapshot->meta().version < v) ++it;
+  if (it != retained_.end() && it->snapshot->meta().version == v) return;
+  if (it == retained_.end() && !retained_.empty()) return;  // newer than the latest: Publish's job
+  retained_.insert(it, Entry{std::move(snapshot), bytes, now});
+  bytes_ += bytes;
+  PruneLocked(now, &dropped);
+}
+
 void SnapshotRegistry::PruneLocked(Clock::time_point now, std::vector<std::shared_ptr<const Snapshot>>* dropped) {
   // Entries before `first_kept` may go; the `retain` newest stay.
   const size_t first_kept = retained_.size() > options_.retain ? retained_.size() - options_.retain : 0;

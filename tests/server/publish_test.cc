@@ -173,3 +173,61 @@ TEST_CASE("a serve-first snapshot whose persist fails stays served, and the fail
   CHECK(svc->FlushPersists().ok());  // reported once
   fs->Arm(Fault::kNone);
 }
+
+TEST_CASE("a restart serves the newest snapshot at once and reads older persisted ones back on first use") {
+  TempDir dir;
+  std::vector<uint64_t> published;
+  {
+    auto store = Store::Open(dir.path(), StoreOptions{});
+    REQUIRE(store.ok());
+    ObserveBatch b;
+    for (const auto& t : Household()) b.triples.push_back({t.h, t.r, t.t});
+    REQUIRE((*store)->Observe(b).ok());
+    auto service = Service::Open(store->get(), ServiceOptions{});
+    REQUIRE(service.ok());
+    for (uint64_t seed = 1; seed <= 4; ++seed) {
+      auto v = (*service)->Publish(MakeSnapshot(**store, seed));
+      REQUIRE(v.ok());
+      published.push_back(*v);
+    }
+  }
+  auto store = Store::Open(dir.path(), StoreOptions{});
+  REQUIRE(store.ok());
+  auto service = Service::Open(store->get(), ServiceOptions{});
+  REQUIRE(service.ok());
+  const auto latest = (*service)->Latest();
+  REQUIRE(latest != nullptr);
+  CHECK(latest->meta().version == published.back());
+  // Only the newest is in memory.
+  auto stats = (*service)->Stats(protocol::StatsRequest{});
+  REQUIRE(stats.ok());
+  CHECK(stats->model_bytes == latest->MemoryBytes());
+  // A pinned query of an older version reads it back and answers from it.
+  protocol::QueryRequest q = TailQuery("mug", "atLocation", 3);
+  q.version = published[1];
+  auto r = (*service)->Query(q);
+  REQUIRE(r.ok());
+  CHECK(r->version == published[1]);
+  stats = (*service)->Stats(protocol::StatsRequest{});
+  REQUIRE(stats.ok());
+  CHECK(stats->model_bytes == 2 * latest->MemoryBytes());
+  // The same answer as a fresh decode of what the store holds.
+  auto bytes = (*store)->GetSnapshot(published[1]);
+  REQUIRE(bytes.ok());
+  auto decoded = DecodeSnapshot(*bytes);
+  REQUIRE(decoded.ok());
+  CHECK(r->results.front().score ==
+        (*decoded)->model().Score(Triple{*(*decoded)->entities().Find("mug"), *(*decoded)->relations().Find("atLocation"),
+                                         *(*decoded)->entities().Find(r->results.front().name)}));
+  // `snapshots` lists every persisted version again.
+  auto list = (*service)->Snapshots(protocol::SnapshotsRequest{});
+  REQUIRE(list.ok());
+  std::vector<uint64_t> listed;
+  for (const auto& s : list->snapshots) listed.push_back(s.version);
+  CHECK(listed == published);
+  // A version the store never held is still unknown_version.
+  q.version = published.back() + 10;
+  CHECK((*service)->Query(q).status().code() == StatusCode::kUnknownVersion);
+  q.version = 0;
+  CHECK((*service)->Query(q).status().code() == StatusCode::kUnknownVersion);
+}

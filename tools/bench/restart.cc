@@ -371,9 +371,9 @@ int main(int argc, char** argv) {
                Median(query_all), Max(query_all), Median(resumed_all), Max(resumed_all));
   const std::vector<double> cpu_all = column(&Run::cpu_at_first_stats_s, false);
   std::fprintf(f, "daemon CPU used by the first stats reply: p50 %.2f s, max %.2f s\n", Median(cpu_all), Max(cpu_all));
-  std::fprintf(f, "in-process breakdown (warm page cache): Store::Open %.3f s; Service::Open %.3f s (%zu snapshots of %.1f MiB:\n"
-                  "  reading them from the store %.3f s, decoding them %.3f s); ReadLog scan of the whole log %.3f s (what the\n"
-                  "  trainer's resume reads, after the first answer)\n",
+  std::fprintf(f, "in-process breakdown (warm page cache): Store::Open %.3f s; Service::Open %.3f s (it loads the newest\n"
+                  "  snapshot only; all %zu of %.1f MiB: reading them from the store %.3f s, decoding them %.3f s);\n"
+                  "  ReadLog scan of the whole log %.3f s (what the trainer's resume reads, after the first answer)\n",
                bd.store_open_s, bd.service_open_s, snapshots, static_cast<double>(bd.snapshot_file_bytes) / (1 << 20),
                bd.read_snapshots_s, bd.decode_snapshots_s, bd.log_scan_s);
   // The stages up to the first answer, p50 over the runs, from the
