@@ -1,11 +1,11 @@
 // Exact answers to entity queries from a compact scan of the entity table.
 //
 // A CompactTable is an 8-bit copy of a model's entity table: each row v_e
-// is stored as codes c_e in [-127, 127] (kept offset by +128, as bytes) with
-// one scale s_e (v_e ~ s_e c_e), beside two error terms, ||v_e - s_e c_e||
-// and ||v_e||: dim + 12 bytes a row (dim rounded up to 8), against 4 dim. A query vector q is
-// quantized the same way (q ~ s_q c_q). The compact score s_q s_e <c_q, c_e>
-// is then within
+// is stored as codes c_e in [-127, 127] (kept offset by +128, as bytes)
+// with one scale s_e (v_e ~ s_e c_e), beside two error terms,
+// ||v_e - s_e c_e|| and ||v_e||: dim + 12 bytes a row (dim rounded up to
+// 8), against 4 dim. A query vector q is quantized the same way
+// (q ~ s_q c_q). The compact score s_q s_e <c_q, c_e> is then within
 //   err_e = ||s_q c_q|| ||v_e - s_e c_e|| + ||q - s_q c_q|| ||v_e||
 //           + (float rounding of both scores, bounded through ||v_e||)
 // of the served float32 score <q, v_e> (Cauchy-Schwarz on the two
@@ -14,7 +14,8 @@
 // their terms when its table is built.
 //
 // AnswerEntityQueries ranks with it exactly: with tau the k-th best lower
-// bound (compact - err) among the rows `exclude` keeps, no row whose upper
+// bound (compact - err) among the rows `exclude` keeps (tracked during the
+// scan, so it only rises), no row whose upper
 // bound (compact + err) is below tau can be in the top k (k kept rows beat
 // it strictly), so only the rows at or above tau are re-scored from float32
 // by the same code as Model::ScoreTails / ScoreHeads, and the top k among

@@ -368,8 +368,9 @@ struct ServerOptions {
   std::optional<CurveServerOptions> curve;
 };
 
-// Per-op counters and latency percentiles (of the handling, from receipt by
-// a worker to its reply), kept by the Server.
+// Per-op counters and latency percentiles (of the handling, from its start
+// by the front end or a worker to the reply; a batched query's from the
+// start of its batch), kept by the Server.
 struct ServerCounters {
   uint64_t requests = 0;     // replied to
   uint64_t errors = 0;       // replied to with an error
@@ -399,7 +400,7 @@ struct OpMetrics {
   uint64_t requests = 0;  // replied to
   // Error replies by code: errors[static_cast<int>(StatusCode)].
   std::array<uint64_t, kStatusCodeCount> errors{};
-  // From receipt by a worker to its reply.
+  // From the start of its handling (front end or worker) to its reply.
   LatencyCounts latency;
 };
 

@@ -167,7 +167,7 @@ struct Run {
   uint32_t clients = 0;
   loadgen::LoadReport report;
   double server_cpu_s = -1;  // the daemon's CPU time in the measured phase; -1: not measured
-  // robocsed's own p50 of the op (worker receipt to reply, from its stats),
+  // robocsed's own p50 of the op (start of handling to reply, from its stats),
   // for the first run of the op on a daemon, when it covers that run alone
   // (and its warm-up); -1 otherwise.
   double server_p50_us = -1;
@@ -635,7 +635,7 @@ int main(int argc, char** argv) {
                 " float32 entity table once, the memory floor of any exact scan of it; compact, compact/16: what the\n"
                 " daemon runs, an exact answer from the compact scan (robocse/scan.h), alone and per query in a batch\n"
                 " of 16; rescored: rows per query scored again from float32)\n\n");
-    std::printf("robocsed's own p50 (worker receipt to reply, its stats; log buckets, +-19%%) beside the clients':\n");
+    std::printf("robocsed's own p50 (start of handling to reply, its stats; log buckets, +-19%%) beside the clients':\n");
     for (const Run& r : runs) {
       if (r.server_p50_us < 0) continue;
       std::printf("  %-5s %6zu entities, %2u client%s: daemon %8.1f us, client %8.1f us\n", r.kind.c_str(), r.entities,
