@@ -115,7 +115,7 @@ std::vector<MetricFamily> Collect(const MetricsSources& src) {
     }
   });
   MetricFamily& duration = x.Family("robocse_request_duration_seconds",
-                                    "Time a worker took to handle a request, from receipt to reply, by op.",
+                                    "Time the daemon took to handle a request, from the start of its handling (front end or worker) to its reply, by op.",
                                     MetricType::Histogram);
   for_each_op([&](const std::string& op, const OpMetrics& m) {
     duration.metric.push_back(HistogramMetric(m.latency, {{"op", op}}));
