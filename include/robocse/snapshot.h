@@ -188,6 +188,9 @@ class SnapshotRegistry {
     Clock::time_point last_used;      // published or last looked up
   };
   Clock::time_point Now() const;
+  // The entry of a snapshot about to be retained: its compact table built,
+  // its bytes counted, used now. Aborts on nullptr (naming `caller`).
+  Entry MakeEntry(std::shared_ptr<const Snapshot> snapshot, const char* caller) const;
   // Drops what options_ no longer retains into *dropped (released by the
   // caller outside the lock). REQUIRES: mu_ held.
   void PruneLocked(Clock::time_point now, std::vector<std::shared_ptr<const Snapshot>>* dropped);

@@ -310,7 +310,7 @@ void AnswerEntityQueries(const Model& model, const CompactTable& table, std::spa
   const bool usable = table.rows() == n && table.dim() == dim && n >= std::max<size_t>(options.min_compact_rows, 8);
   // The queries that go through the compact scan, and their prepared vectors.
   thread_local std::vector<PreparedQuery> prepared;
-  thread_local std::vector<uint8_t, std::allocator<uint8_t>> code_storage;
+  thread_local std::vector<uint8_t> code_storage;
   thread_local std::vector<size_t> which;
   which.clear();
   if (prepared.size() < queries.size()) prepared.resize(queries.size());

@@ -138,6 +138,18 @@ bool IsAdminOp(protocol::Op op) { return op == protocol::Op::kRestore; }
 
 namespace {
 
+// The error a handler's exception becomes; call from a catch block.
+Status ExceptionStatus(protocol::Op op) {
+  try {
+    throw;
+  } catch (const std::bad_alloc&) {
+    return Status::TooLarge("the request needs more memory than is available");
+  } catch (const std::exception& e) {
+    spdlog::error("{} request failed with an exception: {}", protocol::OpName(op), e.what());
+    return Status::Internal(std::string("unexpected exception: ") + e.what());
+  }
+}
+
 // The reply to a decoded request: the admin check, then the handler, its
 // exceptions turned into error replies.
 std::string HandleDecoded(Handler& handler, const protocol::Request& req, bool* failed, const Caller& caller) {
@@ -150,13 +162,9 @@ std::string HandleDecoded(Handler& handler, const protocol::Request& req, bool* 
   }
   try {
     return Dispatch(handler, req, failed);
-  } catch (const std::bad_alloc&) {
+  } catch (const std::exception&) {
     *failed = true;
-    return protocol::EncodeError(req.id, Status::TooLarge("the request needs more memory than is available"));
-  } catch (const std::exception& e) {
-    spdlog::error("{} request failed with an exception: {}", protocol::OpName(req.op()), e.what());
-    *failed = true;
-    return protocol::EncodeError(req.id, Status::Internal(std::string("unexpected exception: ") + e.what()));
+    return protocol::EncodeError(req.id, ExceptionStatus(req.op()));
   }
 }
 
@@ -182,6 +190,9 @@ namespace {
 // small) the request; then its reply.
 struct Item {
   std::vector<zmq::message_t> frames;  // [peer routing id, client frames...]
+  // EnvelopeEnd(frames): where the envelope ends and the request frame's
+  // index (frames.size() when there is no single request frame).
+  size_t env_end = 0, payload = 0;
   Caller caller;
   // Set by the front end for requests of at most front_decode_bytes: the
   // decode status, the request and its op.
@@ -202,6 +213,15 @@ struct Batch {
   std::vector<Item> items;
   bool queries = false;  // a batch of queries (counted against query_threads)
 };
+
+// The Batch a one-pointer message carries, or nullptr when the message is
+// not one (a worker's "R").
+Batch* BatchOf(const zmq::message_t& m) {
+  if (m.size() != sizeof(Batch*)) return nullptr;
+  Batch* batch = nullptr;
+  std::memcpy(&batch, m.data(), sizeof(batch));
+  return batch;
+}
 
 }  // namespace
 
@@ -419,10 +439,7 @@ void Server::Impl::FrontLoop() {
           if (!zmq::recv_multipart(backend, std::back_inserter(frames), zmq::recv_flags::dontwait)) break;
           if (frames.size() != 2) continue;
           idle.emplace_back(static_cast<const char*>(frames[0].data()), frames[0].size());
-          if (frames[1].size() == sizeof(Batch*)) {
-            Batch* raw = nullptr;
-            std::memcpy(&raw, frames[1].data(), sizeof(raw));
-            std::unique_ptr<Batch> batch(raw);
+          if (std::unique_ptr<Batch> batch{BatchOf(frames[1])}) {
             if (batch->queries) --scanning;
             for (Item& item : batch->items) SendReply(item);
             in_flight.fetch_sub(batch->items.size());
@@ -453,8 +470,8 @@ void Server::Impl::FrontLoop() {
           item.caller.admin = !options.curve || admin_keys.count(item.caller.key) > 0;
           item.frames = std::move(frames);
           frames.clear();
-          size_t payload = 0;
-          (void)EnvelopeEnd(item.frames, &payload);
+          item.env_end = EnvelopeEnd(item.frames, &item.payload);
+          const size_t payload = item.payload;
           if (payload < item.frames.size() && item.frames[payload].size() <= options.front_decode_bytes) {
             item.decoded = true;
             item.decode_status = protocol::DecodeRequest(static_cast<const char*>(item.frames[payload].data()),
@@ -488,11 +505,9 @@ void Server::Impl::FrontLoop() {
 }
 
 void Server::Impl::SendReply(Item& item) {
-  size_t payload = 0;
-  const size_t env_end = EnvelopeEnd(item.frames, &payload);
   std::vector<zmq::message_t> out;
-  out.reserve(env_end + 1);
-  for (size_t i = 0; i < env_end; ++i) out.push_back(std::move(item.frames[i]));
+  out.reserve(item.env_end + 1);
+  for (size_t i = 0; i < item.env_end; ++i) out.push_back(std::move(item.frames[i]));
   out.emplace_back(item.reply.data(), item.reply.size());
   (void)zmq::send_multipart(frontend, out, zmq::send_flags::dontwait);
 }
@@ -520,15 +535,14 @@ void Server::Impl::Handle(std::span<Item> items) {
   for (size_t i = 0; i < items.size(); ++i) {
     Item& item = items[i];
     const auto t0 = Clock::now();
-    size_t payload = 0;
-    const size_t env_end = EnvelopeEnd(item.frames, &payload);
+    const size_t payload = item.payload;
     if (payload >= item.frames.size()) {
       item.op.reset();
       item.failed = true;
       item.reply = protocol::EncodeError(
           {}, Status::InvalidArgument("a request is exactly one frame holding one msgpack map, after an "
                                       "optional empty delimiter frame; got " +
-                                      std::to_string(item.frames.size() - env_end) + " frames"));
+                                      std::to_string(item.frames.size() - item.env_end) + " frames"));
     } else if (!item.decoded) {
       item.reply = HandleRequest(*this, static_cast<const char*>(item.frames[payload].data()),
                                  item.frames[payload].size(), limits, &item.op, &item.failed, item.caller);
@@ -553,11 +567,8 @@ void Server::Impl::Handle(std::span<Item> items) {
   Status thrown;
   try {
     results = QueryBatch(requests);
-  } catch (const std::bad_alloc&) {
-    thrown = Status::TooLarge("the request needs more memory than is available");
-  } catch (const std::exception& e) {
-    spdlog::error("query request failed with an exception: {}", e.what());
-    thrown = Status::Internal(std::string("unexpected exception: ") + e.what());
+  } catch (const std::exception&) {
+    thrown = ExceptionStatus(Op::kQuery);
   }
   for (size_t j = 0; j < batched.size(); ++j) {
     Item& item = items[batched[j]];
@@ -636,19 +647,13 @@ void Server::Impl::WorkerLoop(uint32_t index) {
       zmq::poll(&item, 1, std::chrono::milliseconds(100));
       if (!(item.revents & ZMQ_POLLIN)) continue;
       if (!sock.recv(msg, zmq::recv_flags::dontwait)) continue;
-      if (msg.size() != sizeof(Batch*)) continue;
-      Batch* batch = nullptr;
-      std::memcpy(&batch, msg.data(), sizeof(batch));
+      Batch* batch = BatchOf(msg);
+      if (batch == nullptr) continue;
       Handle(batch->items);
       (void)sock.send(zmq::message_t(&batch, sizeof(batch)), zmq::send_flags::none);
     }
     // Batches handed over after the front end stopped waiting for them.
-    while (sock.recv(msg, zmq::recv_flags::dontwait)) {
-      if (msg.size() != sizeof(Batch*)) continue;
-      Batch* batch = nullptr;
-      std::memcpy(&batch, msg.data(), sizeof(batch));
-      delete batch;
-    }
+    while (sock.recv(msg, zmq::recv_flags::dontwait)) delete BatchOf(msg);
   } catch (const zmq::error_t& e) {
     if (e.num() != ETERM) spdlog::error("server worker {} stopped: {}", index, e.what());
   }
@@ -717,11 +722,7 @@ void Server::Stop() {
   // Batches the workers handed back after the front end stopped.
   std::vector<zmq::message_t> frames;
   while (zmq::recv_multipart(impl_->backend, std::back_inserter(frames), zmq::recv_flags::dontwait)) {
-    if (frames.size() == 2 && frames[1].size() == sizeof(Batch*)) {
-      Batch* batch = nullptr;
-      std::memcpy(&batch, frames[1].data(), sizeof(batch));
-      delete batch;
-    }
+    if (frames.size() == 2) delete BatchOf(frames[1]);
     frames.clear();
   }
   impl_->frontend.set(zmq::sockopt::linger, impl_->options.linger_ms);

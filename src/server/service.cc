@@ -75,6 +75,14 @@ Service::~Service() {
   }
 }
 
+namespace {
+// The index of the oldest persisted version of the retained window (the
+// `retain` newest of `versions`, oldest first).
+size_t WindowStart(const std::vector<uint64_t>& versions, size_t retain) {
+  return versions.size() > retain ? versions.size() - retain : 0;
+}
+}  // namespace
+
 Result<std::unique_ptr<Service>> Service::Open(Store* store, const ServiceOptions& options) {
   std::unique_ptr<Service> svc(new Service(store, options));
   std::vector<uint64_t> versions = store->SnapshotVersions();
@@ -83,8 +91,7 @@ Result<std::unique_ptr<Service>> Service::Open(Store* store, const ServiceOption
   if (versions.empty()) return svc;
   svc->max_version_ = std::max(versions.back(), svc->version_floor_);
   svc->max_persisted_ = versions.back();
-  const size_t retain = svc->registry_->retain();
-  const size_t first = versions.size() > retain ? versions.size() - retain : 0;
+  const size_t first = WindowStart(versions, svc->registry_->retain());
   // The newest that decodes; the older ones wait for their first use.
   for (size_t i = versions.size(); i-- > first;) {
     const uint64_t v = versions[i];
@@ -167,8 +174,8 @@ Status Service::Persist(const std::shared_ptr<const Snapshot>& snapshot) {
   max_persisted_ = version;
   // The store keeps the same window as the registry.
   std::vector<uint64_t> versions = store_->SnapshotVersions();
-  const size_t retain = registry_->retain();
-  for (size_t i = 0; i + retain < versions.size(); ++i) {
+  const size_t first_kept = WindowStart(versions, registry_->retain());
+  for (size_t i = 0; i < first_kept; ++i) {
     Status s = store_->DeleteSnapshot(versions[i]);
     if (!s.ok()) spdlog::warn("could not delete old snapshot {}: {}", versions[i], s.ToString());
   }
@@ -514,8 +521,7 @@ Result<protocol::SnapshotsReply> Service::Snapshots(const protocol::SnapshotsReq
   // the restart.
   if (std::shared_ptr<const Snapshot> latest = registry_->Latest()) {
     const std::vector<uint64_t> versions = store_->SnapshotVersions();
-    const size_t retain = registry_->retain();
-    const size_t first = versions.size() > retain ? versions.size() - retain : 0;
+    const size_t first = WindowStart(versions, registry_->retain());
     std::set<uint64_t> in_memory;
     for (const SnapshotMeta& m : registry_->List()) in_memory.insert(m.version);
     for (size_t i = first; i < versions.size(); ++i) {

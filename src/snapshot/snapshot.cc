@@ -545,40 +545,41 @@ SnapshotRegistry::Clock::time_point SnapshotRegistry::Now() const {
   return options_.clock ? options_.clock() : Clock::now();
 }
 
-void SnapshotRegistry::Publish(std::shared_ptr<const Snapshot> snapshot) {
+SnapshotRegistry::Entry SnapshotRegistry::MakeEntry(std::shared_ptr<const Snapshot> snapshot, const char* caller) const {
   if (!snapshot) {
-    std::fprintf(stderr, "robocse: SnapshotRegistry::Publish(nullptr)\n");
+    std::fprintf(stderr, "robocse: SnapshotRegistry::%s(nullptr)\n", caller);
     std::abort();
   }
   // The compact table is built here, by the publishing thread, so that no
   // query waits for it and the memory budget counts it.
   (void)snapshot->compact();
   const size_t bytes = snapshot->MemoryBytes();
-  const Clock::time_point now = Now();
+  return Entry{std::move(snapshot), bytes, Now()};
+}
+
+void SnapshotRegistry::Publish(std::shared_ptr<const Snapshot> snapshot) {
+  Entry entry = MakeEntry(std::move(snapshot), "Publish");
+  const Clock::time_point now = entry.last_used;
+  const size_t bytes = entry.bytes;
   std::vector<std::shared_ptr<const Snapshot>> dropped;  // released outside the lock
   std::lock_guard<std::mutex> lock(mu_);
-  retained_.push_back(Entry{std::move(snapshot), bytes, now});
+  retained_.push_back(std::move(entry));
   bytes_ += bytes;
   PruneLocked(now, &dropped);
 }
 
 void SnapshotRegistry::Adopt(std::shared_ptr<const Snapshot> snapshot) {
-  if (!snapshot) {
-    std::fprintf(stderr, "robocse: SnapshotRegistry::Adopt(nullptr)\n");
-    std::abort();
-  }
-  (void)snapshot->compact();
-  const size_t bytes = snapshot->MemoryBytes();
-  const Clock::time_point now = Now();
-  const uint64_t v = snapshot->meta().version;
+  Entry entry = MakeEntry(std::move(snapshot), "Adopt");
+  const Clock::time_point now = entry.last_used;
+  const uint64_t v = entry.snapshot->meta().version;
   std::vector<std::shared_ptr<const Snapshot>> dropped;
   std::lock_guard<std::mutex> lock(mu_);
   auto it = retained_.begin();
   while (it != retained_.end() && it->snapshot->meta().version < v) ++it;
   if (it != retained_.end() && it->snapshot->meta().version == v) return;
   if (it == retained_.end() && !retained_.empty()) return;  // newer than the latest: Publish's job
-  retained_.insert(it, Entry{std::move(snapshot), bytes, now});
-  bytes_ += bytes;
+  bytes_ += entry.bytes;
+  retained_.insert(it, std::move(entry));
   PruneLocked(now, &dropped);
 }
 
