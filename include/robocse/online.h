@@ -36,7 +36,8 @@
 // Publishing: every publish_every_steps steps or publish_every_seconds
 // seconds, when the model changed, the trainer builds an immutable Snapshot
 // (copies of the parameters and vocabularies) and hands it to the publish
-// callback, which persists and serves it (robocse::Service::Publish).
+// callback, which serves and persists it (Publisher::PublishServeFirst in
+// robocse/publisher.h, through TrainerLink in robocse/trainer_link.h).
 //
 // Serving first: in the trainer thread (Start), each step is followed by a
 // sleep that keeps the thread's duty cycle at cpu_share, and no step starts
@@ -265,7 +266,7 @@ class OnlineTrainer {
   using QueueDepthFn = std::function<size_t()>;
 
   // `store` is not owned and must outlive the trainer. `publish` persists
-  // and serves a snapshot and returns its version (Service::Publish); it is
+  // and serves a snapshot and returns its version (Publisher); it is
   // called on the trainer's thread (or RunUntilCaughtUp's caller).
   // `resume_from` (may be null): the newest served snapshot. `queue_depth`
   // (may be empty): the requests waiting to be served.

@@ -20,10 +20,11 @@
 // one bad_request frame after the envelope, which never holds a client
 // frame but the delimiter (schemas/protocol.md, "Framing").
 //
-// Snapshots. The served model is an immutable Snapshot; Service::Publish
-// persists it in the Store, then swaps it in (a shared_ptr swap in the
-// SnapshotRegistry), so queries never lock against a publisher and a query
-// answers from one version from start to end, the version its reply names.
+// Snapshots. The served model is an immutable Snapshot; the Publisher
+// (robocse/publisher.h) persists it in the Store and swaps it in (a
+// shared_ptr swap in the SnapshotRegistry), so queries never lock against
+// a publisher and a query answers from one version from start to end, the
+// version its reply names.
 //
 // Security. With ServerOptions::curve set, the front end is a CurveZMQ
 // server: a ZAP 1.0 handler (RFC 27) on inproc://zeromq.zap.01 admits only
@@ -54,6 +55,7 @@
 
 #include "robocse/curve_keys.h"
 #include "robocse/protocol.h"
+#include "robocse/publisher.h"
 #include "robocse/snapshot.h"
 #include "robocse/status.h"
 #include "robocse/triples.h"
@@ -153,25 +155,8 @@ struct ServiceHooks {
 };
 
 struct ServiceOptions {
-  // Published versions kept for pinned requests (RetentionOptions in
-  // robocse/snapshot.h): the `retain` newest in memory and in the store
-  // (default 5), and in memory only, every version published or pinned in
-  // the last retain_seconds (default 60), within max_bytes (default
-  // 256 MiB). Each costs about (|E| + |R|) x dim x 4 bytes of memory.
-  RetentionOptions retention;
-  // Serve-first publishes (PublishServeFirst, the online trainer's) are
-  // persisted at most once every persist_every_seconds: the first at once,
-  // later ones when the period since the previous write is over, the
-  // newest served version then being written and those it superseded
-  // meanwhile served from memory only. This bounds the bytes written to one
-  // snapshot (about (|E| + |R|) x dim x 4 bytes) per period. A restart
-  // serves the newest persisted version and the trainer trains again on
-  // what the log holds after it, so nothing acknowledged is lost; a crash
-  // costs at most a period of training. FlushPersists (a clean stop) writes
-  // the newest at once; Publish (restore, import) always writes before it
-  // serves. 0: write each as soon as the previous write is done.
-  // Default: 60.
-  double persist_every_seconds = 60;
+  // The versions served and how they reach the store (robocse/publisher.h).
+  PublisherOptions publishing;
   // What ping reports as `server`. Default: kServerName.
   std::string server_name = kServerName;
   // When entity queries are answered from the compact scan
@@ -182,53 +167,16 @@ struct ServiceOptions {
 // The ops of protocol v1 over a Store and a SnapshotRegistry.
 class Service : public Handler {
  public:
-  // Loads the newest snapshot persisted in `store` (the newest that
-  // decodes: one that fails is skipped with a warning in the log and stays
-  // in the store), so it is served at once, whatever the history's length;
-  // the older persisted versions of the retained window are read back on
-  // first use (a pinned request, `snapshots`). `store` is not owned and must
-  // outlive the Service. Fails only when a stored snapshot cannot be read at
-  // all (IOError).
+  // Opens the Publisher of `store`'s served versions (Publisher::Open:
+  // the newest persisted snapshot is served at once, older ones are read
+  // back on first use) and answers from it. `store` is not owned and must
+  // outlive the Service. Fails as Publisher::Open.
   static Result<std::unique_ptr<Service>> Open(Store* store, const ServiceOptions& options);
   ~Service() override;
 
-  // Publishes `snapshot` as version latest + 1 (max of every version ever
-  // persisted or published, plus one): persists it in the store with its
-  // trained-through seq (clamped to the store's last seq), then swaps it in
-  // as the latest, then deletes persisted versions beyond the retained
-  // window. A snapshot whose meta().version differs is copied once with
-  // the new version. Returns the version. On failure (IOError from the
-  // store) nothing is published. Publishers are serialised.
-  // REQUIRES: snapshot != nullptr.
-  Result<uint64_t> Publish(std::shared_ptr<const Snapshot> snapshot);
-
-  // Serves `snapshot` at once as version latest + 1, as Publish does, and
-  // persists it afterwards on the Service's persister thread, so that the
-  // caller (the online trainer) neither waits for the synced write nor
-  // delays the newest model behind it. Persisting coalesces: when several
-  // served versions wait, only the newest is written (the others are
-  // served from memory while retained, and are not in the store). A
-  // restart serves the newest persisted version. Before a version beyond
-  // the store's snapshot_version_floor() is served the floor is raised
-  // (one small synced write every kVersionReserve versions), so that a
-  // version served and lost in a crash is never given to another snapshot.
-  // Fails, serving nothing, only when raising the floor fails (IOError).
-  // A failed persist is logged and counted (persist_failures()); the
-  // version stays served. The persister thread runs at nice + 10, below
-  // the query workers. REQUIRES: snapshot != nullptr.
-  Result<uint64_t> PublishServeFirst(std::shared_ptr<const Snapshot> snapshot);
-  static constexpr uint64_t kVersionReserve = 16;
-
-  // Blocks until every snapshot handed to PublishServeFirst before the call
-  // was persisted (or superseded by a newer one that was), without waiting
-  // for persist_every_seconds. Returns the
-  // first persist error since the previous Flush, OK if none.
-  Status FlushPersists();
-  // Persists that failed since Open.
-  uint64_t persist_failures() const;
-  // Snapshots published (Publish and PublishServeFirst, restores included)
-  // since Open.
-  uint64_t publishes() const;
+  // Where new versions go in: the online trainer publishes through it, and
+  // the restore op. Never null.
+  Publisher* publisher() const { return publisher_.get(); }
 
   // Replaces the hooks. Thread-safe; a request in progress finishes with
   // the hooks it started with.
@@ -236,7 +184,7 @@ class Service : public Handler {
 
   // The latest published snapshot, or nullptr before the first.
   std::shared_ptr<const Snapshot> Latest() const;
-  const SnapshotRegistry& registry() const { return *registry_; }
+  const SnapshotRegistry& registry() const { return publisher_->registry(); }
   Store* store() const { return store_; }
 
   Result<protocol::PingReply> Ping(const protocol::PingRequest& request) override;
@@ -254,19 +202,15 @@ class Service : public Handler {
   Result<protocol::StatsReply> Stats(const protocol::StatsRequest& request) override;
 
  private:
-  Service(Store* store, const ServiceOptions& options);
+  Service(Store* store, const ServiceOptions& options, std::unique_ptr<Publisher> publisher);
   // The snapshot a request asks for: the pinned version or the latest. A
   // pinned version persisted but not in memory is read back from the store.
   Result<std::shared_ptr<const Snapshot>> Resolve(const std::optional<uint64_t>& version) const;
-  // Reads persisted version v back into the registry (as an older version);
-  // NotFound when the store does not hold it, Corruption when it does not
-  // decode. Takes load_mu_.
-  Result<std::shared_ptr<const Snapshot>> LoadStored(uint64_t v) const;
 
   // Constant after construction.
   Store* const store_;
   const ServiceOptions options_;
-  const std::unique_ptr<SnapshotRegistry> registry_;
+  const std::unique_ptr<Publisher> publisher_;
   const int64_t started_unix_ms_;
 
   std::shared_ptr<const ServiceHooks> Hooks() const;
@@ -274,35 +218,6 @@ class Service : public Handler {
   mutable std::mutex hooks_mu_;
   std::shared_ptr<const ServiceHooks> hooks_;  // guarded by hooks_mu_; never null
   std::mutex restore_mu_;                      // serialises Restore
-  mutable std::mutex load_mu_;                 // serialises LoadStored
-
-  // Writes `snapshot` (version v = meta().version) into the store and
-  // deletes persisted versions beyond the retained window. A version older
-  // than one already persisted is skipped. Takes persist_mu_.
-  Status Persist(const std::shared_ptr<const Snapshot>& snapshot);
-  void PersisterLoop();
-
-  std::mutex publish_mu_;
-  // Guarded by publish_mu_: the highest version ever persisted or published,
-  // and the store's version floor as last written.
-  uint64_t max_version_ = 0;
-  uint64_t version_floor_ = 0;
-
-  std::atomic<uint64_t> publishes_{0};
-
-  std::mutex persist_mu_;           // serialises snapshot writes and pruning
-  uint64_t max_persisted_ = 0;      // guarded by persist_mu_
-
-  // The persister (started by the first PublishServeFirst).
-  mutable std::mutex queue_mu_;
-  std::condition_variable queue_cv_;
-  std::shared_ptr<const Snapshot> pending_;  // guarded by queue_mu_: newest not yet written
-  bool writing_ = false;                     // guarded by queue_mu_
-  bool stop_persister_ = false;              // guarded by queue_mu_
-  uint32_t flush_waiters_ = 0;               // guarded by queue_mu_: FlushPersists in progress
-  uint64_t persist_failures_ = 0;            // guarded by queue_mu_
-  Status first_persist_error_;               // guarded by queue_mu_; since the last Flush
-  std::thread persister_;
 };
 
 struct ServerOptions {
@@ -353,11 +268,9 @@ struct ServerOptions {
   size_t max_message_bytes = size_t{64} << 20;
   // Decoding bounds (max_message_bytes above overrides its own field).
   protocol::DecodeLimits limits;
-  // Published versions retained (ServiceOptions::retention) when the
-  // server builds its own Service. Default: RetentionOptions' defaults.
-  RetentionOptions retention;
-  // ServiceOptions::persist_every_seconds. Default: 60.
-  double persist_every_seconds = 60;
+  // The built-in Service's options (Server::Start): publishing, the
+  // retained versions, the compact scan. Default: ServiceOptions' defaults.
+  ServiceOptions service;
   // Stop(): how long requests in flight may take to finish, and then how
   // long their replies may take to be sent. Default: 5000 ms and 1000 ms.
   int drain_timeout_ms = 5000;
@@ -441,7 +354,7 @@ class Server {
 
   // The built-in Service (Start), or nullptr (StartWithHandler).
   Service* service() const;
-  // Publishes through the built-in Service (the seam a trainer uses).
+  // Publisher::Publish through the built-in Service's Publisher.
   // REQUIRES: service() != nullptr.
   Result<uint64_t> Publish(std::shared_ptr<const Snapshot> snapshot);
 

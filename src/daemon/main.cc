@@ -29,6 +29,7 @@
 #include "robocse/store.h"
 #include "robocse/online.h"
 #include "robocse/train.h"
+#include "robocse/trainer_link.h"
 
 namespace {
 
@@ -49,10 +50,10 @@ struct DaemonOptions {
   size_t max_message_mb = kServer.max_message_bytes >> 20;
   size_t max_batch = kServer.limits.max_batch_triples;
   uint32_t max_k = kServer.limits.max_k;
-  size_t retain = kServer.retention.retain;
-  double retain_seconds = kServer.retention.retain_seconds;
-  size_t retain_memory_mb = kServer.retention.max_bytes >> 20;
-  double persist_every_seconds = kServer.persist_every_seconds;
+  size_t retain = kServer.service.publishing.retention.retain;
+  double retain_seconds = kServer.service.publishing.retention.retain_seconds;
+  size_t retain_memory_mb = kServer.service.publishing.retention.max_bytes >> 20;
+  double persist_every_seconds = kServer.service.publishing.persist_every_seconds;
   double dedup_window_seconds = StoreOptions{}.dedup_window_seconds;
   uint64_t dedup_window_observations = StoreOptions{}.dedup_window_observations;
   int drain_timeout_ms = kServer.drain_timeout_ms;
@@ -167,155 +168,38 @@ OnlineTrainerOptions TrainerOptions(const DaemonOptions& o) {
   return t;
 }
 
-// The online trainer and its wiring to the server: it hears of every
-// acknowledged batch, backs off while requests queue, publishes through the
-// Service, pauses around a restore and resumes from the restored model, and
-// reports into `stats`.
-class TrainerLink {
- public:
-  TrainerLink(const DaemonOptions& o, Store* store, Server* server)
-      : options_(TrainerOptions(o)), store_(store), server_(server) {}
-
-  Status Start() {
-    std::lock_guard<std::mutex> lock(mu_);
-    return StartLocked(server_->service()->Latest());
-  }
-
-  void Stop() {
-    std::lock_guard<std::mutex> lock(mu_);
-    if (trainer_) trainer_->Stop();
-  }
-
-  ServiceHooks Hooks() {
-    ServiceHooks h;
-    h.observed = [this](Seq seq) {
-      std::lock_guard<std::mutex> lock(mu_);
-      if (trainer_) trainer_->NoteAcknowledged(seq);
-    };
-    h.before_restore = [this] {
-      std::lock_guard<std::mutex> lock(mu_);
-      if (!trainer_) return;
-      // Stop without publishing: the restored model replaces this one (the
-      // trainer would publish on stop, as it does at shutdown).
-      discard_publishes_->store(true);
-      paused_stats_ = trainer_->Stats();
-      AddCounters(paused_stats_, &retired_);
-      trainer_.reset();
-      restoring_ = true;
-    };
-    h.after_restore = [this](std::shared_ptr<const Snapshot> published) {
-      std::lock_guard<std::mutex> lock(mu_);
-      if (!restoring_) return;
-      restoring_ = false;
-      Status s = StartLocked(published ? published : server_->service()->Latest());
-      if (!s.ok()) spdlog::error("the trainer did not restart after the restore: {}", s.ToString());
-    };
-    h.stats = [this](protocol::StatsReply* r) {
-      const OnlineStats t = Totals();
-      protocol::TrainingStats out;
-      out.running = t.running;
-      out.caught_up = t.caught_up;
-      out.steps = t.steps;
-      out.sgd_updates = t.sgd_updates;
-      out.steps_per_s = t.steps_per_second;
-      out.updates_per_s = t.updates_per_second;
-      out.loss = t.loss;
-      out.fresh_fraction = t.fresh_fraction;
-      out.trained_through_seq = t.trained_through_seq;
-      out.served_through_seq = t.served_through_seq;
-      out.lag_observations = t.lag_observations;
-      out.lag_s = t.lag_seconds;
-      out.ack_to_served_p50_s = t.ack_to_served.p50_seconds;
-      out.ack_to_served_p99_s = t.ack_to_served.p99_seconds;
-      out.publishes = t.publishes;
-      out.backoffs = t.backoffs;
-      out.errors = t.errors;
-      out.last_error = t.last_error;
-      r->training = out;
-    };
-    return h;
-  }
-
-  // The trainer's figures, its counters cumulative over every trainer this
-  // link ran (a restore replaces the trainer). Thread-safe.
-  OnlineStats Totals() {
-    std::lock_guard<std::mutex> lock(mu_);
-    OnlineStats t = trainer_ ? trainer_->Stats() : paused_stats_;
-    if (!trainer_) ZeroCounters(&t);  // paused_stats_'s counters are in retired_
-    AddCounters(retired_, &t);
-    return t;
-  }
-
- private:
-  // The cumulative fields of OnlineStats (those counted since construction).
-  template <typename Fn>
-  static void ForEachCounter(OnlineStats& a, const OnlineStats& b, Fn fn) {
-    fn(a.steps, b.steps);
-    fn(a.sgd_updates, b.sgd_updates);
-    fn(a.fresh_positives, b.fresh_positives);
-    fn(a.first_pass_positives, b.first_pass_positives);
-    fn(a.replay_positives, b.replay_positives);
-    fn(a.consolidation_positives, b.consolidation_positives);
-    fn(a.train_seconds, b.train_seconds);
-    fn(a.publishes, b.publishes);
-    fn(a.new_entities, b.new_entities);
-    fn(a.neighbour_inits, b.neighbour_inits);
-    fn(a.backoffs, b.backoffs);
-    fn(a.throttled_seconds, b.throttled_seconds);
-    fn(a.errors, b.errors);
-  }
-  static void AddCounters(const OnlineStats& from, OnlineStats* to) {
-    ForEachCounter(*to, from, [](auto& a, const auto& b) { a += b; });
-  }
-  static void ZeroCounters(OnlineStats* t) {
-    ForEachCounter(*t, *t, [](auto& a, const auto&) { a = {}; });
-  }
-
-  // REQUIRES: mu_ held.
-  Status StartLocked(std::shared_ptr<const Snapshot> resume_from) {
-    if (resume_from) {
-      spdlog::info("training online from snapshot {} (trained through seq {})", resume_from->meta().version,
-                   resume_from->meta().trained_through_seq);
-    } else if (store_->last_seq() > 0) {
-      spdlog::info("no model yet: a first training pass over {} observations ({} entities, {} relations)",
-                   store_->last_seq(), store_->num_entities(), store_->num_relations());
-    }
-    Server* server = server_;
-    // The first publication of each trainer, and one a minute after it, go to
-    // the log at info level; the rest (every --publish-every-seconds) at debug.
-    auto last_logged = std::make_shared<std::chrono::steady_clock::time_point>();
-    // Set when this trainer is stopped for a restore.
-    discard_publishes_ = std::make_shared<std::atomic<bool>>(false);
-    auto discard = discard_publishes_;
-    auto publish = [server, last_logged, discard](std::shared_ptr<const Snapshot> snap) -> Result<uint64_t> {
-      if (discard->load()) return Status::NotReady("the trainer stopped for a restore; its model is not published");
-      const size_t entities = snap->entities().size(), relations = snap->relations().size();
-      const Seq through = snap->meta().trained_through_seq;
-      Result<uint64_t> v = server->service()->PublishServeFirst(std::move(snap));
-      const auto now = std::chrono::steady_clock::now();
-      if (v.ok() && (last_logged->time_since_epoch().count() == 0 || now - *last_logged > std::chrono::minutes(1))) {
-        *last_logged = now;
-        spdlog::info("published snapshot {} ({} entities, {} relations, trained through seq {})", *v, entities,
-                     relations, through);
-      }
-      return v;
-    };
-    auto queue_depth = [server] { return static_cast<size_t>(server->counters().in_flight); };
-    trainer_ = std::make_unique<OnlineTrainer>(store_, options_, publish, std::move(resume_from), queue_depth);
-    return trainer_->Start();
-  }
-
-  const OnlineTrainerOptions options_;
-  Store* const store_;
-  Server* const server_;
-  std::mutex mu_;
-  // Guarded by mu_.
-  std::unique_ptr<OnlineTrainer> trainer_;
-  OnlineStats paused_stats_;
-  OnlineStats retired_;  // counters of the trainers replaced by restores
-  bool restoring_ = false;
-  std::shared_ptr<std::atomic<bool>> discard_publishes_ = std::make_shared<std::atomic<bool>>(false);
-};
+// What the Service tells the trainer (acknowledged batches, restores), and
+// the trainer's figures in the stats reply.
+ServiceHooks HooksFor(TrainerLink* link) {
+  ServiceHooks h;
+  h.observed = [link](Seq seq) { link->NoteAcknowledged(seq); };
+  h.before_restore = [link] { link->BeforeRestore(); };
+  h.after_restore = [link](std::shared_ptr<const Snapshot> published) { link->AfterRestore(std::move(published)); };
+  h.stats = [link](protocol::StatsReply* r) {
+    const OnlineStats t = link->Totals();
+    protocol::TrainingStats out;
+    out.running = t.running;
+    out.caught_up = t.caught_up;
+    out.steps = t.steps;
+    out.sgd_updates = t.sgd_updates;
+    out.steps_per_s = t.steps_per_second;
+    out.updates_per_s = t.updates_per_second;
+    out.loss = t.loss;
+    out.fresh_fraction = t.fresh_fraction;
+    out.trained_through_seq = t.trained_through_seq;
+    out.served_through_seq = t.served_through_seq;
+    out.lag_observations = t.lag_observations;
+    out.lag_s = t.lag_seconds;
+    out.ack_to_served_p50_s = t.ack_to_served.p50_seconds;
+    out.ack_to_served_p99_s = t.ack_to_served.p99_seconds;
+    out.publishes = t.publishes;
+    out.backoffs = t.backoffs;
+    out.errors = t.errors;
+    out.last_error = t.last_error;
+    r->training = out;
+  };
+  return h;
+}
 
 // Whether the endpoint can be reached only from this machine.
 bool IsLocalEndpoint(const std::string& endpoint) {
@@ -407,10 +291,10 @@ int Run(const DaemonOptions& o) {
   opts.max_message_bytes = o.max_message_mb << 20;
   opts.limits.max_batch_triples = o.max_batch;
   opts.limits.max_k = o.max_k;
-  opts.retention.retain = o.retain;
-  opts.retention.retain_seconds = o.retain_seconds;
-  opts.retention.max_bytes = o.retain_memory_mb << 20;
-  opts.persist_every_seconds = o.persist_every_seconds;
+  opts.service.publishing.retention.retain = o.retain;
+  opts.service.publishing.retention.retain_seconds = o.retain_seconds;
+  opts.service.publishing.retention.max_bytes = o.retain_memory_mb << 20;
+  opts.service.publishing.persist_every_seconds = o.persist_every_seconds;
   opts.drain_timeout_ms = o.drain_timeout_ms;
   opts.curve = std::move(curve);
   Result<std::unique_ptr<Server>> server = Server::Start(opts, store->get());
@@ -419,7 +303,11 @@ int Run(const DaemonOptions& o) {
     return kExitFailure;
   }
   std::unique_ptr<TrainerLink> trainer;
-  if (o.train) trainer = std::make_unique<TrainerLink>(o, store->get(), server->get());
+  if (o.train) {
+    Server* srv = server->get();
+    trainer = std::make_unique<TrainerLink>(TrainerOptions(o), store->get(), srv->service()->publisher(),
+                                            [srv] { return static_cast<size_t>(srv->counters().in_flight); });
+  }
 
   std::unique_ptr<MetricsEndpoint> metrics;
   if (!o.metrics_bind.empty()) {
@@ -444,7 +332,7 @@ int Run(const DaemonOptions& o) {
   std::fflush(stdout);
 
   if (trainer) {
-    (*server)->service()->SetHooks(trainer->Hooks());
+    (*server)->service()->SetHooks(HooksFor(trainer.get()));
     Status s = trainer->Start();
     if (!s.ok()) {
       spdlog::error("cannot start the trainer: {}", s.ToString());
@@ -463,7 +351,7 @@ int Run(const DaemonOptions& o) {
     (*server)->service()->SetHooks({});
     trainer->Stop();
   }
-  if (Status s = (*server)->service()->FlushPersists(); !s.ok()) {
+  if (Status s = (*server)->service()->publisher()->FlushPersists(); !s.ok()) {
     spdlog::warn("a snapshot was served without being persisted: {}", s.ToString());
   }
   if (auto latest = (*server)->service()->Latest()) {

@@ -158,10 +158,10 @@ std::vector<MetricFamily> Collect(const MetricsSources& src) {
   }
   x.Counter("robocse_snapshot_publishes_total",
             "Snapshots published since the daemon started (by the trainer and by restore).",
-            D(service.publishes()));
+            D(service.publisher()->publishes()));
   x.Counter("robocse_snapshot_persist_failures_total",
             "Served snapshots whose write to the store failed (they stay served).",
-            D(service.persist_failures()));
+            D(service.publisher()->persist_failures()));
 
   // ---- training
   if (src.training) {

@@ -669,7 +669,7 @@ Service* Server::service() const { return impl_->own_service.get(); }
 
 Result<uint64_t> Server::Publish(std::shared_ptr<const Snapshot> snapshot) {
   assert(impl_->own_service != nullptr);
-  return impl_->own_service->Publish(std::move(snapshot));
+  return impl_->own_service->publisher()->Publish(std::move(snapshot));
 }
 
 ServerCounters Server::counters() const {
@@ -734,10 +734,7 @@ void Server::Stop() {
 }
 
 Result<std::unique_ptr<Server>> Server::Start(const ServerOptions& options, Store* store) {
-  ServiceOptions so;
-  so.retention = options.retention;
-  so.persist_every_seconds = options.persist_every_seconds;
-  ROBOCSE_ASSIGN_OR_RETURN(std::unique_ptr<Service> service, Service::Open(store, so));
+  ROBOCSE_ASSIGN_OR_RETURN(std::unique_ptr<Service> service, Service::Open(store, options.service));
   Handler* h = service.get();
   auto server = StartWithHandler(options, h);
   if (!server.ok()) return server.status();

@@ -1,6 +1,4 @@
 #include <spdlog/spdlog.h>
-#include <sys/resource.h>
-#include <sys/syscall.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -10,7 +8,6 @@
 #include <fstream>
 #include <functional>
 #include <optional>
-#include <set>
 
 #include "robocse/model.h"
 #include "robocse/scan.h"
@@ -27,12 +24,6 @@ int64_t NowUnixMs() {
   return std::chrono::duration_cast<std::chrono::milliseconds>(
              std::chrono::system_clock::now().time_since_epoch())
       .count();
-}
-
-std::shared_ptr<const Snapshot> WithVersion(const Snapshot& s, uint64_t version) {
-  SnapshotMeta meta = s.meta();
-  meta.version = version;
-  return std::make_shared<const Snapshot>(meta, s.entities(), s.relations(), s.model());
 }
 
 std::string Q(std::string_view s) {
@@ -53,232 +44,25 @@ uint64_t ResidentBytes() {
 
 }  // namespace
 
-Service::Service(Store* store, const ServiceOptions& options)
+Service::Service(Store* store, const ServiceOptions& options, std::unique_ptr<Publisher> publisher)
     : store_(store),
       options_(options),
-      registry_(std::make_unique<SnapshotRegistry>(options.retention)),
+      publisher_(std::move(publisher)),
       started_unix_ms_(NowUnixMs()),
       hooks_(std::make_shared<const ServiceHooks>()) {}
 
-Service::~Service() {
-  {
-    std::unique_lock<std::mutex> lock(queue_mu_);
-    stop_persister_ = true;
-  }
-  queue_cv_.notify_all();
-  if (persister_.joinable()) persister_.join();
-  // A clean stop gives back the versions reserved and never served.
-  std::lock_guard<std::mutex> lock(publish_mu_);
-  if (version_floor_ > max_version_) {
-    Status s = store_->SetSnapshotVersionFloor(max_version_);
-    if (!s.ok()) spdlog::warn("could not lower the snapshot version floor: {}", s.ToString());
-  }
-}
-
-namespace {
-// The index of the oldest persisted version of the retained window (the
-// `retain` newest of `versions`, oldest first).
-size_t WindowStart(const std::vector<uint64_t>& versions, size_t retain) {
-  return versions.size() > retain ? versions.size() - retain : 0;
-}
-}  // namespace
+Service::~Service() = default;
 
 Result<std::unique_ptr<Service>> Service::Open(Store* store, const ServiceOptions& options) {
-  std::unique_ptr<Service> svc(new Service(store, options));
-  std::vector<uint64_t> versions = store->SnapshotVersions();
-  svc->version_floor_ = store->snapshot_version_floor();
-  svc->max_version_ = svc->version_floor_;
-  if (versions.empty()) return svc;
-  svc->max_version_ = std::max(versions.back(), svc->version_floor_);
-  svc->max_persisted_ = versions.back();
-  const size_t first = WindowStart(versions, svc->registry_->retain());
-  // The newest that decodes; the older ones wait for their first use.
-  for (size_t i = versions.size(); i-- > first;) {
-    const uint64_t v = versions[i];
-    Result<std::string> bytes = store->GetSnapshot(v);
-    if (!bytes.ok()) {
-      if (bytes.status().code() == StatusCode::kIOError) {
-        return bytes.status().WithContext("reading snapshot " + std::to_string(v));
-      }
-      spdlog::warn("snapshot {} is not served: {}", v, bytes.status().ToString());
-      continue;
-    }
-    Result<std::shared_ptr<const Snapshot>> snap = DecodeSnapshot(*bytes);
-    if (!snap.ok()) {
-      spdlog::warn("stored snapshot {} is damaged and not served: {}", v, snap.status().ToString());
-      continue;
-    }
-    std::shared_ptr<const Snapshot> s = std::move(snap).value();
-    if (s->meta().version != v) s = WithVersion(*s, v);
-    svc->registry_->Publish(std::move(s));
-    break;
-  }
-  if (auto latest = svc->registry_->Latest()) {
-    spdlog::info("serving snapshot {} ({} entities, {} relations, trained through seq {})",
-                 latest->meta().version, latest->meta().num_entities, latest->meta().num_relations,
-                 latest->meta().trained_through_seq);
-  }
-  return svc;
+  ROBOCSE_ASSIGN_OR_RETURN(std::unique_ptr<Publisher> publisher, Publisher::Open(store, options.publishing));
+  return std::unique_ptr<Service>(new Service(store, options, std::move(publisher)));
 }
 
-Result<uint64_t> Service::Publish(std::shared_ptr<const Snapshot> snapshot) {
-  assert(snapshot != nullptr);
-  std::lock_guard<std::mutex> lock(publish_mu_);
-  const uint64_t version = max_version_ + 1;
-  if (snapshot->meta().version != version) snapshot = WithVersion(*snapshot, version);
-  ROBOCSE_RETURN_IF_ERROR(Persist(snapshot));
-  max_version_ = version;
-  registry_->Publish(snapshot);
-  publishes_.fetch_add(1, std::memory_order_relaxed);
-  spdlog::debug("published snapshot {} ({} entities, {} relations, trained through seq {})", version,
-                snapshot->meta().num_entities, snapshot->meta().num_relations, snapshot->meta().trained_through_seq);
-  return version;
-}
-
-Result<uint64_t> Service::PublishServeFirst(std::shared_ptr<const Snapshot> snapshot) {
-  assert(snapshot != nullptr);
-  {
-    std::lock_guard<std::mutex> lock(publish_mu_);
-    const uint64_t version = max_version_ + 1;
-    if (version > version_floor_) {
-      const uint64_t floor = version + kVersionReserve - 1;
-      ROBOCSE_RETURN_IF_ERROR(
-          store_->SetSnapshotVersionFloor(floor).WithContext("reserving snapshot version " + std::to_string(version)));
-      version_floor_ = floor;
-    }
-    if (snapshot->meta().version != version) snapshot = WithVersion(*snapshot, version);
-    max_version_ = version;
-    registry_->Publish(snapshot);
-    publishes_.fetch_add(1, std::memory_order_relaxed);
-  }
-  {
-    std::lock_guard<std::mutex> lock(queue_mu_);
-    pending_ = snapshot;
-    if (!persister_.joinable()) persister_ = std::thread([this] { PersisterLoop(); });
-  }
-  queue_cv_.notify_all();
-  spdlog::debug("serving snapshot {} ({} entities, {} relations, trained through seq {}); persisting it",
-                snapshot->meta().version, snapshot->meta().num_entities, snapshot->meta().num_relations,
-                snapshot->meta().trained_through_seq);
-  return snapshot->meta().version;
-}
-
-Status Service::Persist(const std::shared_ptr<const Snapshot>& snapshot) {
-  std::lock_guard<std::mutex> lock(persist_mu_);
-  const uint64_t version = snapshot->meta().version;
-  if (version <= max_persisted_) return Status::OK();  // a newer one is in the store
-  const std::string bytes = EncodeSnapshot(*snapshot);
-  const Seq through = std::min(snapshot->meta().trained_through_seq, store_->last_seq());
-  ROBOCSE_RETURN_IF_ERROR(store_->PutSnapshot(version, bytes, through).WithContext(
-      "persisting snapshot " + std::to_string(version)));
-  max_persisted_ = version;
-  // The store keeps the same window as the registry.
-  std::vector<uint64_t> versions = store_->SnapshotVersions();
-  const size_t first_kept = WindowStart(versions, registry_->retain());
-  for (size_t i = 0; i < first_kept; ++i) {
-    Status s = store_->DeleteSnapshot(versions[i]);
-    if (!s.ok()) spdlog::warn("could not delete old snapshot {}: {}", versions[i], s.ToString());
-  }
-  return Status::OK();
-}
-
-void Service::PersisterLoop() {
-  // Encoding and writing a snapshot is a burst of CPU that no reply waits
-  // for: the thread yields to the query workers (Linux: nice is per thread).
-  const auto tid = static_cast<id_t>(syscall(SYS_gettid));
-  (void)setpriority(PRIO_PROCESS, tid, std::min(19, getpriority(PRIO_PROCESS, tid) + 10));
-  std::unique_lock<std::mutex> lock(queue_mu_);
-  const auto period = std::chrono::duration_cast<std::chrono::steady_clock::duration>(
-      std::chrono::duration<double>(std::max(0.0, options_.persist_every_seconds)));
-  std::optional<std::chrono::steady_clock::time_point> last_write;
-  for (;;) {
-    queue_cv_.wait(lock, [this] { return pending_ != nullptr || stop_persister_; });
-    if (pending_ == nullptr) return;  // stopping, nothing left to write
-    // The cadence: the newest version waits for the period to end, unless
-    // a flush or the stop wants it now.
-    if (last_write && period.count() > 0) {
-      queue_cv_.wait_until(lock, *last_write + period, [this] { return stop_persister_ || flush_waiters_ > 0; });
-    }
-    std::shared_ptr<const Snapshot> snap = std::move(pending_);
-    pending_.reset();
-    writing_ = true;
-    lock.unlock();
-    last_write = std::chrono::steady_clock::now();
-    Status s = Persist(snap);
-    if (!s.ok()) {
-      spdlog::error("snapshot {} is served but was not persisted: {}", snap->meta().version, s.ToString());
-    }
-    snap.reset();
-    lock.lock();
-    writing_ = false;
-    if (!s.ok()) {
-      ++persist_failures_;
-      if (first_persist_error_.ok()) first_persist_error_ = s;
-    }
-    queue_cv_.notify_all();
-  }
-}
-
-Status Service::FlushPersists() {
-  std::unique_lock<std::mutex> lock(queue_mu_);
-  ++flush_waiters_;
-  queue_cv_.notify_all();
-  queue_cv_.wait(lock, [this] { return pending_ == nullptr && !writing_; });
-  --flush_waiters_;
-  Status s = first_persist_error_;
-  first_persist_error_ = Status::OK();
-  return s;
-}
-
-uint64_t Service::persist_failures() const {
-  std::lock_guard<std::mutex> lock(queue_mu_);
-  return persist_failures_;
-}
-
-uint64_t Service::publishes() const { return publishes_.load(std::memory_order_relaxed); }
-
-std::shared_ptr<const Snapshot> Service::Latest() const { return registry_->Latest(); }
-
-Result<std::shared_ptr<const Snapshot>> Service::LoadStored(uint64_t v) const {
-  std::lock_guard<std::mutex> lock(load_mu_);
-  // Another request may have loaded it meanwhile.
-  if (Result<std::shared_ptr<const Snapshot>> s = registry_->Get(v); s.ok()) return s;
-  ROBOCSE_ASSIGN_OR_RETURN(std::string bytes, store_->GetSnapshot(v));
-  Result<std::shared_ptr<const Snapshot>> snap = DecodeSnapshot(bytes);
-  if (!snap.ok()) {
-    spdlog::warn("stored snapshot {} is damaged and not served: {}", v, snap.status().ToString());
-    return snap.status();
-  }
-  std::shared_ptr<const Snapshot> s = std::move(snap).value();
-  if (s->meta().version != v) s = WithVersion(*s, v);
-  spdlog::info("loaded stored snapshot {} on first use", v);
-  registry_->Adopt(s);
-  return s;
-}
+std::shared_ptr<const Snapshot> Service::Latest() const { return publisher_->Latest(); }
 
 Result<std::shared_ptr<const Snapshot>> Service::Resolve(const std::optional<uint64_t>& version) const {
-  if (version) {
-    Result<std::shared_ptr<const Snapshot>> s = registry_->Get(*version);
-    if (!s.ok()) {
-      // Persisted and older than the latest, but not in memory (after a
-      // restart): read it back.
-      std::shared_ptr<const Snapshot> latest = registry_->Latest();
-      if (latest && *version < latest->meta().version) {
-        Result<std::shared_ptr<const Snapshot>> stored = LoadStored(*version);
-        if (stored.ok()) return stored;
-        if (stored.status().code() == StatusCode::kIOError) return stored.status();
-      }
-      std::string retained;
-      for (const auto& m : registry_->List()) {
-        if (!retained.empty()) retained += ", ";
-        retained += std::to_string(m.version);
-      }
-      return Status::UnknownVersion("version " + std::to_string(*version) + " is not retained (retained: " +
-                                    (retained.empty() ? std::string("none") : retained) + ")");
-    }
-    return s;
-  }
-  std::shared_ptr<const Snapshot> latest = registry_->Latest();
+  if (version) return publisher_->Get(*version);
+  std::shared_ptr<const Snapshot> latest = publisher_->Latest();
   if (!latest) {
     return Status::NotReady("no model has been published yet (" + std::to_string(store_->last_seq()) +
                             " observations stored); the first is published after the trainer's first step over "
@@ -308,7 +92,7 @@ Result<uint32_t> Lookup(const Snapshot& snap, const Store& store, const std::str
 Result<protocol::PingReply> Service::Ping(const protocol::PingRequest&) {
   protocol::PingReply r;
   r.server = options_.server_name;
-  if (auto latest = registry_->Latest()) r.version = latest->meta().version;
+  if (auto latest = publisher_->Latest()) r.version = latest->meta().version;
   return r;
 }
 
@@ -336,7 +120,7 @@ std::optional<uint64_t> Service::Work(const protocol::Request& request) const {
     case protocol::Op::kPing: return 0;
     case protocol::Op::kQuery: {
       const auto& q = std::get<protocol::QueryRequest>(request.body);
-      std::shared_ptr<const Snapshot> latest = registry_->Latest();
+      std::shared_ptr<const Snapshot> latest = publisher_->Latest();
       if (!latest) return 0;  // answered not_ready
       const uint64_t candidates =
           q.missing == Slot::kRelation ? latest->relations().size() : latest->entities().size();
@@ -344,7 +128,7 @@ std::optional<uint64_t> Service::Work(const protocol::Request& request) const {
     }
     case protocol::Op::kScore: {
       const auto& q = std::get<protocol::ScoreRequest>(request.body);
-      std::shared_ptr<const Snapshot> latest = registry_->Latest();
+      std::shared_ptr<const Snapshot> latest = publisher_->Latest();
       if (!latest) return 0;
       return 2 * q.triples.size() * latest->model().dim();
     }
@@ -519,20 +303,10 @@ Result<protocol::SnapshotsReply> Service::Snapshots(const protocol::SnapshotsReq
   // The persisted versions of the retained window that are not in memory
   // yet (after a restart) are read back, so the list is the same as before
   // the restart.
-  if (std::shared_ptr<const Snapshot> latest = registry_->Latest()) {
-    const std::vector<uint64_t> versions = store_->SnapshotVersions();
-    const size_t first = WindowStart(versions, registry_->retain());
-    std::set<uint64_t> in_memory;
-    for (const SnapshotMeta& m : registry_->List()) in_memory.insert(m.version);
-    for (size_t i = first; i < versions.size(); ++i) {
-      if (versions[i] >= latest->meta().version || in_memory.count(versions[i])) continue;
-      Result<std::shared_ptr<const Snapshot>> s = LoadStored(versions[i]);
-      if (!s.ok() && s.status().code() == StatusCode::kIOError) return s.status();
-    }
-  }
+  ROBOCSE_RETURN_IF_ERROR(publisher_->LoadWindow());
   protocol::SnapshotsReply reply;
-  if (auto latest = registry_->Latest()) reply.latest = latest->meta().version;
-  for (const SnapshotMeta& m : registry_->List()) {
+  if (auto latest = publisher_->Latest()) reply.latest = latest->meta().version;
+  for (const SnapshotMeta& m : publisher_->registry().List()) {
     protocol::SnapshotInfo info;
     info.version = m.version;
     info.created_unix_ms = m.created_unix_ms;
@@ -572,7 +346,7 @@ Result<protocol::RestoreReply> Service::Restore(const protocol::RestoreRequest& 
   // The trainer pauses while the restored model goes in, then resumes from it
   // (so it never publishes its own model over the restored one).
   if (hooks->before_restore) hooks->before_restore();
-  Result<uint64_t> version = Publish(std::move(snap).value());
+  Result<uint64_t> version = publisher_->Publish(std::move(snap).value());
   if (hooks->after_restore) hooks->after_restore(version.ok() ? Latest() : nullptr);
   if (!version.ok()) return version.status();
   return protocol::RestoreReply{*version};
@@ -588,10 +362,10 @@ Result<protocol::StatsReply> Service::Stats(const protocol::StatsRequest&) {
   const double uptime_s = static_cast<double>(NowUnixMs() - started_unix_ms_) / 1000.0;
   r.uptime_s = uptime_s;
   r.ingest_per_s = uptime_s > 0 ? static_cast<double>(s.observations_committed) / uptime_s : 0;
-  const std::vector<SnapshotMeta> retained = registry_->List();
+  const std::vector<SnapshotMeta> retained = publisher_->registry().List();
   r.snapshots_retained = retained.size();
-  r.model_bytes = registry_->MemoryBytes();
-  if (auto latest = registry_->Latest()) {
+  r.model_bytes = publisher_->registry().MemoryBytes();
+  if (auto latest = publisher_->Latest()) {
     r.version = latest->meta().version;
     r.training_steps = latest->meta().training_steps;
     if (auto it = latest->meta().hyperparameters.find("loss"); it != latest->meta().hyperparameters.end()) {

@@ -12,7 +12,7 @@
 // after a clean stop the newest persisted snapshot is at least the newest
 // version any client was served and trained through at least as far (after
 // a kill it may be older: snapshots are served before they are persisted,
-// Service::PublishServeFirst), and no version served before a kill is ever
+// Publisher::PublishServeFirst), and no version served before a kill is ever
 // given to another snapshot after it. Then the daemon restarts
 // on the same store and must serve that snapshot at once (ping and query,
 // no training pass first), resume its trainer from it (its log says so),
@@ -715,7 +715,7 @@ inline KillReport RunKills(const KillOptions& o) {
     Reply r;
     if (std::string e = CallChecked(c, Req(protocol::PingRequest{}), o.timeout_ms, &r); !e.empty()) return e;
     if (!r.ok) return "ping failed: " + r.code;
-    // Service::Open loads the newest persisted snapshot, and logs it, before
+    // Publisher::Open loads the newest persisted snapshot, and logs it, before
     // the socket is bound: it is served from the first request. (A newer
     // version may already be out when the resumed trainer published.)
     const std::optional<uint64_t> v = r.U("version");

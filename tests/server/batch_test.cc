@@ -141,7 +141,7 @@ TEST_CASE("served top k equals a full float32 scan, and a batch answers each que
   auto snap = Fill(**store, rng);
   auto service = Service::Open(store->get(), ServiceOptions{});
   REQUIRE(service.ok());
-  REQUIRE((*service)->Publish(snap).ok());
+  REQUIRE((*service)->publisher()->Publish(snap).ok());
   const std::shared_ptr<const Snapshot> served = (*service)->Latest();
   std::vector<protocol::QueryRequest> queries;
   for (int i = 0; i < 240; ++i) queries.push_back(RandomQuery(rng));

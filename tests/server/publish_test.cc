@@ -1,4 +1,4 @@
-// Service::PublishServeFirst: a version is served before it is persisted,
+// Publisher::PublishServeFirst: a version is served before it is persisted,
 // the persister writes the newest one, a version served and lost in a crash
 // is never given to another snapshot, and a failed persist leaves the served
 // version in place.
@@ -21,8 +21,8 @@ std::unique_ptr<Store> OpenStore(const std::string& path, const StoreOptions& o 
   return std::move(s).value();
 }
 
-std::unique_ptr<Service> OpenService(Store* store) {
-  auto s = Service::Open(store, ServiceOptions{});
+std::unique_ptr<Publisher> OpenPublisher(Store* store) {
+  auto s = Publisher::Open(store, PublisherOptions{});
   REQUIRE(s.ok());
   return std::move(s).value();
 }
@@ -41,7 +41,7 @@ TEST_CASE("a snapshot published serve-first is served at once and persisted by t
   auto store = OpenStore(dir.path() + "/db");
   ObserveHousehold(store.get());
   {
-    auto svc = OpenService(store.get());
+    auto svc = OpenPublisher(store.get());
     Result<uint64_t> v = svc->PublishServeFirst(MakeSnapshot(*store, 1));
     REQUIRE(v.ok());
     CHECK(*v == 1);
@@ -70,7 +70,7 @@ TEST_CASE("a snapshot published serve-first is served at once and persisted by t
   }
   // A clean stop gives the unused reservation back: the next version is 41.
   CHECK(store->snapshot_version_floor() == 40);
-  auto svc = OpenService(store.get());
+  auto svc = OpenPublisher(store.get());
   REQUIRE(svc->Latest() != nullptr);
   CHECK(svc->Latest()->meta().version == 40);
   Result<uint64_t> next = svc->Publish(MakeSnapshot(*store, 41));
@@ -92,9 +92,9 @@ TEST_CASE("serve-first versions are persisted at most once a period, and a flush
     return false;
   };
   SECTION("a long period: the first at once, the rest at the flush") {
-    ServiceOptions o;
+    PublisherOptions o;
     o.persist_every_seconds = 3600;
-    auto svc = Service::Open(store.get(), o);
+    auto svc = Publisher::Open(store.get(), o);
     REQUIRE(svc.ok());
     REQUIRE((*svc)->PublishServeFirst(MakeSnapshot(*store, 1)).ok());
     CHECK(wait_stored(1, 10));
@@ -107,9 +107,9 @@ TEST_CASE("serve-first versions are persisted at most once a period, and a flush
     CHECK(store->SnapshotVersions() == std::vector<uint64_t>{1, 10});
   }
   SECTION("a short period: the newest is written when it ends, without a flush") {
-    ServiceOptions o;
+    PublisherOptions o;
     o.persist_every_seconds = 0.2;
-    auto svc = Service::Open(store.get(), o);
+    auto svc = Publisher::Open(store.get(), o);
     REQUIRE(svc.ok());
     REQUIRE((*svc)->PublishServeFirst(MakeSnapshot(*store, 1)).ok());
     CHECK(wait_stored(1, 10));
@@ -125,7 +125,7 @@ TEST_CASE("after a crash, versions that were served but not persisted are not re
   {
     auto store = OpenStore(dir.path() + "/db");
     ObserveHousehold(store.get());
-    auto svc = OpenService(store.get());
+    auto svc = OpenPublisher(store.get());
     REQUIRE(svc->Publish(MakeSnapshot(*store, 1)).ok());
     // What a crashed daemon leaves: versions up to 9 reserved (and maybe
     // served), only version 1 persisted.
@@ -134,7 +134,7 @@ TEST_CASE("after a crash, versions that were served but not persisted are not re
   auto store = OpenStore(dir.path() + "/db");
   CHECK(store->snapshot_version_floor() == 9);
   {
-    auto svc = OpenService(store.get());
+    auto svc = OpenPublisher(store.get());
     REQUIRE(svc->Latest() != nullptr);
     CHECK(svc->Latest()->meta().version == 1);  // the newest persisted
     Result<uint64_t> v = svc->PublishServeFirst(MakeSnapshot(*store, 2));
@@ -156,7 +156,7 @@ TEST_CASE("a serve-first snapshot whose persist fails stays served, and the fail
   so.env = env.get();
   auto store = OpenStore(dir.path() + "/db", so);
   ObserveHousehold(store.get());
-  auto svc = OpenService(store.get());
+  auto svc = OpenPublisher(store.get());
   // Version 1 reserves the floor through 16, so version 2 needs no write
   // before it is served.
   REQUIRE(svc->PublishServeFirst(MakeSnapshot(*store, 1)).ok());
@@ -186,7 +186,7 @@ TEST_CASE("a restart serves the newest snapshot at once and reads older persiste
     auto service = Service::Open(store->get(), ServiceOptions{});
     REQUIRE(service.ok());
     for (uint64_t seed = 1; seed <= 4; ++seed) {
-      auto v = (*service)->Publish(MakeSnapshot(**store, seed));
+      auto v = (*service)->publisher()->Publish(MakeSnapshot(**store, seed));
       REQUIRE(v.ok());
       published.push_back(*v);
     }

@@ -352,8 +352,8 @@ TEST_CASE("unknown names get unknown_entity and unknown_relation, saying whether
 
 TEST_CASE("pinned versions: retained ones answer, dropped and unknown ones are unknown_version") {
   ServerOptions o;
-  o.retention.retain = 2;
-  o.retention.retain_seconds = 0;  // the count alone
+  o.service.publishing.retention.retain = 2;
+  o.service.publishing.retention.retain_seconds = 0;  // the count alone
   Daemon d(o);
   RawClient c(d.endpoint());
   ObserveHousehold(c);
@@ -868,7 +868,7 @@ TEST_CASE("on restart the newest persisted snapshot is served at once") {
 
 TEST_CASE("swap under load: every reply is consistent with the version it names") {
   ServerOptions o;
-  o.retention.retain = 3;
+  o.service.publishing.retention.retain = 3;
   Daemon d(o);
   {
     RawClient c(d.endpoint());

@@ -194,7 +194,7 @@ int main(int argc, char** argv) {
 
     const auto t1 = Clock::now();
     ServiceOptions so;
-    so.retention.retain = snapshots;
+    so.publishing.retention.retain = snapshots;
     Result<std::unique_ptr<Service>> service = Service::Open(store->get(), so);
     if (!service.ok()) Fail(service.status().ToString());
     ModelOptions mo;
@@ -211,7 +211,7 @@ int main(int argc, char** argv) {
       meta.hyperparameters["trainer"] = std::string("online");
       meta.hyperparameters["adagrad_entity_mean"] = 1.0;
       meta.hyperparameters["adagrad_relation_mean"] = 1.0;
-      Result<uint64_t> v = (*service)->Publish(std::make_shared<const Snapshot>(std::move(meta), ev, rv, *model));
+      Result<uint64_t> v = (*service)->publisher()->Publish(std::make_shared<const Snapshot>(std::move(meta), ev, rv, *model));
       if (!v.ok()) Fail(v.status().ToString());
     }
     snapshot_s = SecondsBetween(t1, Clock::now());
@@ -299,7 +299,7 @@ int main(int argc, char** argv) {
     if (!store.ok()) Fail(store.status().ToString());
     bd.store_open_s = SecondsBetween(t0, Clock::now());
     ServiceOptions so;
-    so.retention.retain = snapshots;
+    so.publishing.retention.retain = snapshots;
     t0 = Clock::now();
     Result<std::unique_ptr<Service>> service = Service::Open(store->get(), so);
     if (!service.ok()) Fail(service.status().ToString());

@@ -18,7 +18,7 @@
 //              flushed), and the peak during the publish (VmHWM);
 //   window     after --retain publishes, the growth per retained version;
 //   decoded    a snapshot decoded from the bytes persisted in the store, as
-//              a restarted daemon loads it (Service::Open).
+//              a restarted daemon loads it (Publisher::Open).
 // The ratio against the formula is the figure the design bounds (<= 1.35,
 // the served snapshot including the compact copy of its entity table that
 // queries scan first, robocse/scan.h).
@@ -135,7 +135,7 @@ Row Measure(size_t ne, size_t nr, uint32_t dim, size_t name_bytes, size_t retain
   Result<std::unique_ptr<Store>> store = Store::Open(dir, StoreOptions{});
   if (!store.ok()) Fail(store.status().ToString());
   ServiceOptions so;
-  so.retention.retain = retain;
+  so.publishing.retention.retain = retain;
   Result<std::unique_ptr<Service>> service = Service::Open(store->get(), so);
   if (!service.ok()) Fail(service.status().ToString());
 
@@ -204,7 +204,7 @@ Row Measure(size_t ne, size_t nr, uint32_t dim, size_t name_bytes, size_t retain
   int64_t rss_before_publish = 0;
   SelfMemory(&rss_before_publish, &hwm);
   auto tp = std::chrono::steady_clock::now();
-  Result<uint64_t> v = (*service)->Publish(snap);
+  Result<uint64_t> v = (*service)->publisher()->Publish(snap);
   if (!v.ok()) Fail(v.status().ToString());
   double publish_total = std::chrono::duration<double>(std::chrono::steady_clock::now() - tp).count();
   snap.reset();
@@ -219,7 +219,7 @@ Row Measure(size_t ne, size_t nr, uint32_t dim, size_t name_bytes, size_t retain
   for (size_t i = 1; i < retain; ++i) {
     std::shared_ptr<const Snapshot> next = build();
     tp = std::chrono::steady_clock::now();
-    Result<uint64_t> vi = (*service)->Publish(std::move(next));
+    Result<uint64_t> vi = (*service)->publisher()->Publish(std::move(next));
     if (!vi.ok()) Fail(vi.status().ToString());
     publish_total += std::chrono::duration<double>(std::chrono::steady_clock::now() - tp).count();
   }
