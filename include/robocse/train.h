@@ -32,6 +32,7 @@
 #include <cstddef>
 #include <cstdint>
 #include <functional>
+#include <memory>
 #include <string>
 #include <string_view>
 #include <vector>
@@ -233,6 +234,33 @@ class SgdWorker {
   std::vector<float> rel_queries_, rel_scores_, rel_dqueries_, rel_grad_, rel_row_;
 };
 
+// The epochs of one Hogwild training run over a fixed list of triples:
+// one SgdWorker per thread and the shuffled order of the triples. Each
+// epoch shuffles the order, splits it into one contiguous range per worker
+// and steps each range in batches of batch_size on its own thread; the
+// workers update the model and AdaGrad state together without locks
+// (Hogwild). With one thread and a fixed seed the run is bit-identical from
+// one time to the next. Offline training and the online trainer's first
+// pass both run their epochs through it.
+class EpochRunner {
+ public:
+  // Worker w's RNG is seeded from `seed` and w, the shuffle from `seed`.
+  EpochRunner(uint32_t threads, uint64_t seed, size_t num_triples);
+
+  // One epoch over `triples` (num_triples of them, ids within `model`).
+  // Returns what the workers did, summed, or Internal with the first
+  // worker's error message ("<what>: a worker failed: ...").
+  Result<StepStats> Epoch(const std::vector<Triple>& triples, size_t batch_size, const SgdOptions& sgd,
+                          const TripleFilter* filter, Model* model, AdaGradState* adagrad,
+                          std::string_view what);
+  uint32_t threads() const { return static_cast<uint32_t>(workers_.size()); }
+
+ private:
+  std::vector<std::unique_ptr<SgdWorker>> workers_;
+  std::vector<uint32_t> order_;
+  Rng shuffle_;
+};
+
 // Progress of offline training, reported after each epoch.
 struct EpochProgress {
   uint32_t epoch = 0;          // 1-based
@@ -304,6 +332,7 @@ struct TrainResult {
   uint32_t best_epoch = 0;
   double best_valid_mrr = -1;   // -1 when never validated
   double seconds = 0;
+  double loss = 0;              // mean loss per update of the best model's epoch (the last unvalidated)
 };
 
 using ProgressFn = std::function<void(const EpochProgress&)>;

@@ -5,7 +5,7 @@
 #include <cstdio>
 #include <limits>
 #include <nlohmann/json.hpp>
-#include <thread>
+#include <stdexcept>
 
 #include "robocse/eval.h"
 
@@ -156,13 +156,9 @@ RankingReport EvaluateRanking(const Model& model, const std::vector<Triple>& tes
       ++rep.triples;
     }
   };
-  if (threads == 1) {
-    work(0);
-  } else {
-    std::vector<std::thread> pool;
-    for (uint32_t w = 0; w < threads; ++w) pool.emplace_back(work, w);
-    for (auto& t : pool) t.join();
-  }
+  // A worker's failure (out of memory) reaches the caller as an exception,
+  // with the worker's message, as it would with one thread.
+  if (Status s = RunWorkers(threads, work, "ranking evaluation"); !s.ok()) throw std::runtime_error(s.message());
   RankingReport out = std::move(parts[0]);
   for (uint32_t w = 1; w < threads; ++w) {
     const RankingReport& p = parts[w];

@@ -4,10 +4,8 @@
 #include <chrono>
 #include <cmath>
 #include <cstdio>
-#include <exception>
+#include <cassert>
 #include <memory>
-#include <mutex>
-#include <thread>
 
 #include "robocse/train.h"
 
@@ -114,6 +112,7 @@ void RecordTrainOptions(const TrainOptions& o, const TrainResult* result,
     hp["epochs_run"] = static_cast<double>(result->epochs_run);
     hp["best_epoch"] = static_cast<double>(result->best_epoch);
     if (result->best_valid_mrr >= 0) hp["valid_mrr"] = result->best_valid_mrr;
+    hp["loss"] = result->loss;
   }
 }
 
@@ -185,76 +184,19 @@ Result<TrainResult> TrainOfflineFrom(Model model, const std::vector<Triple>& tra
   }
 
   const uint32_t threads = options.threads;
-  std::vector<std::unique_ptr<SgdWorker>> workers;
-  for (uint32_t w = 0; w < threads; ++w) {
-    // Distinct streams per thread: base + thread index, mixed by the Rng's seeding.
-    workers.push_back(std::make_unique<SgdWorker>(options.seed * 0x9E3779B97F4A7C15ull + 1 + w));
-  }
-  std::vector<std::vector<Triple>> batches(threads);
-  Rng shuffle_rng(options.seed ^ 0x5DEECE66Dull);
-  std::vector<uint32_t> order(train.size());
-  for (size_t i = 0; i < order.size(); ++i) order[i] = static_cast<uint32_t>(i);
+  EpochRunner runner(threads, options.seed, train.size());
 
   TrainResult result;
   bool have_best = false;
   uint32_t bad_evals = 0;
   uint64_t steps = 0;
+  double last_loss = 0;
   const auto start = Clock::now();
 
   for (uint32_t epoch = 1; epoch <= options.epochs; ++epoch) {
     const auto epoch_start = Clock::now();
-    for (size_t i = order.size(); i > 1; --i) {
-      std::swap(order[i - 1], order[shuffle_rng.Uniform(static_cast<uint32_t>(i))]);
-    }
-    std::vector<StepStats> stats(threads);
-    std::exception_ptr error;
-    std::mutex error_mu;
-    auto work = [&](uint32_t w) {
-      try {
-        const size_t begin = order.size() * w / threads;
-        const size_t end = order.size() * (w + 1) / threads;
-        auto& batch = batches[w];
-        batch.reserve(options.batch_size);
-        for (size_t i = begin; i < end; i += options.batch_size) {
-          batch.clear();
-          for (size_t j = i; j < std::min(end, i + options.batch_size); ++j) {
-            batch.push_back(train[order[j]]);
-          }
-          StepStats s = workers[w]->Step(options.sgd, &filter, batch.data(), batch.size(), &model,
-                                         &adagrad);
-          stats[w].loss += s.loss;
-          stats[w].updates += s.updates;
-          stats[w].positives += s.positives;
-          std::lock_guard<std::mutex> lock(error_mu);
-          if (error) return;
-        }
-      } catch (...) {
-        std::lock_guard<std::mutex> lock(error_mu);
-        if (!error) error = std::current_exception();
-      }
-    };
-    if (threads == 1) {
-      work(0);
-    } else {
-      std::vector<std::thread> pool;
-      for (uint32_t w = 0; w < threads; ++w) pool.emplace_back(work, w);
-      for (auto& t : pool) t.join();
-    }
-    if (error) {
-      try {
-        std::rethrow_exception(error);
-      } catch (const std::exception& e) {
-        return Status::Internal(std::string("training worker failed: ") + e.what());
-      } catch (...) {
-        return Status::Internal("training worker failed");
-      }
-    }
-    StepStats total;
-    for (const auto& s : stats) {
-      total.loss += s.loss;
-      total.updates += s.updates;
-      total.positives += s.positives;
-    }
+    ROBOCSE_ASSIGN_OR_RETURN(const StepStats total, runner.Epoch(train, options.batch_size, options.sgd, &filter,
+                                                                 &model, &adagrad, "training"));
     steps += total.updates;
     const auto now = Clock::now();
     const double epoch_seconds = std::max(1e-9, Seconds(epoch_start, now));
@@ -291,11 +233,13 @@ Result<TrainResult> TrainOfflineFrom(Model model, const std::vector<Triple>& tra
         result.best_valid_mrr = mrr;
         result.best_epoch = epoch;
         result.training_steps = steps;
+        result.loss = p.mean_loss;
       } else if (options.patience > 0 && ++bad_evals >= options.patience) {
         stop = true;
       }
     }
     result.epochs_run = epoch;
+    last_loss = p.mean_loss;
     if (progress) progress(p);
     if (stop) break;
   }
@@ -303,6 +247,7 @@ Result<TrainResult> TrainOfflineFrom(Model model, const std::vector<Triple>& tra
     result.model = std::move(model);
     result.best_epoch = result.epochs_run;
     result.training_steps = steps;
+    result.loss = last_loss;
   }
   result.seconds = Seconds(start, Clock::now());
   return result;
@@ -319,6 +264,52 @@ ProgressFn StderrProgress() {
                  Rate(p.triples_per_second).c_str(), valid, Duration(p.elapsed_seconds).c_str(),
                  Duration(p.eta_seconds).c_str());
   };
+}
+
+
+EpochRunner::EpochRunner(uint32_t threads, uint64_t seed, size_t num_triples)
+    : order_(num_triples), shuffle_(seed ^ 0x5DEECE66Dull) {
+  threads = std::max<uint32_t>(threads, 1);
+  for (uint32_t w = 0; w < threads; ++w) {
+    // Distinct streams per thread: base + thread index, mixed by the Rng's seeding.
+    workers_.push_back(std::make_unique<SgdWorker>(seed * 0x9E3779B97F4A7C15ull + 1 + w));
+  }
+  for (size_t i = 0; i < order_.size(); ++i) order_[i] = static_cast<uint32_t>(i);
+}
+
+Result<StepStats> EpochRunner::Epoch(const std::vector<Triple>& triples, size_t batch_size, const SgdOptions& sgd,
+                                     const TripleFilter* filter, Model* model, AdaGradState* adagrad,
+                                     std::string_view what) {
+  assert(triples.size() == order_.size());
+  for (size_t i = order_.size(); i > 1; --i) {
+    std::swap(order_[i - 1], order_[shuffle_.Uniform(static_cast<uint32_t>(i))]);
+  }
+  const uint32_t threads = this->threads();
+  std::vector<StepStats> stats(threads);
+  ROBOCSE_RETURN_IF_ERROR(RunWorkers(
+      threads,
+      [&](uint32_t w) {
+        const size_t begin = order_.size() * w / threads;
+        const size_t end = order_.size() * (w + 1) / threads;
+        std::vector<Triple> batch;
+        batch.reserve(batch_size);
+        for (size_t i = begin; i < end; i += batch_size) {
+          batch.clear();
+          for (size_t j = i; j < std::min(end, i + batch_size); ++j) batch.push_back(triples[order_[j]]);
+          const StepStats s = workers_[w]->Step(sgd, filter, batch.data(), batch.size(), model, adagrad);
+          stats[w].loss += s.loss;
+          stats[w].updates += s.updates;
+          stats[w].positives += s.positives;
+        }
+      },
+      what));
+  StepStats total;
+  for (const StepStats& s : stats) {
+    total.loss += s.loss;
+    total.updates += s.updates;
+    total.positives += s.positives;
+  }
+  return total;
 }
 
 }  // namespace robocse

@@ -9,7 +9,6 @@
 #include <chrono>
 #include <cmath>
 #include <deque>
-#include <exception>
 #include <random>
 #include <thread>
 #include <unordered_map>
@@ -454,55 +453,13 @@ struct OnlineTrainer::State {
       std::sort(obs.begin(), obs.end());
       obs.erase(std::unique(obs.begin(), obs.end()), obs.end());
     }
-    const uint32_t threads = std::max<uint32_t>(in.threads, 1);
-    std::vector<std::unique_ptr<SgdWorker>> workers;
-    for (uint32_t w = 0; w < threads; ++w) {
-      workers.push_back(std::make_unique<SgdWorker>(in.seed * 0x9E3779B97F4A7C15ull + 1 + w));
-    }
-    std::vector<uint32_t> order(obs.size());
-    for (size_t i = 0; i < order.size(); ++i) order[i] = static_cast<uint32_t>(i);
-    Rng shuffle(in.seed ^ 0x5DEECE66Dull);
+    EpochRunner runner(in.threads, in.seed, obs.size());
     uint64_t updates = 0;
     double last_loss = 0;
     for (uint32_t epoch = 0; epoch < in.epochs && !obs.empty(); ++epoch) {
       const auto epoch_start = Clock::now();
-      for (size_t i = order.size(); i > 1; --i) {
-        std::swap(order[i - 1], order[shuffle.Uniform(static_cast<uint32_t>(i))]);
-      }
-      std::vector<StepStats> ws(threads);
-      std::exception_ptr error;
-      std::mutex error_mu;
-      auto work = [&](uint32_t w) {
-        try {
-          std::vector<Triple> b;
-          b.reserve(in.batch_size);
-          const size_t begin = order.size() * w / threads, end = order.size() * (w + 1) / threads;
-          for (size_t i = begin; i < end; i += in.batch_size) {
-            b.clear();
-            for (size_t j = i; j < std::min(end, i + in.batch_size); ++j) b.push_back(obs[order[j]]);
-            // Hogwild across the workers, as in offline training.
-            StepStats s = workers[w]->Step(in.sgd, &filter, b.data(), b.size(), &model, &adagrad);
-            ws[w].loss += s.loss;
-            ws[w].updates += s.updates;
-          }
-        } catch (...) {
-          std::lock_guard<std::mutex> l(error_mu);
-          if (!error) error = std::current_exception();
-        }
-      };
-      if (threads == 1) {
-        work(0);
-      } else {
-        std::vector<std::thread> pool_threads;
-        for (uint32_t w = 0; w < threads; ++w) pool_threads.emplace_back(work, w);
-        for (auto& t : pool_threads) t.join();
-      }
-      if (error) return Status::Internal("initial training pass: a worker failed");
-      StepStats total;
-      for (const auto& s : ws) {
-        total.loss += s.loss;
-        total.updates += s.updates;
-      }
+      ROBOCSE_ASSIGN_OR_RETURN(const StepStats total, runner.Epoch(obs, in.batch_size, in.sgd, &filter, &model,
+                                                                   &adagrad, "initial training pass"));
       updates += total.updates;
       ++initial_epochs_run;
       last_loss = total.updates ? total.loss / static_cast<double>(total.updates) : 0;

@@ -1,4 +1,5 @@
 #include <catch2/catch.hpp>
+#include <map>
 #include <algorithm>
 #include <cmath>
 
@@ -202,6 +203,14 @@ TEST_CASE("smoke: UMLS trains to a filtered MRR well above random", "[train][smo
     REQUIRE(!seen.empty());
     CHECK(seen.back().updates_per_second > 0);
     CHECK(r->best_valid_mrr > 0);
+    // The loss recorded is the best epoch's, and it goes into the record.
+    bool found = false;
+    for (const EpochProgress& p : seen) found = found || (p.epoch == r->best_epoch && p.mean_loss == r->loss);
+    CHECK(found);
+    std::map<std::string, HyperValue> record;
+    RecordTrainOptions(o, &*r, &record);
+    REQUIRE(record.count("loss") == 1);
+    CHECK(std::get<double>(record["loss"]) == r->loss);
     RankingOptions ro;
     ro.relations = false;
     double mrr = EvaluateRanking(r->model, d.test, d.known, ro).overall.mrr();
