@@ -14,7 +14,7 @@ function(robocse_tests part)
   endif()
   set(target robocse_${part}_tests)
   add_executable(${target} ${sources})
-  target_include_directories(${target} PRIVATE ${PROJECT_SOURCE_DIR}/src ${CMAKE_CURRENT_SOURCE_DIR})
+  target_include_directories(${target} PRIVATE ${PROJECT_SOURCE_DIR}/src ${PROJECT_SOURCE_DIR}/tools ${CMAKE_CURRENT_SOURCE_DIR})
   target_link_libraries(${target} PRIVATE ${ARG_LIBS} robocse_test_main robocse_build_flags)
   target_compile_definitions(${target} PRIVATE
     ROBOCSE_DATA_DIR="${ROBOCSE_DATA_DIR}"

@@ -4,7 +4,7 @@
 // (chaos_harness.h, RunKills). The long form is build/bin/daemon_chaos.
 #include <catch2/catch.hpp>
 
-#include "fault/chaos_harness.h"
+#include "harness/chaos_harness.h"
 #include "fault/fault_util.h"
 
 using namespace robocse;

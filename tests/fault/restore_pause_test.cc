@@ -4,7 +4,7 @@
 // trainer's own model is never published over or before it.
 #include <catch2/catch.hpp>
 
-#include "fault/chaos_harness.h"
+#include "harness/chaos_harness.h"
 #include "fault/fault_util.h"
 #include "robocse/model.h"
 
@@ -39,9 +39,11 @@ TEST_CASE("a restore publishes one version and the trainer's unpublished model i
   const std::string log = dir.path() + "/robocsed.log";
   chaos::DaemonProcess d;
   // The trainer trains on every observation but publishes only when it stops.
-  REQUIRE(d.Start(kDaemon, chaos::DaemonArgs(dir.path() + "/db", {"--publish-every-seconds", "3600"}), log).empty());
-  const std::string ep = d.WaitForEndpoint(kTimeoutMs);
-  REQUIRE_FALSE(ep.empty());
+  REQUIRE(d.Start(kDaemon, chaos::DaemonArgs(dir.path() + "/db", {"--publish-every-seconds", "3600"}), log).ok());
+  Result<std::string> listening = d.WaitListening(kTimeoutMs / 1000.0);
+  INFO(listening.status().ToString());
+  REQUIRE(listening.ok());
+  const std::string ep = *listening;
   zmq::context_t ctx(1);
   Connection c(&ctx, ep, Connection::Kind::kReq);
   Reply r;
@@ -79,5 +81,5 @@ TEST_CASE("a restore publishes one version and the trainer's unpublished model i
   }
   CHECK(versions == std::vector<uint64_t>{restored});
   CHECK(r.U("latest") == restored);
-  CHECK(d.Signal(SIGTERM, kTimeoutMs) == 0);
+  CHECK(d.Signal(SIGTERM, kTimeoutMs / 1000.0) == 0);
 }

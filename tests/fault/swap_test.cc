@@ -5,7 +5,7 @@
 // exported one did (chaos_harness.h, RunSwaps).
 #include <catch2/catch.hpp>
 
-#include "fault/chaos_harness.h"
+#include "harness/chaos_harness.h"
 #include "fault/fault_util.h"
 
 using namespace robocse;

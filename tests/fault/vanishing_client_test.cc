@@ -11,7 +11,7 @@
 
 #include <catch2/catch.hpp>
 
-#include "fault/chaos_harness.h"
+#include "harness/chaos_harness.h"
 #include "fault/fault_util.h"
 
 using namespace robocse;
@@ -155,9 +155,11 @@ TEST_CASE("robocsed keeps serving every client on all its workers when others va
   const std::string log = dir.path() + "/robocsed.log";
   constexpr int kWorkers = 4;
   chaos::DaemonProcess d;
-  REQUIRE(d.Start(kDaemon, chaos::DaemonArgs(db, {"--workers", std::to_string(kWorkers)}), log).empty());
-  const std::string ep = d.WaitForEndpoint(kTimeoutMs);
-  REQUIRE_FALSE(ep.empty());
+  REQUIRE(d.Start(kDaemon, chaos::DaemonArgs(db, {"--workers", std::to_string(kWorkers)}), log).ok());
+  Result<std::string> listening = d.WaitListening(kTimeoutMs / 1000.0);
+  INFO(listening.status().ToString());
+  REQUIRE(listening.ok());
+  const std::string ep = *listening;
   zmq::context_t ctx(1);
   Connection admin(&ctx, ep, Connection::Kind::kReq, 1u << 30);
   uint64_t healthy_batches = 0;
@@ -327,7 +329,7 @@ TEST_CASE("robocsed keeps serving every client on all its workers when others va
   const uint64_t observations = stats.U("observations").value_or(0);
 
   REQUIRE(d.Running());
-  CHECK(d.Signal(SIGTERM, kTimeoutMs) == 0);
+  CHECK(d.Signal(SIGTERM, kTimeoutMs / 1000.0) == 0);
   INFO(chaos::Tail(log));
 
   // Every batch in the log is whole; every acknowledged one is there.

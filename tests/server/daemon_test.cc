@@ -66,8 +66,8 @@ TEST_CASE("robocsed trains on start, serves, stops cleanly on signals and serves
   const std::string log = dir.path() + "/robocsed.log";
   {
     // Without the trainer, observations are stored and queries are not_ready.
-    DaemonProcess p(Args(db, {"--train", "false"}), log);
-    const std::string ep = p.WaitForEndpoint();
+    auto p = StartDaemon(Args(db, {"--train", "false"}), log);
+    const std::string ep = WaitForEndpoint(*p);
     REQUIRE_FALSE(ep.empty());
     CHECK(ep.rfind("tcp://127.0.0.1:", 0) == 0);
     RawClient c(ep);
@@ -75,14 +75,14 @@ TEST_CASE("robocsed trains on start, serves, stops cleanly on signals and serves
     Reply o = c.Call(Req(Observation(Household(), "robot-1", "b-1")));
     REQUIRE(o.ok());
     CHECK(o.U("seq") == Household().size());
-    CHECK(p.Signal(SIGTERM) == 0);
+    CHECK(p->Signal(SIGTERM, 20) == 0);
   }
   uint64_t version = 0;
   std::string exported;
   {
     // Observations and no model: a first training pass, then served.
-    DaemonProcess p(Args(db), log);
-    const std::string ep = p.WaitForEndpoint();
+    auto p = StartDaemon(Args(db), log);
+    const std::string ep = WaitForEndpoint(*p);
     REQUIRE_FALSE(ep.empty());
     RawClient c(ep);
     auto v = WaitForModel(c);
@@ -99,12 +99,12 @@ TEST_CASE("robocsed trains on start, serves, stops cleanly on signals and serves
     Reply e = c.Call(Req(protocol::ExportRequest{}));
     REQUIRE(e.ok());
     exported.assign(e.Get("data")->via.bin.ptr, e.Get("data")->via.bin.size);
-    CHECK(p.Signal(SIGINT) == 0);
+    CHECK(p->Signal(SIGINT, 20) == 0);
   }
   {
     // Restart: the persisted model is served at once, without training.
-    DaemonProcess p(Args(db), log);
-    const std::string ep = p.WaitForEndpoint();
+    auto p = StartDaemon(Args(db), log);
+    const std::string ep = WaitForEndpoint(*p);
     REQUIRE_FALSE(ep.empty());
     RawClient c(ep);
     Reply r = c.Call(Req(TailQuery("mug", "atLocation", 3)));
@@ -113,7 +113,7 @@ TEST_CASE("robocsed trains on start, serves, stops cleanly on signals and serves
     Reply e = c.Call(Req(protocol::ExportRequest{}));
     REQUIRE(e.ok());
     CHECK(std::string(e.Get("data")->via.bin.ptr, e.Get("data")->via.bin.size) == exported);
-    CHECK(p.Signal(SIGTERM) == 0);
+    CHECK(p->Signal(SIGTERM, 20) == 0);
   }
   const std::string text = ReadFile(log);
   CHECK_THAT(text, Catch::Matchers::Contains("a first training pass over 12 observations"));
@@ -125,8 +125,8 @@ TEST_CASE("robocsed trains on start, serves, stops cleanly on signals and serves
 TEST_CASE("robocsed learns a new entity while serving and answers for it in a later snapshot") {
   TempDir dir;
   const std::string db = dir.path() + "/db";
-  DaemonProcess p(Args(db, {"--publish-every-seconds", "0.1"}), dir.path() + "/log");
-  const std::string ep = p.WaitForEndpoint();
+  auto p = StartDaemon(Args(db, {"--publish-every-seconds", "0.1"}), dir.path() + "/log");
+  const std::string ep = WaitForEndpoint(*p);
   REQUIRE_FALSE(ep.empty());
   RawClient c(ep);
   REQUIRE(c.Call(Req(Observation(Household()))).ok());
@@ -145,7 +145,7 @@ TEST_CASE("robocsed learns a new entity while serving and answers for it in a la
     }
   }
   CHECK(answered);
-  CHECK(p.Signal(SIGTERM) == 0);
+  CHECK(p->Signal(SIGTERM, 20) == 0);
 }
 
 TEST_CASE("robocsed reads a JSON config file and command-line flags override it") {
@@ -156,8 +156,8 @@ TEST_CASE("robocsed reads a JSON config file and command-line flags override it"
     out << R"({"db": ")" << dir.path() << R"(/db", "bind": "tcp://127.0.0.1:*", "workers": 2, "retain": 3,
              "train": false, "dim": 8, "max_k": 50})";
   }
-  DaemonProcess p({"--config", config, "--workers", "3"}, dir.path() + "/log");
-  const std::string ep = p.WaitForEndpoint();
+  auto p = StartDaemon({"--config", config, "--workers", "3"}, dir.path() + "/log");
+  const std::string ep = WaitForEndpoint(*p);
   REQUIRE_FALSE(ep.empty());
   RawClient c(ep);
   Reply s = c.Call(Req(protocol::StatsRequest{}));
@@ -171,14 +171,14 @@ TEST_CASE("robocsed reads a JSON config file and command-line flags override it"
   CHECK_THAT(big.message(), Catch::Matchers::Contains("limit of 50"));
   // train false: observations alone publish nothing.
   REQUIRE(c.Call(Req(Observation(Household()))).ok());
-  CHECK(p.Signal(SIGTERM) == 0);
-  DaemonProcess again({"--config", config}, dir.path() + "/log");
-  const std::string ep2 = again.WaitForEndpoint();
+  CHECK(p->Signal(SIGTERM, 20) == 0);
+  auto again = StartDaemon({"--config", config}, dir.path() + "/log");
+  const std::string ep2 = WaitForEndpoint(*again);
   REQUIRE_FALSE(ep2.empty());
   RawClient c2(ep2);
   std::this_thread::sleep_for(std::chrono::milliseconds(300));
   CHECK(c2.Call(Req(TailQuery("mug", "atLocation"))).code() == "not_ready");
-  CHECK(again.Signal(SIGTERM) == 0);
+  CHECK(again->Signal(SIGTERM, 20) == 0);
 }
 
 TEST_CASE("robocsed refuses a bad config file and bad flags with a usage exit code") {
@@ -189,16 +189,16 @@ TEST_CASE("robocsed refuses a bad config file and bad flags with a usage exit co
     out << R"({"no_such_option": 1})";
   }
   {
-    DaemonProcess p({"--config", config}, dir.path() + "/log");
-    CHECK(p.Wait() == 2);
+    auto p = StartDaemon({"--config", config}, dir.path() + "/log");
+    CHECK(p->Wait(20) == 2);
   }
   {
-    DaemonProcess p({"--workers", "0", "--db", dir.path() + "/db"}, dir.path() + "/log");
-    CHECK(p.Wait() == 2);
+    auto p = StartDaemon({"--workers", "0", "--db", dir.path() + "/db"}, dir.path() + "/log");
+    CHECK(p->Wait(20) == 2);
   }
   {
-    DaemonProcess p({"--config", dir.path() + "/missing.json"}, dir.path() + "/log");
-    CHECK(p.Wait() == 1);
+    auto p = StartDaemon({"--config", dir.path() + "/missing.json"}, dir.path() + "/log");
+    CHECK(p->Wait(20) == 1);
   }
   CHECK_THAT(ReadFile(dir.path() + "/log"), Catch::Matchers::Contains("unknown key 'no_such_option'"));
 }

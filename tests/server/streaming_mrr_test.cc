@@ -214,8 +214,8 @@ TEST_CASE("robocsed fed thor-u through observe reaches 0.95 of offline filtered 
   std::vector<std::string> args = {"--db", dir.path() + "/db", "--bind", "tcp://127.0.0.1:*", "--log-level",
                                    "info"};
   args.insert(args.end(), kTrainerFlags.begin(), kTrainerFlags.end());
-  DaemonProcess daemon(args, dir.path() + "/robocsed.log");
-  const std::string endpoint = daemon.WaitForEndpoint();
+  auto daemon = StartDaemon(args, dir.path() + "/robocsed.log");
+  const std::string endpoint = WaitForEndpoint(*daemon);
   REQUIRE_FALSE(endpoint.empty());
   RawClient c(endpoint);
 
@@ -363,5 +363,5 @@ TEST_CASE("robocsed fed thor-u through observe reaches 0.95 of offline filtered 
     CHECK(conf >= 0.0);
     CHECK(conf <= 1.0);
   }
-  CHECK(daemon.Signal(SIGTERM, 30000) == 0);
+  CHECK(daemon->Signal(SIGTERM, 30) == 0);
 }

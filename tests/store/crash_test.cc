@@ -3,7 +3,7 @@
 // this same test binary, re-executed on the hidden test case below.
 #include <catch2/catch.hpp>
 
-#include "store/crash_harness.h"
+#include "harness/crash_harness.h"
 #include "store/test_util.h"
 
 using namespace robocse;

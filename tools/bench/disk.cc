@@ -135,7 +135,7 @@ json RunOne(const Options& o, const std::vector<NamedTriple>& triples, double pe
   const uint64_t written = WrittenBytes(d.pid());
   const double elapsed = SecondsBetween(t0, Clock::now());
   client->reset();
-  d.Stop(SIGTERM, 60);
+  d.Signal(SIGTERM, 60);
   const uint64_t after_stop = bench::DirectoryBytes(db);
   std::filesystem::remove_all(dir);
   const uint64_t snap = ex->data.size();

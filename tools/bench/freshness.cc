@@ -522,7 +522,7 @@ int main(int argc, char** argv) {
   uint64_t rss = 0, hwm = 0;
   bench::ProcessMemory(daemon.pid(), &rss, &hwm);
   poll_client.reset();
-  const int exit_status = daemon.Stop(SIGTERM, 60);
+  const int exit_status = daemon.Signal(SIGTERM, 60);
 
   // ---- Analysis ----
   std::vector<Ack> all;

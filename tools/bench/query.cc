@@ -22,11 +22,7 @@
 // p50 <= 1.5 ms at 1; 117 entities, ping and query >= 0.8x echo at 16;
 // and the CPU ceiling of 16 clients on this machine, from the CPU each
 // request costs the client, the daemon's front end and the query's work.
-#include <fcntl.h>
-#include <poll.h>
 #include <signal.h>
-#include <spawn.h>
-#include <sys/wait.h>
 #include <unistd.h>
 
 #include <CLI/CLI.hpp>
@@ -48,6 +44,7 @@
 
 #include <Eigen/Core>
 
+#include "bench/bench_daemon.h"
 #include "loadgen/loadgen.h"
 #include "robocse/client.h"
 #include "robocse/model.h"
@@ -55,7 +52,6 @@
 #include "robocse/scan.h"
 #include "robocse/snapshot.h"
 
-extern char** environ;
 
 namespace {
 
@@ -82,82 +78,30 @@ T Check(Result<T> r, const std::string& what) {
   return std::move(r).value();
 }
 
-// CPU seconds (user + system) of process `pid` so far, from /proc.
-double ProcessCpuSeconds(pid_t pid) {
-  std::ifstream in("/proc/" + std::to_string(pid) + "/stat");
-  std::string stat((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
-  const size_t paren = stat.rfind(')');
-  if (paren == std::string::npos) return 0;
-  std::istringstream fields(stat.substr(paren + 2));
-  std::string f;
-  double utime = 0, stime = 0;
-  // Fields 3.. of proc(5): state is field 3; utime and stime are 14 and 15.
-  for (int i = 3; i <= 15 && fields >> f; ++i) {
-    if (i == 14) utime = std::stod(f);
-    if (i == 15) stime = std::stod(f);
-  }
-  return (utime + stime) / static_cast<double>(sysconf(_SC_CLK_TCK));
-}
-
 // A robocsed process on a store in `dir`, serving on a free loopback port.
 class Daemon {
  public:
   Daemon(const std::string& binary, const std::string& dir, uint32_t workers,
          const std::vector<std::string>& extra_args) {
     std::filesystem::create_directories(dir);
-    int out[2];
-    if (pipe(out) != 0) Die("pipe failed");
-    posix_spawn_file_actions_t actions;
-    posix_spawn_file_actions_init(&actions);
-    posix_spawn_file_actions_adddup2(&actions, out[1], STDOUT_FILENO);
-    posix_spawn_file_actions_addclose(&actions, out[0]);
     const std::string log = dir + "/robocsed.log";
-    posix_spawn_file_actions_addopen(&actions, STDERR_FILENO, log.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-    std::vector<std::string> args = {binary,        "--db",          dir + "/db",
-                                     "--bind",      "tcp://127.0.0.1:*", "--train",
-                                     "false",       "--workers",     std::to_string(workers),
-                                     "--max-message-mb", "1024",     "--log-level",
-                                     "warn"};
+    std::vector<std::string> args = {"--db",          dir + "/db",  "--bind",      "tcp://127.0.0.1:*",
+                                     "--train",       "false",      "--workers",   std::to_string(workers),
+                                     "--max-message-mb", "1024",    "--log-level", "warn"};
     args.insert(args.end(), extra_args.begin(), extra_args.end());
-    std::vector<char*> argv;
-    for (auto& a : args) argv.push_back(a.data());
-    argv.push_back(nullptr);
-    if (posix_spawn(&pid_, binary.c_str(), &actions, nullptr, argv.data(), environ) != 0) {
-      Die("cannot start " + binary);
-    }
-    posix_spawn_file_actions_destroy(&actions);
-    close(out[1]);
-    stdout_ = out[0];
-    // The daemon prints "robocsed listening on ENDPOINT" once it is bound.
-    std::string line;
-    const auto deadline = Clock::now() + std::chrono::seconds(30);
-    while (line.find('\n') == std::string::npos) {
-      pollfd p{stdout_, POLLIN, 0};
-      if (Clock::now() > deadline || poll(&p, 1, 1000) < 0) Die("robocsed did not start; see " + log);
-      if (!(p.revents & (POLLIN | POLLHUP))) continue;
-      char buf[256];
-      const ssize_t n = read(stdout_, buf, sizeof(buf));
-      if (n <= 0) Die("robocsed exited at start; see " + log);
-      line.append(buf, static_cast<size_t>(n));
-    }
-    const std::string prefix = "robocsed listening on ";
-    if (line.rfind(prefix, 0) != 0) Die("unexpected first line from robocsed: " + line);
-    endpoint_ = line.substr(prefix.size(), line.find('\n') - prefix.size());
+    if (Status s = process_.Start(binary, args, log); !s.ok()) Die(s.ToString());
+    Result<std::string> ep = process_.WaitListening(30);
+    if (!ep.ok()) Die(ep.status().ToString() + "; see " + log);
+    endpoint_ = *ep;
   }
 
-  ~Daemon() {
-    kill(pid_, SIGTERM);
-    int status = 0;
-    waitpid(pid_, &status, 0);
-    close(stdout_);
-  }
+  ~Daemon() { process_.Signal(SIGTERM, 60); }
 
   const std::string& endpoint() const { return endpoint_; }
-  pid_t pid() const { return pid_; }
+  pid_t pid() const { return process_.pid(); }
 
  private:
-  pid_t pid_ = -1;
-  int stdout_ = -1;
+  harness::DaemonProcess process_;
   std::string endpoint_;
 };
 
@@ -503,8 +447,8 @@ int main(int argc, char** argv) {
         r.clients = c;
         loadgen::LoadOptions lo = load_options(daemon.endpoint(), c);
         double cpu0 = 0, cpu1 = 0;
-        lo.measure_started = [&] { cpu0 = ProcessCpuSeconds(daemon.pid()); };
-        lo.measure_ended = [&] { cpu1 = ProcessCpuSeconds(daemon.pid()); };
+        lo.measure_started = [&] { cpu0 = bench::ProcessCpuSeconds(daemon.pid()); };
+        lo.measure_ended = [&] { cpu1 = bench::ProcessCpuSeconds(daemon.pid()); };
         r.report = Check(loadgen::RunLoad(lo, pool), kind + " load");
         r.server_cpu_s = cpu1 - cpu0;
         if (c == clients.front()) r.server_p50_us = ServerP50Us(daemon.endpoint(), kind);

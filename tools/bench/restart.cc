@@ -278,7 +278,7 @@ int main(int argc, char** argv) {
     bench::ProcessMemory(daemon.pid(), &run.rss_bytes, &hwm);
     client->reset();
     const auto ts = Clock::now();
-    daemon.Stop(sig, 120);
+    daemon.Signal(sig, 120);
     run.stop_s = SecondsBetween(ts, Clock::now());
     const double store_line = LogLineTime(log, "store ");
     if (store_line > 0) run.store_open_s = std::max(0.0, store_line - wall0);

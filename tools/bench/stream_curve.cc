@@ -193,7 +193,7 @@ int main(int argc, char** argv) {
   }
   streamer.join();
   client->reset();
-  daemon.Stop(SIGTERM, 60);
+  daemon.Signal(SIGTERM, 60);
 
   json curve = json::array();
   std::printf("bench_stream_curve: %s, %zu train triples in batches of %zu, streamed in %.0f s\n", a.data.c_str(),

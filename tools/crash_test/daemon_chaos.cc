@@ -1,5 +1,5 @@
 // daemon_chaos: the long form of the daemon's fault tests
-// (tests/fault/chaos_harness.h), against the real robocsed binary.
+// (tools/harness/chaos_harness.h), against the real robocsed binary.
 //
 //   kill: clients stream observations and queries while robocsed is killed
 //         with SIGKILL at random moments; after each kill the store is
@@ -26,7 +26,7 @@
 #include <nlohmann/json.hpp>
 #include <string>
 
-#include "fault/chaos_harness.h"
+#include "harness/chaos_harness.h"
 
 namespace {
 

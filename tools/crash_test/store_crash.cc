@@ -2,7 +2,7 @@
 // several writer threads in a child process, kills it with SIGKILL at random
 // moments, and after each kill checks that every acknowledged observation is
 // in the store, counts equal the log, and no partial batch is visible
-// (tests/store/crash_harness.h).
+// (tools/harness/crash_harness.h).
 //
 //   store_crash [--kills 50] [--writers 4] [--dir DIR] [--seed 1]
 //               [--min-ms 20] [--max-ms 400] [--max-batch 40] [--json]
@@ -14,7 +14,7 @@
 #include <nlohmann/json.hpp>
 #include <string>
 
-#include "store/crash_harness.h"
+#include "harness/crash_harness.h"
 
 int main(int argc, char** argv) {
   if (argc == 2 && std::string(argv[1]) == "--child") return robocse::crash::RunChild();

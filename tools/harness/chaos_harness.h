@@ -64,6 +64,7 @@
 #include <zmq.hpp>
 #include <zmq_addon.hpp>
 
+#include "harness/daemon_process.h"
 #include "robocse/protocol.h"
 #include "robocse/snapshot.h"
 #include "robocse/store.h"
@@ -89,122 +90,7 @@ inline std::string Tail(const std::string& path, size_t n = 1500) {
 
 // ---- The daemon as a process --------------------------------------------------
 
-// One robocsed process. Its stdout is read for the "listening on" line; its
-// stderr (the log) is appended to a file.
-class DaemonProcess {
- public:
-  DaemonProcess() = default;
-  DaemonProcess(const DaemonProcess&) = delete;
-  DaemonProcess& operator=(const DaemonProcess&) = delete;
-  ~DaemonProcess() {
-    Kill();
-    if (out_ >= 0) ::close(out_);
-  }
-
-  // Starts `binary args...`. Returns "" or what failed.
-  std::string Start(const std::string& binary, const std::vector<std::string>& args, const std::string& log_path) {
-    if (::access(binary.c_str(), X_OK) != 0) return "cannot execute " + binary;
-    std::vector<std::string> strings = {binary};
-    strings.insert(strings.end(), args.begin(), args.end());
-    std::vector<char*> argv;
-    for (auto& s : strings) argv.push_back(s.data());
-    argv.push_back(nullptr);
-    int out[2];
-    if (::pipe(out) != 0) return std::string("pipe: ") + std::strerror(errno);
-    ::fcntl(out[0], F_SETFD, FD_CLOEXEC);
-    pid_ = ::fork();
-    if (pid_ < 0) return std::string("fork: ") + std::strerror(errno);
-    if (pid_ == 0) {
-      ::dup2(out[1], STDOUT_FILENO);
-      const int log = ::open(log_path.c_str(), O_WRONLY | O_CREAT | O_APPEND, 0644);
-      if (log >= 0) ::dup2(log, STDERR_FILENO);
-      ::execv(argv[0], argv.data());
-      ::_exit(127);
-    }
-    ::close(out[1]);
-    out_ = out[0];
-    started_ = Clock::now();
-    return {};
-  }
-
-  // The endpoint of the "robocsed listening on ENDPOINT" line, or "" when
-  // the process printed none within the timeout or ended.
-  std::string WaitForEndpoint(int timeout_ms) {
-    std::string line;
-    const auto deadline = Clock::now() + std::chrono::milliseconds(timeout_ms);
-    while (Clock::now() < deadline) {
-      pollfd p{out_, POLLIN, 0};
-      if (::poll(&p, 1, 50) <= 0) continue;
-      char c;
-      if (::read(out_, &c, 1) != 1) return "";
-      if (c == '\n') {
-        const std::string prefix = "robocsed listening on ";
-        if (line.rfind(prefix, 0) == 0) return line.substr(prefix.size());
-        line.clear();
-      } else {
-        line += c;
-      }
-    }
-    return "";
-  }
-
-  // Whether the process is still running (reaps it when it ended).
-  bool Running() {
-    if (pid_ <= 0) return false;
-    int status = 0;
-    if (::waitpid(pid_, &status, WNOHANG) == pid_) {
-      Reaped(status);
-      return false;
-    }
-    return true;
-  }
-
-  // Sends `sig` without waiting.
-  void Send(int sig) {
-    if (Running()) ::kill(pid_, sig);
-  }
-
-  // SIGKILL and reap. Returns false when it had already ended by itself
-  // (exit_status() then says how).
-  bool Kill() {
-    if (pid_ <= 0) return false;
-    if (!Running()) return false;
-    ::kill(pid_, SIGKILL);
-    int status = 0;
-    ::waitpid(pid_, &status, 0);
-    Reaped(status);
-    return true;
-  }
-
-  // Sends `sig` and waits: the exit status, or -1 when it did not end in
-  // time (then it is killed).
-  int Signal(int sig, int timeout_ms) {
-    if (!Running()) return exit_status_;
-    ::kill(pid_, sig);
-    const auto deadline = Clock::now() + std::chrono::milliseconds(timeout_ms);
-    while (Clock::now() < deadline) {
-      if (!Running()) return exit_status_;
-      std::this_thread::sleep_for(std::chrono::milliseconds(10));
-    }
-    Kill();
-    return -1;
-  }
-
-  // Exit code, or 128 + signal; -1 while running.
-  int exit_status() const { return exit_status_; }
-  double seconds_running() const { return SecondsSince(started_); }
-
- private:
-  void Reaped(int status) {
-    exit_status_ = WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
-    pid_ = -1;
-  }
-
-  pid_t pid_ = -1;
-  int out_ = -1;
-  int exit_status_ = -1;
-  Clock::time_point started_ = Clock::now();
-};
+using harness::DaemonProcess;
 
 // The flags of a small, fast daemon: dimension 8, a short first pass,
 // frequent publishes. `more` go last (and win).
@@ -800,7 +686,7 @@ inline KillReport RunKills(const KillOptions& o) {
     const std::string log = o.dir + "/robocsed-" + std::to_string(epoch) + ".log";
     DaemonProcess d;
     max_through_seen = 0;
-    if (std::string e = d.Start(o.daemon, DaemonArgs(db, o.extra_args), log); !e.empty()) return fail(e);
+    if (Status e = d.Start(o.daemon, DaemonArgs(db, o.extra_args), log); !e.ok()) return fail(e.ToString());
     const double dice = std::uniform_real_distribution<double>(0, 1)(rng);
     const bool early = !last && dice < o.early_kill_fraction;
     const bool term = !last && !early && dice < o.early_kill_fraction + o.term_kill_fraction;
@@ -821,8 +707,12 @@ inline KillReport RunKills(const KillOptions& o) {
       ++rep.early_kills;
       what = "during start-up, " + std::to_string(early_ms) + " ms after exec";
     } else {
-      const std::string ep = d.WaitForEndpoint(o.timeout_ms);
-      if (ep.empty()) return fail("robocsed did not start (epoch " + std::to_string(epoch) + "):\n" + Tail(log));
+      Result<std::string> listening = d.WaitListening(o.timeout_ms / 1000.0);
+      if (!listening.ok()) {
+        return fail("robocsed did not start (epoch " + std::to_string(epoch) + "): " + listening.status().ToString() +
+                    "\n" + Tail(log));
+      }
+      const std::string ep = *listening;
       zmq::context_t ctx(1);
       if (std::string e = check_restart(ctx, ep, log); !e.empty()) {
         if (!d.Running()) e += " (robocsed ended with status " + std::to_string(d.exit_status()) + ")";
@@ -961,7 +851,7 @@ inline KillReport RunKills(const KillOptions& o) {
         stop.store(true);
         for (auto& t : threads) t.join();
         if (errors.failed()) return fail("last epoch: " + errors.get());
-        rep.final_exit_status = d.Signal(SIGTERM, o.timeout_ms);
+        rep.final_exit_status = d.Signal(SIGTERM, o.timeout_ms / 1000.0);
         if (rep.final_exit_status != 0) {
           return fail("robocsed did not stop cleanly on SIGTERM (status " + std::to_string(rep.final_exit_status) +
                       "):\n" + Tail(log));
@@ -1153,9 +1043,10 @@ inline SwapReport RunSwaps(const SwapOptions& o) {
   DaemonProcess d;
   std::vector<std::string> more = {"--backoff-queue-depth", "0", "--workers", std::to_string(o.workers)};
   more.insert(more.end(), o.extra_args.begin(), o.extra_args.end());
-  if (std::string e = d.Start(o.daemon, DaemonArgs(db, more), log); !e.empty()) return fail(e);
-  const std::string ep = d.WaitForEndpoint(o.timeout_ms);
-  if (ep.empty()) return fail("robocsed did not start:\n" + Tail(log));
+  if (Status e = d.Start(o.daemon, DaemonArgs(db, more), log); !e.ok()) return fail(e.ToString());
+  Result<std::string> listening = d.WaitListening(o.timeout_ms / 1000.0);
+  if (!listening.ok()) return fail("robocsed did not start: " + listening.status().ToString() + "\n" + Tail(log));
+  const std::string ep = *listening;
   zmq::context_t ctx(2);
 
   // Seed data, and probes over its names: (h, r, ?), (?, r, t), (h, ?, t).
@@ -1435,7 +1326,7 @@ inline SwapReport RunSwaps(const SwapOptions& o) {
       return fail("with no client left, stats.in_flight is " + std::to_string(r.U("in_flight").value_or(0)));
     }
   }
-  rep.exit_status = d.Signal(SIGTERM, o.timeout_ms);
+  rep.exit_status = d.Signal(SIGTERM, o.timeout_ms / 1000.0);
   if (rep.exit_status != 0) {
     return fail("robocsed did not stop cleanly on SIGTERM (status " + std::to_string(rep.exit_status) + "):\n" +
                 Tail(log));
