@@ -243,6 +243,12 @@ void GemmNN(const float* a, const float* b, size_t m, size_t n, size_t k, float*
 // How a model's raw scores become probabilities, fitted on observations
 // held back from training (robocse/eval.h FitCalibration). Stored in the
 // snapshot file; the defaults are the unfitted map.
+// sigmoid(score): the probability the model gives the triple being true
+// under the logistic loss -log sigmoid(y f) (the paper's recipe; models
+// trained with 1-vs-all are better read through the calibrated
+// probabilities below). Saturates cleanly at 0 and 1.
+float Confidence(float score);
+
 struct Calibration {
   // Completion queries (h, r, ?) and (?, r, t): the probability of entity e
   // is softmax(score / temperature) over every entity of the model.

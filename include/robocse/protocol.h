@@ -278,8 +278,4 @@ std::string EncodeStatsReply(std::string_view id, const StatsReply& reply);
 // REQUIRES: !status.ok()
 std::string EncodeError(std::string_view id, const Status& status);
 
-// sigmoid(score): the probability the model gives the triple being true
-// under its logistic loss -log sigmoid(y f). Saturates cleanly at 0 and 1.
-float Confidence(float score);
-
 }  // namespace robocse::protocol

@@ -14,6 +14,7 @@
 #include <map>
 #include <memory>
 #include <mutex>
+#include <span>
 #include <string>
 #include <string_view>
 #include <variant>
@@ -65,6 +66,39 @@ inline constexpr size_t kMaxSnapshotFileBytes = size_t{16} << 30;  // 16 GiB
 inline constexpr size_t kMaxHyperparameters = 256;
 inline constexpr size_t kMaxSnapshotRows = size_t{1} << 31;
 
+// The slot a completion query asks for.
+enum class Missing : uint8_t { kHead, kRelation, kTail };
+
+// A completion query on one snapshot, in that snapshot's ids: (?, r, t),
+// (h, ?, t) or (h, r, ?); the missing slot's field is ignored.
+struct CompletionQuery {
+  Missing missing = Missing::kTail;
+  uint32_t h = 0, r = 0, t = 0;
+  size_t k = 10;
+  // Candidates (ids in this snapshot) left out of the answers; empty: none.
+  // Called from the calling thread only.
+  std::function<bool(uint32_t)> exclude;
+};
+
+// One answer of a completion query.
+struct RankedAnswer {
+  uint32_t id = 0;    // an entity or relation of the snapshot
+  float score = 0;    // the model's raw score of the completed triple
+  float confidence = 0;  // Confidence(score) (robocse/model.h)
+  // The model's probability of this answer among every candidate of the
+  // snapshot, excluded ones included: a softmax with the calibration's
+  // fitted temperature (schemas/query.reply.json).
+  float probability = 0;
+};
+
+// What the score op reports of one triple.
+struct TripleScores {
+  float score = 0;        // Model::Score
+  float head_score = 0;   // Model::ScoreHead: the triple's score as a head query ranks it
+  float confidence = 0;   // Confidence(score)
+  float probability = 0;  // the calibrated probability that the triple holds (Platt)
+};
+
 class Snapshot {
  public:
   // REQUIRES: model.num_entities() == entities.size(), model.num_relations()
@@ -83,6 +117,18 @@ class Snapshot {
   // return the same table). A daemon builds it before it serves the
   // snapshot, so no query waits for it.
   const CompactTable& compact() const;
+
+  // The ranking recipe of the query op for `queries`, all on this
+  // snapshot (ids within its vocabularies): every candidate scored, the
+  // excluded ones dropped, the top k by score (ties to the smaller id, NaN
+  // last), each with its confidence and probability. Entity queries are
+  // answered together in one pass over the compact table, each exactly as
+  // the full float32 scan answers it (robocse/scan.h); relation queries
+  // score every relation.
+  std::vector<std::vector<RankedAnswer>> Answer(std::span<const CompletionQuery* const> queries,
+                                                const ScanOptions& scan = {}) const;
+  // The score op's figures for `x` (ids within the vocabularies).
+  TripleScores ScoreTriple(const Triple& x) const;
 
   // Approximate resident size when served: the parameters, the
   // vocabularies' names and index overhead, and the compact table (counted

@@ -454,6 +454,12 @@ float SoftmaxProbability(float score, float temperature, double log_normalizer) 
   return static_cast<float>(std::min(1.0, p));
 }
 
+float Confidence(float score) {
+  if (score >= 0) return 1.0f / (1.0f + std::exp(-score));
+  const float e = std::exp(score);
+  return e / (1.0f + e);
+}
+
 float PlattProbability(float score, const Calibration& c) {
   const double z = static_cast<double>(c.score_scale) * score + c.score_bias;
   return static_cast<float>(1.0 / (1.0 + std::exp(-z)));

@@ -743,10 +743,4 @@ std::string EncodeError(std::string_view id, const Status& status) {
   return w.Take();
 }
 
-float Confidence(float score) {
-  if (score >= 0) return 1.0f / (1.0f + std::exp(-score));
-  const float e = std::exp(score);
-  return e / (1.0f + e);
-}
-
 }  // namespace robocse::protocol

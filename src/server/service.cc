@@ -9,8 +9,6 @@
 #include <functional>
 #include <optional>
 
-#include "robocse/model.h"
-#include "robocse/scan.h"
 #include "robocse/server.h"
 #include "robocse/snapshot.h"
 #include "robocse/store.h"
@@ -124,13 +122,13 @@ std::optional<uint64_t> Service::Work(const protocol::Request& request) const {
       if (!latest) return 0;  // answered not_ready
       const uint64_t candidates =
           q.missing == Slot::kRelation ? latest->relations().size() : latest->entities().size();
-      return candidates * latest->model().dim();
+      return candidates * latest->meta().dim;
     }
     case protocol::Op::kScore: {
       const auto& q = std::get<protocol::ScoreRequest>(request.body);
       std::shared_ptr<const Snapshot> latest = publisher_->Latest();
       if (!latest) return 0;
-      return 2 * q.triples.size() * latest->model().dim();
+      return 2 * q.triples.size() * latest->meta().dim;
     }
     default: return std::nullopt;
   }
@@ -143,86 +141,55 @@ Result<protocol::QueryReply> Service::Query(const protocol::QueryRequest& q) {
 
 std::vector<Result<protocol::QueryReply>> Service::QueryBatch(
     std::span<const protocol::QueryRequest* const> requests) {
-  // Each request is resolved and checked alone; the entity queries on the
-  // same snapshot are then answered together by one pass over its compact
-  // table (robocse/scan.h), each answer the one it gets alone.
+  // Each request is resolved and checked alone; the queries on the same
+  // snapshot are then answered together (Snapshot::Answer: one pass over its
+  // compact table for the entity queries), each answer the one it gets
+  // alone.
   struct Pending {
     std::shared_ptr<const Snapshot> snap;
-    EntityQuery query;
+    CompletionQuery query;
     // With exclude_known: the store's ids of the known slots.
     std::optional<EntityId> sh, st;
     std::optional<RelationId> sr;
-    EntityAnswer answer;
   };
   std::vector<std::optional<Result<protocol::QueryReply>>> out(requests.size());
   std::vector<std::optional<Pending>> pending(requests.size());
-  auto reply_of = [](const Snapshot& snap, const protocol::QueryRequest& q, const std::vector<ScoredId>& top,
-                     double log_normalizer) {
-    protocol::QueryReply reply;
-    reply.version = snap.meta().version;
-    reply.missing = q.missing;
-    reply.results.reserve(top.size());
-    const Vocabulary& names = q.missing == Slot::kRelation ? snap.relations() : snap.entities();
-    // Probabilities among every candidate of the snapshot, known answers
-    // included (schemas/query.reply.json).
-    const Calibration& cal = snap.meta().calibration;
-    const float temperature = q.missing == Slot::kRelation ? cal.relation_temperature : cal.temperature;
-    for (const ScoredId& s : top) {
-      reply.results.push_back({names.Name(s.id), s.score, protocol::Confidence(s.score),
-                               SoftmaxProbability(s.score, temperature, log_normalizer)});
-    }
-    return reply;
-  };
   for (size_t i = 0; i < requests.size(); ++i) {
     const protocol::QueryRequest& q = *requests[i];
     auto prepared = [&]() -> Status {
       ROBOCSE_ASSIGN_OR_RETURN(std::shared_ptr<const Snapshot> snap, Resolve(q.version));
-      const Model& model = snap->model();
+      Pending p;
       // With exclude_known, a candidate is dropped when the completed triple
       // is known to the store, which includes every acknowledged observe (the
       // snapshot may be older). The store's ids are looked up by name, since
       // a restored snapshot may number its vocabulary differently.
-      std::optional<EntityId> sh, st;
-      std::optional<RelationId> sr;
       if (q.exclude_known) {
-        if (q.h) sh = store_->FindEntity(*q.h);
-        if (q.r) sr = store_->FindRelation(*q.r);
-        if (q.t) st = store_->FindEntity(*q.t);
+        if (q.h) p.sh = store_->FindEntity(*q.h);
+        if (q.r) p.sr = store_->FindRelation(*q.r);
+        if (q.t) p.st = store_->FindEntity(*q.t);
       }
-      if (q.missing == Slot::kRelation) {
-        ROBOCSE_ASSIGN_OR_RETURN(uint32_t h, Lookup(*snap, *store_, *q.h, false, "query.h"));
-        ROBOCSE_ASSIGN_OR_RETURN(uint32_t t, Lookup(*snap, *store_, *q.t, false, "query.t"));
-        thread_local std::vector<float> scores;
-        const size_t n = snap->relations().size();
-        scores.resize(n);
-        model.ScoreRelations(h, t, scores.data());
-        std::function<bool(uint32_t)> exclude;
-        if (sh && st) {
-          exclude = [&](uint32_t id) {
-            auto r = store_->FindRelation(snap->relations().Name(id));
-            return r && store_->IsKnown(Triple{*sh, *r, *st});
-          };
+      CompletionQuery& c = p.query;
+      c.k = q.k;
+      switch (q.missing) {
+        case Slot::kRelation: {
+          c.missing = Missing::kRelation;
+          ROBOCSE_ASSIGN_OR_RETURN(c.h, Lookup(*snap, *store_, *q.h, false, "query.h"));
+          ROBOCSE_ASSIGN_OR_RETURN(c.t, Lookup(*snap, *store_, *q.t, false, "query.t"));
+          break;
         }
-        std::vector<ScoredId> top = TopK(scores.data(), n, q.k, exclude);
-        const double lse =
-            top.empty() ? 0.0 : LogSumExp(scores.data(), n, snap->meta().calibration.relation_temperature);
-        out[i] = reply_of(*snap, q, top, lse);
-        return Status::OK();
+        case Slot::kHead: {
+          c.missing = Missing::kHead;
+          ROBOCSE_ASSIGN_OR_RETURN(c.r, Lookup(*snap, *store_, *q.r, true, "query.r"));
+          ROBOCSE_ASSIGN_OR_RETURN(c.t, Lookup(*snap, *store_, *q.t, false, "query.t"));
+          break;
+        }
+        case Slot::kTail: {
+          c.missing = Missing::kTail;
+          ROBOCSE_ASSIGN_OR_RETURN(c.h, Lookup(*snap, *store_, *q.h, false, "query.h"));
+          ROBOCSE_ASSIGN_OR_RETURN(c.r, Lookup(*snap, *store_, *q.r, true, "query.r"));
+          break;
+        }
       }
-      Pending p;
-      p.query.head = q.missing == Slot::kHead;
-      if (p.query.head) {
-        ROBOCSE_ASSIGN_OR_RETURN(p.query.r, Lookup(*snap, *store_, *q.r, true, "query.r"));
-        ROBOCSE_ASSIGN_OR_RETURN(p.query.t, Lookup(*snap, *store_, *q.t, false, "query.t"));
-      } else {
-        ROBOCSE_ASSIGN_OR_RETURN(p.query.h, Lookup(*snap, *store_, *q.h, false, "query.h"));
-        ROBOCSE_ASSIGN_OR_RETURN(p.query.r, Lookup(*snap, *store_, *q.r, true, "query.r"));
-      }
-      p.query.k = q.k;
-      p.query.temperature = snap->meta().calibration.temperature;
-      p.sh = sh;
-      p.sr = sr;
-      p.st = st;
       p.snap = std::move(snap);
       pending[i] = std::move(p);
       return Status::OK();
@@ -233,40 +200,62 @@ std::vector<Result<protocol::QueryReply>> Service::QueryBatch(
   for (auto& slot : pending) {
     if (!slot) continue;
     Pending& p = *slot;
-    const Vocabulary& entities = p.snap->entities();
-    if (p.query.head && p.sr && p.st) {
-      p.query.exclude = [this, &p, &entities](uint32_t id) {
-        auto e = store_->FindEntity(entities.Name(id));
-        return e && store_->IsKnown(Triple{*e, *p.sr, *p.st});
-      };
-    } else if (!p.query.head && p.sh && p.sr) {
-      p.query.exclude = [this, &p, &entities](uint32_t id) {
-        auto e = store_->FindEntity(entities.Name(id));
-        return e && store_->IsKnown(Triple{*p.sh, *p.sr, *e});
-      };
+    const Snapshot& snap = *p.snap;
+    switch (p.query.missing) {
+      case Missing::kRelation:
+        if (p.sh && p.st) {
+          p.query.exclude = [this, &p, &snap](uint32_t id) {
+            auto r = store_->FindRelation(snap.relations().Name(id));
+            return r && store_->IsKnown(Triple{*p.sh, *r, *p.st});
+          };
+        }
+        break;
+      case Missing::kHead:
+        if (p.sr && p.st) {
+          p.query.exclude = [this, &p, &snap](uint32_t id) {
+            auto e = store_->FindEntity(snap.entities().Name(id));
+            return e && store_->IsKnown(Triple{*e, *p.sr, *p.st});
+          };
+        }
+        break;
+      case Missing::kTail:
+        if (p.sh && p.sr) {
+          p.query.exclude = [this, &p, &snap](uint32_t id) {
+            auto e = store_->FindEntity(snap.entities().Name(id));
+            return e && store_->IsKnown(Triple{*p.sh, *p.sr, *e});
+          };
+        }
+        break;
     }
   }
   // Groups by snapshot, in request order.
   std::vector<bool> done(requests.size(), false);
-  std::vector<EntityQuery> group;
+  std::vector<const CompletionQuery*> group;
   std::vector<size_t> members;
-  std::vector<EntityAnswer> answers;
   for (size_t i = 0; i < requests.size(); ++i) {
     if (!pending[i] || done[i]) continue;
-    const Snapshot* snap = pending[i]->snap.get();
+    const Snapshot& snap = *pending[i]->snap;
     group.clear();
     members.clear();
     for (size_t j = i; j < requests.size(); ++j) {
-      if (pending[j] && !done[j] && pending[j]->snap.get() == snap) {
-        group.push_back(pending[j]->query);
+      if (pending[j] && !done[j] && pending[j]->snap.get() == &snap) {
+        group.push_back(&pending[j]->query);
         members.push_back(j);
         done[j] = true;
       }
     }
-    answers.assign(group.size(), EntityAnswer{});
-    AnswerEntityQueries(snap->model(), snap->compact(), group, answers, options_.scan);
+    const std::vector<std::vector<RankedAnswer>> answers = snap.Answer(group, options_.scan);
     for (size_t g = 0; g < members.size(); ++g) {
-      out[members[g]] = reply_of(*snap, *requests[members[g]], answers[g].top, answers[g].log_normalizer);
+      const protocol::QueryRequest& q = *requests[members[g]];
+      protocol::QueryReply reply;
+      reply.version = snap.meta().version;
+      reply.missing = q.missing;
+      const Vocabulary& names = q.missing == Slot::kRelation ? snap.relations() : snap.entities();
+      reply.results.reserve(answers[g].size());
+      for (const RankedAnswer& a : answers[g]) {
+        reply.results.push_back({names.Name(a.id), a.score, a.confidence, a.probability});
+      }
+      out[members[g]] = std::move(reply);
     }
   }
   std::vector<Result<protocol::QueryReply>> results;
@@ -289,12 +278,11 @@ Result<protocol::ScoreReply> Service::Score(const protocol::ScoreRequest& req) {
     ROBOCSE_ASSIGN_OR_RETURN(uint32_t h, Lookup(*snap, *store_, t.h, false, where));
     ROBOCSE_ASSIGN_OR_RETURN(uint32_t r, Lookup(*snap, *store_, t.r, true, where));
     ROBOCSE_ASSIGN_OR_RETURN(uint32_t tt, Lookup(*snap, *store_, t.t, false, where));
-    // The same floats as the query op's, bit for bit (Model::Score).
-    const float s = snap->model().Score(Triple{h, r, tt});
-    reply.scores.push_back(s);
-    reply.head_scores.push_back(snap->model().ScoreHead(Triple{h, r, tt}));
-    reply.confidences.push_back(protocol::Confidence(s));
-    reply.probabilities.push_back(PlattProbability(s, snap->meta().calibration));
+    const TripleScores s = snap->ScoreTriple(Triple{h, r, tt});
+    reply.scores.push_back(s.score);
+    reply.head_scores.push_back(s.head_score);
+    reply.confidences.push_back(s.confidence);
+    reply.probabilities.push_back(s.probability);
   }
   return reply;
 }

@@ -642,4 +642,66 @@ size_t SnapshotRegistry::MemoryBytes() const {
   return bytes_;
 }
 
+namespace {
+
+std::vector<RankedAnswer> Ranked(const std::vector<ScoredId>& top, float temperature, double log_normalizer) {
+  std::vector<RankedAnswer> out;
+  out.reserve(top.size());
+  for (const ScoredId& s : top) {
+    out.push_back({s.id, s.score, Confidence(s.score), SoftmaxProbability(s.score, temperature, log_normalizer)});
+  }
+  return out;
+}
+
+}  // namespace
+
+std::vector<std::vector<RankedAnswer>> Snapshot::Answer(std::span<const CompletionQuery* const> queries,
+                                                        const ScanOptions& scan) const {
+  std::vector<std::vector<RankedAnswer>> out(queries.size());
+  const Calibration& cal = meta_.calibration;
+  std::vector<EntityQuery> entity_queries;
+  std::vector<size_t> members;
+  for (size_t i = 0; i < queries.size(); ++i) {
+    const CompletionQuery& q = *queries[i];
+    if (q.missing == Missing::kRelation) {
+      thread_local std::vector<float> scores;
+      const size_t n = relations_.size();
+      scores.resize(n);
+      model_.ScoreRelations(q.h, q.t, scores.data());
+      const std::vector<ScoredId> top = TopK(scores.data(), n, q.k, q.exclude);
+      const double lse = top.empty() ? 0.0 : LogSumExp(scores.data(), n, cal.relation_temperature);
+      out[i] = Ranked(top, cal.relation_temperature, lse);
+      continue;
+    }
+    EntityQuery e;
+    e.head = q.missing == Missing::kHead;
+    e.h = q.h;
+    e.r = q.r;
+    e.t = q.t;
+    e.k = q.k;
+    e.exclude = q.exclude;
+    e.temperature = cal.temperature;
+    entity_queries.push_back(std::move(e));
+    members.push_back(i);
+  }
+  if (!entity_queries.empty()) {
+    std::vector<EntityAnswer> answers(entity_queries.size());
+    AnswerEntityQueries(model_, compact(), entity_queries, answers, scan);
+    for (size_t g = 0; g < members.size(); ++g) {
+      out[members[g]] = Ranked(answers[g].top, cal.temperature, answers[g].log_normalizer);
+    }
+  }
+  return out;
+}
+
+TripleScores Snapshot::ScoreTriple(const Triple& x) const {
+  TripleScores s;
+  // The same floats as the query op's, bit for bit.
+  s.score = model_.Score(x);
+  s.head_score = model_.ScoreHead(x);
+  s.confidence = Confidence(s.score);
+  s.probability = PlattProbability(s.score, meta_.calibration);
+  return s;
+}
+
 }  // namespace robocse

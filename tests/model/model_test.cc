@@ -418,3 +418,11 @@ TEST_CASE("probabilities of every candidate sum to 1 and follow the temperature"
   CHECK(PlattProbability(0.5f, c) == Approx(0.5f));
   CHECK(PlattProbability(3.0f, c) == Approx(1 / (1 + std::exp(-5.0))));
 }
+
+TEST_CASE("confidence is the logistic sigmoid and saturates without overflow") {
+  CHECK(Confidence(0) == Approx(0.5f));
+  CHECK(Confidence(2) == Approx(1 / (1 + std::exp(-2.0))));
+  CHECK(Confidence(-2) == Approx(1 / (1 + std::exp(2.0))));
+  CHECK(Confidence(1000) == 1.0f);
+  CHECK(Confidence(-1000) == 0.0f);
+}

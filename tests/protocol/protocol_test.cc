@@ -468,7 +468,7 @@ TEST_CASE("replies encode every documented field") {
     QueryReply q;
     q.version = 4;
     q.missing = Slot::kHead;
-    q.results = {{"mug", 2.5f, Confidence(2.5f), 0.875f}, {"cup", -1.0f, Confidence(-1.0f), 0.0625f}};
+    q.results = {{"mug", 2.5f, 0.9241418f, 0.875f}, {"cup", -1.0f, 0.2689414f, 0.0625f}};
     auto oh = Parse(EncodeQueryReply({}, q));
     const auto& o = oh.get();
     CHECK(Get(o, "id") == nullptr);
@@ -515,14 +515,6 @@ TEST_CASE("scores and confidences are always floats on the wire, even when integ
   auto so = Parse(EncodeStatsReply({}, s));
   CHECK(Get(so.get(), "uptime_s")->type == msgpack::type::FLOAT64);
   CHECK(Get(so.get(), "uptime_s")->via.f64 == 5.0);
-}
-
-TEST_CASE("confidence is the logistic sigmoid and saturates without overflow") {
-  CHECK(Confidence(0) == Approx(0.5f));
-  CHECK(Confidence(2) == Approx(1 / (1 + std::exp(-2.0))));
-  CHECK(Confidence(-2) == Approx(1 / (1 + std::exp(2.0))));
-  CHECK(Confidence(1000) == 1.0f);
-  CHECK(Confidence(-1000) == 0.0f);
 }
 
 namespace {

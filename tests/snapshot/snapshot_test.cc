@@ -423,3 +423,83 @@ TEST_CASE("the registry's memory budget drops the least recently used extra vers
   CHECK(Versions(tiny) == std::vector<uint64_t>{2});
   CHECK(tiny.Latest()->meta().version == 2);
 }
+
+TEST_CASE("a snapshot answers completion queries with the model's scores, its exclusions and probabilities",
+          "[snapshot]") {
+  // Large enough for the compact scan (ScanOptions' min_compact_rows).
+  Vocabulary e, r;
+  for (int i = 0; i < 3000; ++i) e.Add("e" + std::to_string(i));
+  for (int i = 0; i < 7; ++i) r.Add("r" + std::to_string(i));
+  ModelOptions o;
+  o.dim = 16;
+  o.reciprocal = true;
+  auto m = Model::Create(o, e.size(), r.size(), 21);
+  REQUIRE(m.ok());
+  SnapshotMeta meta;
+  meta.calibration.temperature = 0.5f;
+  meta.calibration.relation_temperature = 2.0f;
+  meta.calibration.score_scale = 0.5f;
+  meta.calibration.score_bias = -1.0f;
+  const Snapshot snap(meta, e, r, std::move(m).value());
+  const Model& model = snap.model();
+
+  std::vector<CompletionQuery> queries(3);
+  queries[0].missing = Missing::kTail;
+  queries[0].h = 5;
+  queries[0].r = 2;
+  queries[0].k = 7;
+  queries[0].exclude = [](uint32_t id) { return id % 3 == 0; };
+  queries[1].missing = Missing::kHead;
+  queries[1].r = 1;
+  queries[1].t = 40;
+  queries[1].k = 5;
+  queries[2].missing = Missing::kRelation;
+  queries[2].h = 5;
+  queries[2].t = 40;
+  queries[2].k = 3;
+  std::vector<const CompletionQuery*> ptrs;
+  for (const auto& q : queries) ptrs.push_back(&q);
+  const auto answers = snap.Answer(ptrs);
+  REQUIRE(answers.size() == 3);
+
+  // Each answer is the full float32 scan's, ranked as TopK ranks it.
+  std::vector<float> scores(model.num_entities());
+  model.ScoreTails(5, 2, scores.data());
+  std::vector<ScoredId> top = TopK(scores.data(), scores.size(), 7, queries[0].exclude);
+  REQUIRE(answers[0].size() == top.size());
+  double tail_mass = 0;
+  for (size_t i = 0; i < top.size(); ++i) {
+    CHECK(answers[0][i].id == top[i].id);
+    CHECK(answers[0][i].id % 3 != 0);
+    CHECK(answers[0][i].score == top[i].score);
+    CHECK(answers[0][i].confidence == Confidence(top[i].score));
+    CHECK(answers[0][i].probability > 0);
+    if (i > 0) CHECK(answers[0][i].probability <= answers[0][i - 1].probability);
+    tail_mass += answers[0][i].probability;
+  }
+  CHECK(tail_mass <= 1.0 + 1e-5);
+  model.ScoreHeads(1, 40, scores.data());
+  top = TopK(scores.data(), scores.size(), 5);
+  REQUIRE(answers[1].size() == top.size());
+  for (size_t i = 0; i < top.size(); ++i) CHECK(answers[1][i].id == top[i].id);
+  // Relations: every one scored, probabilities over all of them sum to 1.
+  std::vector<float> rel(model.num_relations());
+  model.ScoreRelations(5, 40, rel.data());
+  top = TopK(rel.data(), rel.size(), 7);
+  const double lse = LogSumExp(rel.data(), rel.size(), 2.0f);
+  double rel_mass = 0;
+  for (const ScoredId& s : top) rel_mass += SoftmaxProbability(s.score, 2.0f, lse);
+  CHECK(rel_mass == Approx(1.0).epsilon(1e-5));
+  REQUIRE(answers[2].size() == 3);
+  for (size_t i = 0; i < 3; ++i) {
+    CHECK(answers[2][i].id == top[i].id);
+    CHECK(answers[2][i].probability == SoftmaxProbability(top[i].score, 2.0f, lse));
+  }
+
+  // The score op's figures.
+  const TripleScores ts = snap.ScoreTriple(Triple{5, 2, 9});
+  CHECK(ts.score == model.Score(Triple{5, 2, 9}));
+  CHECK(ts.head_score == model.ScoreHead(Triple{5, 2, 9}));
+  CHECK(ts.confidence == Confidence(ts.score));
+  CHECK(ts.probability == PlattProbability(ts.score, meta.calibration));
+}

@@ -263,7 +263,7 @@ inline std::string CheckQueryReply(const Reply& r, const protocol::QueryRequest&
     }
     const float s = static_cast<float>(score->via.f64), p = static_cast<float>(conf->via.f64);
     if (!std::isfinite(s)) return "a score is not finite";
-    if (!(p >= 0.0f && p <= 1.0f) || std::fabs(p - protocol::Confidence(s)) > 1e-6f) {
+    if (!(p >= 0.0f && p <= 1.0f) || std::fabs(p - Confidence(s)) > 1e-6f) {
       return "confidence " + std::to_string(p) + " is not sigmoid(" + std::to_string(s) + ")";
     }
     if (!out->results.empty() && s > out->results.back().score) return "results are not best first";

@@ -720,7 +720,7 @@ std::string TypicalQueryReply(const Names& names, uint32_t k) {
   for (size_t i = 0; i < n; ++i) {
     // Scores of a trained model's top answers: a few units, decreasing.
     const float score = 8.0f - 0.37f * static_cast<float>(i);
-    reply.results.push_back({names.entities[i], score, protocol::Confidence(score), 0.0f});
+    reply.results.push_back({names.entities[i], score, Confidence(score), 0.0f});
   }
   return protocol::EncodeQueryReply(kIdPlaceholder, reply);
 }
