@@ -145,9 +145,9 @@ struct OnlineTrainerOptions {
 
   // Publish after this many steps since the last publish (0: no step
   // cadence), or this many seconds (0: no time cadence), when the model
-  // changed. Default: 0 steps, 0.25 s.
+  // changed. Default: 0 steps, 0.5 s.
   uint64_t publish_every_steps = 0;
-  double publish_every_seconds = 0.25;
+  double publish_every_seconds = 0.5;
 
   // Publish (when changed) at Stop(), so a restart resumes from the newest
   // state. Default: true.

@@ -21,6 +21,7 @@
 #include <optional>
 #include <string>
 #include <thread>
+#include <type_traits>
 #include <vector>
 
 #include "daemon/metrics.h"
@@ -35,59 +36,23 @@ namespace {
 
 using namespace robocse;
 
-const OnlineTrainerOptions kTrainer{};
-const ServerOptions kServer{};
-
+// The command line fills the option structs of the parts it configures
+// directly: each setting's default is the one its header states.
 struct DaemonOptions {
   std::string db = "./robocse-data";
   std::string config;
-  // The server (robocse/server.h) and its decoding bounds: their defaults.
-  std::string bind = kServer.bind;
-  uint32_t workers = kServer.workers;
-  uint32_t query_batch = kServer.max_batch;
-  uint32_t query_threads = kServer.query_threads;
-  int hwm = kServer.send_hwm;
-  size_t max_message_mb = kServer.max_message_bytes >> 20;
-  size_t max_batch = kServer.limits.max_batch_triples;
-  uint32_t max_k = kServer.limits.max_k;
-  size_t retain = kServer.service.publishing.retention.retain;
-  double retain_seconds = kServer.service.publishing.retention.retain_seconds;
-  size_t retain_memory_mb = kServer.service.publishing.retention.max_bytes >> 20;
-  double persist_every_seconds = kServer.service.publishing.persist_every_seconds;
-  double dedup_window_seconds = StoreOptions{}.dedup_window_seconds;
-  uint64_t dedup_window_observations = StoreOptions{}.dedup_window_observations;
-  int drain_timeout_ms = kServer.drain_timeout_ms;
   // HOST:PORT of the Prometheus endpoint (daemon/metrics.h); "" is off.
   std::string metrics_bind;
-  // The online trainer (robocse/online.h): its defaults, except where the
-  // daemon chooses its own (publish_every_seconds).
   bool train = true;
-  std::string model{ModelKindName(kTrainer.initial.model.kind)};
-  uint32_t dim = kTrainer.initial.model.dim;
-  uint32_t epochs = kTrainer.initial.epochs;
-  uint32_t train_threads = kTrainer.initial.threads;
-  float learning_rate = kTrainer.sgd.learning_rate;
-  float l2 = kTrainer.sgd.l2;
-  uint32_t negatives = kTrainer.sgd.negatives;
-  uint64_t seed = kTrainer.seed;
-  double train_time_limit = kTrainer.initial.time_limit_seconds;
-  uint32_t train_batch = kTrainer.batch_size;
-  double replay_ratio = kTrainer.replay_ratio;
-  std::string replay_weighting{ReplayWeightingName(kTrainer.replay_weighting)};
-  uint32_t fresh_passes = kTrainer.fresh_passes;
-  double idle_epochs = kTrainer.idle_epochs;
-  double catch_up_lag = kTrainer.catch_up_lag_seconds;
-  uint64_t publish_every_steps = kTrainer.publish_every_steps;
-  double publish_every_seconds = 0.5;
-  double cpu_share = kTrainer.cpu_share;
-  int trainer_nice = kTrainer.nice;
-  size_t backoff_queue_depth = kTrainer.backoff_queue_depth;
-  uint32_t max_backoff_ms = kTrainer.max_backoff_ms;
   std::string log_level = "info";
   // CurveZMQ (schemas/config.md, "Security").
   std::string curve_secret_key_file;
   std::string allow_keys;
   std::string admin_keys;
+  // --max-batch (server.limits) also bounds the store's batches.
+  ServerOptions server;
+  StoreOptions store;
+  OnlineTrainerOptions trainer;
 };
 
 // Exit codes.
@@ -135,37 +100,6 @@ Result<std::vector<std::string>> ConfigArgs(const std::string& path, const CLI::
     args.push_back(flag + "=" + text);
   }
   return args;
-}
-
-OnlineTrainerOptions TrainerOptions(const DaemonOptions& o) {
-  OnlineTrainerOptions t;
-  auto kind = ParseModelKind(o.model);
-  t.initial.model.kind = kind.ok() ? *kind : ModelKind::kAnalogy;
-  t.initial.model.dim = o.dim;
-  t.initial.epochs = o.epochs;
-  t.initial.threads = o.train_threads;
-  t.initial.seed = o.seed;
-  t.initial.time_limit_seconds = o.train_time_limit;
-  t.initial.eval_every = 0;
-  t.sgd.learning_rate = o.learning_rate;
-  t.sgd.l2 = o.l2;
-  t.sgd.negatives = o.negatives;
-  t.initial.sgd = t.sgd;
-  t.batch_size = o.train_batch;
-  t.replay_ratio = o.replay_ratio;
-  auto weighting = ParseReplayWeighting(o.replay_weighting);
-  t.replay_weighting = weighting.ok() ? *weighting : ReplayWeighting::kByObservation;
-  t.fresh_passes = o.fresh_passes;
-  t.idle_epochs = o.idle_epochs;
-  t.catch_up_lag_seconds = o.catch_up_lag;
-  t.publish_every_steps = o.publish_every_steps;
-  t.publish_every_seconds = o.publish_every_seconds;
-  t.cpu_share = o.cpu_share;
-  t.nice = o.trainer_nice;
-  t.backoff_queue_depth = o.backoff_queue_depth;
-  t.max_backoff_ms = o.max_backoff_ms;
-  t.seed = o.seed;
-  return t;
 }
 
 // What the Service tells the trainer (acknowledged batches, restores), and
@@ -252,9 +186,9 @@ int Run(const DaemonOptions& o) {
   int curve_exit = kExitOk;
   std::optional<CurveServerOptions> curve = CurveOptions(o, &curve_exit);
   if (curve_exit != kExitOk) return curve_exit;
-  if (!curve && !IsLocalEndpoint(o.bind)) {
+  if (!curve && !IsLocalEndpoint(o.server.bind)) {
     spdlog::warn("serving {} without CURVE: anyone who can reach it may observe and restore; see the README, "
-                 "\"Security\"", o.bind);
+                 "\"Security\"", o.server.bind);
   }
 
   if (!o.metrics_bind.empty()) {
@@ -269,11 +203,7 @@ int Run(const DaemonOptions& o) {
   for (auto pool : {rocksdb::Env::Priority::LOW, rocksdb::Env::Priority::HIGH}) {
     (void)rocksdb::Env::Default()->LowerThreadPoolCPUPriority(pool, rocksdb::CpuPriority::kLow);
   }
-  StoreOptions so;
-  so.max_batch_triples = o.max_batch;
-  so.dedup_window_seconds = o.dedup_window_seconds;
-  so.dedup_window_observations = o.dedup_window_observations;
-  Result<std::unique_ptr<Store>> store = Store::Open(o.db, so);
+  Result<std::unique_ptr<Store>> store = Store::Open(o.db, o.store);
   if (!store.ok()) {
     spdlog::error("cannot open the store in {}: {}", o.db, store.status().ToString());
     return kExitFailure;
@@ -281,21 +211,7 @@ int Run(const DaemonOptions& o) {
   spdlog::info("store {}: {} observations, {} entities, {} relations", o.db, (*store)->last_seq(),
                (*store)->num_entities(), (*store)->num_relations());
 
-  ServerOptions opts;
-  opts.bind = o.bind;
-  opts.workers = o.workers;
-  opts.max_batch = o.query_batch;
-  opts.query_threads = o.query_threads;
-  opts.send_hwm = o.hwm;
-  opts.receive_hwm = o.hwm;
-  opts.max_message_bytes = o.max_message_mb << 20;
-  opts.limits.max_batch_triples = o.max_batch;
-  opts.limits.max_k = o.max_k;
-  opts.service.publishing.retention.retain = o.retain;
-  opts.service.publishing.retention.retain_seconds = o.retain_seconds;
-  opts.service.publishing.retention.max_bytes = o.retain_memory_mb << 20;
-  opts.service.publishing.persist_every_seconds = o.persist_every_seconds;
-  opts.drain_timeout_ms = o.drain_timeout_ms;
+  ServerOptions opts = o.server;
   opts.curve = std::move(curve);
   Result<std::unique_ptr<Server>> server = Server::Start(opts, store->get());
   if (!server.ok()) {
@@ -305,7 +221,7 @@ int Run(const DaemonOptions& o) {
   std::unique_ptr<TrainerLink> trainer;
   if (o.train) {
     Server* srv = server->get();
-    trainer = std::make_unique<TrainerLink>(TrainerOptions(o), store->get(), srv->service()->publisher(),
+    trainer = std::make_unique<TrainerLink>(o.trainer, store->get(), srv->service()->publisher(),
                                             [srv] { return static_cast<size_t>(srv->counters().in_flight); });
   }
 
@@ -381,120 +297,141 @@ int main(int argc, char** argv) {
   CLI::App app{"robocsed: the robocse daemon (protocol v1 over ZeroMQ; see schemas/protocol.md)"};
   app.option_defaults()->multi_option_policy(CLI::MultiOptionPolicy::TakeLast);
   app.set_version_flag("--version", kServerName);
+  ServerOptions& sv = o.server;
+  PublisherOptions& pub = sv.service.publishing;
+  OnlineTrainerOptions& tr = o.trainer;
+  // A setting kept in other units than its flag's: the flag's value goes
+  // through `set`, and --help shows the struct's default in the flag's units.
+  auto scaled = [&app](const std::string& name, auto current, auto set, const std::string& help) {
+    using T = decltype(current);
+    std::string shown;
+    if constexpr (std::is_same_v<T, std::string>) {
+      shown = current;
+    } else {
+      shown = std::to_string(current);
+    }
+    return app.add_option_function<T>(name, set, help)->default_str(shown);
+  };
   app.add_option("--db", o.db, "Data folder (RocksDB store)")->capture_default_str();
-  app.add_option("--bind", o.bind, "ZeroMQ endpoint of the ROUTER socket")->capture_default_str();
+  app.add_option("--bind", sv.bind, "ZeroMQ endpoint of the ROUTER socket")->capture_default_str();
   app.add_option("--config", o.config, "JSON config file; command-line flags override it");
   app.add_option("--metrics-bind", o.metrics_bind,
                  "HOST:PORT of a Prometheus endpoint serving GET /metrics (schemas/metrics.md); off when empty")
       ->capture_default_str();
-  app.add_option("--workers", o.workers, "Worker threads")->capture_default_str()->check(CLI::Range(1, 256));
-  app.add_option("--query-batch", o.query_batch,
+  app.add_option("--workers", sv.workers, "Worker threads")->capture_default_str()->check(CLI::Range(1, 256));
+  app.add_option("--query-batch", sv.max_batch,
                  "Queries waiting for a worker are answered together, up to this many in one pass over the "
                  "entity table (1: one at a time)")
       ->capture_default_str()
       ->check(CLI::Range(1, 4096));
-  app.add_option("--query-threads", o.query_threads,
+  app.add_option("--query-threads", sv.query_threads,
                  "Workers that answer queries at once (0: every core for queries on 40,000 entities x 200 dims "
                  "or more, one fewer than the cores for smaller ones); queries arriving meanwhile form the "
                  "next batch")
       ->capture_default_str()
       ->check(CLI::Range(0, 256));
-  app.add_option("--hwm", o.hwm, "ZMQ_SNDHWM and ZMQ_RCVHWM of every socket, in messages")
-      ->capture_default_str()
+  scaled("--hwm", sv.send_hwm, [&sv](int hwm) { sv.send_hwm = sv.receive_hwm = hwm; },
+         "ZMQ_SNDHWM and ZMQ_RCVHWM of every socket, in messages")
       ->check(CLI::NonNegativeNumber);
-  app.add_option("--max-message-mb", o.max_message_mb, "Largest request in MiB (ZMQ_MAXMSGSIZE)")
-      ->capture_default_str()
+  scaled("--max-message-mb", sv.max_message_bytes >> 20, [&sv](size_t mb) { sv.max_message_bytes = mb << 20; },
+         "Largest request in MiB (ZMQ_MAXMSGSIZE)")
       ->check(CLI::Range(1, 4095));
-  app.add_option("--max-batch", o.max_batch, "Most triples in one observe or score request")
+  app.add_option("--max-batch", sv.limits.max_batch_triples, "Most triples in one observe or score request")
       ->capture_default_str()
       ->check(CLI::Range(1, 1000000));
-  app.add_option("--max-k", o.max_k, "Largest k of a query")->capture_default_str()->check(CLI::Range(1, 1000000));
-  app.add_option("--retain", o.retain, "Snapshot versions retained for pinned queries")
+  app.add_option("--max-k", sv.limits.max_k, "Largest k of a query")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 1000000));
+  app.add_option("--retain", pub.retention.retain, "Snapshot versions retained for pinned queries")
       ->capture_default_str()
       ->check(CLI::Range(1, 1000));
-  app.add_option("--retain-seconds", o.retain_seconds,
+  app.add_option("--retain-seconds", pub.retention.retain_seconds,
                  "Also retain every version published or pinned by a request in the last S seconds (0: off)")
       ->capture_default_str()
       ->check(CLI::Range(0.0, 86400.0));
-  app.add_option("--retain-memory-mb", o.retain_memory_mb,
-                 "Memory budget in MiB of the versions retained by --retain-seconds (the --retain newest stay)")
-      ->capture_default_str()
+  scaled("--retain-memory-mb", pub.retention.max_bytes >> 20, [&pub](size_t mb) { pub.retention.max_bytes = mb << 20; },
+         "Memory budget in MiB of the versions retained by --retain-seconds (the --retain newest stay)")
       ->check(CLI::Range(0, 1 << 20));
-  app.add_option("--persist-every-seconds", o.persist_every_seconds,
+  app.add_option("--persist-every-seconds", pub.persist_every_seconds,
                  "Write the newest trained snapshot to the store at most once every S seconds "
                  "(0: after every publish; a clean stop and restore always write)")
       ->check(CLI::Range(0.0, 86400.0))
       ->capture_default_str();
-  app.add_option("--dedup-window-seconds", o.dedup_window_seconds,
+  app.add_option("--dedup-window-seconds", o.store.dedup_window_seconds,
                  "Remember an observe batch's (source, batch_id) this long; a retry after it is stored again (0: no "
                  "age bound)")
       ->check(CLI::Range(0.0, 1e9))
       ->capture_default_str();
-  app.add_option("--dedup-window-observations", o.dedup_window_observations,
+  app.add_option("--dedup-window-observations", o.store.dedup_window_observations,
                  "Remember an observe batch's (source, batch_id) while fewer than N observations came after it "
                  "(0: no count bound)")
       ->capture_default_str();
-  app.add_option("--drain-timeout-ms", o.drain_timeout_ms, "On SIGINT/SIGTERM, how long requests in flight may take")
+  app.add_option("--drain-timeout-ms", sv.drain_timeout_ms, "On SIGINT/SIGTERM, how long requests in flight may take")
       ->capture_default_str()
       ->check(CLI::NonNegativeNumber);
   app.add_option("--train", o.train,
                  "Run the online trainer: a first pass when there are observations but no model, then "
                  "fine-tuning on every new observation with replay of older ones")
       ->capture_default_str();
-  app.add_option("--model", o.model, "Model kind: analogy, distmult or complex")
-      ->capture_default_str()
+  scaled("--model", std::string(ModelKindName(tr.initial.model.kind)),
+         [&tr](const std::string& name) { tr.initial.model.kind = *ParseModelKind(name); },
+         "Model kind: analogy, distmult or complex")
       ->check(CLI::IsMember({"analogy", "distmult", "complex"}));
-  app.add_option("--dim", o.dim, "Embedding dimension")->capture_default_str()->check(CLI::Range(2, 8192));
-  app.add_option("--epochs", o.epochs, "Epochs of the first training pass")
+  app.add_option("--dim", tr.initial.model.dim, "Embedding dimension")
+      ->capture_default_str()
+      ->check(CLI::Range(2, 8192));
+  app.add_option("--epochs", tr.initial.epochs, "Epochs of the first training pass")
       ->capture_default_str()
       ->check(CLI::Range(1, 100000));
-  app.add_option("--train-threads", o.train_threads, "Hogwild threads of the first training pass")
+  app.add_option("--train-threads", tr.initial.threads, "Hogwild threads of the first training pass")
       ->capture_default_str()
       ->check(CLI::Range(1, 64));
-  app.add_option("--learning-rate", o.learning_rate, "AdaGrad learning rate")->capture_default_str();
-  app.add_option("--l2", o.l2, "L2 regularisation weight")->capture_default_str();
-  app.add_option("--negatives", o.negatives, "Filtered negatives per positive")->capture_default_str();
-  app.add_option("--seed", o.seed, "Training seed")->capture_default_str();
-  app.add_option("--train-time-limit", o.train_time_limit, "Seconds the first training pass may take (0: no limit)")
+  app.add_option("--learning-rate", tr.sgd.learning_rate, "AdaGrad learning rate")->capture_default_str();
+  app.add_option("--l2", tr.sgd.l2, "L2 regularisation weight")->capture_default_str();
+  app.add_option("--negatives", tr.sgd.negatives, "Filtered negatives per positive")->capture_default_str();
+  app.add_option("--seed", tr.seed, "Training seed")->capture_default_str();
+  app.add_option("--train-time-limit", tr.initial.time_limit_seconds,
+                 "Seconds the first training pass may take (0: no limit)")
       ->capture_default_str()
       ->check(CLI::NonNegativeNumber);
-  app.add_option("--train-batch", o.train_batch, "Fresh positives per online step")
+  app.add_option("--train-batch", tr.batch_size, "Fresh positives per online step")
       ->capture_default_str()
       ->check(CLI::Range(1, 1 << 20));
-  app.add_option("--replay-ratio", o.replay_ratio, "Replayed old positives per fresh one (0: plain fine-tuning)")
+  app.add_option("--replay-ratio", tr.replay_ratio, "Replayed old positives per fresh one (0: plain fine-tuning)")
       ->capture_default_str()
       ->check(CLI::NonNegativeNumber);
-  app.add_option("--replay-weighting", o.replay_weighting, "Replay by observation count or by unique triple")
-      ->capture_default_str()
+  scaled("--replay-weighting", std::string(ReplayWeightingName(tr.replay_weighting)),
+         [&tr](const std::string& name) { tr.replay_weighting = *ParseReplayWeighting(name); },
+         "Replay by observation count or by unique triple")
       ->check(CLI::IsMember({"observation", "unique"}));
-  app.add_option("--fresh-passes", o.fresh_passes, "Passes each new observation gets")
+  app.add_option("--fresh-passes", tr.fresh_passes, "Passes each new observation gets")
       ->capture_default_str()
       ->check(CLI::Range(1, 10000));
-  app.add_option("--idle-epochs", o.idle_epochs,
+  app.add_option("--idle-epochs", tr.idle_epochs,
                  "Replay-only consolidation after new data, in epochs of the history (0: none)")
       ->capture_default_str()
       ->check(CLI::NonNegativeNumber);
-  app.add_option("--catch-up-lag", o.catch_up_lag,
+  app.add_option("--catch-up-lag", tr.catch_up_lag_seconds,
                  "Seconds of backlog after which steps train only on new observations (0: never)")
       ->capture_default_str()
       ->check(CLI::NonNegativeNumber);
-  app.add_option("--publish-every-steps", o.publish_every_steps, "Publish after this many steps (0: off)")
+  app.add_option("--publish-every-steps", tr.publish_every_steps, "Publish after this many steps (0: off)")
       ->capture_default_str();
-  app.add_option("--publish-every-seconds", o.publish_every_seconds,
+  app.add_option("--publish-every-seconds", tr.publish_every_seconds,
                  "Publish after this many seconds when the model changed (0: off)")
       ->capture_default_str()
       ->check(CLI::NonNegativeNumber);
-  app.add_option("--cpu-share", o.cpu_share, "Share of one core the trainer may use, in (0, 1]")
+  app.add_option("--cpu-share", tr.cpu_share, "Share of one core the trainer may use, in (0, 1]")
       ->capture_default_str()
       ->check(CLI::Range(0.01, 1.0));
-  app.add_option("--trainer-nice", o.trainer_nice,
+  app.add_option("--trainer-nice", tr.nice,
                  "Nice value of the trainer's threads, 0..19 (0: the daemon's own priority)")
       ->capture_default_str()
       ->check(CLI::Range(0, 19));
-  app.add_option("--backoff-queue-depth", o.backoff_queue_depth,
+  app.add_option("--backoff-queue-depth", tr.backoff_queue_depth,
                  "The trainer waits while this many requests are in flight (0: never)")
       ->capture_default_str();
-  app.add_option("--max-backoff-ms", o.max_backoff_ms, "The longest the trainer waits in a row for the queue")
+  app.add_option("--max-backoff-ms", tr.max_backoff_ms, "The longest the trainer waits in a row for the queue")
       ->capture_default_str();
   app.add_option("--log-level", o.log_level, "trace, debug, info, warn, error, critical or off")
       ->capture_default_str()
@@ -541,6 +478,13 @@ int main(int argc, char** argv) {
                  "with the client public keys to admit\n");
     return kExitUsage;
   }
+  // One bound for a request's batch and the store's.
+  o.store.max_batch_triples = sv.limits.max_batch_triples;
+  // The first pass steps with the online steps' settings and seed, and
+  // validates nothing (the daemon has no validation file).
+  tr.initial.sgd = tr.sgd;
+  tr.initial.seed = tr.seed;
+  tr.initial.eval_every = 0;
   try {
     return Run(o);
   } catch (const std::exception& e) {
