@@ -278,4 +278,25 @@ std::string EncodeStatsReply(std::string_view id, const StatsReply& reply);
 // REQUIRES: !status.ok()
 std::string EncodeError(std::string_view id, const Status& status);
 
+// The decodings of the replies, for clients (src/protocol/protocol_replies.cc).
+// Each takes one whole reply frame; what a client must not trust is
+// bounded: allocations are capped by the frame's size, and a reply that
+// breaks schemas/*.reply.json is refused as Internal ("malformed reply from
+// the daemon: ..."). Fields a newer daemon adds are ignored; fields an older
+// one did not send keep their defaults.
+//
+// CheckReply: OK for {ok: true} whose id, when present, is the unsigned
+// integer `expected_id`; for {ok: false} the Status of its error (code and
+// message, as the daemon's Status was); Internal for anything else.
+Status CheckReply(std::string_view bytes, uint64_t expected_id);
+// The decoders REQUIRE a reply CheckReply accepted.
+Result<PingReply> DecodePingReply(std::string_view bytes);
+Result<ObserveReply> DecodeObserveReply(std::string_view bytes);
+// `missing`: the request's slot (the reply does not repeat it).
+Result<QueryReply> DecodeQueryReply(std::string_view bytes, Slot missing);
+Result<ScoreReply> DecodeScoreReply(std::string_view bytes);
+Result<SnapshotsReply> DecodeSnapshotsReply(std::string_view bytes);
+Result<ExportReply> DecodeExportReply(std::string_view bytes);
+Result<RestoreReply> DecodeRestoreReply(std::string_view bytes);
+
 }  // namespace robocse::protocol

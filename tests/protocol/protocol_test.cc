@@ -499,6 +499,105 @@ TEST_CASE("replies encode every documented field") {
   }
 }
 
+TEST_CASE("every reply round-trips through its encoder and the client's decoder") {
+  Msg idm;
+  idm.U(42);
+  const std::string id = idm.str();
+  {
+    const std::string bytes = EncodePingReply(id, {"robocsed 0.1.0", 7});
+    REQUIRE(CheckReply(bytes, 42).ok());
+    CHECK(CheckReply(bytes, 43).code() == StatusCode::kInternal);  // not this request's reply
+    auto r = DecodePingReply(bytes);
+    REQUIRE(r.ok());
+    CHECK(r->server == "robocsed 0.1.0");
+    CHECK(r->version == std::optional<uint64_t>(7));
+  }
+  {
+    ObserveReply o{3, 99, true};
+    auto r = DecodeObserveReply(EncodeObserveReply(id, o));
+    REQUIRE(r.ok());
+    CHECK(r->accepted == 3);
+    CHECK(r->seq == 99);
+    CHECK(r->duplicate);
+  }
+  {
+    QueryReply q;
+    q.version = 4;
+    q.missing = Slot::kTail;
+    q.results = {{"mug", 2.5f, 0.9241418f, 0.875f}, {"cup", -1.0f, 0.2689414f, 0.0625f}};
+    auto r = DecodeQueryReply(EncodeQueryReply({}, q), Slot::kTail);
+    REQUIRE(r.ok());
+    CHECK(r->version == 4);
+    REQUIRE(r->results.size() == 2);
+    for (size_t i = 0; i < 2; ++i) {
+      CHECK(r->results[i].name == q.results[i].name);
+      CHECK(r->results[i].score == q.results[i].score);
+      CHECK(r->results[i].confidence == q.results[i].confidence);
+      CHECK(r->results[i].probability == q.results[i].probability);
+    }
+  }
+  {
+    ScoreReply sc{6, {1.0f, -3.5f}, {0.5f, -2.0f}, {0.73f, 0.03f}, {0.6f, 0.01f}};
+    auto r = DecodeScoreReply(EncodeScoreReply(id, sc));
+    REQUIRE(r.ok());
+    CHECK(r->version == 6);
+    CHECK(r->scores == sc.scores);
+    CHECK(r->head_scores == sc.head_scores);
+    CHECK(r->confidences == sc.confidences);
+    CHECK(r->probabilities == sc.probabilities);
+  }
+  {
+    SnapshotsReply sn;
+    sn.latest = 8;
+    SnapshotInfo info;
+    info.version = 8;
+    info.created_unix_ms = 1765600000123;
+    info.trained_through_seq = 77;
+    info.entities = 10;
+    info.relations = 3;
+    info.dim = 16;
+    info.steps = 1234;
+    info.loss = 0.5;
+    info.passes = 2.25;
+    info.reciprocal = true;
+    info.calibration_queries = 40;
+    sn.snapshots = {info};
+    auto r = DecodeSnapshotsReply(EncodeSnapshotsReply(id, sn));
+    REQUIRE(r.ok());
+    CHECK(r->latest == std::optional<uint64_t>(8));
+    REQUIRE(r->snapshots.size() == 1);
+    const SnapshotInfo& d = r->snapshots[0];
+    CHECK(d.version == 8);
+    CHECK(d.created_unix_ms == info.created_unix_ms);
+    CHECK(d.trained_through_seq == 77);
+    CHECK(d.entities == 10);
+    CHECK(d.relations == 3);
+    CHECK(d.dim == 16);
+    CHECK(d.steps == 1234);
+    CHECK(d.loss == std::optional<double>(0.5));
+    CHECK(d.passes == std::optional<double>(2.25));
+    CHECK(d.reciprocal);
+    CHECK(d.calibration_queries == 40);
+  }
+  {
+    ExportReply e{2, std::string("\0\1\2", 3)};
+    auto r = DecodeExportReply(EncodeExportReply(id, e));
+    REQUIRE(r.ok());
+    CHECK(r->version == 2);
+    CHECK(r->data == e.data);
+    auto rr = DecodeRestoreReply(EncodeRestoreReply(id, RestoreReply{9}));
+    REQUIRE(rr.ok());
+    CHECK(rr->version == 9);
+  }
+  // An error reply becomes the daemon's Status; anything else is refused.
+  const Status err = CheckReply(EncodeError(id, Status::UnknownEntity("entity 'x' is unknown")), 42);
+  CHECK(err.code() == StatusCode::kUnknownEntity);
+  CHECK(err.message() == "entity 'x' is unknown");
+  CHECK(CheckReply("\xc1", 42).code() == StatusCode::kInternal);
+  CHECK(CheckReply(std::string("\x91\x01", 2), 42).code() == StatusCode::kInternal);
+  CHECK(DecodePingReply(EncodeObserveReply(id, {})).status().code() == StatusCode::kInternal);
+}
+
 TEST_CASE("scores and confidences are always floats on the wire, even when integral") {
   QueryReply q;
   q.results = {{"a", 2.0f, 1.0f}, {"b", -3.0f, 0.0f}};
