@@ -129,7 +129,7 @@ std::string RankingReportJson(const RankingReport& report,
 std::string RankingReportText(const RankingReport& report,
                               const std::vector<std::string>& relation_names, size_t skipped);
 
-// ---- Calibration (src/eval/calibration.cc) ----
+// ---- Calibration (src/eval/eval_calibration.cc) ----
 //
 // A completion query's answers carry softmax(score / T) over every entity
 // (Calibration::temperature; relation queries their own temperature), and
