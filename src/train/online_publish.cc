@@ -1,0 +1,135 @@
+// The online trainer: calibration probes, snapshots of the model and
+// publishing them (robocse/online.h).
+#include <cassert>
+#include <cmath>
+
+
+#include "train/online_state.h"
+
+namespace robocse {
+
+// Scores a fresh observation the model has not trained on yet: its head
+// and tail queries, its relation query, it and one corruption of it.
+void OnlineTrainer::State::Probe(const Triple& x) {
+  const size_t ne = model.num_entities(), nr = model.num_relations();
+  auto top = [&](size_t n) {
+    uint32_t best = 0;
+    for (size_t i = 1; i < n; ++i) {
+      if (probe_scores[i] > probe_scores[best]) best = static_cast<uint32_t>(i);
+    }
+    return best;
+  };
+  probe_scores.resize(ne);
+  model.ScoreTails(x.h, x.r, probe_scores.data());
+  uint32_t t = top(ne);
+  calibration_samples.AddEntityQuery(&probe_scores, probe_scores[t], store->IsKnown({x.h, x.r, t}));
+  probe_scores.resize(ne);
+  model.ScoreHeads(x.r, x.t, probe_scores.data());
+  t = top(ne);
+  calibration_samples.AddEntityQuery(&probe_scores, probe_scores[t], store->IsKnown({t, x.r, x.t}));
+  probe_scores.resize(nr);
+  model.ScoreRelations(x.h, x.t, probe_scores.data());
+  t = top(nr);
+  calibration_samples.AddRelationQuery(&probe_scores, probe_scores[t], store->IsKnown({x.h, t, x.t}));
+  calibration_samples.AddTriple(model.Score(x), true);
+  Triple neg = x;
+  (rng.Next() & 1 ? neg.h : neg.t) = rng.Uniform(static_cast<uint32_t>(ne));
+  if (!store->IsKnown(neg)) calibration_samples.AddTriple(model.Score(neg), false);
+  ++probes;
+}
+
+// Refits the calibration when enough new probes came in (at most every
+// kCalibrationRefitSeconds).
+void OnlineTrainer::State::MaybeRefitCalibration() {
+  if (probes < kMinCalibrationProbes || probes == probes_at_fit) return;
+  const auto now = Clock::now();
+  if (probes_at_fit > 0 && Seconds(last_fit, now) < kCalibrationRefitSeconds) return;
+  calibration = calibration_samples.Fit(calibration);
+  probes_at_fit = probes;
+  last_fit = now;
+}
+
+std::shared_ptr<const Snapshot> OnlineTrainer::State::BuildSnapshot() {
+  SnapshotMeta meta;
+  meta.version = next_version;
+  meta.created_unix_ms = NowUnixMs();
+  meta.trained_through_seq = trained_through;
+  meta.training_steps = base_training_steps + updates_total;
+  MaybeRefitCalibration();
+  meta.calibration = calibration;
+  auto& hp = meta.hyperparameters;
+  hp["trainer"] = std::string("online");
+  {
+    std::lock_guard<std::mutex> l(stats_mu);
+    if (stats.steps > 0) hp["loss"] = stats.loss;
+    // Passes over the observations: the initial pass's epochs, then every
+    // online positive (fresh or replayed) as a fraction of the history.
+    const double history = static_cast<double>(std::max<Seq>(trained_through, 1));
+    hp["passes"] = base_passes + initial_epochs_run +
+                   static_cast<double>(stats.fresh_positives + stats.replay_positives) / history;
+  }
+  RecordSgdOptions(opt.sgd, &hp);
+  hp["reciprocal"] = model.reciprocal() ? 1.0 : 0.0;
+  hp["batch_size"] = static_cast<double>(opt.batch_size);
+  hp["replay_ratio"] = opt.replay_ratio;
+  hp["replay_weighting"] = std::string(ReplayWeightingName(opt.replay_weighting));
+  hp["fresh_passes"] = static_cast<double>(opt.fresh_passes);
+  hp["initial_epochs"] = static_cast<double>(opt.initial.epochs);
+  hp["seed"] = static_cast<double>(opt.seed);
+  hp["init_scale"] = model.options().init_scale;
+  const uint32_t d = model.dim();
+  AdaGradState& g = adagrad;
+  hp["adagrad_entity_mean"] = TableMean(g.entity_table(), g.num_entities() * d);
+  hp["adagrad_relation_mean"] =
+      g.num_relations() ? TableMean(g.relation(0), g.num_relations() * d) : 0.0;
+  // The mirror always has exactly the model's rows (CoverIds, Resume, InitialPass).
+  assert(entities.size() == model.num_entities() && relations.size() == model.num_relations());
+  return std::make_shared<const Snapshot>(std::move(meta), entities, relations, model);
+}
+
+// Publishes when due (or, with `force`, whenever the model changed).
+Status OnlineTrainer::State::MaybePublish(const PublishFn& publish, bool force) {
+  if (!changed || !prepared) return Status::OK();
+  const auto now = Clock::now();
+  const bool due = force ||
+                   (opt.publish_every_steps > 0 && steps_since_publish >= opt.publish_every_steps) ||
+                   (opt.publish_every_seconds > 0 &&
+                    Seconds(last_publish, now) >= opt.publish_every_seconds);
+  if (!due) return Status::OK();
+  last_publish = now;
+  std::shared_ptr<const Snapshot> snap = BuildSnapshot();
+  const Seq through = trained_through;
+  Result<uint64_t> version = publish ? publish(snap) : Result<uint64_t>(next_version);
+  const auto done = Clock::now();
+  if (!version.ok()) return version.status().WithContext("publish");
+  changed = false;
+  steps_since_publish = 0;
+  next_version = *version + 1;
+  std::vector<double> lags;
+  double oldest_unserved = 0;
+  {
+    std::lock_guard<std::mutex> l(ack_mu);
+    while (!acks.empty() && acks.front().seq <= through) {
+      lags.push_back(Seconds(acks.front().when, done));
+      acks.pop_front();
+    }
+    if (!acks.empty()) oldest_unserved = Seconds(acks.front().when, done);
+    for (double x : lags) {
+      if (lag_ring.size() < kLagWindow) {
+        lag_ring.push_back(x);
+      } else {
+        lag_ring[lag_next] = x;
+      }
+      lag_next = (lag_next + 1) % kLagWindow;
+    }
+  }
+  std::lock_guard<std::mutex> l(stats_mu);
+  ++stats.publishes;
+  stats.last_publish_seconds = Seconds(now, done);
+  stats.served_through_seq = through;
+  stats.served_version = *version;
+  stats.lag_seconds = oldest_unserved;
+  return Status::OK();
+}
+
+}  // namespace robocse
