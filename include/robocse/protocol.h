@@ -285,6 +285,16 @@ std::string EncodeError(std::string_view id, const Status& status);
 // the daemon: ..."). Fields a newer daemon adds are ignored; fields an older
 // one did not send keep their defaults.
 //
+// What every reply carries: ok, its id when it is an unsigned integer (the
+// robocse clients' ids are), and an error reply's error.code
+// ("malformed_reply" when it has none). Internal when the frame is not a
+// msgpack map with a boolean ok.
+struct ReplyHeader {
+  bool ok = false;
+  std::optional<uint64_t> id;
+  std::string error_code;
+};
+Result<ReplyHeader> DecodeReplyHeader(std::string_view bytes);
 // CheckReply: OK for {ok: true} whose id, when present, is the unsigned
 // integer `expected_id`; for {ok: false} the Status of its error (code and
 // message, as the daemon's Status was); Internal for anything else.

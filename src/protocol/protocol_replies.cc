@@ -86,6 +86,24 @@ Status GetString(const object& m, std::string_view key, std::string* out) {
 
 }  // namespace
 
+Result<ReplyHeader> DecodeReplyHeader(std::string_view bytes) {
+  ROBOCSE_ASSIGN_OR_RETURN(msgpack::object_handle oh, Unpack(bytes));
+  const object& m = oh.get();
+  if (m.type != type::MAP) return Malformed("not a map");
+  const object* ok = Field(m, "ok");
+  if (!ok || ok->type != type::BOOLEAN) return Malformed("no ok field");
+  ReplyHeader h;
+  h.ok = ok->via.boolean;
+  if (const object* id = Field(m, "id"); id && id->type == type::POSITIVE_INTEGER) h.id = id->via.u64;
+  if (!h.ok) {
+    const object* err = Field(m, "error");
+    const object* code = err ? Field(*err, "code") : nullptr;
+    h.error_code = code && code->type == type::STR ? std::string(code->via.str.ptr, code->via.str.size)
+                                                   : std::string("malformed_reply");
+  }
+  return h;
+}
+
 Status CheckReply(std::string_view bytes, uint64_t expected_id) {
   ROBOCSE_ASSIGN_OR_RETURN(msgpack::object_handle oh, Unpack(bytes));
   const object& m = oh.get();

@@ -589,6 +589,17 @@ TEST_CASE("every reply round-trips through its encoder and the client's decoder"
     REQUIRE(rr.ok());
     CHECK(rr->version == 9);
   }
+  // The header every reply carries, as the load generator reads it.
+  auto h = DecodeReplyHeader(EncodePingReply(id, {"x", std::nullopt}));
+  REQUIRE(h.ok());
+  CHECK(h->ok);
+  CHECK(h->id == std::optional<uint64_t>(42));
+  h = DecodeReplyHeader(EncodeError({}, Status::TooLarge("big")));
+  REQUIRE(h.ok());
+  CHECK_FALSE(h->ok);
+  CHECK_FALSE(h->id.has_value());
+  CHECK(h->error_code == "too_large");
+  CHECK(DecodeReplyHeader("\x80").status().code() == StatusCode::kInternal);
   // An error reply becomes the daemon's Status; anything else is refused.
   const Status err = CheckReply(EncodeError(id, Status::UnknownEntity("entity 'x' is unknown")), 42);
   CHECK(err.code() == StatusCode::kUnknownEntity);

@@ -10,7 +10,6 @@
 #include <cstdio>
 #include <cstring>
 #include <mutex>
-#include <msgpack.hpp>
 #include <random>
 #include <thread>
 #include <zmq.hpp>
@@ -247,22 +246,6 @@ Result<RequestPool> BuildRequestPool(const Names& names, const std::vector<OpWei
 
 namespace {
 
-msgpack::unpack_limit ReplyLimits() {
-  return msgpack::unpack_limit(/*array=*/1u << 24, /*map=*/1u << 16, /*str=*/1u << 20,
-                               /*bin=*/0xffffffffu, /*ext=*/0, /*depth=*/16);
-}
-
-const msgpack::object* Field(const msgpack::object& m, std::string_view key) {
-  if (m.type != msgpack::type::MAP) return nullptr;
-  for (uint32_t i = 0; i < m.via.map.size; ++i) {
-    const auto& kv = m.via.map.ptr[i];
-    if (kv.key.type == msgpack::type::STR && std::string_view(kv.key.via.str.ptr, kv.key.via.str.size) == key) {
-      return &kv.val;
-    }
-  }
-  return nullptr;
-}
-
 // What a reply says, as far as the load generator cares.
 struct ReplyInfo {
   bool parsed = false;     // a map with a boolean ok
@@ -274,27 +257,13 @@ struct ReplyInfo {
 
 ReplyInfo ParseReply(const char* data, size_t size) {
   ReplyInfo info;
-  msgpack::object_handle oh;
-  try {
-    oh = msgpack::unpack(data, size, nullptr, nullptr, ReplyLimits());
-  } catch (const std::exception&) {
-    return info;
-  }
-  const msgpack::object& m = oh.get();
-  const msgpack::object* ok = Field(m, "ok");
-  if (!ok || ok->type != msgpack::type::BOOLEAN) return info;
+  Result<protocol::ReplyHeader> h = protocol::DecodeReplyHeader(std::string_view(data, size));
+  if (!h.ok()) return info;
   info.parsed = true;
-  info.ok = ok->via.boolean;
-  if (const msgpack::object* id = Field(m, "id"); id && id->type == msgpack::type::POSITIVE_INTEGER) {
-    info.has_id = true;
-    info.id = id->via.u64;
-  }
-  if (!info.ok) {
-    const msgpack::object* err = Field(m, "error");
-    const msgpack::object* code = err ? Field(*err, "code") : nullptr;
-    info.code = code && code->type == msgpack::type::STR ? std::string(code->via.str.ptr, code->via.str.size)
-                                                        : std::string("malformed_reply");
-  }
+  info.ok = h->ok;
+  info.has_id = h->id.has_value();
+  info.id = h->id.value_or(0);
+  info.code = h->error_code;
   return info;
 }
 
