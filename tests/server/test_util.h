@@ -15,6 +15,7 @@
 #include <zmq.hpp>
 #include <zmq_addon.hpp>
 
+#include "harness/raw_client.h"
 #include "robocse/model.h"
 #include "robocse/protocol.h"
 #include "robocse/server.h"
@@ -94,43 +95,24 @@ class Reply {
   msgpack::object_handle oh_;
 };
 
-// One raw ZeroMQ client: a REQ socket, or a DEALER that sends with or
-// without the empty delimiter frame.
+// A raw client (harness::RawClient, tools/harness/raw_client.h) on its own
+// context, with Catch2 checks on what comes back.
 class RawClient {
  public:
-  enum class Kind { kReq, kDealer, kDealerWithDelimiter };
-  RawClient(const std::string& endpoint, Kind kind = Kind::kReq)
-      : kind_(kind), sock_(ctx_, kind == Kind::kReq ? zmq::socket_type::req : zmq::socket_type::dealer) {
-    sock_.set(zmq::sockopt::linger, 0);
-    sock_.connect(endpoint);
-  }
+  using Kind = harness::RawClient::Kind;
+  RawClient(const std::string& endpoint, Kind kind = Kind::kReq) : client_(&ctx_, endpoint, kind) {}
 
-  void Send(const std::string& bytes) {
-    if (kind_ == Kind::kDealerWithDelimiter) sock_.send(zmq::message_t(), zmq::send_flags::sndmore);
-    sock_.send(zmq::buffer(bytes.data(), bytes.size()), zmq::send_flags::none);
-  }
-  void SendFrames(const std::vector<std::string>& frames) {
-    std::vector<zmq::message_t> msgs;
-    for (const auto& f : frames) msgs.emplace_back(f.data(), f.size());
-    zmq::send_multipart(sock_, msgs);
-  }
+  void Send(const std::string& bytes) { client_.Send(bytes); }
+  void SendFrames(const std::vector<std::string>& frames) { client_.SendFrames(frames); }
 
-  // The reply's frames after any delimiter, or nullopt after `timeout_ms`.
-  std::optional<std::vector<std::string>> RecvFrames(int timeout_ms = 5000) {
-    zmq::pollitem_t item{sock_.handle(), 0, ZMQ_POLLIN, 0};
-    zmq::poll(&item, 1, std::chrono::milliseconds(timeout_ms));
-    if (!(item.revents & ZMQ_POLLIN)) return std::nullopt;
-    std::vector<zmq::message_t> msgs;
-    (void)zmq::recv_multipart(sock_, std::back_inserter(msgs));
-    std::vector<std::string> out;
-    for (auto& m : msgs) out.push_back(m.to_string());
-    return out;
-  }
+  // The reply's frames, or nullopt after `timeout_ms`.
+  std::optional<std::vector<std::string>> RecvFrames(int timeout_ms = 5000) { return client_.RecvFrames(timeout_ms); }
 
+  // The reply's frame after any delimiter, or nullopt after `timeout_ms`.
   std::optional<std::string> Recv(int timeout_ms = 5000) {
     auto frames = RecvFrames(timeout_ms);
     if (!frames) return std::nullopt;
-    if (kind_ == Kind::kDealerWithDelimiter) {
+    if (client_.kind() == Kind::kDealerWithDelimiter) {
       REQUIRE(frames->size() == 2);
       REQUIRE((*frames)[0].empty());
       return (*frames)[1];
@@ -151,9 +133,8 @@ class RawClient {
   }
 
  private:
-  Kind kind_;
   zmq::context_t ctx_;
-  zmq::socket_t sock_;
+  harness::RawClient client_;
 };
 
 inline protocol::Request Req(protocol::RequestBody body) {

@@ -65,6 +65,7 @@
 #include <zmq_addon.hpp>
 
 #include "harness/daemon_process.h"
+#include "harness/raw_client.h"
 #include "robocse/protocol.h"
 #include "robocse/snapshot.h"
 #include "robocse/store.h"
@@ -283,17 +284,13 @@ class Connection {
   enum class Outcome { kReply, kTimeout, kAborted };
 
   Connection(zmq::context_t* ctx, std::string endpoint, Kind kind, uint64_t first_id = 1)
-      : ctx_(ctx), endpoint_(std::move(endpoint)), kind_(kind), next_id_(first_id) {
-    Reset();
-  }
+      : client_(ctx, std::move(endpoint),
+                kind == Kind::kReq ? harness::RawClient::Kind::kReq : harness::RawClient::Kind::kDealer),
+        kind_(kind),
+        next_id_(first_id) {}
 
   // A new socket (after a timeout a REQ socket cannot send again).
-  void Reset() {
-    sock_ = std::make_unique<zmq::socket_t>(*ctx_, kind_ == Kind::kReq ? zmq::socket_type::req
-                                                                        : zmq::socket_type::dealer);
-    sock_->set(zmq::sockopt::linger, 0);
-    sock_->connect(endpoint_);
-  }
+  void Reset() { client_.Reset(); }
 
   // Sends `request` with a fresh id (*id) and waits up to timeout_ms for
   // its reply (*reply: the single reply frame; a reply of more frames is
@@ -305,27 +302,19 @@ class Connection {
     msgpack::sbuffer idbuf;
     msgpack::pack(idbuf, *id);
     request.id.assign(idbuf.data(), idbuf.size());
-    const std::string bytes = protocol::EncodeRequest(request);
-    sock_->send(zmq::buffer(bytes.data(), bytes.size()), zmq::send_flags::none);
+    client_.Send(protocol::EncodeRequest(request));
     const auto deadline = Clock::now() + std::chrono::milliseconds(timeout_ms);
     while (true) {
-      if (abort && abort->load()) {
-        Reset();
-        return Outcome::kAborted;
-      }
       const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(deadline - Clock::now()).count();
-      if (left <= 0) {
+      std::optional<std::vector<std::string>> frames =
+          left > 0 ? client_.RecvFrames(static_cast<int>(left), abort) : std::nullopt;
+      if (!frames) {
         Reset();
-        return Outcome::kTimeout;
+        return abort && abort->load() ? Outcome::kAborted : Outcome::kTimeout;
       }
-      zmq::pollitem_t item{sock_->handle(), 0, ZMQ_POLLIN, 0};
-      zmq::poll(&item, 1, std::chrono::milliseconds(std::min<long>(left, 20)));
-      if (!(item.revents & ZMQ_POLLIN)) continue;
-      std::vector<zmq::message_t> frames;
-      (void)zmq::recv_multipart(*sock_, std::back_inserter(frames));
-      if (frames.empty()) continue;
-      *frames_ok = frames.size() == 1;
-      *reply = frames.back().to_string();
+      if (frames->empty()) continue;
+      *frames_ok = frames->size() == 1;
+      *reply = frames->back();
       if (kind_ == Kind::kDealer) {
         // A late reply to an earlier request of this socket: not this one's.
         Reply r;
@@ -338,14 +327,12 @@ class Connection {
     }
   }
 
-  const std::string& endpoint() const { return endpoint_; }
+  const std::string& endpoint() const { return client_.endpoint(); }
 
  private:
-  zmq::context_t* ctx_;
-  std::string endpoint_;
+  harness::RawClient client_;
   Kind kind_;
   uint64_t next_id_;
-  std::unique_ptr<zmq::socket_t> sock_;
 };
 
 // A Call() whose reply must arrive and be well-formed. Returns "" and fills
