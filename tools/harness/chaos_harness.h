@@ -546,6 +546,96 @@ struct Persisted {
   std::string probe_h, probe_r;  // names the snapshot knows
 };
 
+// Checks a daemon just restarted on the store against what was persisted
+// there (`persisted`): it serves that snapshot at once (ping, query,
+// snapshots), reports every stored observation, and resumes its trainer
+// from it (or runs a first pass when there was none). Counts into *rep.
+// Returns "" or what is wrong.
+inline std::string CheckRestart(const KillOptions& o, const Persisted& persisted, zmq::context_t& ctx,
+                                const std::string& ep, const std::string& log, KillReport* rep) {
+  Connection c(&ctx, ep, Connection::Kind::kReq, 1u << 30);
+  Reply r;
+  if (std::string e = CallChecked(c, Req(protocol::PingRequest{}), o.timeout_ms, &r); !e.empty()) return e;
+  if (!r.ok) return "ping failed: " + r.code;
+  // Publisher::Open loads the newest persisted snapshot, and logs it, before
+  // the socket is bound: it is served from the first request. (A newer
+  // version may already be out when the resumed trainer published.)
+  const std::optional<uint64_t> v = r.U("version");
+  const std::string start_log = ReadWholeFile(log);
+  if (persisted.version == 0) {
+    if (start_log.find("serving snapshot ") != std::string::npos) {
+      return "the daemon serves a snapshot at start although none was persisted";
+    }
+  } else {
+    if (!v || *v < persisted.version) {
+      return "the restarted daemon serves version " + (v ? std::to_string(*v) : std::string("none")) +
+             ", older than the newest persisted " + std::to_string(persisted.version);
+    }
+    if (start_log.find("serving snapshot " + std::to_string(persisted.version) + " (") == std::string::npos) {
+      return "the daemon did not load the newest persisted snapshot " + std::to_string(persisted.version) +
+             " at start; its log:\n" + start_log;
+    }
+  }
+  if (std::string e = CallChecked(c, Req(protocol::StatsRequest{}), o.timeout_ms, &r); !e.empty()) return e;
+  if (!r.ok) return "stats failed: " + r.code;
+  if (r.U("observations") != persisted.last_seq) {
+    return "stats reports " + std::to_string(r.U("observations").value_or(0)) + " observations, the store holds " +
+           std::to_string(persisted.last_seq);
+  }
+  if (persisted.version != 0) {
+    // Served at once: a query answers from the persisted snapshot (or a newer one).
+    protocol::QueryRequest q;
+    q.h = persisted.probe_h;
+    q.r = persisted.probe_r;
+    q.missing = protocol::Slot::kTail;
+    q.k = 5;
+    if (std::string e = CallChecked(c, Req(q), o.timeout_ms, &r); !e.empty()) return e;
+    if (!r.ok) return "a query of known names after the restart failed: " + r.code + ": " + r.message;
+    QueryAnswer a;
+    if (std::string e = CheckQueryReply(r, q, &a); !e.empty()) return e;
+    if (a.version < persisted.version) return "a query after the restart answered from an older version";
+    if (std::string e = CallChecked(c, Req(protocol::SnapshotsRequest{}), o.timeout_ms, &r); !e.empty()) return e;
+    bool found = false;
+    const msgpack::object* list = r.Get("snapshots");
+    for (uint32_t i = 0; list && list->type == msgpack::type::ARRAY && i < list->via.array.size; ++i) {
+      const msgpack::object& s = list->via.array.ptr[i];
+      if (Reply::U(Reply::Find(s, "version")) != persisted.version) continue;
+      found = true;
+      if (Reply::U(Reply::Find(s, "trained_through_seq")) != persisted.trained_through) {
+        return "snapshots reports another trained-through seq for the persisted version";
+      }
+    }
+    if (!found) return "snapshots does not list the persisted version " + std::to_string(persisted.version);
+  }
+  // The trainer resumes from the served snapshot rather than training anew.
+  const std::string resumed = "training online from snapshot " + std::to_string(persisted.version) +
+                              " (trained through seq " + std::to_string(persisted.trained_through) + ")";
+  const std::string first_pass = "a first training pass over " + std::to_string(persisted.last_seq);
+  const auto deadline = Clock::now() + std::chrono::milliseconds(o.timeout_ms);
+  while (true) {
+    const std::string text = ReadWholeFile(log);
+    if (persisted.version != 0) {
+      if (text.find("a first training pass") != std::string::npos) {
+        return "the daemon trained from scratch although snapshot " + std::to_string(persisted.version) +
+               " was persisted";
+      }
+      if (text.find(resumed) != std::string::npos) {
+        ++rep->resumed_from_snapshot;
+        break;
+      }
+    } else if (persisted.last_seq == 0 || text.find(first_pass) != std::string::npos) {
+      if (persisted.last_seq > 0) ++rep->first_passes;
+      break;
+    }
+    if (Clock::now() > deadline) {
+      return "the log never said '" + (persisted.version ? resumed : first_pass) + "'; its end:\n" + Tail(log);
+    }
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));
+  }
+  ++rep->restarts_checked;
+  return {};
+}
+
 }  // namespace internal
 
 inline KillReport RunKills(const KillOptions& o) {
@@ -579,92 +669,6 @@ inline KillReport RunKills(const KillOptions& o) {
     rep.query_errors = query_errors.load();
     rep.seconds = SecondsSince(t0);
     return rep;
-  };
-
-  // Checks a freshly started daemon against what was persisted. Returns ""
-  // or what is wrong.
-  auto check_restart = [&](zmq::context_t& ctx, const std::string& ep, const std::string& log) -> std::string {
-    Connection c(&ctx, ep, Connection::Kind::kReq, 1u << 30);
-    Reply r;
-    if (std::string e = CallChecked(c, Req(protocol::PingRequest{}), o.timeout_ms, &r); !e.empty()) return e;
-    if (!r.ok) return "ping failed: " + r.code;
-    // Publisher::Open loads the newest persisted snapshot, and logs it, before
-    // the socket is bound: it is served from the first request. (A newer
-    // version may already be out when the resumed trainer published.)
-    const std::optional<uint64_t> v = r.U("version");
-    const std::string start_log = ReadWholeFile(log);
-    if (persisted.version == 0) {
-      if (start_log.find("serving snapshot ") != std::string::npos) {
-        return "the daemon serves a snapshot at start although none was persisted";
-      }
-    } else {
-      if (!v || *v < persisted.version) {
-        return "the restarted daemon serves version " + (v ? std::to_string(*v) : std::string("none")) +
-               ", older than the newest persisted " + std::to_string(persisted.version);
-      }
-      if (start_log.find("serving snapshot " + std::to_string(persisted.version) + " (") == std::string::npos) {
-        return "the daemon did not load the newest persisted snapshot " + std::to_string(persisted.version) +
-               " at start; its log:\n" + start_log;
-      }
-    }
-    if (std::string e = CallChecked(c, Req(protocol::StatsRequest{}), o.timeout_ms, &r); !e.empty()) return e;
-    if (!r.ok) return "stats failed: " + r.code;
-    if (r.U("observations") != persisted.last_seq) {
-      return "stats reports " + std::to_string(r.U("observations").value_or(0)) + " observations, the store holds " +
-             std::to_string(persisted.last_seq);
-    }
-    if (persisted.version != 0) {
-      // Served at once: a query answers from the persisted snapshot (or a newer one).
-      protocol::QueryRequest q;
-      q.h = persisted.probe_h;
-      q.r = persisted.probe_r;
-      q.missing = protocol::Slot::kTail;
-      q.k = 5;
-      if (std::string e = CallChecked(c, Req(q), o.timeout_ms, &r); !e.empty()) return e;
-      if (!r.ok) return "a query of known names after the restart failed: " + r.code + ": " + r.message;
-      QueryAnswer a;
-      if (std::string e = CheckQueryReply(r, q, &a); !e.empty()) return e;
-      if (a.version < persisted.version) return "a query after the restart answered from an older version";
-      if (std::string e = CallChecked(c, Req(protocol::SnapshotsRequest{}), o.timeout_ms, &r); !e.empty()) return e;
-      bool found = false;
-      const msgpack::object* list = r.Get("snapshots");
-      for (uint32_t i = 0; list && list->type == msgpack::type::ARRAY && i < list->via.array.size; ++i) {
-        const msgpack::object& s = list->via.array.ptr[i];
-        if (Reply::U(Reply::Find(s, "version")) != persisted.version) continue;
-        found = true;
-        if (Reply::U(Reply::Find(s, "trained_through_seq")) != persisted.trained_through) {
-          return "snapshots reports another trained-through seq for the persisted version";
-        }
-      }
-      if (!found) return "snapshots does not list the persisted version " + std::to_string(persisted.version);
-    }
-    // The trainer resumes from the served snapshot rather than training anew.
-    const std::string resumed = "training online from snapshot " + std::to_string(persisted.version) +
-                                " (trained through seq " + std::to_string(persisted.trained_through) + ")";
-    const std::string first_pass = "a first training pass over " + std::to_string(persisted.last_seq);
-    const auto deadline = Clock::now() + std::chrono::milliseconds(o.timeout_ms);
-    while (true) {
-      const std::string text = ReadWholeFile(log);
-      if (persisted.version != 0) {
-        if (text.find("a first training pass") != std::string::npos) {
-          return "the daemon trained from scratch although snapshot " + std::to_string(persisted.version) +
-                 " was persisted";
-        }
-        if (text.find(resumed) != std::string::npos) {
-          ++rep.resumed_from_snapshot;
-          break;
-        }
-      } else if (persisted.last_seq == 0 || text.find(first_pass) != std::string::npos) {
-        if (persisted.last_seq > 0) ++rep.first_passes;
-        break;
-      }
-      if (Clock::now() > deadline) {
-        return "the log never said '" + (persisted.version ? resumed : first_pass) + "'; its end:\n" + Tail(log);
-      }
-      std::this_thread::sleep_for(std::chrono::milliseconds(20));
-    }
-    ++rep.restarts_checked;
-    return {};
   };
 
   // One epoch per kill, then a last one stopped with SIGTERM.
@@ -701,7 +705,7 @@ inline KillReport RunKills(const KillOptions& o) {
       }
       const std::string ep = *listening;
       zmq::context_t ctx(1);
-      if (std::string e = check_restart(ctx, ep, log); !e.empty()) {
+      if (std::string e = internal::CheckRestart(o, persisted, ctx, ep, log, &rep); !e.empty()) {
         if (!d.Running()) e += " (robocsed ended with status " + std::to_string(d.exit_status()) + ")";
         return fail("restart " + std::to_string(epoch) + ": " + e + "; the log's end:\n" + Tail(log));
       }
