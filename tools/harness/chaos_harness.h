@@ -1015,6 +1015,56 @@ struct SwapReport {
   double queries_per_second = 0;
 };
 
+namespace internal {
+
+// Seeds a fresh daemon with observations and fills *probes with queries
+// over their names, then waits until a model answers every probe. Returns
+// "" or what went wrong.
+template <typename Expected>
+std::string SeedForSwaps(const SwapOptions& o, zmq::context_t& ctx, const std::string& ep, const std::string& log,
+                         const Expected& expected, std::vector<protocol::QueryRequest>* probes) {
+  constexpr int kSeedBatches = 12;
+  Connection c(&ctx, ep, Connection::Kind::kReq, 1u << 30);
+  for (int n = 0; n < kSeedBatches; ++n) {
+    Reply r;
+    if (std::string e = CallChecked(c, Req(expected("seed", n)), o.timeout_ms, &r); !e.empty()) return e;
+    if (!r.ok) return "seed observe failed: " + r.code;
+  }
+  const protocol::ObserveRequest first = expected("seed", 0);
+  const uint32_t ks[] = {1, 10, 100, 1000};
+  for (size_t i = 0; i < 12; ++i) {
+    const auto& t = first.triples[i % first.triples.size()];
+    protocol::QueryRequest q;
+    q.k = ks[i % 4];
+    if (i % 3 == 0) {
+      q.h = t.h, q.r = t.r, q.missing = protocol::Slot::kTail;
+    } else if (i % 3 == 1) {
+      q.r = t.r, q.t = t.t, q.missing = protocol::Slot::kHead;
+    } else {
+      q.h = t.h, q.t = t.t, q.missing = protocol::Slot::kRelation;
+    }
+    probes->push_back(q);
+  }
+  // Until a model answers every probe.
+  const auto deadline = Clock::now() + std::chrono::milliseconds(o.timeout_ms);
+  for (size_t i = 0; i < probes->size();) {
+    Reply r;
+    if (std::string e = CallChecked(c, Req((*probes)[i]), o.timeout_ms, &r); !e.empty()) return e;
+    if (r.ok) {
+      ++i;
+      continue;
+    }
+    if (r.code != "not_ready" && r.code != "unknown_entity" && r.code != "unknown_relation") {
+      return "probe failed: " + r.code + ": " + r.message;
+    }
+    if (Clock::now() > deadline) return "no model answered the probes in time:\n" + Tail(log);
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));
+  }
+  return {};
+}
+
+}  // namespace internal
+
 inline SwapReport RunSwaps(const SwapOptions& o) {
   SwapReport rep;
   const auto t0 = Clock::now();
@@ -1026,7 +1076,7 @@ inline SwapReport RunSwaps(const SwapOptions& o) {
     rep.seconds = SecondsSince(t0);
     return rep;
   };
-  constexpr int kSeedBatches = 12, kSeedBatch = 40, kLiveBatch = 20;
+  constexpr int kSeedBatch = 40, kLiveBatch = 20;
   auto expected = [](const std::string& src, uint64_t n) {
     return BatchFor(src, n, src == "seed" ? kSeedBatch : kLiveBatch);
   };
@@ -1042,44 +1092,7 @@ inline SwapReport RunSwaps(const SwapOptions& o) {
 
   // Seed data, and probes over its names: (h, r, ?), (?, r, t), (h, ?, t).
   std::vector<protocol::QueryRequest> probes;
-  {
-    Connection c(&ctx, ep, Connection::Kind::kReq, 1u << 30);
-    for (int n = 0; n < kSeedBatches; ++n) {
-      Reply r;
-      if (std::string e = CallChecked(c, Req(expected("seed", n)), o.timeout_ms, &r); !e.empty()) return fail(e);
-      if (!r.ok) return fail("seed observe failed: " + r.code);
-    }
-    const protocol::ObserveRequest first = expected("seed", 0);
-    const uint32_t ks[] = {1, 10, 100, 1000};
-    for (size_t i = 0; i < 12; ++i) {
-      const auto& t = first.triples[i % first.triples.size()];
-      protocol::QueryRequest q;
-      q.k = ks[i % 4];
-      if (i % 3 == 0) {
-        q.h = t.h, q.r = t.r, q.missing = protocol::Slot::kTail;
-      } else if (i % 3 == 1) {
-        q.r = t.r, q.t = t.t, q.missing = protocol::Slot::kHead;
-      } else {
-        q.h = t.h, q.t = t.t, q.missing = protocol::Slot::kRelation;
-      }
-      probes.push_back(q);
-    }
-    // Until a model answers every probe.
-    const auto deadline = Clock::now() + std::chrono::milliseconds(o.timeout_ms);
-    for (size_t i = 0; i < probes.size();) {
-      Reply r;
-      if (std::string e = CallChecked(c, Req(probes[i]), o.timeout_ms, &r); !e.empty()) return fail(e);
-      if (r.ok) {
-        ++i;
-        continue;
-      }
-      if (r.code != "not_ready" && r.code != "unknown_entity" && r.code != "unknown_relation") {
-        return fail("probe failed: " + r.code + ": " + r.message);
-      }
-      if (Clock::now() > deadline) return fail("no model answered the probes in time:\n" + Tail(log));
-      std::this_thread::sleep_for(std::chrono::milliseconds(20));
-    }
-  }
+  if (std::string e = internal::SeedForSwaps(o, ctx, ep, log, expected, &probes); !e.empty()) return fail(e);
 
   FirstError errors;
   std::atomic<bool> stop{false};
