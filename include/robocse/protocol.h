@@ -308,5 +308,7 @@ Result<ScoreReply> DecodeScoreReply(std::string_view bytes);
 Result<SnapshotsReply> DecodeSnapshotsReply(std::string_view bytes);
 Result<ExportReply> DecodeExportReply(std::string_view bytes);
 Result<RestoreReply> DecodeRestoreReply(std::string_view bytes);
+// Every field StatsReply holds; ops not known to this build are skipped.
+Result<StatsReply> DecodeStatsReply(std::string_view bytes);
 
 }  // namespace robocse::protocol

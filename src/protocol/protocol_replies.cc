@@ -84,6 +84,34 @@ Status GetString(const object& m, std::string_view key, std::string* out) {
   return Status::OK();
 }
 
+// A number field: unsigned integers as they are, floats rounded toward
+// zero; Internal for anything else.
+Status GetCount(const object& m, std::string_view key, uint64_t* out) {
+  const object* v = Field(m, key);
+  double d = 0;
+  if (v && v->type == type::POSITIVE_INTEGER) {
+    *out = v->via.u64;
+  } else if (v && AsDouble(*v, &d) && d >= 0 && d < 1.8e19) {
+    *out = static_cast<uint64_t>(d);
+  } else {
+    return Malformed(std::string(key) + " is not a count");
+  }
+  return Status::OK();
+}
+
+Status GetDouble(const object& m, std::string_view key, double* out) {
+  const object* v = Field(m, key);
+  if (!v || !AsDouble(*v, out)) return Malformed(std::string(key) + " is not a number");
+  return Status::OK();
+}
+
+Status GetBool(const object& m, std::string_view key, bool* out) {
+  const object* v = Field(m, key);
+  if (!v || v->type != type::BOOLEAN) return Malformed(std::string(key) + " is not a boolean");
+  *out = v->via.boolean;
+  return Status::OK();
+}
+
 }  // namespace
 
 Result<ReplyHeader> DecodeReplyHeader(std::string_view bytes) {
@@ -239,6 +267,65 @@ Result<RestoreReply> DecodeRestoreReply(std::string_view bytes) {
   ROBOCSE_ASSIGN_OR_RETURN(msgpack::object_handle oh, Unpack(bytes));
   RestoreReply r;
   ROBOCSE_RETURN_IF_ERROR(GetUint(oh.get(), "version", &r.version));
+  return r;
+}
+
+Result<StatsReply> DecodeStatsReply(std::string_view bytes) {
+  ROBOCSE_ASSIGN_OR_RETURN(msgpack::object_handle oh, Unpack(bytes));
+  const object& m = oh.get();
+  StatsReply r;
+  uint64_t workers = 0;
+  for (auto [key, out] : {std::pair{"entities", &r.entities}, std::pair{"relations", &r.relations},
+                          std::pair{"observations", &r.observations}, std::pair{"unique_triples", &r.unique_triples},
+                          std::pair{"snapshots_retained", &r.snapshots_retained}, std::pair{"in_flight", &r.in_flight},
+                          std::pair{"workers", &workers}, std::pair{"training_steps", &r.training_steps},
+                          std::pair{"rss_bytes", &r.rss_bytes}, std::pair{"model_bytes", &r.model_bytes},
+                          std::pair{"undecodable_requests", &r.undecodable_requests}}) {
+    ROBOCSE_RETURN_IF_ERROR(GetCount(m, key, out));
+  }
+  r.workers = static_cast<uint32_t>(workers);
+  ROBOCSE_RETURN_IF_ERROR(GetOptUint(m, "version", &r.version));
+  ROBOCSE_RETURN_IF_ERROR(GetDouble(m, "uptime_s", &r.uptime_s));
+  ROBOCSE_RETURN_IF_ERROR(GetDouble(m, "ingest_per_s", &r.ingest_per_s));
+  double d = 0;
+  if (const object* l = Field(m, "training_loss"); l && AsDouble(*l, &d)) r.training_loss = d;
+  if (const object* t = Field(m, "training"); t && t->type == type::MAP) {
+    TrainingStats ts;
+    ROBOCSE_RETURN_IF_ERROR(GetBool(*t, "running", &ts.running));
+    ROBOCSE_RETURN_IF_ERROR(GetBool(*t, "caught_up", &ts.caught_up));
+    for (auto [key, out] : {std::pair{"steps", &ts.steps}, std::pair{"sgd_updates", &ts.sgd_updates},
+                            std::pair{"trained_through_seq", &ts.trained_through_seq},
+                            std::pair{"served_through_seq", &ts.served_through_seq},
+                            std::pair{"lag_observations", &ts.lag_observations},
+                            std::pair{"publishes", &ts.publishes}, std::pair{"backoffs", &ts.backoffs},
+                            std::pair{"errors", &ts.errors}}) {
+      ROBOCSE_RETURN_IF_ERROR(GetCount(*t, key, out));
+    }
+    for (auto [key, out] : {std::pair{"steps_per_s", &ts.steps_per_s}, std::pair{"updates_per_s", &ts.updates_per_s},
+                            std::pair{"loss", &ts.loss}, std::pair{"fresh_fraction", &ts.fresh_fraction},
+                            std::pair{"lag_s", &ts.lag_s}, std::pair{"ack_to_served_p50_s", &ts.ack_to_served_p50_s},
+                            std::pair{"ack_to_served_p99_s", &ts.ack_to_served_p99_s}}) {
+      ROBOCSE_RETURN_IF_ERROR(GetDouble(*t, key, out));
+    }
+    ROBOCSE_RETURN_IF_ERROR(GetString(*t, "last_error", &ts.last_error));
+    r.training = std::move(ts);
+  }
+  const object* ops = Field(m, "ops");
+  if (!ops || ops->type != type::MAP) return Malformed("ops is not a map");
+  for (uint32_t i = 0; i < ops->via.map.size; ++i) {
+    const auto& kv = ops->via.map.ptr[i];
+    if (kv.key.type != type::STR) return Malformed("an ops key is not a string");
+    const std::optional<Op> op = OpFromName(std::string_view(kv.key.via.str.ptr, kv.key.via.str.size));
+    if (!op) continue;
+    OpStats o;
+    o.op = *op;
+    ROBOCSE_RETURN_IF_ERROR(GetCount(kv.val, "requests", &o.requests));
+    ROBOCSE_RETURN_IF_ERROR(GetCount(kv.val, "errors", &o.errors));
+    ROBOCSE_RETURN_IF_ERROR(GetDouble(kv.val, "p50_ms", &o.p50_ms));
+    ROBOCSE_RETURN_IF_ERROR(GetDouble(kv.val, "p90_ms", &o.p90_ms));
+    ROBOCSE_RETURN_IF_ERROR(GetDouble(kv.val, "p99_ms", &o.p99_ms));
+    r.ops.push_back(o);
+  }
   return r;
 }
 

@@ -589,6 +589,58 @@ TEST_CASE("every reply round-trips through its encoder and the client's decoder"
     REQUIRE(rr.ok());
     CHECK(rr->version == 9);
   }
+  {
+    StatsReply st;
+    st.entities = 10;
+    st.relations = 3;
+    st.observations = 500;
+    st.unique_triples = 400;
+    st.version = 12;
+    st.snapshots_retained = 2;
+    st.uptime_s = 3.5;
+    st.ingest_per_s = 142.5;
+    st.in_flight = 1;
+    st.workers = 4;
+    st.training_steps = 99;
+    st.training_loss = 0.25;
+    st.rss_bytes = 1 << 20;
+    st.model_bytes = 4096;
+    TrainingStats t;
+    t.running = true;
+    t.steps = 7;
+    t.sgd_updates = 70;
+    t.loss = 0.5;
+    t.served_through_seq = 480;
+    t.ack_to_served_p99_s = 0.4;
+    t.last_error = "none really";
+    st.training = t;
+    st.ops.push_back({Op::kQuery, 10, 1, 0.1, 0.2, 0.3});
+    st.undecodable_requests = 2;
+    auto r = DecodeStatsReply(EncodeStatsReply(id, st));
+    REQUIRE(r.ok());
+    CHECK(r->entities == 10);
+    CHECK(r->observations == 500);
+    CHECK(r->version == std::optional<uint64_t>(12));
+    CHECK(r->uptime_s == 3.5);
+    CHECK(r->workers == 4);
+    CHECK(r->training_loss == std::optional<double>(0.25));
+    CHECK(r->model_bytes == 4096);
+    REQUIRE(r->training.has_value());
+    CHECK(r->training->running);
+    CHECK(r->training->sgd_updates == 70);
+    CHECK(r->training->served_through_seq == 480);
+    CHECK(r->training->ack_to_served_p99_s == 0.4);
+    CHECK(r->training->last_error == "none really");
+    REQUIRE(r->ops.size() == 1);
+    CHECK(r->ops[0].op == Op::kQuery);
+    CHECK(r->ops[0].requests == 10);
+    CHECK(r->ops[0].p99_ms == 0.3);
+    CHECK(r->undecodable_requests == 2);
+    st.training.reset();
+    r = DecodeStatsReply(EncodeStatsReply(id, st));
+    REQUIRE(r.ok());
+    CHECK_FALSE(r->training.has_value());
+  }
   // The header every reply carries, as the load generator reads it.
   auto h = DecodeReplyHeader(EncodePingReply(id, {"x", std::nullopt}));
   REQUIRE(h.ok());

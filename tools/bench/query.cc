@@ -32,7 +32,6 @@
 #include <filesystem>
 #include <fstream>
 #include <map>
-#include <msgpack.hpp>
 #include <nlohmann/json.hpp>
 #include <optional>
 #include <random>
@@ -125,15 +124,12 @@ double ServerP50Us(const std::string& endpoint, const std::string& op) {
   if (!client.ok()) return -1;
   Result<RawReply> raw = (*client)->Stats();
   if (!raw.ok()) return -1;
-  try {
-    msgpack::object_handle oh = msgpack::unpack(raw->bytes.data(), raw->bytes.size());
-    const auto stats = oh.get().as<std::map<std::string, msgpack::object>>();
-    const auto ops = stats.at("ops").as<std::map<std::string, msgpack::object>>();
-    const auto entry = ops.at(op).as<std::map<std::string, msgpack::object>>();
-    return entry.at("p50_ms").as<double>() * 1000.0;
-  } catch (const std::exception&) {
-    return -1;
+  Result<protocol::StatsReply> stats = protocol::DecodeStatsReply(raw->bytes);
+  if (!stats.ok()) return -1;
+  for (const protocol::OpStats& o : stats->ops) {
+    if (protocol::OpName(o.op) == op) return o.p50_ms * 1000.0;
   }
+  return -1;
 }
 
 nlohmann::json RunJson(const Run& r) {

@@ -41,7 +41,6 @@
 #include <filesystem>
 #include <fstream>
 #include <memory>
-#include <msgpack.hpp>
 #include <nlohmann/json.hpp>
 #include <optional>
 #include <string>
@@ -102,40 +101,24 @@ struct TrainingView {
   std::string last_error;
 };
 
-uint64_t U(const msgpack::object& o) {
-  return o.type == msgpack::type::POSITIVE_INTEGER ? o.via.u64 : 0;
-}
-
 Result<TrainingView> ReadTraining(Client& client) {
   ROBOCSE_ASSIGN_OR_RETURN(RawReply raw, client.Stats());
-  msgpack::object_handle oh = msgpack::unpack(raw.bytes.data(), raw.bytes.size());
-  const msgpack::object& root = oh.get();
+  ROBOCSE_ASSIGN_OR_RETURN(protocol::StatsReply stats, protocol::DecodeStatsReply(raw.bytes));
   TrainingView v;
-  auto each = [](const msgpack::object& map, auto&& fn) {
-    if (map.type != msgpack::type::MAP) return;
-    for (uint32_t i = 0; i < map.via.map.size; ++i) {
-      const auto& kv = map.via.map.ptr[i];
-      if (kv.key.type != msgpack::type::STR) continue;
-      fn(std::string_view(kv.key.via.str.ptr, kv.key.via.str.size), kv.val);
-    }
-  };
-  bool has_training = false;
-  each(root, [&](std::string_view key, const msgpack::object& val) {
-    if (key == "observations") v.observations = U(val);
-    if (key == "version") v.version = U(val);
-    if (key != "training") return;
-    has_training = val.type == msgpack::type::MAP;
-    each(val, [&](std::string_view k, const msgpack::object& x) {
-      if (k == "caught_up" && x.type == msgpack::type::BOOLEAN) v.caught_up = x.via.boolean;
-      if (k == "steps") v.steps = U(x);
-      if (k == "sgd_updates") v.sgd_updates = U(x);
-      if (k == "served_through_seq") v.served_through = U(x);
-      if (k == "trained_through_seq") v.trained_through = U(x);
-      if (k == "lag_observations") v.lag = U(x);
-      if (k == "errors") v.errors = U(x);
-      if (k == "last_error" && x.type == msgpack::type::STR) v.last_error.assign(x.via.str.ptr, x.via.str.size);
-    });
-  });
+  v.observations = stats.observations;
+  v.version = stats.version.value_or(0);
+  const bool has_training = stats.training.has_value();
+  if (has_training) {
+    const protocol::TrainingStats& t = *stats.training;
+    v.caught_up = t.caught_up;
+    v.steps = t.steps;
+    v.sgd_updates = t.sgd_updates;
+    v.served_through = t.served_through_seq;
+    v.trained_through = t.trained_through_seq;
+    v.lag = t.lag_observations;
+    v.errors = t.errors;
+    v.last_error = t.last_error;
+  }
   if (!has_training) return Status::Internal("the daemon's stats have no training section: is --train off?");
   return v;
 }
