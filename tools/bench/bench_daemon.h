@@ -23,7 +23,6 @@
 #include <cstdlib>
 #include <cstring>
 #include <filesystem>
-#include <nlohmann/json.hpp>
 #include <optional>
 #include <string>
 #include <thread>
@@ -88,24 +87,11 @@ inline uint64_t DirectoryBytes(const std::string& dir) {
   return total;
 }
 
-// The stats reply as JSON (msgpack maps with string keys become objects).
-inline Result<nlohmann::json> StatsJson(Client& client) {
+// The stats reply, decoded (protocol::DecodeStatsReply).
+inline Result<protocol::StatsReply> Stats(Client& client) {
   Result<RawReply> raw = client.Stats();
   if (!raw.ok()) return raw.status();
-  try {
-    return nlohmann::json::from_msgpack(raw->bytes);
-  } catch (const nlohmann::json::exception& e) {
-    return Status::Internal(std::string("stats reply is not msgpack: ") + e.what());
-  }
-}
-
-// A number from a JSON object, or `fallback` when absent, null or not a
-// number.
-inline double JsonNumber(const nlohmann::json& j, const char* key, double fallback = 0) {
-  if (!j.is_object()) return fallback;
-  auto it = j.find(key);
-  if (it == j.end() || !it->is_number()) return fallback;
-  return it->get<double>();
+  return protocol::DecodeStatsReply(raw->bytes);
 }
 
 // Resident and peak resident bytes of process `pid` (VmRSS, VmHWM of

@@ -129,9 +129,9 @@ json RunOne(const Options& o, const std::vector<NamedTriple>& triples, double pe
   }
   auto ex = (*client)->Export(std::nullopt);
   if (!ex.ok()) Fail("export: " + ex.status().ToString());
-  auto stats = bench::StatsJson(**client);
+  auto stats = bench::Stats(**client);
   double publishes = 0;
-  if (stats.ok() && stats->contains("training")) publishes = bench::JsonNumber((*stats)["training"], "publishes", 0);
+  if (stats.ok() && stats->training) publishes = static_cast<double>(stats->training->publishes);
   const uint64_t written = WrittenBytes(d.pid());
   const double elapsed = SecondsBetween(t0, Clock::now());
   client->reset();

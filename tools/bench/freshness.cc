@@ -121,23 +121,23 @@ struct Sample {
   bool caught_up = false;
 };
 
-Sample ToSample(const nlohmann::json& j, Clock::time_point t) {
+Sample ToSample(const protocol::StatsReply& j, Clock::time_point t) {
   Sample s;
   s.t = t;
-  s.last = static_cast<Seq>(bench::JsonNumber(j, "observations"));
-  s.version = static_cast<uint64_t>(bench::JsonNumber(j, "version"));
-  s.in_flight = bench::JsonNumber(j, "in_flight");
-  if (j.contains("training") && j["training"].is_object()) {
-    const auto& tr = j["training"];
-    s.trained = static_cast<Seq>(bench::JsonNumber(tr, "trained_through_seq"));
-    s.served = static_cast<Seq>(bench::JsonNumber(tr, "served_through_seq"));
-    s.steps = bench::JsonNumber(tr, "steps");
-    s.publishes = bench::JsonNumber(tr, "publishes");
-    s.backoffs = bench::JsonNumber(tr, "backoffs");
-    s.sgd_updates = bench::JsonNumber(tr, "sgd_updates");
-    s.updates_per_s = bench::JsonNumber(tr, "updates_per_s");
-    s.fresh_fraction = bench::JsonNumber(tr, "fresh_fraction");
-    s.caught_up = tr.value("caught_up", false);
+  s.last = j.observations;
+  s.version = j.version.value_or(0);
+  s.in_flight = static_cast<double>(j.in_flight);
+  if (j.training) {
+    const protocol::TrainingStats& tr = *j.training;
+    s.trained = tr.trained_through_seq;
+    s.served = tr.served_through_seq;
+    s.steps = static_cast<double>(tr.steps);
+    s.publishes = static_cast<double>(tr.publishes);
+    s.backoffs = static_cast<double>(tr.backoffs);
+    s.sgd_updates = static_cast<double>(tr.sgd_updates);
+    s.updates_per_s = tr.updates_per_s;
+    s.fresh_fraction = tr.fresh_fraction;
+    s.caught_up = tr.caught_up;
   }
   return s;
 }
@@ -405,7 +405,7 @@ int main(int argc, char** argv) {
   {
     const auto deadline = bench::Plus(Clock::now(), o.ready_timeout);
     while (true) {
-      Result<nlohmann::json> j = bench::StatsJson(*poll_client);
+      Result<protocol::StatsReply> j = bench::Stats(*poll_client);
       if (!j.ok()) Fail("stats: " + j.status().ToString());
       const Sample s = ToSample(*j, Clock::now());
       if (s.version > 0 && first_model_s < 0) first_model_s = SecondsBetween(t_spawn, Clock::now());
@@ -425,7 +425,7 @@ int main(int argc, char** argv) {
     const auto period = std::chrono::milliseconds(o.poll_ms);
     auto next = Clock::now();
     while (!stop_poll) {
-      Result<nlohmann::json> j = bench::StatsJson(*poll_client);
+      Result<protocol::StatsReply> j = bench::Stats(*poll_client);
       const auto t = Clock::now();
       if (j.ok()) {
         samples.push_back(ToSample(*j, t));
@@ -517,8 +517,8 @@ int main(int argc, char** argv) {
   const double drain_s = SecondsBetween(t_stream1, Clock::now());
   stop_poll = true;
   poller.join();
-  nlohmann::json final_stats;
-  if (Result<nlohmann::json> j = bench::StatsJson(*poll_client); j.ok()) final_stats = *j;
+  protocol::StatsReply final_stats;
+  if (Result<protocol::StatsReply> j = bench::Stats(*poll_client); j.ok()) final_stats = *j;
   uint64_t rss = 0, hwm = 0;
   bench::ProcessMemory(daemon.pid(), &rss, &hwm);
   poll_client.reset();
@@ -618,12 +618,8 @@ int main(int argc, char** argv) {
     }
     if (n) fresh_fraction_mean /= static_cast<double>(n);
   }
-  const double daemon_p50 = final_stats.contains("training") && final_stats["training"].is_object()
-                                ? bench::JsonNumber(final_stats["training"], "ack_to_served_p50_s")
-                                : 0;
-  const double daemon_p99 = final_stats.contains("training") && final_stats["training"].is_object()
-                                ? bench::JsonNumber(final_stats["training"], "ack_to_served_p99_s")
-                                : 0;
+  const double daemon_p50 = final_stats.training ? final_stats.training->ack_to_served_p50_s : 0;
+  const double daemon_p99 = final_stats.training ? final_stats.training->ack_to_served_p99_s : 0;
 
   const bool lag_ok = lag_s.p99 <= 1.0 && unserved == 0;
   const double query_ratio = idle.p99_ms > 0 ? streaming.p99_ms / idle.p99_ms : 0;

@@ -250,12 +250,12 @@ int main(int argc, char** argv) {
     co.retries = 2;
     Result<std::unique_ptr<Client>> client = Client::Create(co);
     if (!client.ok()) Fail(client.status().ToString());
-    Result<nlohmann::json> st = bench::StatsJson(**client);
+    Result<protocol::StatsReply> st = bench::Stats(**client);
     if (!st.ok()) Fail("stats: " + st.status().ToString());
     run.first_stats_s = SecondsBetween(t0, Clock::now());
     run.cpu_at_first_stats_s = bench::ProcessCpuSeconds(daemon.pid());
-    run.version = static_cast<uint64_t>(bench::JsonNumber(*st, "version"));
-    if (static_cast<Seq>(bench::JsonNumber(*st, "observations")) != last_seq) Fail("the daemon reports another observation count");
+    run.version = st->version.value_or(0);
+    if (st->observations != last_seq) Fail("the daemon reports another observation count");
     protocol::QueryRequest q;
     q.h = EntityName(0);
     q.r = RelationName(0);
@@ -265,10 +265,10 @@ int main(int argc, char** argv) {
     run.first_query_s = SecondsBetween(t0, Clock::now());
     const auto deadline = Clock::now() + std::chrono::seconds(300);
     while (Clock::now() < deadline) {
-      Result<nlohmann::json> s = bench::StatsJson(**client);
+      Result<protocol::StatsReply> s = bench::Stats(**client);
       if (!s.ok()) break;
-      if (!s->contains("training") || !(*s)["training"].is_object()) break;  // --train=false
-      if (static_cast<Seq>(bench::JsonNumber((*s)["training"], "trained_through_seq")) >= last_seq) {
+      if (!s->training) break;  // --train=false
+      if (s->training->trained_through_seq >= last_seq) {
         run.trainer_resumed_s = SecondsBetween(t0, Clock::now());
         break;
       }

@@ -173,10 +173,8 @@ int main(int argc, char** argv) {
     std::this_thread::sleep_until(bench::Plus(t0, at));
     Point p;
     p.seconds = SecondsBetween(t0, Clock::now());
-    auto stats = bench::StatsJson(**client);
-    if (stats.ok() && stats->contains("training")) {
-      p.updates = static_cast<uint64_t>(bench::JsonNumber((*stats)["training"], "sgd_updates", 0));
-    }
+    auto stats = bench::Stats(**client);
+    if (stats.ok() && stats->training) p.updates = stats->training->sgd_updates;
     auto ex = (*client)->Export(std::nullopt);
     if (!ex.ok()) {
       std::fprintf(stderr, "  %6.0f s: no model yet (%s)\n", p.seconds, ex.status().ToString().c_str());
