@@ -7,15 +7,10 @@
 // Thread-safety: the free functions are thread-safe.
 #pragma once
 
-#include <fcntl.h>
-#include <poll.h>
 #include <signal.h>
-#include <spawn.h>
-#include <sys/wait.h>
 #include <unistd.h>
 
 #include <algorithm>
-#include <cerrno>
 #include <chrono>
 #include <cmath>
 #include <cstdint>
@@ -23,16 +18,12 @@
 #include <cstdlib>
 #include <cstring>
 #include <filesystem>
-#include <optional>
 #include <string>
-#include <thread>
 #include <vector>
 
 #include "harness/daemon_process.h"
 #include "robocse/client.h"
 #include "robocse/status.h"
-
-extern char** environ;
 
 namespace robocse::bench {
 
