@@ -80,6 +80,8 @@ TEST_CASE("trainer link: trains, publishes through the publisher, and hands over
   const Seq second = ObserveFile(store->get(), "robocse-thor-u/test.txt", 200);
   link.NoteAcknowledged(second);
   REQUIRE(WaitFor([&] { return pub->Latest()->meta().trained_through_seq >= second; }));
+  // The trainer counts a publish once the Publisher has returned.
+  REQUIRE(WaitFor([&] { return link.Totals().publishes >= 2; }));
   const OnlineStats before = link.Totals();
   CHECK(before.running);
   CHECK(before.publishes >= 2);
@@ -107,6 +109,7 @@ TEST_CASE("trainer link: trains, publishes through the publisher, and hands over
   REQUIRE(WaitFor([&] { return pub->Latest()->meta().trained_through_seq >= third; }));
   // The new trainer started from the restored model (its step count).
   CHECK(pub->Latest()->meta().training_steps > 12345);
+  REQUIRE(WaitFor([&] { return link.Totals().publishes > before.publishes; }));
   const OnlineStats after = link.Totals();
   CHECK(after.running);
   // Counters cover both trainers.
