@@ -75,9 +75,9 @@ struct CompletionQuery {
   Missing missing = Missing::kTail;
   uint32_t h = 0, r = 0, t = 0;
   size_t k = 10;
-  // Candidates (ids in this snapshot) left out of the answers; empty: none.
-  // Called from the calling thread only.
-  std::function<bool(uint32_t)> exclude;
+  // Candidates (ids in this snapshot, ascending, distinct) left out of the
+  // answers and out of their probabilities' normaliser; empty: none.
+  std::vector<uint32_t> excluded;
 };
 
 // One answer of a completion query.
@@ -85,9 +85,10 @@ struct RankedAnswer {
   uint32_t id = 0;    // an entity or relation of the snapshot
   float score = 0;    // the model's raw score of the completed triple
   float confidence = 0;  // Confidence(score) (robocse/model.h)
-  // The model's probability of this answer among every candidate of the
-  // snapshot, excluded ones included: a softmax with the calibration's
-  // fitted temperature (schemas/query.reply.json).
+  // The model's probability of this answer among the query's candidates
+  // (every entity or relation of the snapshot but the excluded ones): a
+  // softmax with the calibration's fitted temperature
+  // (schemas/query.reply.json).
   float probability = 0;
 };
 

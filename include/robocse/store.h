@@ -203,6 +203,14 @@ class Store {
   // Whether the triple was ever observed (in memory; includes every
   // acknowledged batch).
   virtual bool IsKnown(const Triple& triple) const = 0;
+  // The names of the known answers of a completion query with one slot
+  // missing: the distinct tails of (h, r, ?), heads of (?, r, t) or
+  // relations of (h, ?, t), in the order first observed; empty when there
+  // are none (or an id is outside the vocabularies). One shared lock for
+  // the whole list: the query op's exclude_known reads it once per query.
+  virtual std::vector<std::string> KnownTails(EntityId h, RelationId r) const = 0;
+  virtual std::vector<std::string> KnownHeads(RelationId r, EntityId t) const = 0;
+  virtual std::vector<std::string> KnownRelations(EntityId h, EntityId t) const = 0;
   // Times the triple was observed; 0 for an unknown triple.
   virtual uint64_t Count(const Triple& triple) const = 0;
   // Every observed triple once, with its count. The order is fixed while

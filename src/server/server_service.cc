@@ -196,37 +196,33 @@ std::vector<Result<protocol::QueryReply>> Service::QueryBatch(
     }();
     if (!prepared.ok()) out[i] = prepared;
   }
-  // The exclude functions point into `pending`, which no longer moves.
+  // With exclude_known: the store's known answers (one read of its index
+  // per query), as ids of the query's snapshot; answers observed after the
+  // snapshot was made are not among its candidates.
   for (auto& slot : pending) {
     if (!slot) continue;
     Pending& p = *slot;
     const Snapshot& snap = *p.snap;
+    std::vector<std::string> known;
+    const Vocabulary* names = &snap.entities();
     switch (p.query.missing) {
       case Missing::kRelation:
-        if (p.sh && p.st) {
-          p.query.exclude = [this, &p, &snap](uint32_t id) {
-            auto r = store_->FindRelation(snap.relations().Name(id));
-            return r && store_->IsKnown(Triple{*p.sh, *r, *p.st});
-          };
-        }
+        if (p.sh && p.st) known = store_->KnownRelations(*p.sh, *p.st);
+        names = &snap.relations();
         break;
       case Missing::kHead:
-        if (p.sr && p.st) {
-          p.query.exclude = [this, &p, &snap](uint32_t id) {
-            auto e = store_->FindEntity(snap.entities().Name(id));
-            return e && store_->IsKnown(Triple{*e, *p.sr, *p.st});
-          };
-        }
+        if (p.sr && p.st) known = store_->KnownHeads(*p.sr, *p.st);
         break;
       case Missing::kTail:
-        if (p.sh && p.sr) {
-          p.query.exclude = [this, &p, &snap](uint32_t id) {
-            auto e = store_->FindEntity(snap.entities().Name(id));
-            return e && store_->IsKnown(Triple{*p.sh, *p.sr, *e});
-          };
-        }
+        if (p.sh && p.sr) known = store_->KnownTails(*p.sh, *p.sr);
         break;
     }
+    std::vector<uint32_t>& excluded = p.query.excluded;
+    for (const std::string& name : known) {
+      if (auto id = names->Find(name)) excluded.push_back(*id);
+    }
+    std::sort(excluded.begin(), excluded.end());
+    excluded.erase(std::unique(excluded.begin(), excluded.end()), excluded.end());
   }
   // Groups by snapshot, in request order.
   std::vector<bool> done(requests.size(), false);

@@ -4,6 +4,7 @@
 #include <sys/stat.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <atomic>
 #include <bit>
 #include <cerrno>
@@ -11,6 +12,8 @@
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
+#include <functional>
+#include <limits>
 #include <msgpack.hpp>
 
 #include "snapshot/crc32c.h"
@@ -653,6 +656,28 @@ std::vector<RankedAnswer> Ranked(const std::vector<ScoredId>& top, float tempera
   return out;
 }
 
+std::function<bool(uint32_t)> ExcludeFn(const std::vector<uint32_t>& excluded) {
+  if (excluded.empty()) return {};
+  return [&excluded](uint32_t id) { return std::binary_search(excluded.begin(), excluded.end(), id); };
+}
+
+// The log normaliser over the candidates left when `excluded` are removed
+// from those `log_all` sums over: log(exp(log_all) - sum_e exp(score(e) /
+// t)), where score(e) is each excluded candidate's exact score. When that
+// difference is lost to rounding (the excluded hold all but ~1e-9 of the
+// mass), the normaliser of the listed answers `top`, the least it can be.
+double WithoutExcluded(double log_all, float t, const std::vector<uint32_t>& excluded,
+                       const std::function<float(uint32_t)>& score, const std::vector<ScoredId>& top) {
+  if (excluded.empty()) return log_all;
+  double gone = 0;
+  for (uint32_t e : excluded) gone += std::exp(static_cast<double>(score(e)) / t - log_all);
+  if (gone < 1 - 1e-9) return log_all + std::log1p(-gone);
+  if (top.empty()) return log_all;
+  std::vector<float> listed;
+  for (const ScoredId& s : top) listed.push_back(s.score);
+  return LogSumExp(listed.data(), listed.size(), t);
+}
+
 }  // namespace
 
 std::vector<std::vector<RankedAnswer>> Snapshot::Answer(std::span<const CompletionQuery* const> queries,
@@ -668,7 +693,10 @@ std::vector<std::vector<RankedAnswer>> Snapshot::Answer(std::span<const Completi
       const size_t n = relations_.size();
       scores.resize(n);
       model_.ScoreRelations(q.h, q.t, scores.data());
-      const std::vector<ScoredId> top = TopK(scores.data(), n, q.k, q.exclude);
+      const std::vector<ScoredId> top = TopK(scores.data(), n, q.k, ExcludeFn(q.excluded));
+      for (uint32_t e : q.excluded) {
+        if (e < n) scores[e] = -std::numeric_limits<float>::infinity();
+      }
       const double lse = top.empty() ? 0.0 : LogSumExp(scores.data(), n, cal.relation_temperature);
       out[i] = Ranked(top, cal.relation_temperature, lse);
       continue;
@@ -679,7 +707,7 @@ std::vector<std::vector<RankedAnswer>> Snapshot::Answer(std::span<const Completi
     e.r = q.r;
     e.t = q.t;
     e.k = q.k;
-    e.exclude = q.exclude;
+    e.exclude = ExcludeFn(q.excluded);
     e.temperature = cal.temperature;
     entity_queries.push_back(std::move(e));
     members.push_back(i);
@@ -688,7 +716,14 @@ std::vector<std::vector<RankedAnswer>> Snapshot::Answer(std::span<const Completi
     std::vector<EntityAnswer> answers(entity_queries.size());
     AnswerEntityQueries(model_, compact(), entity_queries, answers, scan);
     for (size_t g = 0; g < members.size(); ++g) {
-      out[members[g]] = Ranked(answers[g].top, cal.temperature, answers[g].log_normalizer);
+      const CompletionQuery& q = *queries[members[g]];
+      // The scan's normaliser sums every entity; the excluded ones' exact
+      // scores are taken back out.
+      const auto score = [&](uint32_t id) {
+        return q.missing == Missing::kHead ? model_.ScoreHead({id, q.r, q.t}) : model_.Score({q.h, q.r, id});
+      };
+      const double lse = WithoutExcluded(answers[g].log_normalizer, cal.temperature, q.excluded, score, answers[g].top);
+      out[members[g]] = Ranked(answers[g].top, cal.temperature, lse);
     }
   }
   return out;

@@ -145,6 +145,18 @@ class StoreImpl final : public Store {
     std::shared_lock l(state_mu_);
     return unique_index_.count(t) != 0;
   }
+  std::vector<std::string> KnownTails(EntityId h, RelationId r) const override {
+    std::shared_lock l(state_mu_);
+    return AnswerNames(known_tails_, h, r, entities_);
+  }
+  std::vector<std::string> KnownHeads(RelationId r, EntityId t) const override {
+    std::shared_lock l(state_mu_);
+    return AnswerNames(known_heads_, r, t, entities_);
+  }
+  std::vector<std::string> KnownRelations(EntityId h, EntityId t) const override {
+    std::shared_lock l(state_mu_);
+    return AnswerNames(known_relations_, h, t, relations_);
+  }
   uint64_t Count(const Triple& t) const override {
     std::shared_lock l(state_mu_);
     auto it = unique_index_.find(t);
@@ -240,6 +252,29 @@ class StoreImpl final : public Store {
   Vocabulary entities_, relations_, envs_, sources_;
   std::vector<std::pair<Triple, uint64_t>> unique_;
   std::unordered_map<Triple, uint32_t, TripleHash> unique_index_;
+  // The known answers of each (h, r, ?), (?, r, t) and (h, ?, t), keyed by
+  // Key2 of the two known ids; ids in first-observed order.
+  using AnswerIndex = std::unordered_map<uint64_t, std::vector<uint32_t>>;
+  AnswerIndex known_tails_, known_heads_, known_relations_;
+  static uint64_t Key2(uint32_t a, uint32_t b) { return (uint64_t{a} << 32) | b; }
+  // Indexes a triple seen for the first time. REQUIRES: state_mu_ held
+  // exclusively (or not yet shared).
+  void AddUnique(const Triple& t, uint64_t count) {
+    unique_index_.emplace(t, static_cast<uint32_t>(unique_.size()));
+    unique_.emplace_back(t, count);
+    known_tails_[Key2(t.h, t.r)].push_back(t.t);
+    known_heads_[Key2(t.r, t.t)].push_back(t.h);
+    known_relations_[Key2(t.h, t.t)].push_back(t.r);
+  }
+  static std::vector<std::string> AnswerNames(const AnswerIndex& index, uint32_t a, uint32_t b,
+                                              const Vocabulary& names) {
+    std::vector<std::string> out;
+    auto it = index.find(Key2(a, b));
+    if (it == index.end()) return out;
+    out.reserve(it->second.size());
+    for (uint32_t id : it->second) out.push_back(names.Name(id));
+    return out;
+  }
   store::WeightedSampler sampler_;  // weights: unique_[i].second
   Seq last_seq_ = 0;
   Seq trained_through_ = 0;
@@ -404,8 +439,7 @@ Status StoreImpl::Load() {
       if (t.h >= entities_.size() || t.t >= entities_.size() || t.r >= relations_.size()) {
         return Status::Corruption("a counted triple names an id outside the vocabulary");
       }
-      unique_index_.emplace(t, static_cast<uint32_t>(unique_.size()));
-      unique_.emplace_back(t, *c);
+      AddUnique(t, *c);
       weights.push_back(*c);
     }
     ROBOCSE_RETURN_IF_ERROR(FromRocks(it->status(), "read counts"));
@@ -766,8 +800,7 @@ void StoreImpl::CommitGroup(const std::vector<Waiter*>& group) {
     sampler_.Add(d.index, d.add);
   }
   for (const auto* n : new_triples) {
-    unique_index_.emplace(n->first, static_cast<uint32_t>(unique_.size()));
-    unique_.emplace_back(n->first, n->second.add);
+    AddUnique(n->first, n->second.add);
     sampler_.Append(n->second.add);
   }
   last_seq_ = seq - 1;

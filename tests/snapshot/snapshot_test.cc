@@ -8,6 +8,7 @@
 #include <fstream>
 #include <chrono>
 #include <functional>
+#include <limits>
 #include <memory>
 #include <msgpack.hpp>
 #include <thread>
@@ -443,12 +444,12 @@ TEST_CASE("a snapshot answers completion queries with the model's scores, its ex
   const Snapshot snap(meta, e, r, std::move(m).value());
   const Model& model = snap.model();
 
-  std::vector<CompletionQuery> queries(3);
+  std::vector<CompletionQuery> queries(5);
   queries[0].missing = Missing::kTail;
   queries[0].h = 5;
   queries[0].r = 2;
   queries[0].k = 7;
-  queries[0].exclude = [](uint32_t id) { return id % 3 == 0; };
+  for (uint32_t id = 0; id < model.num_entities(); id += 3) queries[0].excluded.push_back(id);
   queries[1].missing = Missing::kHead;
   queries[1].r = 1;
   queries[1].t = 40;
@@ -457,15 +458,26 @@ TEST_CASE("a snapshot answers completion queries with the model's scores, its ex
   queries[2].h = 5;
   queries[2].t = 40;
   queries[2].k = 3;
+  // Every candidate left listed: their probabilities sum to 1 (the excluded
+  // ones are out of the normaliser).
+  queries[3] = queries[0];
+  queries[3].k = model.num_entities();
+  queries[4] = queries[2];
+  queries[4].excluded = {0, 2};
+  queries[4].k = model.num_relations();
   std::vector<const CompletionQuery*> ptrs;
   for (const auto& q : queries) ptrs.push_back(&q);
   const auto answers = snap.Answer(ptrs);
-  REQUIRE(answers.size() == 3);
+  REQUIRE(answers.size() == 5);
 
   // Each answer is the full float32 scan's, ranked as TopK ranks it.
   std::vector<float> scores(model.num_entities());
   model.ScoreTails(5, 2, scores.data());
-  std::vector<ScoredId> top = TopK(scores.data(), scores.size(), 7, queries[0].exclude);
+  std::vector<ScoredId> top =
+      TopK(scores.data(), scores.size(), 7, [](uint32_t id) { return id % 3 == 0; });
+  std::vector<float> kept = scores;
+  for (uint32_t id : queries[0].excluded) kept[id] = -std::numeric_limits<float>::infinity();
+  const double kept_lse = LogSumExp(kept.data(), kept.size(), 0.5f);
   REQUIRE(answers[0].size() == top.size());
   double tail_mass = 0;
   for (size_t i = 0; i < top.size(); ++i) {
@@ -474,10 +486,23 @@ TEST_CASE("a snapshot answers completion queries with the model's scores, its ex
     CHECK(answers[0][i].score == top[i].score);
     CHECK(answers[0][i].confidence == Confidence(top[i].score));
     CHECK(answers[0][i].probability > 0);
+    CHECK(answers[0][i].probability == Approx(SoftmaxProbability(top[i].score, 0.5f, kept_lse)).epsilon(1e-4));
     if (i > 0) CHECK(answers[0][i].probability <= answers[0][i - 1].probability);
     tail_mass += answers[0][i].probability;
   }
   CHECK(tail_mass <= 1.0 + 1e-5);
+  double all_mass = 0;
+  REQUIRE(answers[3].size() == model.num_entities() - queries[0].excluded.size());
+  for (const RankedAnswer& a : answers[3]) all_mass += a.probability;
+  CHECK(all_mass == Approx(1.0).epsilon(1e-4));
+  double rel_kept_mass = 0;
+  REQUIRE(answers[4].size() == model.num_relations() - 2);
+  for (const RankedAnswer& a : answers[4]) {
+    CHECK(a.id != 0);
+    CHECK(a.id != 2);
+    rel_kept_mass += a.probability;
+  }
+  CHECK(rel_kept_mass == Approx(1.0).epsilon(1e-5));
   model.ScoreHeads(1, 40, scores.data());
   top = TopK(scores.data(), scores.size(), 5);
   REQUIRE(answers[1].size() == top.size());

@@ -335,6 +335,26 @@ TEST_CASE("Store counts per env and lists the triples of an env") {
   CHECK(sum == s->last_seq());
 }
 
+TEST_CASE("Store lists the known answers of each completion query, also after reopen") {
+  TempDir tmp("store_known");
+  using Names = std::vector<std::string>;
+  auto check = [](const Store& s) {
+    CHECK(s.KnownTails(*s.FindEntity("mug"), *s.FindRelation("in")) == Names{"kitchen", "sink"});
+    CHECK(s.KnownHeads(*s.FindRelation("in"), *s.FindEntity("kitchen")) == Names{"mug", "plate"});
+    CHECK(s.KnownRelations(*s.FindEntity("mug"), *s.FindEntity("kitchen")) == Names{"in", "near"});
+    CHECK(s.KnownTails(*s.FindEntity("plate"), *s.FindRelation("near")).empty());
+    CHECK(s.KnownTails(1000, 1000).empty());
+  };
+  {
+    auto s = OpenOrDie(tmp.db());
+    REQUIRE(s->Observe(MakeBatch({{"mug", "in", "kitchen"}, {"mug", "in", "kitchen"}, {"mug", "near", "kitchen"}})).ok());
+    REQUIRE(s->Observe(MakeBatch({{"mug", "in", "sink"}, {"plate", "in", "kitchen"}, {"mug", "in", "sink"}})).ok());
+    check(*s);
+  }
+  auto s = OpenOrDie(tmp.db());
+  check(*s);
+}
+
 TEST_CASE("Store samples observations by count and unique triples uniformly") {
   TempDir tmp("store_sample");
   auto s = OpenOrDie(tmp.db());
