@@ -136,9 +136,13 @@ std::string RankingReportText(const RankingReport& report,
 // the score op sigmoid(a score + b) (Platt scaling). Both are fitted on
 // held-out triples, never on what the model was trained on:
 //   - T minimises the log loss of the top-1 answer's probability against
-//     whether that answer is true (a triple of `known`), over the head and
-//     tail queries of the held-out triples; a one-dimensional search over
-//     log T on a grid, then refined;
+//     whether that answer is the held-out one, over the head and tail
+//     queries of the held-out triples asked as filtered questions: every
+//     other known answer (of `known`) removed from the candidates, the
+//     softmax over those left. That is the question an `exclude_known`
+//     query asks, and the one the filtered ECE below measures. A
+//     one-dimensional search over log T on a grid, then refined. Relation
+//     queries the same with their own temperature;
 //   - a and b are the logistic regression of the held-out triples (label 1)
 //     and as many corruptions of them (head or tail replaced by a uniformly
 //     drawn entity, the corruption not in `known`; label 0), by Newton's
@@ -161,8 +165,9 @@ class CalibrationSamples {
  public:
   explicit CalibrationSamples(size_t capacity = 4096) : capacity_(capacity) {}
   // One entity (or relation) query: every candidate's score (reordered in
-  // place), the top-1 candidate's score, and whether that answer is true.
-  // scores: size >= 1.
+  // place; the candidates of the filtered question, other known answers
+  // removed), the top-1 candidate's score, and whether it is the held-out
+  // answer. scores: size >= 1.
   void AddEntityQuery(std::vector<float>* scores, float top, bool correct);
   void AddRelationQuery(std::vector<float>* scores, float top, bool correct);
   // The score op's evidence: a held-out triple's score (true = 1) or a

@@ -6,6 +6,8 @@
 #include <limits>
 #include <mutex>
 #include <thread>
+#include <tuple>
+#include <utility>
 #include <vector>
 
 #include "robocse/eval.h"
@@ -143,6 +145,22 @@ uint32_t ArgMax(const float* s, size_t n) {
   return best;
 }
 
+// The filtered question of a held-out triple's query: every other known
+// answer removed from `scores` (which shrinks), the held-out `answer` kept.
+// Returns the top-1 score of what is left (the answer stays, so something
+// is) and whether the top-1 is the answer.
+template <typename Id>
+std::pair<float, bool> FilterOthers(std::vector<float>* scores, uint32_t answer, const std::vector<Id>& others) {
+  const float gone = -std::numeric_limits<float>::infinity();
+  for (Id e : others) {
+    if (e != answer && e < scores->size()) (*scores)[e] = gone;
+  }
+  const uint32_t top = ArgMax(scores->data(), scores->size());
+  const std::pair<float, bool> out{(*scores)[top], top == answer};
+  std::erase(*scores, gone);
+  return out;
+}
+
 }  // namespace
 
 void CalibrationSamples::Push(std::vector<Query>* ring, size_t* next, Query q) {
@@ -200,17 +218,22 @@ Calibration FitCalibration(const Model& model, const std::vector<Triple>& held_o
     sample.resize(options.max_triples);
   }
   CalibrationSamples samples(2 * sample.size());
-  std::vector<float> ent(ne), rel(nr);
+  std::vector<float> ent, rel;
   for (const Triple& x : sample) {
+    // Each query asks the filtered question: which of the candidates not
+    // already known is the held-out answer.
+    ent.resize(ne);
     model.ScoreTails(x.h, x.r, ent.data());
-    uint32_t top = ArgMax(ent.data(), ne);
-    samples.AddEntityQuery(&ent, ent[top], known.Contains({x.h, x.r, top}));
+    auto [top, correct] = FilterOthers(&ent, x.t, known.Tails(x.h, x.r));
+    samples.AddEntityQuery(&ent, top, correct);
+    ent.resize(ne);
     model.ScoreHeads(x.r, x.t, ent.data());
-    top = ArgMax(ent.data(), ne);
-    samples.AddEntityQuery(&ent, ent[top], known.Contains({top, x.r, x.t}));
+    std::tie(top, correct) = FilterOthers(&ent, x.h, known.Heads(x.r, x.t));
+    samples.AddEntityQuery(&ent, top, correct);
+    rel.resize(nr);
     model.ScoreRelations(x.h, x.t, rel.data());
-    top = ArgMax(rel.data(), nr);
-    samples.AddRelationQuery(&rel, rel[top], known.Contains({x.h, top, x.t}));
+    std::tie(top, correct) = FilterOthers(&rel, x.r, known.Relations(x.h, x.t));
+    samples.AddRelationQuery(&rel, top, correct);
     samples.AddTriple(model.Score(x), true);
     Triple neg = x;
     for (int attempt = 0; attempt < 10; ++attempt) {

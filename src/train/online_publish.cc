@@ -1,36 +1,71 @@
 // The online trainer: calibration probes, snapshots of the model and
 // publishing them (robocse/online.h).
+#include <algorithm>
 #include <cassert>
 #include <cmath>
-
+#include <limits>
+#include <tuple>
 
 #include "train/online_state.h"
 
 namespace robocse {
 
+namespace {
+
+// The filtered question of a fresh observation's query (robocse/eval.h
+// FitCalibration): `scores` are every candidate's, `answer` the observed
+// one; the other candidates known to the store are removed where they can
+// matter, among those scoring at or above the answer or within the 256
+// best (the ones that hold the softmax's mass), so that the store is asked
+// about a bounded number of candidates. Returns the top-1 score of what is
+// left and whether it is the answer (a tie with the answer counts as it).
+template <typename Known>
+std::pair<float, bool> FilteredQuestion(std::vector<float>* scores, uint32_t answer, Known known) {
+  constexpr size_t kChecked = 256;
+  std::vector<float>& s = *scores;
+  const float at = s[answer];
+  float threshold = at;
+  if (s.size() > kChecked) {
+    thread_local std::vector<float> copy;
+    copy = s;
+    std::nth_element(copy.begin(), copy.begin() + (kChecked - 1), copy.end(), std::greater<float>());
+    threshold = std::min(threshold, copy[kChecked - 1]);
+  } else {
+    threshold = -std::numeric_limits<float>::infinity();
+  }
+  const float gone = -std::numeric_limits<float>::infinity();
+  float top = at;
+  for (uint32_t e = 0; e < s.size(); ++e) {
+    if (e == answer || !(s[e] >= threshold)) continue;
+    if (known(e)) {
+      s[e] = gone;
+    } else {
+      top = std::max(top, s[e]);
+    }
+  }
+  std::erase(s, gone);
+  return {top, !(top > at)};
+}
+
+}  // namespace
+
 // Scores a fresh observation the model has not trained on yet: its head
-// and tail queries, its relation query, it and one corruption of it.
+// and tail queries and its relation query as filtered questions, it and
+// one corruption of it.
 void OnlineTrainer::State::Probe(const Triple& x) {
   const size_t ne = model.num_entities(), nr = model.num_relations();
-  auto top = [&](size_t n) {
-    uint32_t best = 0;
-    for (size_t i = 1; i < n; ++i) {
-      if (probe_scores[i] > probe_scores[best]) best = static_cast<uint32_t>(i);
-    }
-    return best;
-  };
   probe_scores.resize(ne);
   model.ScoreTails(x.h, x.r, probe_scores.data());
-  uint32_t t = top(ne);
-  calibration_samples.AddEntityQuery(&probe_scores, probe_scores[t], store->IsKnown({x.h, x.r, t}));
+  auto [top, correct] = FilteredQuestion(&probe_scores, x.t, [&](uint32_t e) { return store->IsKnown({x.h, x.r, e}); });
+  calibration_samples.AddEntityQuery(&probe_scores, top, correct);
   probe_scores.resize(ne);
   model.ScoreHeads(x.r, x.t, probe_scores.data());
-  t = top(ne);
-  calibration_samples.AddEntityQuery(&probe_scores, probe_scores[t], store->IsKnown({t, x.r, x.t}));
+  std::tie(top, correct) = FilteredQuestion(&probe_scores, x.h, [&](uint32_t e) { return store->IsKnown({e, x.r, x.t}); });
+  calibration_samples.AddEntityQuery(&probe_scores, top, correct);
   probe_scores.resize(nr);
   model.ScoreRelations(x.h, x.t, probe_scores.data());
-  t = top(nr);
-  calibration_samples.AddRelationQuery(&probe_scores, probe_scores[t], store->IsKnown({x.h, t, x.t}));
+  std::tie(top, correct) = FilteredQuestion(&probe_scores, x.r, [&](uint32_t r) { return store->IsKnown({x.h, r, x.t}); });
+  calibration_samples.AddRelationQuery(&probe_scores, top, correct);
   calibration_samples.AddTriple(model.Score(x), true);
   Triple neg = x;
   (rng.Next() & 1 ? neg.h : neg.t) = rng.Uniform(static_cast<uint32_t>(ne));
