@@ -34,7 +34,9 @@
 // hyperparameters record ("adagrad_entity_mean", "adagrad_relation_mean").
 //
 // Publishing: every publish_every_steps steps or publish_every_seconds
-// seconds, when the model changed, the trainer builds an immutable Snapshot
+// seconds, or publish_fresh_seconds after the last publish when the model
+// learnt an acknowledged observation no served snapshot holds, when the
+// model changed, the trainer builds an immutable Snapshot
 // (copies of the parameters and vocabularies) and hands it to the publish
 // callback, which serves and persists it (Publisher::PublishServeFirst in
 // robocse/publisher.h, through TrainerLink in robocse/trainer_link.h).
@@ -140,14 +142,20 @@ struct OnlineTrainerOptions {
   // When the oldest acknowledged observation not yet trained on is older
   // than this, steps do first passes only (no replay, no further passes)
   // until the backlog is cleared, so freshness holds under a burst.
-  // 0 disables. Default: 0.5 s.
-  double catch_up_lag_seconds = 0.5;
+  // 0 disables. Default: 0.1 s.
+  double catch_up_lag_seconds = 0.1;
 
   // Publish after this many steps since the last publish (0: no step
   // cadence), or this many seconds (0: no time cadence), when the model
   // changed. Default: 0 steps, 0.5 s.
   uint64_t publish_every_steps = 0;
   double publish_every_seconds = 0.5;
+  // Sooner when the model has trained on an acknowledged observation that
+  // no served snapshot holds yet: this many seconds after the last publish,
+  // and at least 4x the last publish's own time after it (so publishing
+  // takes at most a fifth of the trainer's time on large models). 0: fresh
+  // data waits for publish_every_seconds too. Default: 0.1 s.
+  double publish_fresh_seconds = 0.1;
 
   // Publish (when changed) at Stop(), so a restart resumes from the newest
   // state. Default: true.

@@ -421,6 +421,11 @@ int main(int argc, char** argv) {
                  "Publish after this many seconds when the model changed (0: off)")
       ->capture_default_str()
       ->check(CLI::NonNegativeNumber);
+  app.add_option("--publish-fresh-seconds", tr.publish_fresh_seconds,
+                 "Publish this soon after the last publish when the model learnt an acknowledged observation not yet "
+                 "served (0: wait for --publish-every-seconds)")
+      ->capture_default_str()
+      ->check(CLI::NonNegativeNumber);
   app.add_option("--cpu-share", tr.cpu_share, "Share of one core the trainer may use, in (0, 1]")
       ->capture_default_str()
       ->check(CLI::Range(0.01, 1.0));

@@ -67,6 +67,7 @@ Status ValidateOnlineTrainerOptions(const OnlineTrainerOptions& o) {
   if (!(o.publish_every_seconds >= 0)) {
     return Status::InvalidArgument("publish_every_seconds must be >= 0");
   }
+  if (!(o.publish_fresh_seconds >= 0)) return Status::InvalidArgument("publish_fresh_seconds must be >= 0");
   if (o.nice < 0 || o.nice > 19) return Status::InvalidArgument("nice must be in 0..19");
   if (!(o.calibration_probes_per_second >= 0) || !std::isfinite(o.calibration_probes_per_second)) {
     return Status::InvalidArgument("calibration_probes_per_second must be finite and >= 0");

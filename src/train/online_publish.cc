@@ -126,16 +126,22 @@ std::shared_ptr<const Snapshot> OnlineTrainer::State::BuildSnapshot() {
 Status OnlineTrainer::State::MaybePublish(const PublishFn& publish, bool force) {
   if (!changed || !prepared) return Status::OK();
   const auto now = Clock::now();
-  const bool due = force ||
-                   (opt.publish_every_steps > 0 && steps_since_publish >= opt.publish_every_steps) ||
-                   (opt.publish_every_seconds > 0 &&
-                    Seconds(last_publish, now) >= opt.publish_every_seconds);
+  const double since = Seconds(last_publish, now);
+  bool due = force || (opt.publish_every_steps > 0 && steps_since_publish >= opt.publish_every_steps) ||
+             (opt.publish_every_seconds > 0 && since >= opt.publish_every_seconds);
+  if (!due && opt.publish_fresh_seconds > 0 &&
+      since >= std::max(opt.publish_fresh_seconds, 4 * last_publish_cost)) {
+    // An acknowledged observation the model has learnt waits to be served.
+    std::lock_guard<std::mutex> l(ack_mu);
+    due = !acks.empty() && acks.front().seq <= trained_through;
+  }
   if (!due) return Status::OK();
   last_publish = now;
   std::shared_ptr<const Snapshot> snap = BuildSnapshot();
   const Seq through = trained_through;
   Result<uint64_t> version = publish ? publish(snap) : Result<uint64_t>(next_version);
   const auto done = Clock::now();
+  last_publish_cost = Seconds(now, done);
   if (!version.ok()) return version.status().WithContext("publish");
   changed = false;
   steps_since_publish = 0;

@@ -154,6 +154,7 @@ struct OnlineTrainer::State {
   bool changed_since_data = false;  // an online step ran since the model was prepared
   uint64_t steps_since_publish = 0;
   Clock::time_point last_publish = Clock::now();
+  double last_publish_cost = 0;  // seconds the last publish took, snapshot built and handed over
   uint64_t next_version = 0;
 
   // Prequential calibration (online.h): fresh observations scored before

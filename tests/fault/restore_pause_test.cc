@@ -39,7 +39,7 @@ TEST_CASE("a restore publishes one version and the trainer's unpublished model i
   const std::string log = dir.path() + "/robocsed.log";
   chaos::DaemonProcess d;
   // The trainer trains on every observation but publishes only when it stops.
-  REQUIRE(d.Start(kDaemon, chaos::DaemonArgs(dir.path() + "/db", {"--publish-every-seconds", "3600"}), log).ok());
+  REQUIRE(d.Start(kDaemon, chaos::DaemonArgs(dir.path() + "/db", {"--publish-every-seconds", "3600", "--publish-fresh-seconds", "0"}), log).ok());
   Result<std::string> listening = d.WaitListening(kTimeoutMs / 1000.0);
   INFO(listening.status().ToString());
   REQUIRE(listening.ok());

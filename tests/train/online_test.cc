@@ -119,6 +119,7 @@ OnlineTrainerOptions SmallOptions() {
   o.initial.batch_size = 128;
   o.batch_size = 128;
   o.publish_every_seconds = 0;
+  o.publish_fresh_seconds = 0;
   o.cpu_share = 1.0;
   return o;
 }
@@ -409,6 +410,42 @@ TEST_CASE("online: cpu_share bounds the trainer's duty cycle", "[online]") {
   CHECK(st.loss > 0);
 }
 
+TEST_CASE("online: an acknowledged observation the model learnt is published without waiting for the cadence",
+          "[online]") {
+  const auto train = ReadNames("robocse-thor-u/train.txt");
+  for (double fresh : {0.05, 0.0}) {
+    INFO("publish_fresh_seconds " << fresh);
+    TempDir dir;
+    auto store = OpenStore(dir);
+    Observe(store.get(), train, 0, train.size() - 10);
+    Published pub;
+    pub.store = store.get();
+    OnlineTrainerOptions o = SmallOptions();
+    o.publish_every_seconds = 1e6;  // the time cadence never comes
+    o.publish_fresh_seconds = fresh;
+    OnlineTrainer trainer(store.get(), o, pub.Fn());
+    REQUIRE(trainer.Start().ok());
+    REQUIRE(WaitFor([&] { return trainer.Stats().initial_pass_done; }, kPatience));
+    const int calls = pub.calls;  // no publish is due yet
+    CHECK(calls == 0);
+    const Seq seq = Observe(store.get(), train, train.size() - 10, train.size());
+    trainer.NoteAcknowledged(seq);
+    REQUIRE(WaitFor([&] { return trainer.Stats().trained_through_seq >= seq; }, kPatience));
+    if (fresh > 0) {
+      REQUIRE(WaitFor([&] { return trainer.Stats().served_through_seq >= seq; }, kPatience));
+      CHECK(pub.Latest()->meta().trained_through_seq >= seq);
+      CHECK(pub.calls > calls);
+    } else {
+      // Nothing else publishes before Stop.
+      std::this_thread::sleep_for(std::chrono::milliseconds(300));
+      CHECK(trainer.Stats().served_through_seq < seq);
+      CHECK(pub.calls == calls);
+    }
+    trainer.Stop();
+    CHECK(trainer.Stats().served_through_seq >= seq);  // publish_on_stop
+  }
+}
+
 TEST_CASE("online: bad options are refused and Start is single", "[online]") {
   TempDir dir;
   auto store = OpenStore(dir);
@@ -423,6 +460,7 @@ TEST_CASE("online: bad options are refused and Start is single", "[online]") {
   bad([](OnlineTrainerOptions& o) { o.cpu_share = 1.5; });
   bad([](OnlineTrainerOptions& o) { o.fresh_passes = 0; });
   bad([](OnlineTrainerOptions& o) { o.replay_ratio = -1; });
+  bad([](OnlineTrainerOptions& o) { o.publish_fresh_seconds = -1; });
   bad([](OnlineTrainerOptions& o) { o.batch_size = 0; });
   bad([](OnlineTrainerOptions& o) { o.sgd.learning_rate = 0; });
   bad([](OnlineTrainerOptions& o) { o.initial.model.dim = 3; });

@@ -72,10 +72,11 @@ struct Options {
   std::string daemon;
   // Daemon flags passed explicitly (printed with the results).
   double publish_every_seconds = 0.5;  // the daemon's default
+  double publish_fresh_seconds = OnlineTrainerOptions{}.publish_fresh_seconds;  // the daemon's default
   double cpu_share = OnlineTrainerOptions{}.cpu_share;  // the daemon's default
   uint32_t train_batch = 256;
   uint32_t fresh_passes = 20;
-  double catch_up_lag = 0.5;
+  double catch_up_lag = OnlineTrainerOptions{}.catch_up_lag_seconds;  // the daemon's default
   double replay_ratio = 2.0;
   uint32_t epochs = 100;
   uint32_t workers = 4;
@@ -321,6 +322,8 @@ int main(int argc, char** argv) {
   app.add_option("--stream", o.stream, "Triples the stream draws from (default: gt.txt beside --base, else --base)");
   app.add_option("--daemon", o.daemon, "The robocsed binary (default: next to this program)");
   app.add_option("--publish-every-seconds", o.publish_every_seconds, "robocsed --publish-every-seconds")->capture_default_str();
+  app.add_option("--publish-fresh-seconds", o.publish_fresh_seconds, "robocsed --publish-fresh-seconds")
+      ->capture_default_str();
   app.add_option("--cpu-share", o.cpu_share, "robocsed --cpu-share")->capture_default_str();
   app.add_option("--train-batch", o.train_batch, "robocsed --train-batch")->capture_default_str();
   app.add_option("--fresh-passes", o.fresh_passes, "robocsed --fresh-passes")->capture_default_str();
@@ -379,6 +382,7 @@ int main(int argc, char** argv) {
                                    "--workers", std::to_string(o.workers),
                                    "--epochs", std::to_string(o.epochs),
                                    "--publish-every-seconds", num(o.publish_every_seconds),
+                                   "--publish-fresh-seconds", num(o.publish_fresh_seconds),
                                    "--cpu-share", num(o.cpu_share),
                                    "--train-batch", std::to_string(o.train_batch),
                                    "--fresh-passes", std::to_string(o.fresh_passes),
@@ -621,7 +625,7 @@ int main(int argc, char** argv) {
   const double daemon_p50 = final_stats.training ? final_stats.training->ack_to_served_p50_s : 0;
   const double daemon_p99 = final_stats.training ? final_stats.training->ack_to_served_p99_s : 0;
 
-  const bool lag_ok = lag_s.p99 <= 1.0 && unserved == 0;
+  const bool lag_ok = lag_s.p99 <= 0.2 && unserved == 0;
   const double query_ratio = idle.p99_ms > 0 ? streaming.p99_ms / idle.p99_ms : 0;
   const bool query_ok = query_ratio > 0 && query_ratio <= 2.0;
   const bool ingest_ok = achieved_rate >= 0.95 * o.rate;
@@ -648,7 +652,7 @@ int main(int argc, char** argv) {
                o.observers, static_cast<unsigned long long>(errors_obs));
   std::fprintf(f, "  observe ack latency p50 %.1f ms, p99 %.1f ms\n", ack_p50 * 1000, ack_p99 * 1000);
   std::fprintf(f, "freshness (ack -> first stats reply showing a served snapshot trained through the batch):\n");
-  std::fprintf(f, "  lag p50 %.3f s  p90 %.3f s  p99 %.3f s  max %.3f s  over %llu batches, %llu unserved after %.1f s drain  [target p99 <= 1 s: %s]\n",
+  std::fprintf(f, "  lag p50 %.3f s  p90 %.3f s  p99 %.3f s  max %.3f s  over %llu batches, %llu unserved after %.1f s drain  [target p99 <= 0.2 s: %s]\n",
                lag_s.p50, lag_s.p90, lag_s.p99, lag_s.max, static_cast<unsigned long long>(lag_s.count),
                static_cast<unsigned long long>(unserved), drain_s, lag_ok ? "met" : "MISSED");
   std::fprintf(f, "  ack -> trained   p50 %.3f s  p99 %.3f s  max %.3f s\n", trained_s.p50, trained_s.p99, trained_s.max);
@@ -662,8 +666,11 @@ int main(int argc, char** argv) {
                first_pass_rate, achieved_rate, steps, updates, stream_s > 0 ? updates / stream_s : 0, fresh_fraction_mean,
                static_cast<unsigned long long>(max_backlog_train), static_cast<unsigned long long>(max_backlog_serve),
                backoffs, in_flight_max);
-  std::fprintf(f, "publishing during streaming: %.0f publishes, interval p50 %.3f s, max %.3f s (--publish-every-seconds %s)\n",
-               publishes, publish_interval_p50, publish_interval_max, num(o.publish_every_seconds).c_str());
+  std::fprintf(f,
+               "publishing during streaming: %.0f publishes, interval p50 %.3f s, max %.3f s (--publish-every-seconds %s, "
+               "--publish-fresh-seconds %s)\n",
+               publishes, publish_interval_p50, publish_interval_max, num(o.publish_every_seconds).c_str(),
+               num(o.publish_fresh_seconds).c_str());
   std::fprintf(f, "  -> %s\n", bottleneck.c_str());
   std::fprintf(f, "query latency (k=%u, %.0f queries/s from %d clients):\n", o.k, o.query_rate, o.query_clients);
   std::fprintf(f, "  idle      n=%llu  p50 %.2f ms  p90 %.2f ms  p99 %.2f ms  max %.2f ms  errors %llu\n",
@@ -682,6 +689,7 @@ int main(int argc, char** argv) {
         {"daemon_command", command},
         {"daemon_flags",
          {{"publish_every_seconds", o.publish_every_seconds},
+          {"publish_fresh_seconds", o.publish_fresh_seconds},
           {"cpu_share", o.cpu_share},
           {"train_batch", o.train_batch},
           {"fresh_passes", o.fresh_passes},
