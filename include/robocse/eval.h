@@ -220,6 +220,12 @@ struct CalibrationReport {
   double mean_probability = 0, accuracy = 0;                    // served, overall
   double filtered_mean_probability = 0, filtered_accuracy = 0;  // filtered, overall
   std::vector<CalibrationBin> bins, filtered_bins;              // 15 each
+  // The ECE that exactly calibrated probabilities would show on this many
+  // queries, from sampling noise alone: the mean over 2,000 draws (fixed
+  // seed) of the ECE of outcomes drawn true with each bin's mean
+  // probability, bin counts as measured. A measured ECE near it is within
+  // what the test set can resolve.
+  double ece_floor = 0, filtered_ece_floor = 0;
 };
 // Internal if a worker thread failed.
 Result<CalibrationReport> EvaluateCalibration(const Model& model, const Calibration& calibration,

@@ -5,6 +5,7 @@
 #include <exception>
 #include <limits>
 #include <mutex>
+#include <random>
 #include <thread>
 #include <tuple>
 #include <utility>
@@ -159,6 +160,25 @@ std::pair<float, bool> FilterOthers(std::vector<float>* scores, uint32_t answer,
   const std::pair<float, bool> out{(*scores)[top], top == answer};
   std::erase(*scores, gone);
   return out;
+}
+
+// CalibrationReport::ece_floor of `bins` (n queries in all).
+double EceFloor(const std::vector<CalibrationBin>& bins, double n) {
+  constexpr int kDraws = 2000;
+  if (n <= 0) return 0;
+  std::mt19937_64 rng(1);
+  double sum = 0;
+  for (int d = 0; d < kDraws; ++d) {
+    double ece = 0;
+    for (const CalibrationBin& b : bins) {
+      if (b.count == 0) continue;
+      std::binomial_distribution<uint64_t> draw(b.count, std::clamp(b.mean_probability, 0.0, 1.0));
+      const double c = static_cast<double>(b.count);
+      ece += c / n * std::fabs(static_cast<double>(draw(rng)) / c - b.mean_probability);
+    }
+    sum += ece;
+  }
+  return sum / kDraws;
 }
 
 }  // namespace
@@ -334,6 +354,8 @@ Result<CalibrationReport> EvaluateCalibration(const Model& model, const Calibrat
   fill(all.count, all.prob, all.hits, &r.bins, &r.ece, &r.mean_probability, &r.accuracy);
   fill(all.fcount, all.fprob, all.fhits, &r.filtered_bins, &r.filtered_ece,
        &r.filtered_mean_probability, &r.filtered_accuracy);
+  r.ece_floor = EceFloor(r.bins, n);
+  r.filtered_ece_floor = EceFloor(r.filtered_bins, n);
   return r;
 }
 

@@ -46,4 +46,17 @@ TEST_CASE("calibration: a temperature fitted on held-out triples matches their f
   CHECK(report->accuracy - report->filtered_accuracy > 0.2);
   CHECK(std::fabs(report->filtered_mean_probability - report->filtered_accuracy) < 0.05);
   CHECK(report->filtered_ece < 0.12);
+
+  // The sampling-noise floor: the mean absolute deviation of each bin's
+  // binomial accuracy, about sqrt(2 / pi) sqrt(p (1 - p) / n_b) for bins
+  // that are not tiny.
+  double approx = 0;
+  for (const CalibrationBin& b : report->filtered_bins) {
+    const double p = b.mean_probability, nb = static_cast<double>(b.count);
+    if (nb > 0) approx += nb / report->queries * std::sqrt(2 / M_PI) * std::sqrt(p * (1 - p) / nb);
+  }
+  INFO("floor " << report->filtered_ece_floor << " normal approximation " << approx);
+  CHECK(report->filtered_ece_floor > 0);
+  CHECK(report->filtered_ece_floor == Approx(approx).epsilon(0.3));
+  CHECK(report->ece_floor > 0);
 }

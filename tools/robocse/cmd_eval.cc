@@ -44,11 +44,13 @@ nlohmann::json CalibrationJson(const CalibrationReport& r, const Calibration& c)
           {"temperature", c.temperature},
           {"fitted_queries", c.fitted_queries},
           {"ece", r.ece},
+          {"ece_floor", r.ece_floor},
           {"mean_probability", r.mean_probability},
           {"accuracy", r.accuracy},
           {"bins", bins(r.bins)},
           {"filtered",
            {{"ece", r.filtered_ece},
+            {"ece_floor", r.filtered_ece_floor},
             {"mean_probability", r.filtered_mean_probability},
             {"accuracy", r.filtered_accuracy},
             {"bins", bins(r.filtered_bins)}}}};
@@ -99,12 +101,17 @@ int RunEval(const EvalArgs& a) {
                   r.ece, r.mean_probability, r.accuracy);
       std::printf("  filtered (other known answers removed, renormalised): ECE %.4f  mean p %.4f  accuracy %.4f\n",
                   r.filtered_ece, r.filtered_mean_probability, r.filtered_accuracy);
-      std::printf("  %-11s %8s %8s %8s\n", "bin", "count", "mean p", "accuracy");
+      std::printf("  sampling noise: exactly calibrated probabilities would show ECE %.4f (served), %.4f (filtered)\n"
+                  "  on this many queries\n",
+                  r.ece_floor, r.filtered_ece_floor);
+      std::printf("  %-11s %8s %8s %8s %8s %8s %10s\n", "bin", "count", "mean p", "accuracy", "f.count", "f.mean p",
+                  "f.accuracy");
       for (size_t i = 0; i < r.bins.size(); ++i) {
-        std::printf("  %.3f-%.3f %8llu %8.4f %8.4f\n", static_cast<double>(i) / r.bins.size(),
-                    static_cast<double>(i + 1) / r.bins.size(),
-                    static_cast<unsigned long long>(r.bins[i].count), r.bins[i].mean_probability,
-                    r.bins[i].accuracy);
+        const CalibrationBin &b = r.bins[i], &f = r.filtered_bins[i];
+        std::printf("  %.3f-%.3f %8llu %8.4f %8.4f %8llu %8.4f %8.4f\n", static_cast<double>(i) / r.bins.size(),
+                    static_cast<double>(i + 1) / r.bins.size(), static_cast<unsigned long long>(b.count),
+                    b.mean_probability, b.accuracy, static_cast<unsigned long long>(f.count), f.mean_probability,
+                    f.accuracy);
       }
     }
     return cli::kExitOk;
