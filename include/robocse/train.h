@@ -322,6 +322,23 @@ struct TrainOptions {
 // The options of a recipe (every other field at its TrainOptions default).
 TrainOptions RecipeOptions(TrainRecipe recipe);
 
+// The default recipe's settings for a graph of more than
+// kAutoFullSoftmaxEntities entities, where 1-vs-all samples its candidates:
+// d = 800, batches of 256, N3 0.1, validation every 4 epochs (patience 4:
+// 16 epochs without a better validation MRR). Such graphs (WN18RR: 40,559
+// entities, 2.1 triples an entity) are sparse and gain from the capacity
+// (docs/accuracy.md: test MRR 0.4377 at d = 200, 0.4649 at d = 800), and
+// an epoch costs what a sampled softmax costs, so the run stays within
+// the hour on 2 cores. `robocse train` applies each of them that is not
+// given as a flag; robocsed's first pass keeps its --dim, fixed before its
+// vocabulary grows.
+struct LargeGraphSettings {
+  uint32_t dim = 800;
+  uint32_t batch_size = 256;
+  float n3 = 0.1f;
+  uint32_t eval_every = 4;
+};
+
 // OK when the options are usable, else InvalidArgument saying why.
 Status ValidateTrainOptions(const TrainOptions& options);
 

@@ -38,6 +38,9 @@ struct TrainArgs {
   CLI::Option* mode_option = nullptr;
   CLI::Option* candidates_option = nullptr;
   CLI::Option* epochs_option = nullptr;
+  CLI::Option* batch_option = nullptr;
+  CLI::Option* n3_option = nullptr;
+  CLI::Option* eval_every_option = nullptr;
   std::unique_ptr<cli::RecipeFlags> flags;
 };
 
@@ -111,6 +114,14 @@ int RunTrain(TrainArgs& a) {
   }
   auto train = ReadTripleFile(a.train, &entities, &relations, UnknownNames::kAdd, a.counts);
   if (!train.ok()) return Fail(train.status());
+  if (*recipe == TrainRecipe::kDefault && entities.size() > kAutoFullSoftmaxEntities) {
+    // The default recipe on a large graph (robocse/train.h LargeGraphSettings).
+    const LargeGraphSettings large;
+    if (a.dim_option->count() == 0 && !start) o.model.dim = large.dim;
+    if (a.batch_option->count() == 0) o.batch_size = large.batch_size;
+    if (a.n3_option->count() == 0) o.sgd.n3 = large.n3;
+    if (a.eval_every_option->count() == 0) o.eval_every = large.eval_every;
+  }
   std::vector<Triple> valid;
   size_t valid_skipped = 0;
   if (!a.valid.empty()) {
@@ -183,6 +194,16 @@ cli::Command reg("train", "Train a model offline from triple files", [](CLI::App
   a->flags = std::make_unique<cli::RecipeFlags>(&a->options);
   cli::RecipeFlags& f = *a->flags;
   TrainOptions& o = a->options;
+  {
+    const LargeGraphSettings large;
+    char footer[320];
+    std::snprintf(footer, sizeof footer,
+                  "The defaults shown are the default recipe's. On a graph of more than %zu entities it "
+                  "uses --dim %u --batch %u --n3 %g --eval-every %u instead, each unless given.",
+                  kAutoFullSoftmaxEntities, large.dim, large.batch_size, static_cast<double>(large.n3),
+                  large.eval_every);
+    app.footer(footer);
+  }
   app.add_option("--train", a->train, "Training triples (TSV head relation tail)")->required();
   app.add_option("--valid", a->valid,
                  "Validation triples: early stopping, and the calibration of probabilities");
@@ -216,7 +237,7 @@ cli::Command reg("train", "Train a model offline from triple files", [](CLI::App
   f.Add(app, "--lr", [](TrainOptions& t) -> auto& { return t.sgd.learning_rate; },
                   "AdaGrad learning rate");
   f.Add(app, "--l2", [](TrainOptions& t) -> auto& { return t.sgd.l2; }, "L2 weight");
-  f.Add(app, "--n3", [](TrainOptions& t) -> auto& { return t.sgd.n3; },
+  a->n3_option = f.Add(app, "--n3", [](TrainOptions& t) -> auto& { return t.sgd.n3; },
                   "1vsall: N3 regularizer weight (negative: 0.05 x min(1, entities / 16384))");
   f.Add(app, "--relation-softmax",
                   [](TrainOptions& t) -> auto& { return t.sgd.relation_softmax; },
@@ -226,11 +247,11 @@ cli::Command reg("train", "Train a model offline from triple files", [](CLI::App
       "--candidates", a->candidates,
       "1vsall: score against the batch's entities and this many sampled ones instead of all "
       "(0: all; auto: all up to 16384 entities, else 2048)")->capture_default_str();
-  f.Add(app, "--batch", [](TrainOptions& t) -> auto& { return t.batch_size; },
+  a->batch_option = f.Add(app, "--batch", [](TrainOptions& t) -> auto& { return t.batch_size; },
                   "Positives per step (1vsall batch)");
   app.add_option("--threads", o.threads, "Hogwild worker threads")->capture_default_str();
   app.add_option("--seed", o.seed, "Random seed")->capture_default_str();
-  f.Add(app, "--eval-every", [](TrainOptions& t) -> auto& { return t.eval_every; },
+  a->eval_every_option = f.Add(app, "--eval-every", [](TrainOptions& t) -> auto& { return t.eval_every; },
                   "Epochs between validations (0: never)");
   f.Add(app, "--patience", [](TrainOptions& t) -> auto& { return t.patience; },
                   "Validations without improvement before stopping");
