@@ -75,7 +75,7 @@ struct Options {
   double publish_fresh_seconds = OnlineTrainerOptions{}.publish_fresh_seconds;  // the daemon's default
   double cpu_share = OnlineTrainerOptions{}.cpu_share;  // the daemon's default
   uint32_t train_batch = 256;
-  uint32_t fresh_passes = 20;
+  uint32_t fresh_passes = OnlineTrainerOptions{}.fresh_passes;  // the daemon's default
   double catch_up_lag = OnlineTrainerOptions{}.catch_up_lag_seconds;  // the daemon's default
   double replay_ratio = 2.0;
   uint32_t epochs = 100;
