@@ -60,6 +60,17 @@ std::vector<std::pair<std::string, float>> Results(const Reply& r) {
   return out;
 }
 
+// The sum of a query reply's probabilities.
+double ProbabilityMass(const Reply& r) {
+  const auto* res = r.Get("results");
+  REQUIRE(res);
+  double sum = 0;
+  for (uint32_t i = 0; i < res->via.array.size; ++i) {
+    sum += Reply::Find(res->via.array.ptr[i], "probability")->via.f64;
+  }
+  return sum;
+}
+
 // The same without Catch2 assertions (they are not thread-safe): nullopt
 // for a reply that is not a well-formed query reply, or whose confidences
 // are not the sigmoid of the scores.
@@ -234,7 +245,11 @@ TEST_CASE("exclude_known drops completions observed after the snapshot was made"
   // Observe (book atLocation X) for the best-ranked X, "a moment ago".
   const std::string best = all[0].first;
   REQUIRE(c.Call(Req(Observation({{"book", "atLocation", best}}))).ok());
+  // Every candidate listed: the probabilities sum to 1 over all of them,
+  // and with exclude_known over the candidates left.
+  CHECK(ProbabilityMass(c.Call(Req(q))) == Approx(1.0).epsilon(1e-4));
   q.exclude_known = true;
+  CHECK(ProbabilityMass(c.Call(Req(q))) == Approx(1.0).epsilon(1e-4));
   auto filtered = Results(c.Call(Req(q)));
   std::set<std::string> names;
   for (const auto& [n, s] : filtered) names.insert(n);
