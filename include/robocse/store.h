@@ -97,9 +97,29 @@ struct StoreOptions {
   double dedup_window_seconds = 86400;
   uint64_t dedup_window_observations = 100000000;
   double dedup_prune_every_seconds = 60;
-  // The dedup window's clock, milliseconds since the Unix epoch; empty:
-  // the system clock. A seam for tests.
+  // The dedup window's and the retention horizon's clock, milliseconds
+  // since the Unix epoch; empty: the system clock. A seam for tests.
   std::function<int64_t()> clock_unix_ms;
+
+  // Retention of the raw log. The per-triple and per-(env, triple) counts
+  // are kept forever; the log's records (28 bytes each) are kept while
+  // they are among the newest retention_max_observations and were stored
+  // less than retention_max_age_seconds ago. Past either bound a record is
+  // folded: deleted from the log, which then starts at log_start_seq().
+  // Nothing else changes: the counts already hold it, replay samples from
+  // the counts, and seqs keep counting. A record is never folded while it
+  // is above trained_through_seq() (a persisted model has not yet learnt
+  // it). The background pass runs every retention_every_seconds (or
+  // Fold()); it deletes the folded range in one synced write and then
+  // compacts it away at RocksDB's low priority. 0 turns a bound off (both
+  // 0: the log is kept whole). The age is the server's clock at the
+  // commit, kept at a granularity of retention_mark_seconds.
+  // Default: 20,000,000 observations (about 560 MB of records), 30 days,
+  // every 60 s, marks a minute apart.
+  uint64_t retention_max_observations = 20000000;
+  double retention_max_age_seconds = 30 * 86400.0;
+  double retention_every_seconds = 60;
+  double retention_mark_seconds = 60;
 };
 
 // One observe request: triples of names, all observed in `env` by `source`.
@@ -148,6 +168,9 @@ struct StoreStats {
   double avg_observations_per_group = 0;
   uint64_t write_errors = 0;          // failed WriteBatches (0 or 1: the error latches)
   uint64_t dedup_pruned = 0;          // (source, batch_id) records pruned by the dedup window
+  Seq log_start_seq = 1;              // the first seq the log holds; older ones are folded
+  uint64_t log_records = 0;           // last_seq - log_start_seq + 1
+  uint64_t folds = 0;                 // retention passes that folded records, since open
   std::string latched_error;          // empty, or the error every write now returns
 };
 
@@ -191,12 +214,17 @@ class Store {
   virtual size_t num_entities() const = 0;
   virtual size_t num_relations() const = 0;
 
-  // The seq of the newest durable observation; 0 when the log is empty.
-  // Seqs are dense: the log holds exactly 1..last_seq().
+  // The seq of the newest durable observation; 0 when nothing was stored.
+  // Seqs are dense: the log holds exactly log_start_seq()..last_seq().
   virtual Seq last_seq() const = 0;
+  // The first seq the log holds: 1, or one past the records retention
+  // folded into the counts (StoreOptions::retention_*). Never decreases.
+  virtual Seq log_start_seq() const = 0;
 
-  // Replaces *out with the observations with seq >= from, ascending, at most
-  // `max` of them, none beyond last_seq(). Empty when from > last_seq().
+  // Replaces *out with the observations with seq >= max(from,
+  // log_start_seq()), ascending, at most `max` of them, none beyond
+  // last_seq(): a read below the log's start begins at its start (the
+  // first record's seq says where). Empty when from > last_seq().
   // Fails with IOError or Corruption when a record cannot be read.
   virtual Status ReadLog(Seq from, size_t max, std::vector<LoggedObservation>* out) const = 0;
 
@@ -261,16 +289,26 @@ class Store {
 
   virtual StoreStats Stats() const = 0;
 
-  // Full consistency check: the log is exactly 1..last_seq() with ids
-  // inside the vocabularies, the per-triple and per-(env, triple) counts
-  // equal a recount of the log, and the metadata matches. OK, or
-  // Corruption saying what differs. Reads the whole log: O(last_seq()).
   // Deletes the (source, batch_id) records outside the dedup window
   // (StoreOptions::dedup_window_*) now and returns how many. Runs beside
   // Observe; a batch whose record is pruned while it is being retried is
   // stored again. IOError when the deletes cannot be written.
   virtual Result<uint64_t> PruneDedup() = 0;
 
+  // Folds the log records past the retention horizon now (see
+  // StoreOptions::retention_*) and returns how many; the background pass
+  // calls it. Crash-safe: the range delete and the new log start are one
+  // synced write, and the counts are not touched. With `compact`, compacts
+  // the folded range away afterwards. IOError when the write fails.
+  virtual Result<uint64_t> Fold(bool compact = true) = 0;
+
+  // Full consistency check: the log is exactly log_start_seq()..last_seq()
+  // with ids inside the vocabularies; the per-triple counts sum to
+  // last_seq() and equal what memory holds; each per-triple and per-(env,
+  // triple) count is at least its recount in the log (exactly it when
+  // nothing was folded), and the (env, triple) counts of a triple sum to at
+  // most its count; the metadata matches. OK, or Corruption saying what
+  // differs. Reads the whole log: O(records held).
   virtual Status Verify() const = 0;
 };
 

@@ -366,6 +366,18 @@ int main(int argc, char** argv) {
                  "Remember an observe batch's (source, batch_id) while fewer than N observations came after it "
                  "(0: no count bound)")
       ->capture_default_str();
+  app.add_option("--retention-observations", o.store.retention_max_observations,
+                 "Keep the newest N observations in the raw log; older ones are folded into the per-triple and "
+                 "per-(env, triple) counts, which are kept forever (0: no count bound)")
+      ->capture_default_str();
+  app.add_option("--retention-age-seconds", o.store.retention_max_age_seconds,
+                 "Fold raw log records stored more than S seconds ago into the counts (0: no age bound)")
+      ->check(CLI::Range(0.0, 1e10))
+      ->capture_default_str();
+  app.add_option("--retention-every-seconds", o.store.retention_every_seconds,
+                 "How often the retention pass runs (0: never)")
+      ->check(CLI::Range(0.0, 86400.0))
+      ->capture_default_str();
   app.add_option("--drain-timeout-ms", sv.drain_timeout_ms, "On SIGINT/SIGTERM, how long requests in flight may take")
       ->capture_default_str()
       ->check(CLI::NonNegativeNumber);

@@ -144,6 +144,13 @@ std::vector<MetricFamily> Collect(const MetricsSources& src) {
   x.Gauge("robocse_store_relations", "Relations in the store's vocabulary.", D(store.relations));
   x.Gauge("robocse_store_disk_bytes", "Bytes of the store on disk (SST and WAL files).",
           D(store.bytes_on_disk));
+  x.Gauge("robocse_store_log_records", "Observations the raw log still holds (the rest is folded into the counts).",
+          D(store.log_records));
+  x.Gauge("robocse_store_log_start_seq", "The first seq the raw log holds.", D(store.log_start_seq));
+  x.Counter("robocse_store_folds_total", "Retention passes that folded old log records into the counts.",
+            D(store.folds));
+  x.Counter("robocse_store_dedup_pruned_total", "(source, batch_id) records pruned past the dedup window.",
+            D(store.dedup_pruned));
 
   // ---- snapshots
   if (stats.ok() && stats->version) {

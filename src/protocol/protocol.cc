@@ -680,7 +680,7 @@ std::string EncodeRestoreReply(std::string_view id, const RestoreReply& reply) {
 
 std::string EncodeStatsReply(std::string_view id, const StatsReply& r) {
   Writer w;
-  w.ReplyHead(id, 17);
+  w.ReplyHead(id, 19);
   w.Str("entities").Uint(r.entities);
   w.Str("relations").Uint(r.relations);
   w.Str("observations").Uint(r.observations);
@@ -695,6 +695,8 @@ std::string EncodeStatsReply(std::string_view id, const StatsReply& r) {
   w.Str("training_loss").OptDouble(r.training_loss);
   w.Str("rss_bytes").Uint(r.rss_bytes);
   w.Str("model_bytes").Uint(r.model_bytes);
+  w.Str("store_bytes").Uint(r.store_bytes);
+  w.Str("log_records").Uint(r.log_records);
   w.Str("training");
   if (!r.training) {
     w.Nil();

@@ -284,6 +284,10 @@ Result<StatsReply> DecodeStatsReply(std::string_view bytes) {
     ROBOCSE_RETURN_IF_ERROR(GetCount(m, key, out));
   }
   r.workers = static_cast<uint32_t>(workers);
+  // Added after the first daemons: absent from theirs.
+  for (auto [key, out] : {std::pair{"store_bytes", &r.store_bytes}, std::pair{"log_records", &r.log_records}}) {
+    if (Field(m, key) != nullptr) ROBOCSE_RETURN_IF_ERROR(GetCount(m, key, out));
+  }
   ROBOCSE_RETURN_IF_ERROR(GetOptUint(m, "version", &r.version));
   ROBOCSE_RETURN_IF_ERROR(GetDouble(m, "uptime_s", &r.uptime_s));
   ROBOCSE_RETURN_IF_ERROR(GetDouble(m, "ingest_per_s", &r.ingest_per_s));

@@ -357,6 +357,8 @@ Result<protocol::StatsReply> Service::Stats(const protocol::StatsRequest&) {
     }
   }
   r.rss_bytes = ResidentBytes();
+  r.store_bytes = s.bytes_on_disk;
+  r.log_records = s.log_records;
   if (auto hooks = Hooks(); hooks->stats) hooks->stats(&r);
   return r;
 }

@@ -37,6 +37,12 @@ inline constexpr std::string_view kMetaNextSeq = "next_seq";
 inline constexpr std::string_view kMetaTrainedThrough = "trained_through_seq";
 inline constexpr std::string_view kMetaVersionFloor = "snapshot_version_floor";
 inline constexpr std::string_view kMetaSnapshotPrefix = "snapshot:";
+// The first seq the log still holds (retention folds the records below it
+// into the counts); absent means 1.
+inline constexpr std::string_view kMetaLogStart = "log_start_seq";
+// "seq_time:" + seq (BE64) -> Unix ms (LE64) at which the commit group
+// starting at that seq was stored: the clock of the age horizon.
+inline constexpr std::string_view kMetaSeqTimePrefix = "seq_time:";
 
 // Size of a log record value.
 inline constexpr size_t kLogValueBytes = 28;
@@ -173,6 +179,12 @@ inline std::string SnapshotKey(uint64_t version) {
 inline std::string SnapshotIndexKey(uint64_t version) {
   std::string k(kMetaSnapshotPrefix);
   PutBE64(&k, version);
+  return k;
+}
+
+inline std::string SeqTimeKey(Seq seq) {
+  std::string k(kMetaSeqTimePrefix);
+  PutBE64(&k, seq);
   return k;
 }
 

@@ -6,7 +6,6 @@
 #include <rocksdb/merge_operator.h>
 #include <rocksdb/options.h>
 #include <rocksdb/slice.h>
-#include <rocksdb/slice_transform.h>
 #include <rocksdb/write_batch.h>
 
 #include <algorithm>
@@ -138,6 +137,10 @@ class StoreImpl final : public Store {
     std::shared_lock l(state_mu_);
     return last_seq_;
   }
+  Seq log_start_seq() const override {
+    std::shared_lock l(state_mu_);
+    return log_start_;
+  }
 
   Status ReadLog(Seq from, size_t max, std::vector<LoggedObservation>* out) const override;
 
@@ -205,6 +208,7 @@ class StoreImpl final : public Store {
 
   StoreStats Stats() const override;
   Result<uint64_t> PruneDedup() override;
+  Result<uint64_t> Fold(bool compact) override;
   Status Verify() const override;
 
  private:
@@ -220,6 +224,14 @@ class StoreImpl final : public Store {
   };
 
   Status Load();
+  bool DedupPassOn() const {
+    return (options_.dedup_window_seconds > 0 || options_.dedup_window_observations > 0) &&
+           options_.dedup_prune_every_seconds > 0;
+  }
+  bool RetentionPassOn() const {
+    return (options_.retention_max_observations > 0 || options_.retention_max_age_seconds > 0) &&
+           options_.retention_every_seconds > 0;
+  }
   void WriterLoop();
   void PrunerLoop();
   int64_t NowUnixMs() const;
@@ -240,7 +252,7 @@ class StoreImpl final : public Store {
   rocksdb::ColumnFamilyHandle* dedup_cf_ = nullptr;
   std::vector<rocksdb::ColumnFamilyHandle*> handles_;
   std::thread writer_;
-  std::thread pruner_;  // the dedup window's background pass (when a bound is on)
+  std::thread pruner_;  // the dedup window's and retention's background passes (when a bound is on)
 
   // Serialises every write to the database and the in-memory update that
   // follows it, so that a holder sees the database and memory agree.
@@ -277,6 +289,12 @@ class StoreImpl final : public Store {
   }
   store::WeightedSampler sampler_;  // weights: unique_[i].second
   Seq last_seq_ = 0;
+  Seq log_start_ = 1;  // retention has folded the records below it
+  // Seq -> Unix ms of the commit group starting there, a mark at most every
+  // retention_mark_seconds (meta "seq_time:"); the age horizon's clock.
+  std::map<Seq, int64_t> seq_times_;
+  int64_t last_mark_ms_ = 0;
+  uint64_t folds_ = 0;
   Seq trained_through_ = 0;
   uint64_t version_floor_ = 0;
   std::set<uint64_t> snapshots_;
@@ -301,6 +319,8 @@ StoreImpl::~StoreImpl() {
   }
   queue_cv_.notify_all();
   pruner_cv_.notify_all();
+  // A retention pass compacting a folded range stops at once.
+  if (db_ != nullptr) db_->DisableManualCompaction();
   if (writer_.joinable()) writer_.join();
   if (pruner_.joinable()) pruner_.join();
   if (db_ != nullptr) {
@@ -336,11 +356,11 @@ Status StoreImpl::Init(const std::string& dir, const StoreOptions& options) {
   // back only by whole-range scans (open, EnvTriples, Verify): an unsorted
   // vector memtable makes each insert O(1) and sorts once per scan or flush.
   counts_cfo.memtable_factory = std::make_shared<rocksdb::VectorRepFactory>();
-  // Log keys arrive in ascending order from one writer: a memtable insert
-  // hint per 4-byte prefix makes each insert start at the previous one
-  // instead of searching the skiplist from the top.
+  // The log takes range deletes (retention), so it must not use
+  // memtable_insert_with_hint_prefix_extractor: before RocksDB 9.2 its
+  // hints are shared between the point and range-delete memtables and a
+  // DeleteRange corrupts the skiplist (facebook/rocksdb#5118, #12558).
   rocksdb::ColumnFamilyOptions log_cfo = cfo;
-  log_cfo.memtable_insert_with_hint_prefix_extractor.reset(rocksdb::NewFixedPrefixTransform(4));
 
   std::vector<rocksdb::ColumnFamilyDescriptor> cfs = {
       {rocksdb::kDefaultColumnFamilyName, cfo}, {store::kVocabCf, cfo},   {store::kLogCf, log_cfo},
@@ -360,10 +380,7 @@ Status StoreImpl::Init(const std::string& dir, const StoreOptions& options) {
   ROBOCSE_RETURN_IF_ERROR(Load().WithContext("open store " + dir));
   if (options.verify_on_open) ROBOCSE_RETURN_IF_ERROR(Verify().WithContext("open store " + dir));
   writer_ = std::thread([this] { WriterLoop(); });
-  if ((options.dedup_window_seconds > 0 || options.dedup_window_observations > 0) &&
-      options.dedup_prune_every_seconds > 0) {
-    pruner_ = std::thread([this] { PrunerLoop(); });
-  }
+  if (DedupPassOn() || RetentionPassOn()) pruner_ = std::thread([this] { PrunerLoop(); });
   return Status::OK();
 }
 
@@ -446,21 +463,36 @@ Status StoreImpl::Load() {
     sampler_.Assign(weights);
   }
 
-  // Last seq, and the metadata that must agree with it.
-  {
-    std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(ro, log_cf_));
-    it->SeekToLast();
-    ROBOCSE_RETURN_IF_ERROR(FromRocks(it->status(), "read log"));
-    if (it->Valid()) {
-      if (it->key().size() != 8) return Status::Corruption("log key of wrong size");
-      last_seq_ = GetBE64(it->key().data());
-    }
+  // Last seq and the log's start, and the log's ends that must agree.
+  s = db_->Get(ro, meta_cf_, store::kMetaLogStart, &v);
+  if (!s.IsNotFound()) {
+    ROBOCSE_RETURN_IF_ERROR(FromRocks(s, "read log start"));
+    auto start = store::DecodeLE64(v);
+    if (!start || *start < 1) return Status::Corruption("log start record damaged");
+    log_start_ = *start;
   }
   s = db_->Get(ro, meta_cf_, store::kMetaNextSeq, &v);
   ROBOCSE_RETURN_IF_ERROR(FromRocks(s, "read next seq"));
   auto next = store::DecodeLE64(v);
-  if (!next || *next != last_seq_ + 1) {
-    return Status::Corruption("next seq record disagrees with the log (last seq " + std::to_string(last_seq_) + ")");
+  if (!next || *next < 1 || *next < log_start_) return Status::Corruption("next seq record damaged");
+  last_seq_ = *next - 1;
+  {
+    std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(ro, log_cf_));
+    it->SeekToLast();
+    ROBOCSE_RETURN_IF_ERROR(FromRocks(it->status(), "read log"));
+    const bool empty = !it->Valid();
+    if (!empty && it->key().size() != 8) return Status::Corruption("log key of wrong size");
+    const Seq last_key = empty ? 0 : GetBE64(it->key().data());
+    it->SeekToFirst();
+    ROBOCSE_RETURN_IF_ERROR(FromRocks(it->status(), "read log"));
+    if (!empty && (!it->Valid() || it->key().size() != 8)) return Status::Corruption("log key of wrong size");
+    const Seq first_key = empty ? 0 : GetBE64(it->key().data());
+    if (empty ? log_start_ != last_seq_ + 1 : (last_key != last_seq_ || first_key != log_start_)) {
+      return Status::Corruption("next seq and log start records (" + std::to_string(last_seq_ + 1) + ", " +
+                                std::to_string(log_start_) + ") disagree with the log's ends (" +
+                                (empty ? std::string("empty") : std::to_string(first_key) + ".." +
+                                                                    std::to_string(last_key)) + ")");
+    }
   }
   if (sampler_.total() != last_seq_) {
     return Status::Corruption("counts sum to " + std::to_string(sampler_.total()) + " but the log holds " +
@@ -488,6 +520,18 @@ Status StoreImpl::Load() {
       snapshots_.insert(GetBE64(it->key().data() + prefix.size()));
     }
     ROBOCSE_RETURN_IF_ERROR(FromRocks(it->status(), "read snapshot index"));
+  }
+  {
+    std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(ro, meta_cf_));
+    const std::string_view prefix = store::kMetaSeqTimePrefix;
+    const rocksdb::Slice p(prefix.data(), prefix.size());
+    for (it->Seek(p); it->Valid() && it->key().starts_with(p); it->Next()) {
+      auto ms = store::DecodeLE64(std::string_view(it->value().data(), it->value().size()));
+      if (it->key().size() != prefix.size() + 8 || !ms) return Status::Corruption("seq time mark damaged");
+      seq_times_[GetBE64(it->key().data() + prefix.size())] = static_cast<int64_t>(*ms);
+    }
+    ROBOCSE_RETURN_IF_ERROR(FromRocks(it->status(), "read seq time marks"));
+    if (!seq_times_.empty()) last_mark_ms_ = seq_times_.rbegin()->second;
   }
   return Status::OK();
 }
@@ -528,16 +572,84 @@ int64_t StoreImpl::NowUnixMs() const {
 }
 
 void StoreImpl::PrunerLoop() {
-  const auto period = std::chrono::duration_cast<std::chrono::steady_clock::duration>(
-      std::chrono::duration<double>(options_.dedup_prune_every_seconds));
+  using Clock = std::chrono::steady_clock;
+  auto period = [](double seconds) {
+    return std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(seconds));
+  };
+  const bool dedup = DedupPassOn(), retention = RetentionPassOn();
+  const auto dedup_period = period(options_.dedup_prune_every_seconds);
+  const auto retention_period = period(options_.retention_every_seconds);
+  auto next_dedup = Clock::now() + dedup_period, next_fold = Clock::now() + retention_period;
   std::unique_lock l(queue_mu_);
   for (;;) {
-    if (pruner_cv_.wait_for(l, period, [this] { return stopping_; })) return;
+    const auto wake = dedup && retention ? std::min(next_dedup, next_fold) : dedup ? next_dedup : next_fold;
+    if (pruner_cv_.wait_until(l, wake, [this] { return stopping_; })) return;
     l.unlock();
     // A failed pass is tried again at the next period; the records stay.
-    (void)PruneDedup();
+    const auto now = Clock::now();
+    if (dedup && now >= next_dedup) {
+      (void)PruneDedup();
+      next_dedup = now + dedup_period;
+    }
+    if (retention && now >= next_fold) {
+      (void)Fold(true);
+      next_fold = Clock::now() + retention_period;
+    }
     l.lock();
   }
+}
+
+Result<uint64_t> StoreImpl::Fold(bool compact) {
+  const int64_t now_ms = NowUnixMs();
+  Seq from, through;
+  {
+    std::lock_guard commit(commit_mu_);
+    // Members written under commit_mu_ only: read here without state_mu_.
+    Seq target = 0;
+    if (options_.retention_max_observations > 0 && last_seq_ > options_.retention_max_observations) {
+      target = last_seq_ - options_.retention_max_observations;
+    }
+    if (options_.retention_max_age_seconds > 0) {
+      const int64_t oldest_ms = now_ms - static_cast<int64_t>(options_.retention_max_age_seconds * 1000.0);
+      // The newest mark stored before the horizon: every record below its
+      // seq was stored before it.
+      for (auto it = seq_times_.begin(); it != seq_times_.end() && it->second < oldest_ms; ++it) {
+        target = std::max<Seq>(target, it->first - 1);
+      }
+    }
+    target = std::min(target, trained_through_);
+    if (target < log_start_) return uint64_t{0};
+    from = log_start_;
+    through = target;
+    rocksdb::WriteBatch wb;
+    wb.DeleteRange(log_cf_, store::LogKey(from), store::LogKey(through + 1));
+    wb.Put(meta_cf_, store::kMetaLogStart, store::EncodeLE64(through + 1));
+    // Marks below the new start are no longer needed; the newest of them
+    // is kept so the age of the records after it stays known.
+    auto keep = seq_times_.upper_bound(through + 1);
+    if (keep != seq_times_.begin()) --keep;
+    for (auto it = seq_times_.begin(); it != keep; ++it) wb.Delete(meta_cf_, store::SeqTimeKey(it->first));
+    {
+      // Readers clamp to the new start before the range goes, so none of
+      // them looks for a record being deleted.
+      std::unique_lock l(state_mu_);
+      log_start_ = through + 1;
+    }
+    ROBOCSE_RETURN_IF_ERROR(WriteSynced(&wb, "fold the log"));
+    std::unique_lock l(state_mu_);
+    seq_times_.erase(seq_times_.begin(), keep);
+    ++folds_;
+  }
+  if (compact) {
+    const std::string lo = store::LogKey(from), hi = store::LogKey(through + 1);
+    rocksdb::Slice b(lo), e(hi);
+    rocksdb::CompactRangeOptions co;
+    co.exclusive_manual_compaction = false;
+    co.bottommost_level_compaction = rocksdb::BottommostLevelCompaction::kForceOptimized;
+    // A failed compaction leaves tombstones that later compactions drop.
+    db_->CompactRange(co, log_cf_, &b, &e).PermitUncheckedError();
+  }
+  return uint64_t{through - from + 1};
 }
 
 Result<uint64_t> StoreImpl::PruneDedup() {
@@ -780,6 +892,11 @@ void StoreImpl::CommitGroup(const std::vector<Waiter*>& group) {
     wb.Merge(counts_cf_, store::EnvTripleCountKey(k.env, k.triple), store::EncodeLE64(d));
   }
   wb.Put(meta_cf_, store::kMetaNextSeq, store::EncodeLE64(seq));
+  const Seq group_first = last_seq_ + 1;
+  const bool mark = options_.retention_max_age_seconds > 0 &&
+                    (seq_times_.empty() ||
+                     now_ms - last_mark_ms_ >= static_cast<int64_t>(options_.retention_mark_seconds * 1000.0));
+  if (mark) wb.Put(meta_cf_, store::SeqTimeKey(group_first), store::EncodeLE64(static_cast<uint64_t>(now_ms)));
 
   Status ws = WriteSynced(&wb, "observe: synced write");
   if (!ws.ok()) {
@@ -804,6 +921,10 @@ void StoreImpl::CommitGroup(const std::vector<Waiter*>& group) {
     sampler_.Append(n->second.add);
   }
   last_seq_ = seq - 1;
+  if (mark) {
+    seq_times_[group_first] = now_ms;
+    last_mark_ms_ = now_ms;
+  }
   ++commit_groups_;
   batches_committed_ += stored.size();
   for (Waiter* w : group) duplicates_ += (w->result->ok() && w->result->value().duplicate) ? 1 : 0;
@@ -812,21 +933,27 @@ void StoreImpl::CommitGroup(const std::vector<Waiter*>& group) {
 
 Status StoreImpl::ReadLog(Seq from, size_t max, std::vector<LoggedObservation>* out) const {
   out->clear();
-  Seq last;
-  {
-    std::shared_lock l(state_mu_);
-    last = last_seq_;
-  }
-  if (from == 0) from = 1;
-  if (from > last || max == 0) return Status::OK();
-  const Seq end = std::min<Seq>(last, from + std::min<Seq>(max, last) - 1);  // inclusive
-  const std::string lo = store::LogKey(from), hi = store::LogKey(end + 1);
-  rocksdb::Slice upper(hi);
+  std::unique_ptr<rocksdb::Iterator> it;
   rocksdb::ReadOptions ro;
-  ro.iterate_upper_bound = &upper;
-  std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(ro, log_cf_));
-  out->reserve(end - from + 1);
-  Seq expect = from;
+  std::string lo, hi;
+  rocksdb::Slice upper;
+  Seq from_held, end;  // inclusive
+  {
+    // The iterator is made under the lock, so a fold (which raises the
+    // start under it before deleting) cannot take records from under it.
+    std::shared_lock l(state_mu_);
+    const Seq last = last_seq_;
+    from_held = std::max(from, log_start_);
+    if (from_held > last || max == 0) return Status::OK();
+    end = std::min<Seq>(last, from_held + std::min<Seq>(max, last) - 1);
+    lo = store::LogKey(from_held);
+    hi = store::LogKey(end + 1);
+    upper = rocksdb::Slice(hi);
+    ro.iterate_upper_bound = &upper;
+    it.reset(db_->NewIterator(ro, log_cf_));
+  }
+  out->reserve(end - from_held + 1);
+  Seq expect = from_held;
   store::LogRecord rec;
   for (it->Seek(lo); it->Valid(); it->Next()) {
     if (it->key().size() != 8 || GetBE64(it->key().data()) != expect ||
@@ -958,6 +1085,9 @@ StoreStats StoreImpl::Stats() const {
     st.observations_committed = observations_committed_;
     st.write_errors = write_errors_;
     st.dedup_pruned = dedup_pruned_.load(std::memory_order_relaxed);
+    st.log_start_seq = log_start_;
+    st.log_records = last_seq_ + 1 - log_start_;
+    st.folds = folds_;
     st.latched_error = latched_.ok() ? std::string() : latched_.ToString();
   }
   if (st.commit_groups > 0) {
@@ -988,7 +1118,7 @@ Status StoreImpl::Verify() const {
   std::map<std::pair<uint32_t, Triple>, uint64_t> env_counts;
   {
     std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(ro, log_cf_));
-    Seq expect = 1;
+    Seq expect = log_start_;
     store::LogRecord rec;
     for (it->SeekToFirst(); it->Valid(); it->Next(), ++expect) {
       if (it->key().size() != 8 || GetBE64(it->key().data()) != expect) {
@@ -1008,45 +1138,84 @@ Status StoreImpl::Verify() const {
     }
     ROBOCSE_RETURN_IF_ERROR(FromRocks(it->status(), "verify: read log"));
     if (expect - 1 != last) {
-      return Status::Corruption("log holds " + std::to_string(expect - 1) + " records, last seq is " +
-                                std::to_string(last));
+      return Status::Corruption("log holds seqs " + std::to_string(log_start_) + ".." + std::to_string(expect - 1) +
+                                ", last seq is " + std::to_string(last));
     }
   }
-  if (counts.size() != unique_.size()) return Status::Corruption("in-memory unique triples differ from the log");
-  for (const auto& [t, c] : unique_) {
-    auto it = counts.find(t);
-    if (it == counts.end() || it->second != c) return Status::Corruption("in-memory count differs from the log");
-  }
-  if (sampler_.total() != last) return Status::Corruption("sampler weights differ from the log");
+  // Below the horizon the counts equal the log's recount; once records are
+  // folded, each count is at least what the log still holds, and the
+  // per-triple counts still sum to every observation ever stored.
+  const bool whole = log_start_ == 1;
+  auto agrees = [whole](uint64_t stored, uint64_t recount) { return whole ? stored == recount : stored >= recount; };
+  std::unordered_map<Triple, uint64_t, TripleHash> stored_counts;
+  std::unordered_map<Triple, uint64_t, TripleHash> env_sums;
   {
     std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(ro, counts_cf_));
-    size_t n_triple = 0, n_env = 0;
+    size_t n_env_logged = 0;
+    uint64_t sum = 0;
     for (it->SeekToFirst(); it->Valid(); it->Next()) {
       auto c = store::DecodeLE64(std::string_view(it->value().data(), it->value().size()));
-      if (!c) return Status::Corruption("counts: value damaged");
+      if (!c || *c == 0) return Status::Corruption("counts: value damaged");
       const rocksdb::Slice k = it->key();
       if (k.size() == 13 && k[0] == store::kTripleCountPrefix) {
-        auto f = counts.find(store::DecodeTripleAt(k.data() + 1));
-        if (f == counts.end() || f->second != *c) return Status::Corruption("counts: a triple count differs from the log");
-        ++n_triple;
+        const Triple t = store::DecodeTripleAt(k.data() + 1);
+        auto f = counts.find(t);
+        if (!agrees(*c, f == counts.end() ? 0 : f->second)) {
+          return Status::Corruption("counts: a triple count differs from the log");
+        }
+        stored_counts.emplace(t, *c);
+        sum += *c;
       } else if (k.size() == 17 && k[0] == store::kEnvTripleCountPrefix) {
-        auto f = env_counts.find({GetBE32(k.data() + 1), store::DecodeTripleAt(k.data() + 5)});
-        if (f == env_counts.end() || f->second != *c) {
+        const Triple t = store::DecodeTripleAt(k.data() + 5);
+        auto f = env_counts.find({GetBE32(k.data() + 1), t});
+        if (!agrees(*c, f == env_counts.end() ? 0 : f->second)) {
           return Status::Corruption("counts: an (env, triple) count differs from the log");
         }
-        ++n_env;
+        if (f != env_counts.end()) ++n_env_logged;
+        env_sums[t] += *c;
       } else {
         return Status::Corruption("counts: key damaged");
       }
     }
     ROBOCSE_RETURN_IF_ERROR(FromRocks(it->status(), "verify: read counts"));
-    if (n_triple != counts.size()) return Status::Corruption("counts: triples missing");
-    if (n_env != env_counts.size()) return Status::Corruption("counts: (env, triple) counts missing");
+    for (const auto& [t, c] : counts) {
+      if (stored_counts.count(t) == 0) return Status::Corruption("counts: a triple of the log is not counted");
+    }
+    if (n_env_logged != env_counts.size()) {
+      return Status::Corruption("counts: an (env, triple) of the log is not counted");
+    }
+    for (const auto& [t, c] : env_sums) {
+      auto f = stored_counts.find(t);
+      if (f == stored_counts.end() || c > f->second) {
+        return Status::Corruption("counts: the (env, triple) counts of a triple exceed its count");
+      }
+    }
+    if (sum != last) {
+      return Status::Corruption("counts: triple counts sum to " + std::to_string(sum) + ", last seq is " +
+                                std::to_string(last));
+    }
   }
+  if (stored_counts.size() != unique_.size()) {
+    return Status::Corruption("in-memory unique triples differ from the counts");
+  }
+  for (const auto& [t, c] : unique_) {
+    auto it = stored_counts.find(t);
+    if (it == stored_counts.end() || it->second != c) {
+      return Status::Corruption("in-memory count differs from the counts");
+    }
+  }
+  if (sampler_.total() != last) return Status::Corruption("sampler weights differ from the counts");
   {
     std::string v;
     ROBOCSE_RETURN_IF_ERROR(FromRocks(db_->Get(ro, meta_cf_, store::kMetaNextSeq, &v), "verify: next seq"));
     if (store::DecodeLE64(v) != last + 1) return Status::Corruption("meta: next seq differs from the log");
+    rocksdb::Status s = db_->Get(ro, meta_cf_, store::kMetaLogStart, &v);
+    if (!s.IsNotFound()) {
+      ROBOCSE_RETURN_IF_ERROR(FromRocks(s, "verify: log start"));
+      if (store::DecodeLE64(v) != log_start_) return Status::Corruption("meta: log start differs from memory");
+    } else if (log_start_ != 1) {
+      return Status::Corruption("meta: log start missing");
+    }
   }
   {
     std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(ro, dedup_cf_));

@@ -8,14 +8,23 @@
 
 namespace robocse {
 
-// Reads all of the log in [from, through] into *out, building the
-// neighbour index.
+// Reads what the log holds of [from, through] into *out, building the
+// neighbour index. When retention has folded records of that range into
+// the counts, every unique triple stands in for them once, first.
 Status OnlineTrainer::State::ScanLog(Seq from, Seq through, std::vector<Triple>* out) {
-  for (Seq s = from; s <= through;) {
+  const Seq start = store->log_start_seq();
+  if (start > from && from <= through) {
+    for (const auto& [t, c] : store->UniqueTriples()) {
+      index.Add(t);
+      if (out) out->push_back(t);
+    }
+  }
+  for (Seq s = std::max(from, start); s <= through;) {
     const size_t want = static_cast<size_t>(std::min<Seq>(opt.read_chunk, through - s + 1));
     ROBOCSE_RETURN_IF_ERROR(store->ReadLog(s, want, &records));
     if (records.empty()) return Status::Corruption("the log ends before seq " + std::to_string(s));
     for (const auto& rec : records) {
+      if (rec.seq > through) return Status::OK();  // a fold moved the start past the range meanwhile
       index.Add(rec.triple);
       if (out) out->push_back(rec.triple);
     }

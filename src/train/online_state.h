@@ -234,8 +234,8 @@ struct OnlineTrainer::State {
   // Initialises the rows of the entities first seen in `xs` (see online.h).
   void InitNewEntities(const std::vector<Triple>& xs);
 
-  // Reads all of the log in [from, through] into *out, building the
-  // neighbour index.
+  // Reads what the log holds of [from, through] into *out, building the
+  // neighbour index; the unique triples stand in once for folded records.
   Status ScanLog(Seq from, Seq through, std::vector<Triple>* out);
 
   Status Resume(const Snapshot& snap);

@@ -605,6 +605,8 @@ TEST_CASE("every reply round-trips through its encoder and the client's decoder"
     st.training_loss = 0.25;
     st.rss_bytes = 1 << 20;
     st.model_bytes = 4096;
+    st.store_bytes = 1 << 20;
+    st.log_records = 77;
     TrainingStats t;
     t.running = true;
     t.steps = 7;
@@ -625,6 +627,8 @@ TEST_CASE("every reply round-trips through its encoder and the client's decoder"
     CHECK(r->workers == 4);
     CHECK(r->training_loss == std::optional<double>(0.25));
     CHECK(r->model_bytes == 4096);
+    CHECK(r->store_bytes == (1 << 20));
+    CHECK(r->log_records == 77);
     REQUIRE(r->training.has_value());
     CHECK(r->training->running);
     CHECK(r->training->sgd_updates == 70);

@@ -250,6 +250,127 @@ TEST_CASE("Store's background pass prunes the dedup window on its own") {
   CHECK_FALSE(s->Observe(MakeBatch({{"a", "r", "b"}}, "", "robot", "old"))->duplicate);
 }
 
+TEST_CASE("Store folds log records past the retention horizon into the counts, by count and by age") {
+  TempDir tmp("store_retention");
+  auto now_ms = std::make_shared<std::atomic<int64_t>>(1'700'000'000'000);
+  StoreOptions o;
+  o.clock_unix_ms = [now_ms] { return now_ms->load(); };
+  o.retention_every_seconds = 0;  // no background pass: Fold only
+  o.retention_mark_seconds = 1;
+  // Observations of two triples, alternating; pairs of them in env "kitchen".
+  auto batch = [](int i) {
+    return MakeBatch({{"mug", "atLocation", i % 2 ? "kitchen" : "sink"}}, i % 4 < 2 ? "kitchen" : "");
+  };
+  SECTION("by count, never past the trained-through seq") {
+    o.retention_max_observations = 4;
+    o.retention_max_age_seconds = 0;
+    {
+      auto s = OpenOrDie(tmp.db(), o);
+      for (int i = 0; i < 10; ++i) REQUIRE(s->Observe(batch(i)).ok());
+      CHECK(s->Fold().value() == 0);  // nothing trained yet: everything stays
+      CHECK(s->log_start_seq() == 1);
+      REQUIRE(s->SetTrainedThroughSeq(3).ok());
+      CHECK(s->Fold().value() == 3);
+      CHECK(s->log_start_seq() == 4);
+      REQUIRE(s->SetTrainedThroughSeq(10).ok());
+      CHECK(s->Fold().value() == 3);  // the 4 newest stay
+      CHECK(s->Fold().value() == 0);
+      CHECK(s->log_start_seq() == 7);
+      const StoreStats st = s->Stats();
+      CHECK(st.log_start_seq == 7);
+      CHECK(st.log_records == 4);
+      CHECK(st.folds == 2);
+      CHECK(st.observations == 10);
+      // The counts keep every observation; replay samples from them.
+      CHECK(s->Count(T(*s, "mug", "atLocation", "kitchen")) == 5);
+      CHECK(s->Count(T(*s, "mug", "atLocation", "sink")) == 5);
+      auto env = s->EnvTripleCounts("kitchen");
+      REQUIRE(env.ok());
+      uint64_t in_env = 0;
+      for (const auto& [t, c] : *env) in_env += c;
+      CHECK(in_env == 6);  // i % 4 < 2: i = 0, 1, 4, 5, 8, 9
+      // A read below the start begins at the start.
+      std::vector<LoggedObservation> log;
+      REQUIRE(s->ReadLog(1, 100, &log).ok());
+      REQUIRE(log.size() == 4);
+      CHECK(log.front().seq == 7);
+      REQUIRE(s->ReadLog(8, 2, &log).ok());
+      REQUIRE(log.size() == 2);
+      CHECK(log.front().seq == 8);
+      CHECK(s->Verify().ok());
+      // New observations keep their dense seqs.
+      auto r = s->Observe(batch(10));
+      REQUIRE(r.ok());
+      CHECK(r->first_seq == 11);
+    }
+    // The start and the counts survive a reopen, and Verify still holds.
+    o.verify_on_open = true;
+    auto s = OpenOrDie(tmp.db(), o);
+    CHECK(s->log_start_seq() == 7);
+    CHECK(s->last_seq() == 11);
+    CHECK(s->Count(T(*s, "mug", "atLocation", "sink")) == 6);
+    CHECK(s->Verify().ok());
+  }
+  SECTION("by age: a record goes once a commit after it is older than the horizon") {
+    o.retention_max_observations = 0;
+    o.retention_max_age_seconds = 10;
+    auto s = OpenOrDie(tmp.db(), o);
+    for (int i = 0; i < 3; ++i) REQUIRE(s->Observe(batch(i)).ok());  // seqs 1-3 at t0
+    *now_ms += 5'000;
+    for (int i = 3; i < 6; ++i) REQUIRE(s->Observe(batch(i)).ok());  // 4-6 at t0 + 5 s
+    REQUIRE(s->SetTrainedThroughSeq(6).ok());
+    *now_ms += 10'000;  // t0 + 15 s: the commit at seq 4 is 10 s old, not more
+    CHECK(s->Fold().value() == 0);
+    *now_ms += 1'000;  // it is 11 s old: every record before it is too
+    CHECK(s->Fold().value() == 3);
+    CHECK(s->log_start_seq() == 4);
+    *now_ms += 100'000;  // no commit after 4-6 to date them: they stay
+    CHECK(s->Fold().value() == 0);
+    REQUIRE(s->Observe(batch(6)).ok());  // seq 7
+    REQUIRE(s->SetTrainedThroughSeq(7).ok());
+    *now_ms += 11'000;
+    CHECK(s->Fold().value() == 3);
+    CHECK(s->log_start_seq() == 7);
+    CHECK(s->Verify().ok());
+  }
+  SECTION("a folded log reopens and folds no further once the bounds are off") {
+    o.retention_max_observations = 1;
+    o.retention_max_age_seconds = 0;
+    {
+      auto s = OpenOrDie(tmp.db(), o);
+      for (int i = 0; i < 4; ++i) REQUIRE(s->Observe(batch(i)).ok());
+      REQUIRE(s->SetTrainedThroughSeq(4).ok());
+      CHECK(s->Fold().value() == 3);
+      o.retention_max_observations = 0;
+    }
+    {
+      auto s = OpenOrDie(tmp.db(), o);
+      CHECK(s->log_start_seq() == 4);
+      CHECK(s->Fold().value() == 0);
+      CHECK(s->Verify().ok());
+    }
+  }
+}
+
+TEST_CASE("Store's background pass folds the log on its own and compacts the range away") {
+  TempDir tmp("store_retention_pass");
+  StoreOptions o;
+  o.retention_max_observations = 1000;
+  o.retention_max_age_seconds = 0;
+  o.retention_every_seconds = 0.05;
+  auto s = OpenOrDie(tmp.db(), o);
+  for (int b = 0; b < 20; ++b) {
+    ObserveBatch batch;
+    for (int i = 0; i < 500; ++i) batch.triples.push_back({Num("e", i), "r", Num("e", (i * 7 + b) % 500)});
+    REQUIRE(s->Observe(batch).ok());
+  }
+  REQUIRE(s->SetTrainedThroughSeq(s->last_seq()).ok());
+  for (int i = 0; i < 400 && s->log_start_seq() == 1; ++i) std::this_thread::sleep_for(std::chrono::milliseconds(10));
+  CHECK(s->log_start_seq() == 9001);
+  CHECK(s->Stats().log_records == 1000);
+  CHECK(s->Verify().ok());
+}
+
 TEST_CASE("Store group-commits concurrent writers and gives each a disjoint seq range") {
   TempDir tmp("store_group");
   auto s = OpenOrDie(tmp.db());

@@ -319,6 +319,66 @@ TEST_CASE("online: restart resumes from the newest persisted snapshot and its se
   CHECK(pub.Latest()->entities().Name(0) == (*snap)->entities().Name(0));
 }
 
+TEST_CASE("online: a folded log - resume reads from the log's start, a first pass takes the counts",
+          "[online]") {
+  TempDir dir;
+  const auto train = ReadNames("robocse-thor-u/train.txt");
+  StoreOptions so;
+  so.retention_every_seconds = 0;  // Fold() by hand
+  so.retention_max_age_seconds = 0;
+  so.retention_max_observations = 100;
+  std::shared_ptr<const Snapshot> snap;
+  {
+    auto opened = Store::Open(dir.db(), so);
+    REQUIRE(opened.ok());
+    auto store = std::move(*opened);
+    Observe(store.get(), train, 0, 1000);
+    Published pub;
+    pub.store = store.get();
+    OnlineTrainer trainer(store.get(), SmallOptions(), pub.Fn());
+    REQUIRE(trainer.RunUntilCaughtUp().ok());
+    snap = pub.Latest();
+    REQUIRE(snap->meta().trained_through_seq == 1000);
+    // Observations the snapshot has not learnt, folded past it (as after a
+    // restore of an older snapshot).
+    Observe(store.get(), train, 1000, 1200);
+    REQUIRE(store->SetTrainedThroughSeq(1200).ok());
+    REQUIRE(store->Fold().value() == 1100);
+    REQUIRE(store->log_start_seq() == 1101);
+  }
+  auto opened = Store::Open(dir.db(), so);
+  REQUIRE(opened.ok());
+  auto store = std::move(*opened);
+  SECTION("resume from a snapshot older than the log's start") {
+    Published pub;
+    pub.store = store.get();
+    pub.version = snap->meta().version;
+    OnlineTrainer trainer(store.get(), SmallOptions(), pub.Fn(), snap);
+    REQUIRE(trainer.RunUntilCaughtUp().ok());
+    const OnlineStats st = trainer.Stats();
+    CHECK_FALSE(st.initial_pass_done);
+    CHECK(st.first_pass_positives == 100);  // what the log still holds after the snapshot
+    CHECK(st.trained_through_seq == 1200);
+    REQUIRE(pub.Latest() != nullptr);
+    CHECK(pub.Latest()->entities().size() == store->num_entities());
+  }
+  SECTION("a first pass with no model trains on every unique triple") {
+    Published pub;
+    pub.store = store.get();
+    OnlineTrainer trainer(store.get(), SmallOptions(), pub.Fn());
+    REQUIRE(trainer.RunUntilCaughtUp().ok());
+    const OnlineStats st = trainer.Stats();
+    CHECK(st.initial_pass_done);
+    CHECK(st.trained_through_seq == 1200);
+    REQUIRE(pub.Latest() != nullptr);
+    CHECK(pub.Latest()->entities().size() == store->num_entities());
+    // It learnt the folded triples: they rank above random on average.
+    const std::vector<Names> folded(train.begin(), train.begin() + 200);
+    CHECK(Mrr(pub.Latest()->model(), pub.Latest()->entities(), pub.Latest()->relations(), folded,
+              std::vector<Names>(train.begin(), train.begin() + 1200)) > 0.2);
+  }
+}
+
 TEST_CASE("online: replay mix follows the ratio and the weighting", "[online]") {
   const auto train = ReadNames("robocse-thor-u/train.txt");
   for (auto weighting : {ReplayWeighting::kByObservation, ReplayWeighting::kByUniqueTriple}) {

@@ -16,6 +16,16 @@
 //    flight at the kill, with the same batch_id, and must get their original
 //    seqs back).
 //
+// With Options::retention_observations, the child also folds the log (a
+// retention horizon of that many records, a pass every 10 ms, the
+// trained-through seq kept at the newest seq), so kills land in folds and
+// in the compactions after them. The checks then take the log from its
+// start: an acknowledged batch below it is folded, one across it is a whole
+// suffix; and after each kill the parent re-sends each writer's next batch
+// (the one in flight at the kill, if any) so that every stored batch is
+// known, and checks that every per-triple and per-(env, triple) count is
+// exactly what those batches hold: nothing lost or counted twice.
+//
 // Thread-safety: Run() is not reentrant (it forks and waits).
 #pragma once
 
@@ -26,6 +36,8 @@
 #include <sys/wait.h>
 #include <unistd.h>
 
+#include <algorithm>
+#include <array>
 #include <chrono>
 #include <cstdint>
 #include <cstdio>
@@ -54,6 +66,7 @@ struct Options {
   double kill_from_start = 0.2;         //   this fraction of kills) from its start, so
                                         //   that some kills land while the store opens
   uint64_t seed = 1;
+  uint64_t retention_observations = 0;  // > 0: the child folds the log to this horizon
   std::function<void(const std::string&)> progress;  // one line per kill; may be empty
 };
 
@@ -67,6 +80,8 @@ struct Report {
   uint64_t duplicate_acks = 0;      // re-sent batches acknowledged with their original seqs
   uint64_t unacked_but_stored = 0;  // batches found in the log whose ack never arrived
   Seq final_last_seq = 0;
+  Seq final_log_start_seq = 1;      // with retention: where the log starts after the last kill
+  uint64_t folded_acked_batches = 0;  // acknowledged batches found folded (below the log's start)
   double seconds = 0;
 };
 
@@ -157,12 +172,32 @@ inline int RunChild() {
     std::fprintf(stderr, "crash child: bad parameters\n");
     return 2;
   }
-  auto opened = Store::Open(dir, StoreOptions{});
+  const uint64_t retention = std::strtoull(Env("ROBOCSE_CRASH_RETENTION").c_str(), nullptr, 10);
+  StoreOptions so;
+  if (retention > 0) {
+    so.retention_max_observations = retention;
+    so.retention_max_age_seconds = 0;
+    so.retention_every_seconds = 0.01;
+  }
+  auto opened = Store::Open(dir, so);
   if (!opened.ok()) {
     std::fprintf(stderr, "crash child: open: %s\n", opened.status().ToString().c_str());
     return 3;
   }
   std::unique_ptr<Store> store = std::move(opened).value();
+  std::thread trainer;
+  if (retention > 0) {
+    // Stands in for the trainer: retention folds only what is trained.
+    trainer = std::thread([&] {
+      for (;;) {
+        if (Status st = store->SetTrainedThroughSeq(store->last_seq()); !st.ok()) {
+          std::fprintf(stderr, "crash child: set trained-through: %s\n", st.ToString().c_str());
+          ::_exit(7);
+        }
+        std::this_thread::sleep_for(std::chrono::milliseconds(3));
+      }
+    });
+  }
   Record open_rec;
   open_rec.magic = kOpenMagic;
   WriteRecord(open_rec);
@@ -210,7 +245,8 @@ inline std::string RunOneChild(const Options& o, const std::vector<uint64_t>& st
   }
   std::vector<std::string> env_strings = {
       "ROBOCSE_CRASH_DIR=" + o.dir, std::string("ROBOCSE_CRASH_WRITERS=").append(std::to_string(o.writers)),
-      std::string("ROBOCSE_CRASH_MAX_BATCH=").append(std::to_string(o.max_batch)), "ROBOCSE_CRASH_START=" + start_s};
+      std::string("ROBOCSE_CRASH_MAX_BATCH=").append(std::to_string(o.max_batch)), "ROBOCSE_CRASH_START=" + start_s,
+      std::string("ROBOCSE_CRASH_RETENTION=").append(std::to_string(o.retention_observations))};
   for (char** e = environ; *e != nullptr; ++e) {
     if (std::strncmp(*e, "ROBOCSE_CRASH_", 14) != 0) env_strings.emplace_back(*e);
   }
@@ -338,17 +374,36 @@ inline Report Run(const Options& o) {
     }
     if (!opened) ++rep.kills_before_open;
 
-    // Verify in this process, the child being dead.
-    auto so = Store::Open(o.dir, StoreOptions{});
+    // Verify in this process, the child being dead. No fold runs here.
+    StoreOptions po;
+    po.retention_max_observations = 0;
+    po.retention_max_age_seconds = 0;
+    auto so = Store::Open(o.dir, po);
     if (!so.ok()) return fail(std::string("reopen after kill ").append(std::to_string(kill_no)) + ": " + so.status().ToString());
     std::unique_ptr<Store> s = std::move(so).value();
     if (Status v = s->Verify(); !v.ok()) return fail(std::string("Verify after kill ").append(std::to_string(kill_no)) + ": " + v.ToString());
+    const bool folding = o.retention_observations > 0;
+    if (folding) {
+      // Each writer had at most its next batch in flight at the kill: send
+      // it again (same batch_id), so that every stored batch is known.
+      for (int w = 0; w < o.writers; ++w) {
+        const uint64_t n = acked[w].empty() ? start[w] : std::max(start[w], acked[w].rbegin()->first + 1);
+        auto r = s->Observe(BatchFor(w, n, o.max_batch));
+        if (!r.ok()) return fail("re-send after kill: " + r.status().ToString());
+        auto [it, inserted] = acked[w].emplace(n, Ack{r->first_seq, r->last_seq, r->accepted});
+        if (!inserted) return fail("re-send of an acknowledged batch");
+        if (r->duplicate) ++rep.duplicate_acks;
+      }
+    }
+    const Seq log_start = s->log_start_seq();
     const Vocabulary ents = s->Entities(), rels = s->Relations(), envs = s->Envs(), srcs = s->Sources();
     std::vector<std::map<uint64_t, Ack>> in_log(size_t(o.writers));
     std::vector<LoggedObservation> chunk;
     std::vector<LoggedObservation> group;
+    // The first group of a folded log may be the tail of a batch.
     auto check_group = [&]() -> std::string {
       if (group.empty()) return {};
+      const bool may_be_tail = group.front().seq == log_start && log_start > 1;
       const auto& g0 = group.front();
       if (g0.source == kNoSource || g0.source >= srcs.size()) return "log record without a known source";
       const std::string& src = srcs.Name(g0.source);
@@ -358,24 +413,26 @@ inline Report Run(const Options& o) {
       const std::string where = std::string("writer ").append(std::to_string(w)) + std::string(" batch ").append(std::to_string(n)) + " at seq " +
                                 std::to_string(g0.seq);
       if (b.source != src || w >= o.writers) return "unexpected source " + src;
-      if (group.size() != b.triples.size()) {
+      if (group.size() != b.triples.size() && !(may_be_tail && group.size() < b.triples.size())) {
         return "partial batch visible: " + where + std::string(" has ").append(std::to_string(group.size())) + " of " +
                std::to_string(b.triples.size()) + " records";
       }
+      const size_t skip = b.triples.size() - group.size();  // records folded away
       for (size_t k = 0; k < group.size(); ++k) {
         const auto& x = group[k];
-        if (ents.Name(x.triple.h) != b.triples[k][0] || rels.Name(x.triple.r) != b.triples[k][1] ||
-            ents.Name(x.triple.t) != b.triples[k][2] || x.env == kNoEnv || envs.Name(x.env) != b.env) {
+        const auto& want = b.triples[skip + k];
+        if (ents.Name(x.triple.h) != want[0] || rels.Name(x.triple.r) != want[1] ||
+            ents.Name(x.triple.t) != want[2] || x.env == kNoEnv || envs.Name(x.env) != b.env) {
           return "wrong content in " + where;
         }
       }
-      if (!in_log[w].emplace(n, Ack{g0.seq, group.back().seq, uint32_t(group.size())}).second) {
+      if (!in_log[w].emplace(n, Ack{g0.seq - skip, group.back().seq, uint32_t(b.triples.size())}).second) {
         return "batch stored twice in the log: " + where;
       }
       group.clear();
       return {};
     };
-    for (Seq from = 1; from <= s->last_seq(); from += chunk.size()) {
+    for (Seq from = log_start; from <= s->last_seq(); from += chunk.size()) {
       if (Status st = s->ReadLog(from, 65536, &chunk); !st.ok() || chunk.empty()) {
         return fail("ReadLog: " + st.ToString());
       }
@@ -390,9 +447,17 @@ inline Report Run(const Options& o) {
     rep.acked_batches = 0;
     rep.acked_observations = 0;
     rep.unacked_but_stored = 0;
+    rep.folded_acked_batches = 0;
     for (int w = 0; w < o.writers; ++w) {
       for (const auto& [n, a] : acked[w]) {
         auto it = in_log[w].find(n);
+        if (a.last < log_start) {  // folded: the counts below hold it
+          if (it != in_log[w].end()) return fail("a folded batch is still in the log");
+          ++rep.acked_batches;
+          ++rep.folded_acked_batches;
+          rep.acked_observations += a.accepted;
+          continue;
+        }
         if (it == in_log[w].end()) {
           return fail(std::string("acknowledged batch lost: writer ").append(std::to_string(w)) + std::string(" batch ").append(std::to_string(n)));
         }
@@ -402,15 +467,56 @@ inline Report Run(const Options& o) {
         ++rep.acked_batches;
         rep.acked_observations += a.accepted;
       }
-      rep.unacked_but_stored += in_log[w].size() - acked[w].size();
+      rep.unacked_but_stored += in_log[w].size() - (acked[w].size() - size_t(std::count_if(
+          acked[w].begin(), acked[w].end(), [&](const auto& kv) { return kv.second.last < log_start; })));
+    }
+    if (folding) {
+      // Every stored batch is acknowledged now: the counts must be exactly
+      // theirs, however many records were folded.
+      if (rep.acked_observations != s->last_seq()) {
+        return fail("acknowledged batches hold " + std::to_string(rep.acked_observations) +
+                    " observations, the store " + std::to_string(s->last_seq()));
+      }
+      std::map<std::array<std::string, 3>, uint64_t> want;
+      std::map<std::pair<std::string, std::array<std::string, 3>>, uint64_t> want_env;
+      for (int w = 0; w < o.writers; ++w) {
+        for (const auto& [n, a] : acked[w]) {
+          const ObserveBatch b = BatchFor(w, n, o.max_batch);
+          for (const auto& x : b.triples) {
+            ++want[x];
+            ++want_env[{b.env, x}];
+          }
+        }
+      }
+      if (s->num_unique_triples() != want.size()) return fail("the store counts another set of triples");
+      for (const auto& [x, c] : want) {
+        const auto h = ents.Find(x[0]), r = rels.Find(x[1]), t = ents.Find(x[2]);
+        if (!h || !r || !t || s->Count(Triple{*h, *r, *t}) != c) {
+          return fail(std::string("after kill ").append(std::to_string(kill_no)) + ": the count of (" + x[0] + ", " +
+                      x[1] + ", " + x[2] + ") is not " + std::to_string(c));
+        }
+      }
+      size_t env_entries = 0;
+      for (size_t e = 0; e < envs.size(); ++e) {
+        auto counts = s->EnvTripleCounts(envs.Name(uint32_t(e)));
+        if (!counts.ok()) return fail("EnvTripleCounts: " + counts.status().ToString());
+        for (const auto& [t, c] : *counts) {
+          auto it = want_env.find({envs.Name(uint32_t(e)), {ents.Name(t.h), rels.Name(t.r), ents.Name(t.t)}});
+          if (it == want_env.end() || it->second != c) return fail("an (env, triple) count is lost or doubled");
+          ++env_entries;
+        }
+      }
+      if (env_entries != want_env.size()) return fail("an (env, triple) count is missing");
     }
     rep.final_last_seq = s->last_seq();
+    rep.final_log_start_seq = log_start;
     if (o.progress) {
       o.progress(std::string("kill ").append(std::to_string(kill_no + 1)) + std::string("/").append(std::to_string(o.kills)) + " after " +
                  std::to_string(run_ms) + " ms from " + (from_start ? "start" : "open") +
                  (opened ? "" : " (before open)") + ": " +
                  std::to_string(acks_this_run) + std::string(" acks, log ").append(std::to_string(rep.final_last_seq)) +
-                 " observations, verified");
+                 " observations" + (folding ? " (from seq " + std::to_string(log_start) + ")" : std::string()) +
+                 ", verified");
     }
   }
   rep.ok = true;
