@@ -100,3 +100,16 @@ if(ROBOCSE_DEBIAN_PYTHON AND TARGET robocsed AND TARGET robocse_load)
             ${CMAKE_RUNTIME_OUTPUT_DIRECTORY} ${PROJECT_SOURCE_DIR})
   set_tests_properties(python/load PROPERTIES TIMEOUT 120)
 endif()
+
+# bench_soak in small form: a growing world streamed while clients query,
+# with retention folding the raw log; fails on any error, or when the log
+# is not folded to its horizon (plus what the last minute may hold).
+if(TARGET bench_soak)
+  add_test(NAME bench/soak-smoke
+    COMMAND bench_soak --observations 150000 --entities-start 1000 --entities-end 3000 --rate 15000
+            --report-every 50000 --epochs 2 --max-log-records 90000
+            --daemon-arg=--retention-observations=30000 --daemon-arg=--retention-every-seconds=0.5
+            --daemon-arg=--persist-every-seconds=0.5
+            --out ${CMAKE_CURRENT_BINARY_DIR}/soak-smoke)
+  set_tests_properties(bench/soak-smoke PROPERTIES TIMEOUT 300)
+endif()

@@ -108,6 +108,7 @@ class CliAgainstDaemon(unittest.TestCase):
         self.assertRegex(out, r"(?m)^store +10 observations, 10 unique triples, \d+ entities, 2 relations$")
         self.assertRegex(out, r"(?m)^uptime +\d+(\.\d+)? (ms|s)$|^uptime +\d+m \d\ds$")
         self.assertRegex(out, r"(?m)^memory +\d+\.\d (KiB|MiB|GiB) resident$")
+        self.assertRegex(out, r"(?m)^disk +\d+(\.\d)? (B|KiB|MiB|GiB) store, raw log of 10 observations ")
         self.assertRegex(out, rf"(?m)^snapshot +v{j['version']} latest, \d+ retained \(\d+(\.\d)? (B|KiB|MiB)\)")
         self.assertRegex(out, r"(?m)^training +running")
         self.assertRegex(out, r"(?m)^  ack to served +p50 \d+(\.\d+)? (us|ms|s), p99 ")

@@ -16,7 +16,7 @@ endforeach()
 
 # bench_freshness and bench_restart run build/bin/robocsed; bench_freshness
 # reads its base graph from the shared data folder.
-foreach(name freshness restart)
+foreach(name freshness restart soak)
   if(TARGET bench_${name} AND TARGET robocsed)
     add_dependencies(bench_${name} robocsed)
   endif()

@@ -223,12 +223,16 @@ std::string StatsText(const json& s) {
   }
   Line(&out, "snapshot", snapshot);
   Line(&out, "memory", Or(U(s, "rss_bytes"), Bytes) + " resident");
+  if (s.contains("store_bytes") || s.contains("log_records")) {
+    Line(&out, "disk", Or(U(s, "store_bytes"), Bytes) + " store, raw log of " + CountOf(s, "log_records") +
+                           " observations (older ones folded into the counts)");
+  }
   Line(&out, "requests", CountOf(s, "in_flight") + " in flight, " + CountOf(s, "workers") + " workers");
   if (s.contains("training")) Training(&out, s["training"]);
   Others(&out, s,
          {"entities", "relations", "observations", "unique_triples", "version", "snapshots_retained",
           "uptime_s", "ingest_per_s", "in_flight", "workers", "training_steps", "training_loss", "rss_bytes",
-          "model_bytes", "training", "ops"},
+          "model_bytes", "store_bytes", "log_records", "training", "ops"},
          "");
   if (s.contains("ops")) {
     out += "\n";
