@@ -100,6 +100,20 @@ inline void ProcessMemory(pid_t pid, uint64_t* rss, uint64_t* hwm) {
   std::fclose(f);
 }
 
+// Bytes process `pid` caused to be written to storage (write_bytes of
+// /proc/PID/io); 0 when unreadable.
+inline uint64_t WrittenBytes(pid_t pid) {
+  FILE* f = std::fopen(("/proc/" + std::to_string(pid) + "/io").c_str(), "r");
+  if (!f) return 0;
+  char line[256];
+  unsigned long long v = 0;
+  while (std::fgets(line, sizeof line, f)) {
+    if (std::sscanf(line, "write_bytes: %llu", &v) == 1) break;
+  }
+  std::fclose(f);
+  return v;
+}
+
 // CPU seconds (user + system, every thread) process `pid` has used, from
 // /proc/PID/stat; -1 when unreadable.
 inline double ProcessCpuSeconds(pid_t pid) {

@@ -51,18 +51,6 @@ void Fail(const std::string& what) {
   std::exit(1);
 }
 
-// Bytes process `pid` caused to be written to storage (write_bytes of
-// /proc/PID/io); 0 when unreadable.
-uint64_t WrittenBytes(pid_t pid) {
-  std::ifstream in("/proc/" + std::to_string(pid) + "/io");
-  std::string key;
-  uint64_t value = 0;
-  while (in >> key >> value) {
-    if (key == "write_bytes:") return value;
-  }
-  return 0;
-}
-
 std::vector<NamedTriple> ReadTriples(const std::string& path, size_t limit) {
   std::ifstream in(path);
   if (!in) Fail("cannot read " + path);
@@ -118,7 +106,7 @@ json RunOne(const Options& o, const std::vector<NamedTriple>& triples, double pe
     at = std::min(at, o.seconds);
     std::this_thread::sleep_until(bench::Plus(t0, at));
     const uint64_t bytes = bench::DirectoryBytes(db);
-    const uint64_t written = WrittenBytes(d.pid());
+    const uint64_t written = bench::WrittenBytes(d.pid());
     max_bytes = std::max(max_bytes, bytes);
     samples.push_back({{"seconds", at}, {"folder_bytes", bytes}, {"written_bytes", written}});
     if (!o.json_out) {
@@ -132,7 +120,7 @@ json RunOne(const Options& o, const std::vector<NamedTriple>& triples, double pe
   auto stats = bench::Stats(**client);
   double publishes = 0;
   if (stats.ok() && stats->training) publishes = static_cast<double>(stats->training->publishes);
-  const uint64_t written = WrittenBytes(d.pid());
+  const uint64_t written = bench::WrittenBytes(d.pid());
   const double elapsed = SecondsBetween(t0, Clock::now());
   client->reset();
   d.Signal(SIGTERM, 60);

@@ -128,18 +128,6 @@ std::unique_ptr<Client> MakeClient(const std::string& endpoint, int timeout_ms, 
   return std::move(c).value();
 }
 
-// Bytes process `pid` has caused to be written to storage (write_bytes of
-// /proc/PID/io); 0 when unreadable.
-uint64_t WrittenBytes(pid_t pid) {
-  std::ifstream f("/proc/" + std::to_string(pid) + "/io");
-  std::string key;
-  uint64_t v = 0;
-  while (f >> key >> v) {
-    if (key == "write_bytes:") return v;
-  }
-  return 0;
-}
-
 struct Ack {
   Clock::time_point acked;
   Seq seq = 0;
@@ -389,7 +377,7 @@ int main(int argc, char** argv) {
   uint64_t next_report = o.report_every;
   size_t ack_from = 0, query_from = 0;
   Clock::time_point last_t = t0;
-  uint64_t last_obs = 0, last_written = WrittenBytes(daemon.pid());
+  uint64_t last_obs = 0, last_written = bench::WrittenBytes(daemon.pid());
   const uint64_t written0 = last_written;
   std::fprintf(g_text, "%12s %7s %8s %9s %9s %9s %9s %10s %9s %9s %9s %8s %8s %9s %6s\n", "observations", "min",
                "entities", "unique", "log", "RSS MiB", "snap MiB", "store MiB", "GiB/hour", "q p50 ms", "q p99 ms",
@@ -409,7 +397,7 @@ int main(int argc, char** argv) {
     r.log_records = j->log_records;
     r.model_bytes = j->model_bytes;
     r.store_dir = bench::DirectoryBytes(db);
-    r.written = WrittenBytes(daemon.pid()) - written0;
+    r.written = bench::WrittenBytes(daemon.pid()) - written0;
     const double dt = SecondsBetween(last_t, now);
     r.written_per_hour = dt > 0 ? static_cast<double>(r.written - (last_written - written0)) / dt * 3600 : 0;
     r.ingest_per_s = dt > 0 ? static_cast<double>(r.observations - last_obs) / dt : 0;
@@ -481,7 +469,7 @@ int main(int argc, char** argv) {
   for (size_t i = static_cast<size_t>(o.observers); i < threads.size(); ++i) threads[i].join();
   poller.join();
   const double total_s = SecondsBetween(t0, Clock::now());
-  const uint64_t written_total = WrittenBytes(daemon.pid()) - written0;
+  const uint64_t written_total = bench::WrittenBytes(daemon.pid()) - written0;
   if (daemon.Signal(SIGTERM, 60) != 0) std::fprintf(stderr, "bench_soak: robocsed did not stop cleanly; log: %s\n", log.c_str());
 
   // 4. Growth after warm-up against what the state needs.
