@@ -3,6 +3,7 @@
 // none, and on SIGINT/SIGTERM finishes the requests in flight, checks the
 // latest snapshot is persisted and closes the store. schemas/config.md
 // documents every option and the config file.
+#include <malloc.h>
 #include <signal.h>
 #include <spdlog/sinks/stdout_color_sinks.h>
 #include <spdlog/spdlog.h>
@@ -290,6 +291,12 @@ int Run(const DaemonOptions& o) {
 }  // namespace
 
 int main(int argc, char** argv) {
+  // Snapshots and model tables are megabytes each and come and go several
+  // times a second. glibc raises its mmap threshold after each such free
+  // (up to 32 MiB), after which they come from the heap and a freed one
+  // stays resident: under bench_soak RSS kept growing with nothing else
+  // growing. A fixed 1 MiB threshold keeps them mmapped, returned on free.
+  mallopt(M_MMAP_THRESHOLD, 1 << 20);
   spdlog::set_default_logger(spdlog::stderr_color_mt("robocsed"));
   spdlog::set_pattern("%Y-%m-%dT%H:%M:%S.%e %^%l%$ %v");
 

@@ -482,9 +482,12 @@ int main(int argc, char** argv) {
   // known-answer lists and the trainer's neighbour lists: at most 600
   // bytes (schemas/storage.md, docs/benchmarks.md). Disk: per unique
   // triple its count keys (13 + 8 bytes, and 17 + 8 per env it was seen
-  // in: at most `envs`), the log's records (8 + 28 bytes each), the
-  // persisted snapshots (at most the retained window, each model_bytes / S)
-  // and at most 64 MiB of write-ahead log.
+  // in: at most 4 of them on average), the log's records (8 + 28 bytes
+  // each), the persisted snapshots (the daemon keeps --retain = 5 in the
+  // store, and one more is being written or awaits compaction: 6 x
+  // entities x (4 d + 16) bytes) and at most 64 MiB of write-ahead log.
+  // A query scans every entity, so its latency is also given per 10,000
+  // entities.
   const Row& last = rows.back();
   size_t w0 = 0;
   while (w0 + 1 < rows.size() && rows[w0].observations < static_cast<uint64_t>(o.warmup * static_cast<double>(o.observations))) {
@@ -501,16 +504,20 @@ int main(int argc, char** argv) {
   const double env_fan = std::min<double>(o.envs, 4);
   const double disk_need_per_u = 21 + 25 * env_fan;
   const double d_log = static_cast<double>(last.log_records) - static_cast<double>(warm.log_records);
-  const double disk_need = d_u * disk_need_per_u + d_log * 36 + d_model + 64.0 * (1 << 20);
+  const double snapshot_row_bytes = 6.0 * (4.0 * dim + 16);
+  const double disk_need = d_u * disk_need_per_u + d_log * 36 + d_e * snapshot_row_bytes + 64.0 * (1 << 20);
   const double disk_grew = static_cast<double>(last.store_dir) - static_cast<double>(warm.store_dir);
   const Row& first = rows.front();
-  double worst_q = 0, worst_lag = 0;
+  double worst_q = 0, worst_lag = 0, worst_q_per_e = 0;
   uint64_t errors_total = last.errors;
+  auto per_10k = [](const Row& r) { return r.entities ? r.query_p99_ms * 1e4 / static_cast<double>(r.entities) : 0; };
   for (size_t i = w0; i < rows.size(); ++i) {
     worst_q = std::max(worst_q, rows[i].query_p99_ms);
     worst_lag = std::max(worst_lag, rows[i].lag_p99_s);
+    worst_q_per_e = std::max(worst_q_per_e, per_10k(rows[i]));
   }
   const double q_ratio = first.query_p99_ms > 0 ? worst_q / first.query_p99_ms : 0;
+  const double q_per_e_ratio = per_10k(first) > 0 ? worst_q_per_e / per_10k(first) : 0;
   const double lag_ratio = first.lag_p99_s > 0 ? worst_lag / first.lag_p99_s : 0;
   std::fprintf(g_text,
                "\n%llu observations in %.1f min (%.0f/s), %llu errors; the daemon wrote %.2f GiB (%.2f GiB per hour)\n",
@@ -521,14 +528,16 @@ int main(int argc, char** argv) {
                "after warm-up (from %llu observations): +%.0f entities, +%.0f unique triples, +%.0f log records\n"
                "  RSS   grew %8.1f MiB; need (entities x (%.0f + 2 x %u x 4) + model_bytes growth + unique x 600) "
                "%8.1f MiB: %.2fx\n"
-               "  store grew %8.1f MiB; need (unique x %.0f + log records x 36 + snapshot growth + 64 MiB WAL) "
+               "  store grew %8.1f MiB; need (unique x %.0f + log records x 36 + entities x %.0f + 64 MiB WAL) "
                "%8.1f MiB: %.2fx\n"
-               "  query p99: first minute %.2f ms, worst after warm-up %.2f ms (%.2fx); lag p99: first minute %.3f s, "
-               "worst %.3f s (%.2fx)\n",
+               "  query p99: first minute %.2f ms, worst after warm-up %.2f ms (%.2fx); per 10,000 entities %.3f ms, "
+               "worst %.3f ms (%.2fx)\n"
+               "  lag p99: first minute %.3f s, worst after warm-up %.3f s (%.2fx)\n",
                static_cast<unsigned long long>(warm.observations), d_e, d_u, d_log, mem_grew / (1 << 20), name_bytes,
                dim, mem_need / (1 << 20), mem_need > 0 ? mem_grew / mem_need : 0, disk_grew / (1 << 20),
-               disk_need_per_u, disk_need / (1 << 20), disk_need > 0 ? disk_grew / disk_need : 0, first.query_p99_ms,
-               worst_q, q_ratio, first.lag_p99_s, worst_lag, lag_ratio);
+               disk_need_per_u, snapshot_row_bytes, disk_need / (1 << 20), disk_need > 0 ? disk_grew / disk_need : 0,
+               first.query_p99_ms, worst_q, q_ratio, per_10k(first), worst_q_per_e, q_per_e_ratio, first.lag_p99_s,
+               worst_lag, lag_ratio);
 
   nlohmann::json rows_json = nlohmann::json::array();
   for (const Row& r : rows) rows_json.push_back(ToJson(r));
@@ -543,6 +552,7 @@ int main(int argc, char** argv) {
       {"memory", {{"grew_bytes", mem_grew}, {"need_bytes", mem_need}, {"ratio", mem_need > 0 ? mem_grew / mem_need : 0}}},
       {"disk", {{"grew_bytes", disk_grew}, {"need_bytes", disk_need}, {"ratio", disk_need > 0 ? disk_grew / disk_need : 0}}},
       {"query_p99_ratio", q_ratio},
+      {"query_p99_per_10k_entities_ratio", q_per_e_ratio},
       {"lag_p99_ratio", lag_ratio},
       {"rows", rows_json}};
   const std::string json_path = o.out + "/soak.json";
