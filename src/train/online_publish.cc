@@ -127,10 +127,14 @@ Status OnlineTrainer::State::MaybePublish(const PublishFn& publish, bool force) 
   if (!changed || !prepared) return Status::OK();
   const auto now = Clock::now();
   const double since = Seconds(last_publish, now);
+  // A publish copies the whole model, so on a large one neither cadence
+  // comes sooner than 4x the last publish's own time: publishing takes at
+  // most a fifth of the trainer.
+  const double spacing = 4 * last_publish_cost;
   bool due = force || (opt.publish_every_steps > 0 && steps_since_publish >= opt.publish_every_steps) ||
-             (opt.publish_every_seconds > 0 && since >= opt.publish_every_seconds);
+             (opt.publish_every_seconds > 0 && since >= std::max(opt.publish_every_seconds, spacing));
   if (!due && opt.publish_fresh_seconds > 0 &&
-      since >= std::max(opt.publish_fresh_seconds, 4 * last_publish_cost)) {
+      since >= std::max(opt.publish_fresh_seconds, spacing)) {
     // An acknowledged observation the model has learnt waits to be served.
     std::lock_guard<std::mutex> l(ack_mu);
     due = !acks.empty() && acks.front().seq <= trained_through;
