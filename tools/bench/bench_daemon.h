@@ -18,11 +18,14 @@
 #include <cstdlib>
 #include <cstring>
 #include <filesystem>
+#include <memory>
+#include <random>
 #include <string>
 #include <vector>
 
 #include "harness/daemon_process.h"
 #include "robocse/client.h"
+#include "robocse/protocol.h"
 #include "robocse/status.h"
 
 namespace robocse::bench {
@@ -76,6 +79,37 @@ inline uint64_t DirectoryBytes(const std::string& dir) {
     if (it->is_regular_file(ec)) total += it->file_size(ec);
   }
   return total;
+}
+
+// A client of `endpoint`; on failure prints "PROGRAM: error" and exits 1.
+inline std::unique_ptr<Client> ConnectOrExit(const char* program, const std::string& endpoint, int timeout_ms,
+                                             int retries) {
+  ClientOptions o;
+  o.endpoint = endpoint;
+  o.timeout_ms = timeout_ms;
+  o.retries = retries;
+  Result<std::unique_ptr<Client>> c = Client::Create(o);
+  if (!c.ok()) {
+    std::fprintf(stderr, "%s: %s\n", program, c.status().ToString().c_str());
+    std::exit(1);
+  }
+  return std::move(c).value();
+}
+
+// The completion query of a known triple: (h, r, ?) or (?, r, t), each
+// with probability 1/2 from `rng`.
+inline protocol::QueryRequest CompletionQueryOf(const protocol::NamedTriple& x, uint32_t k, std::mt19937_64& rng) {
+  protocol::QueryRequest q;
+  q.k = k;
+  q.r = x.r;
+  if (rng() & 1) {
+    q.h = x.h;
+    q.missing = protocol::Slot::kTail;
+  } else {
+    q.t = x.t;
+    q.missing = protocol::Slot::kHead;
+  }
+  return q;
 }
 
 // The stats reply, decoded (protocol::DecodeStatsReply).

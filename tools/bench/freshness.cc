@@ -144,13 +144,7 @@ Sample ToSample(const protocol::StatsReply& j, Clock::time_point t) {
 }
 
 std::unique_ptr<Client> MakeClient(const std::string& endpoint, int timeout_ms, int retries) {
-  ClientOptions o;
-  o.endpoint = endpoint;
-  o.timeout_ms = timeout_ms;
-  o.retries = retries;
-  Result<std::unique_ptr<Client>> c = Client::Create(o);
-  if (!c.ok()) Fail(c.status().ToString());
-  return std::move(c).value();
+  return bench::ConnectOrExit("bench_freshness", endpoint, timeout_ms, retries);
 }
 
 // Sends queries at a steady total rate from several clients until Stop().
@@ -196,16 +190,7 @@ class QueryLoad {
       std::this_thread::sleep_until(due);
       if (stop_) break;
       const NamedTriple& x = pool_[rng() % pool_.size()];
-      protocol::QueryRequest q;
-      q.k = k_;
-      q.r = x.r;
-      if (rng() & 1) {
-        q.h = x.h;
-        q.missing = protocol::Slot::kTail;
-      } else {
-        q.t = x.t;
-        q.missing = protocol::Slot::kHead;
-      }
+      const protocol::QueryRequest q = bench::CompletionQueryOf(x, k_, rng);
       const auto s = Clock::now();
       Result<protocol::QueryReply> r = client->Query(q);
       const auto e = Clock::now();

@@ -119,13 +119,7 @@ uint64_t EntitiesAt(const Options& o, uint64_t n) {
 }
 
 std::unique_ptr<Client> MakeClient(const std::string& endpoint, int timeout_ms, int retries) {
-  ClientOptions co;
-  co.endpoint = endpoint;
-  co.timeout_ms = timeout_ms;
-  co.retries = retries;
-  Result<std::unique_ptr<Client>> c = Client::Create(co);
-  if (!c.ok()) Fail(c.status().ToString());
-  return std::move(c).value();
+  return bench::ConnectOrExit("bench_soak", endpoint, timeout_ms, retries);
 }
 
 struct Ack {
@@ -329,16 +323,7 @@ int main(int argc, char** argv) {
         std::this_thread::sleep_until(bench::Plus(t0, next));
         const uint64_t world = EntitiesAt(o, sent.load());
         const NamedTriple x = Fact(o, rng() % world, static_cast<uint32_t>(rng() % o.facts_per_entity));
-        protocol::QueryRequest q;
-        q.k = 10;
-        q.r = x.r;
-        if (rng() & 1) {
-          q.h = x.h;
-          q.missing = protocol::Slot::kTail;
-        } else {
-          q.t = x.t;
-          q.missing = protocol::Slot::kHead;
-        }
+        const protocol::QueryRequest q = bench::CompletionQueryOf(x, 10, rng);
         const auto s = Clock::now();
         Result<protocol::QueryReply> r = client->Query(q);
         const auto e = Clock::now();
