@@ -413,7 +413,11 @@ int main(int argc, char** argv) {
                  "Seconds the first training pass may take (0: no limit)")
       ->capture_default_str()
       ->check(CLI::NonNegativeNumber);
-  app.add_option("--train-batch", tr.batch_size, "Fresh positives per online step")
+  app.add_option("--train-batch", tr.batch_size, "Fresh positives per online step, at most")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 1 << 20));
+  app.add_option("--train-min-batch", tr.min_batch_size,
+                 "Fresh positives per online step when little is owed (steps take 1/8 of what is owed)")
       ->capture_default_str()
       ->check(CLI::Range(1, 1 << 20));
   app.add_option("--replay-ratio", tr.replay_ratio, "Replayed old positives per fresh one (0: plain fine-tuning)")

@@ -56,6 +56,7 @@ Status ValidateOnlineTrainerOptions(const OnlineTrainerOptions& o) {
   online.sgd = o.sgd;
   ROBOCSE_RETURN_IF_ERROR(ValidateTrainOptions(online).WithContext("online steps"));
   if (o.batch_size == 0) return Status::InvalidArgument("batch_size must be >= 1");
+  if (o.min_batch_size == 0) return Status::InvalidArgument("min_batch_size must be >= 1");
   if (!(o.replay_ratio >= 0) || !(o.replay_ratio <= 1000)) {
     return Status::InvalidArgument("replay_ratio must be in [0, 1000]");
   }
@@ -152,6 +153,15 @@ Status OnlineTrainer::State::Step(bool* worked) {
   return Status::OK();
 }
 
+size_t OnlineTrainer::State::StepSize(bool catch_up) const {
+  const size_t hi = opt.batch_size, lo = std::min(opt.min_batch_size, opt.batch_size);
+  if (catch_up || lo == hi) return hi;
+  double owed = static_cast<double>(backlog.size() + pool.size());
+  if (owed == 0) owed = ConsolidationOwed() / (1.0 + opt.replay_ratio);
+  const double per_step = owed / static_cast<double>(OnlineTrainerOptions::kOwedPerStep);
+  return per_step >= static_cast<double>(hi) ? hi : std::max(lo, static_cast<size_t>(per_step));
+}
+
 OnlineTrainer::State::Mix OnlineTrainer::State::MixBatch(Clock::time_point start) {
   Mix mix;
   bool catch_up = false;
@@ -161,11 +171,12 @@ OnlineTrainer::State::Mix OnlineTrainer::State::MixBatch(Clock::time_point start
       catch_up = Seconds(acked, start) > opt.catch_up_lag_seconds;
     }
   }
+  const size_t step = StepSize(catch_up);
   // First passes of the oldest fresh observations.
   batch.clear();
   const Triple* probe = nullptr;
   Triple probe_triple;
-  while (!backlog.empty() && batch.size() < opt.batch_size) {
+  while (!backlog.empty() && batch.size() < step) {
     if (backlog.front().probe && probe == nullptr) {
       probe_triple = backlog.front().x;
       probe = &probe_triple;
@@ -182,7 +193,7 @@ OnlineTrainer::State::Mix OnlineTrainer::State::MixBatch(Clock::time_point start
   }
   // Further passes owed to recent observations.
   if (!catch_up) {
-    while (!pool.empty() && batch.size() < opt.batch_size) {
+    while (!pool.empty() && batch.size() < step) {
       const size_t i = rng.Uniform(static_cast<uint32_t>(pool.size()));
       batch.push_back(pool[i].x);
       if (--pool[i].passes == 0) {
@@ -203,7 +214,7 @@ OnlineTrainer::State::Mix OnlineTrainer::State::MixBatch(Clock::time_point start
   mix.fresh = batch.size();
   mix.consolidating = mix.fresh == 0;
   if (!catch_up && opt.replay_ratio > 0 && store->last_seq() > 0) {
-    const double want = mix.consolidating ? static_cast<double>(opt.batch_size) * (1.0 + opt.replay_ratio)
+    const double want = mix.consolidating ? static_cast<double>(step) * (1.0 + opt.replay_ratio)
                                           : opt.replay_ratio * static_cast<double>(mix.fresh);
     size_t n = static_cast<size_t>(want);
     if (rng.UniformFloat() < want - static_cast<double>(n)) ++n;

@@ -106,6 +106,7 @@ std::shared_ptr<const Snapshot> OnlineTrainer::State::BuildSnapshot() {
   RecordSgdOptions(opt.sgd, &hp);
   hp["reciprocal"] = model.reciprocal() ? 1.0 : 0.0;
   hp["batch_size"] = static_cast<double>(opt.batch_size);
+  hp["min_batch_size"] = static_cast<double>(opt.min_batch_size);
   hp["replay_ratio"] = opt.replay_ratio;
   hp["replay_weighting"] = std::string(ReplayWeightingName(opt.replay_weighting));
   hp["fresh_passes"] = static_cast<double>(opt.fresh_passes);

@@ -249,13 +249,17 @@ struct OnlineTrainer::State {
   // Reads one chunk of new log records into the backlog.
   Status ReadNew();
 
-  bool ConsolidationDue() const {
-    if (opt.idle_epochs <= 0 || opt.replay_ratio <= 0 || !changed_since_data) return false;
+  // Replay-only positives still to draw before the trainer idles.
+  double ConsolidationOwed() const {
+    if (opt.idle_epochs <= 0 || opt.replay_ratio <= 0 || !changed_since_data) return 0;
     const double history = opt.replay_weighting == ReplayWeighting::kByUniqueTriple
                                ? static_cast<double>(store->num_unique_triples())
                                : static_cast<double>(store->last_seq());
-    return static_cast<double>(consolidated) < opt.idle_epochs * history;
+    return std::max(0.0, opt.idle_epochs * history - static_cast<double>(consolidated));
   }
+  bool ConsolidationDue() const { return ConsolidationOwed() > 0; }
+  // Fresh positives of the next step (OnlineTrainerOptions::min_batch_size).
+  size_t StepSize(bool catch_up) const;
   bool Idle() const { return backlog.empty() && pool.empty() && !ConsolidationDue(); }
   bool CaughtUp() const { return Idle() && next_read > store->last_seq(); }
 

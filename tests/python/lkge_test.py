@@ -85,11 +85,15 @@ class LkgeTest(unittest.TestCase):
 
     def test_online_remembers_better_than_finetuning(self):
         # Replay keeps what earlier snapshots taught: after the last snapshot
-        # the online method ranks better over every snapshot's test and has
-        # the better backward transfer (seeds 1-4: weighted MRR 0.105-0.122
-        # against 0.085-0.100, BWT 0.036-0.052 against 0.015-0.033).
+        # the online method ranks better on the first snapshot's test and
+        # over every snapshot's, and has the better backward transfer (seeds
+        # 1-4: test 0 MRR 0.120-0.136 against 0.098-0.120, weighted MRR
+        # 0.109-0.121 against 0.092-0.099, BWT 0.041-0.054 against
+        # 0.021-0.031).
         seed = self.result["seeds"][0]["methods"]
         online, finetune = seed["online"], seed["finetune"]
+        self.assertGreater(online["per_test"][0]["mrr"], finetune["per_test"][0]["mrr"],
+                           f"test 0: online {online['per_test'][0]['mrr']}, finetune {finetune['per_test'][0]['mrr']}")
         self.assertGreater(online["weighted"]["mrr"], finetune["weighted"]["mrr"],
                            f"weighted MRR: online {online['weighted']['mrr']}, finetune {finetune['weighted']['mrr']}")
         self.assertGreater(online["bwt"], finetune["bwt"],
@@ -122,6 +126,10 @@ class LkgeTest(unittest.TestCase):
             bwt = sum(s["per_test"][j]["mrr"] - s["right_after"][j]["mrr"] for j in range(4)) / 4
             self.assertAlmostEqual(s["bwt"], bwt, places=9)
         self.assertAlmostEqual(r["seeds"][0]["methods"]["retrain"]["compute"]["updates_vs_retrain"], 1.0)
+        # Retraining's count derived from a full pass is its measured count.
+        self.assertEqual(r["retrain_updates_source"], "measured")
+        measured = r["seeds"][0]["methods"]["retrain"]["compute"]["updates"]
+        self.assertAlmostEqual(r["retrain_updates_derived"] / measured, 1.0, places=9)
 
     def test_a_folder_of_another_layout_is_refused(self):
         with tempfile.TemporaryDirectory() as d:

@@ -32,8 +32,8 @@ namespace {
 const std::string kDataset = std::string(ROBOCSE_DATA_DIR) + "/robocse-thor-u";
 
 // The daemon's model settings, its defaults (ANALOGY, d = 200, AdaGrad lr
-// 0.1, L2 1e-3, 9 filtered negatives; online: 20 passes per fresh
-// observation, 2 replayed per fresh one, 5 epochs of consolidation), and
+// 0.1, L2 1e-3, 9 filtered negatives; online: the trainer's default
+// passes, replay and consolidation), and
 // the offline baseline's (the same model settings and seed).
 #if defined(__SANITIZE_ADDRESS__)
 // The sanitizer build runs the same flow at a smaller dimension: it checks

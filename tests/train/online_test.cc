@@ -422,6 +422,42 @@ TEST_CASE("online: replay mix follows the ratio and the weighting", "[online]") 
   }
 }
 
+TEST_CASE("online: a small burst is learnt in small steps, a large one in full steps", "[online]") {
+  const auto train = ReadNames("robocse-thor-u/train.txt");
+  // Steps to learn `n` observations with every step at batch_size
+  // (min_batch_size = batch_size) or adapting down to 16.
+  auto steps = [&](size_t n, uint32_t min_batch) {
+    TempDir dir;
+    auto store = OpenStore(dir);
+    OnlineTrainerOptions o = SmallOptions();
+    o.min_batch_size = min_batch;
+    o.fresh_passes = 4;
+    o.replay_ratio = 0;
+    o.idle_epochs = 0;
+    o.catch_up_lag_seconds = 0;
+    Published pub;
+    pub.store = store.get();
+    OnlineTrainer trainer(store.get(), o, pub.Fn());
+    REQUIRE(trainer.RunUntilCaughtUp().ok());
+    for (size_t done = 0; done < n;) {
+      const size_t k = std::min(n - done, train.size());
+      Observe(store.get(), train, 0, k);
+      done += k;
+    }
+    REQUIRE(trainer.RunUntilCaughtUp().ok());
+    const OnlineStats st = trainer.Stats();
+    CHECK(st.fresh_positives == 4 * n);  // the same passes either way
+    return st.steps;
+  };
+  const uint64_t small_fixed = steps(200, 128), small_adaptive = steps(200, 16);
+  INFO("200 observations: " << small_fixed << " steps of 128, " << small_adaptive << " adaptive");
+  CHECK(small_fixed <= 800 / 128 + 2);
+  CHECK(small_adaptive >= 3 * small_fixed);
+  const uint64_t large_fixed = steps(6000, 128), large_adaptive = steps(6000, 16);
+  INFO("6000 observations: " << large_fixed << " steps of 128, " << large_adaptive << " adaptive");
+  CHECK(large_adaptive <= 2 * large_fixed);
+}
+
 TEST_CASE("online: the trainer backs off while the query queue is deep", "[online]") {
   TempDir dir;
   auto store = OpenStore(dir);
@@ -522,6 +558,7 @@ TEST_CASE("online: bad options are refused and Start is single", "[online]") {
   bad([](OnlineTrainerOptions& o) { o.replay_ratio = -1; });
   bad([](OnlineTrainerOptions& o) { o.publish_fresh_seconds = -1; });
   bad([](OnlineTrainerOptions& o) { o.batch_size = 0; });
+  bad([](OnlineTrainerOptions& o) { o.min_batch_size = 0; });
   bad([](OnlineTrainerOptions& o) { o.sgd.learning_rate = 0; });
   bad([](OnlineTrainerOptions& o) { o.initial.model.dim = 3; });
   CHECK(ParseReplayWeighting("unique").value() == ReplayWeighting::kByUniqueTriple);

@@ -427,6 +427,7 @@ Status RunRepeat(const ContinualArgs& a, const Dataset& ds, uint64_t seed, json*
                  {"l2", o.sgd.l2},
                  {"negatives", o.sgd.negatives},
                  {"batch", o.batch_size},
+                 {"min_batch", o.min_batch_size},
                  {"replay_ratio", o.replay_ratio},
                  {"replay_weighting", std::string(ReplayWeightingName(o.replay_weighting))},
                  {"fresh_passes", o.fresh_passes},
@@ -523,7 +524,9 @@ cli::RegisterExperiment reg(
   c->add_option("--negatives", o.sgd.negatives, "Negatives per positive")->capture_default_str();
   c->add_option("--mode", a->mode, "Loss of the online steps and full passes: 1vsall or negative (default: the trainer's, 1vsall)");
   c->add_flag("--no-reciprocal", a->no_reciprocal, "No inverse relations");
-  c->add_option("--batch", o.batch_size, "Fresh positives per online step")->capture_default_str();
+  c->add_option("--batch", o.batch_size, "Fresh positives per online step, at most")->capture_default_str();
+  c->add_option("--min-batch", o.min_batch_size, "Fresh positives per online step when little is owed")
+      ->capture_default_str();
   c->add_option("--replay-ratio", o.replay_ratio, "Replayed positives per fresh one (replay method)")->capture_default_str();
   c->add_option("--replay-weighting", a->weighting, "observation or unique")->capture_default_str();
   c->add_option("--fresh-passes", o.fresh_passes, "Passes per fresh observation")->capture_default_str();

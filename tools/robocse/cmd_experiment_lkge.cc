@@ -207,9 +207,24 @@ struct MethodRun {
   std::vector<Figure> final_protocol, final_strict;
   std::vector<std::vector<double>> rows;  // a[i][j] for j <= i + 1 evaluated
   uint64_t updates = 0;
+  uint64_t first_pass_updates = 0;  // snapshot 0's: a fresh trainer's full pass over train 0
   double train_seconds = 0, wall_seconds = 0;
   json per_snapshot = json::array();
 };
+
+// Retraining's SGD updates, exactly, from one full pass over train 0: a full
+// pass steps every observation in the store the same number of times per
+// epoch, so retraining on the union of 0..i costs first_pass x |0..i| /
+// |train 0|.
+double RetrainUpdates(const Growing& g, uint64_t first_pass_updates) {
+  if (g.train.empty() || g.train[0].empty()) return 0;
+  double unions = 0, size = 0;
+  for (const auto& t : g.train) {
+    size += static_cast<double>(t.size());
+    unions += size;
+  }
+  return static_cast<double>(first_pass_updates) * unions / static_cast<double>(g.train[0].size());
+}
 
 Status RunMethod(const LkgeArgs& a, const Growing& g, const std::vector<std::vector<Triple>>& tests,
                  const std::string& method, uint64_t seed, MethodRun* run) {
@@ -259,6 +274,7 @@ Status RunMethod(const LkgeArgs& a, const Growing& g, const std::vector<std::vec
     prev_updates = cli::UpdatesOf(st);
     prev_seconds = cli::TrainSecondsOf(st);
     run->updates += updates;
+    if (i == 0) run->first_pass_updates = updates;
     run->train_seconds += secs;
     run->wall_seconds += cli::Seconds(t0, t1);
     const Snapshot& snap = *pub.latest;
@@ -386,12 +402,21 @@ int RunLkge(LkgeArgs& a) {
       MethodRun run;
       if (Status st = RunMethod(a, g, tests, m, seed, &run); !st.ok()) return Fail(st);
       s["methods"][m] = MethodJson(run);
+      if (!s.contains("retrain_updates_derived")) {
+        s["retrain_updates_derived"] = RetrainUpdates(g, run.first_pass_updates);
+      }
     }
-    if (s["methods"].contains("retrain")) {
-      const double ru = s["methods"]["retrain"]["compute"]["updates"].get<double>();
-      const double rs = s["methods"]["retrain"]["compute"]["train_seconds"].get<double>();
-      for (auto& [name, m] : s["methods"].items()) {
-        m["compute"]["updates_vs_retrain"] = ru > 0 ? m["compute"]["updates"].get<double>() / ru : 0.0;
+    // Against retraining's measured updates when it ran, else against the
+    // exact count derived from a full pass (retraining's seconds only when
+    // it ran: they are not derivable).
+    const bool ran = s["methods"].contains("retrain");
+    const double ru = ran ? s["methods"]["retrain"]["compute"]["updates"].get<double>()
+                          : s["retrain_updates_derived"].get<double>();
+    s["retrain_updates_source"] = ran ? "measured" : "derived";
+    for (auto& [name, m] : s["methods"].items()) {
+      m["compute"]["updates_vs_retrain"] = ru > 0 ? m["compute"]["updates"].get<double>() / ru : 0.0;
+      if (ran) {
+        const double rs = s["methods"]["retrain"]["compute"]["train_seconds"].get<double>();
         m["compute"]["seconds_vs_retrain"] = rs > 0 ? m["compute"]["train_seconds"].get<double>() / rs : 0.0;
       }
     }
@@ -425,6 +450,7 @@ int RunLkge(LkgeArgs& a) {
                    {"initial_epochs", o.initial.epochs},
                    {"initial_threads", o.initial.threads},
                    {"batch", o.batch_size},
+                   {"min_batch", o.min_batch_size},
                    {"replay_ratio", o.replay_ratio},
                    {"fresh_passes", o.fresh_passes},
                    {"idle_epochs", o.idle_epochs},
@@ -451,6 +477,10 @@ int RunLkge(LkgeArgs& a) {
     summary[m] = sm;
   }
   out["methods"] = summary;
+  // updates_vs_retrain's denominator: measured when retraining ran, else
+  // derived exactly from a full pass (RetrainUpdates).
+  out["retrain_updates_source"] = seeds.empty() ? json(nullptr) : seeds[0]["retrain_updates_source"];
+  out["retrain_updates_derived"] = seeds.empty() ? json(nullptr) : seeds[0]["retrain_updates_derived"];
   out["wall_seconds"] = cli::Seconds(started, Clock::now());
 
   if (!a.out.empty()) {
@@ -479,6 +509,11 @@ int RunLkge(LkgeArgs& a) {
                 mean(sm["bwt"]), sd(sm["bwt"]), mean(sm["fwt"]), mean(sm["compute"]["updates"]) / 1e6,
                 mean(sm["compute"]["updates_vs_retrain"]));
   }
+  if (out["retrain_updates_source"] == "derived") {
+    std::printf("vs retrain: retraining not run; its %.2fM updates are derived exactly from a full pass over "
+                "train 0 (x the sizes of the unions 0..i over |train 0|)\n",
+                out["retrain_updates_derived"].get<double>() / 1e6);
+  }
   if (!a.out.empty()) std::printf("wrote %s/lkge.json\n", a.out.c_str());
   return cli::kExitOk;
 }
@@ -500,7 +535,9 @@ cli::RegisterExperiment reg(
       app.add_option("--epochs", o.initial.epochs, "Epochs of a full (first-snapshot / retraining) pass")
           ->capture_default_str();
       app.add_option("--threads", o.initial.threads, "Hogwild threads of a full pass")->capture_default_str();
-      app.add_option("--batch", o.batch_size, "Fresh positives per online step")->capture_default_str();
+      app.add_option("--batch", o.batch_size, "Fresh positives per online step, at most")->capture_default_str();
+      app.add_option("--min-batch", o.min_batch_size, "Fresh positives per online step when little is owed")
+          ->capture_default_str();
       app.add_option("--replay-ratio", o.replay_ratio, "Replayed positives per fresh one (online)")
           ->capture_default_str();
       app.add_option("--fresh-passes", o.fresh_passes, "Passes per fresh observation")->capture_default_str();
