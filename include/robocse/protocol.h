@@ -89,12 +89,16 @@ struct QueryRequest {
   uint32_t k = 10;                      // 1..max_k
   std::optional<uint64_t> version;      // a retained snapshot; nullopt: the latest
   bool exclude_known = false;           // drop completions already observed
+  // Without `version`: answer from a snapshot of at least this version,
+  // else not_ready (a fleet node behind the one that answered before).
+  std::optional<uint64_t> min_version;
   friend bool operator==(const QueryRequest&, const QueryRequest&) = default;
 };
 
 struct ScoreRequest {
   std::vector<NamedTriple> triples;     // 1..max_batch_triples
   std::optional<uint64_t> version;
+  std::optional<uint64_t> min_version;  // as QueryRequest::min_version
   friend bool operator==(const ScoreRequest&, const ScoreRequest&) = default;
 };
 

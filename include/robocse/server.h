@@ -203,9 +203,11 @@ class Service : public Handler {
 
  private:
   Service(Store* store, const ServiceOptions& options, std::unique_ptr<Publisher> publisher);
-  // The snapshot a request asks for: the pinned version or the latest. A
-  // pinned version persisted but not in memory is read back from the store.
-  Result<std::shared_ptr<const Snapshot>> Resolve(const std::optional<uint64_t>& version) const;
+  // The snapshot a request asks for: the pinned version or the latest (not
+  // older than min_version: NotReady). A pinned version persisted but not
+  // in memory is read back from the store.
+  Result<std::shared_ptr<const Snapshot>> Resolve(const std::optional<uint64_t>& version,
+                                                  const std::optional<uint64_t>& min_version = std::nullopt) const;
 
   // Constant after construction.
   Store* const store_;

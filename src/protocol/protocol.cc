@@ -168,10 +168,10 @@ class Fields {
   std::vector<bool> used_;
 };
 
-Status OptionalVersion(Fields& f, std::optional<uint64_t>* version) {
-  if (const object* v = f.Take("version")) {
+Status OptionalVersion(Fields& f, std::optional<uint64_t>* version, const char* key = "version") {
+  if (const object* v = f.Take(key)) {
     uint64_t x = 0;
-    ROBOCSE_RETURN_IF_ERROR(GetUint(*v, f.Name("version"), &x));
+    ROBOCSE_RETURN_IF_ERROR(GetUint(*v, f.Name(key), &x));
     *version = x;
   }
   return Status::OK();
@@ -254,6 +254,7 @@ Status DecodeQuery(Fields& f, const DecodeLimits& limits, QueryRequest* r) {
     r->k = static_cast<uint32_t>(k);
   }
   ROBOCSE_RETURN_IF_ERROR(OptionalVersion(f, &r->version));
+  ROBOCSE_RETURN_IF_ERROR(OptionalVersion(f, &r->min_version, "min_version"));
   if (const object* v = f.Take("exclude_known")) {
     ROBOCSE_RETURN_IF_ERROR(GetBool(*v, f.Name("exclude_known"), &r->exclude_known));
   }
@@ -264,7 +265,8 @@ Status DecodeScore(Fields& f, const DecodeLimits& limits, ScoreRequest* r) {
   const object* triples = f.Take("triples");
   if (!triples) return Status::InvalidArgument("score: missing field 'triples'");
   ROBOCSE_RETURN_IF_ERROR(GetTriples(*triples, f.Name("triples"), limits, &r->triples));
-  return OptionalVersion(f, &r->version);
+  ROBOCSE_RETURN_IF_ERROR(OptionalVersion(f, &r->version));
+  return OptionalVersion(f, &r->min_version, "min_version");
 }
 
 Status DecodeRestore(Fields& f, RestoreRequest* r) {
@@ -551,9 +553,10 @@ std::string EncodeRequest(const Request& request) {
         if constexpr (std::is_same_v<T, ObserveRequest>) {
           n += 1 + !b.env.empty() + !b.source.empty() + b.time.has_value() + b.batch_id.has_value();
         } else if constexpr (std::is_same_v<T, QueryRequest>) {
-          n += b.h.has_value() + b.r.has_value() + b.t.has_value() + 2 + b.version.has_value();
+          n += b.h.has_value() + b.r.has_value() + b.t.has_value() + 2 + b.version.has_value() +
+               b.min_version.has_value();
         } else if constexpr (std::is_same_v<T, ScoreRequest>) {
-          n += 1 + b.version.has_value();
+          n += 1 + b.version.has_value() + b.min_version.has_value();
         } else if constexpr (std::is_same_v<T, ExportRequest>) {
           n += b.version.has_value();
         } else if constexpr (std::is_same_v<T, RestoreRequest>) {
@@ -581,10 +584,12 @@ std::string EncodeRequest(const Request& request) {
           w.Str("k").Uint(b.k);
           w.Str("exclude_known").Bool(b.exclude_known);
           if (b.version) w.Str("version").Uint(*b.version);
+          if (b.min_version) w.Str("min_version").Uint(*b.min_version);
         } else if constexpr (std::is_same_v<T, ScoreRequest>) {
           w.Str("triples");
           WriteTriples(w, b.triples);
           if (b.version) w.Str("version").Uint(*b.version);
+          if (b.min_version) w.Str("min_version").Uint(*b.min_version);
         } else if constexpr (std::is_same_v<T, ExportRequest>) {
           if (b.version) w.Str("version").Uint(*b.version);
         } else if constexpr (std::is_same_v<T, RestoreRequest>) {

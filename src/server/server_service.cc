@@ -58,7 +58,8 @@ Result<std::unique_ptr<Service>> Service::Open(Store* store, const ServiceOption
 
 std::shared_ptr<const Snapshot> Service::Latest() const { return publisher_->Latest(); }
 
-Result<std::shared_ptr<const Snapshot>> Service::Resolve(const std::optional<uint64_t>& version) const {
+Result<std::shared_ptr<const Snapshot>> Service::Resolve(const std::optional<uint64_t>& version,
+                                                         const std::optional<uint64_t>& min_version) const {
   if (version) return publisher_->Get(*version);
   std::shared_ptr<const Snapshot> latest = publisher_->Latest();
   if (!latest) {
@@ -66,6 +67,11 @@ Result<std::shared_ptr<const Snapshot>> Service::Resolve(const std::optional<uin
                             " observations stored); the first is published after the trainer's first step over "
                             "them (or its full first pass, when the daemon started with stored observations): "
                             "retry shortly");
+  }
+  if (min_version && latest->meta().version < *min_version) {
+    return Status::NotReady("this daemon serves version " + std::to_string(latest->meta().version) +
+                            ", older than the request's min_version " + std::to_string(*min_version) +
+                            ": ask another node or retry shortly");
   }
   return latest;
 }
@@ -157,7 +163,7 @@ std::vector<Result<protocol::QueryReply>> Service::QueryBatch(
   for (size_t i = 0; i < requests.size(); ++i) {
     const protocol::QueryRequest& q = *requests[i];
     auto prepared = [&]() -> Status {
-      ROBOCSE_ASSIGN_OR_RETURN(std::shared_ptr<const Snapshot> snap, Resolve(q.version));
+      ROBOCSE_ASSIGN_OR_RETURN(std::shared_ptr<const Snapshot> snap, Resolve(q.version, q.min_version));
       Pending p;
       // With exclude_known, a candidate is dropped when the completed triple
       // is known to the store, which includes every acknowledged observe (the
@@ -261,7 +267,7 @@ std::vector<Result<protocol::QueryReply>> Service::QueryBatch(
 }
 
 Result<protocol::ScoreReply> Service::Score(const protocol::ScoreRequest& req) {
-  ROBOCSE_ASSIGN_OR_RETURN(std::shared_ptr<const Snapshot> snap, Resolve(req.version));
+  ROBOCSE_ASSIGN_OR_RETURN(std::shared_ptr<const Snapshot> snap, Resolve(req.version, req.min_version));
   protocol::ScoreReply reply;
   reply.version = snap->meta().version;
   reply.scores.reserve(req.triples.size());

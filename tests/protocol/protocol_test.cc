@@ -80,9 +80,11 @@ std::vector<Request> OneOfEach() {
   q3.h = "mug";
   q3.t = "kitchen";
   q3.missing = Slot::kRelation;
+  q3.min_version = 12;
   ScoreRequest sc;
   sc.triples = {{"mug", "atLocation", "kitchen"}};
   sc.version = 2;
+  sc.min_version = 1;
   ExportRequest ex;
   ex.version = 9;
   RestoreRequest rs;

@@ -397,6 +397,22 @@ TEST_CASE("pinned versions: retained ones answer, dropped and unknown ones are u
   CHECK(c.Call(Req(ex)).code() == "unknown_version");
   // The store keeps the same window.
   CHECK(d.store().SnapshotVersions() == std::vector<uint64_t>{2, 3});
+  // min_version: the latest (3) answers when it is new enough, else not_ready.
+  protocol::QueryRequest fresh = TailQuery("mug", "atLocation", 5);
+  fresh.min_version = 3;
+  Reply ok = c.Call(Req(fresh));
+  REQUIRE(ok.ok());
+  CHECK(ok.U("version") == 3);
+  fresh.min_version = 4;
+  Reply behind = c.Call(Req(fresh));
+  CHECK(behind.code() == "not_ready");
+  CHECK_THAT(behind.message(), Catch::Matchers::Contains("serves version 3, older than the request's min_version 4"));
+  protocol::ScoreRequest sc;
+  sc.triples = {{"mug", "atLocation", "kitchen"}};
+  sc.min_version = 4;
+  CHECK(c.Call(Req(sc)).code() == "not_ready");
+  sc.min_version = 2;
+  CHECK(c.Call(Req(sc)).ok());
 
   Reply snaps = c.Call(Req(protocol::SnapshotsRequest{}));
   REQUIRE(snaps.ok());

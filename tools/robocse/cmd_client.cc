@@ -288,7 +288,7 @@ Command score("score", "Score whole triples: HEAD RELATION TAIL [...]", [](CLI::
       std::fprintf(stderr, "robocse score: %s\n", t.status().message().c_str());
       return kExitUsage;
     }
-    protocol::ScoreRequest req{*t, a->version};
+    protocol::ScoreRequest req{*t, a->version, std::nullopt};
     auto client = Connect(a->c);
     if (a->c.json) {
       auto raw = client->Call({{}, req});
