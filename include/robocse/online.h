@@ -111,20 +111,21 @@ struct OnlineTrainerOptions {
   // sampling; smaller ones publish fresher models under load.
   uint32_t batch_size = 256;
 
-  // The step adapts to what is owed: a step takes 1/kOwedPerStep of the
+  // Steps that adapt to what is owed: a step takes 1/kOwedPerStep of the
   // observations still owed passes (backlog plus pool; for a consolidation
   // step, its remaining replay draws over 1 + replay_ratio), within
-  // [min(min_batch_size, batch_size), batch_size]. So a stream at full rate
-  // is learnt in steps of batch_size, and a small burst (a few hundred
-  // observations) in many small AdaGrad steps, which learn it better for
-  // the same updates (docs/continual.md). Default: 32; batch_size or more
-  // makes every step batch_size.
-  uint32_t min_batch_size = 32;
+  // [min(min_batch_size, batch_size), batch_size]. A burst of a few hundred
+  // observations on a trained model is then learnt in many small AdaGrad
+  // steps, which learn it better for the same updates (robocse-thor-u by
+  // relation, docs/continual.md); a model streamed from nothing learns
+  // worse with them (its last observations in tiny steps). Default: 256,
+  // with batch_size every step batch_size.
+  uint32_t min_batch_size = 256;
   static constexpr size_t kOwedPerStep = 8;
 
   // Replayed positives per fresh one (stochastically rounded per step).
   // 0 is plain fine-tuning, which forgets. Default: 2 (docs/continual.md:
-  // with the default passes, about a quarter of retraining's updates).
+  // with fresh_passes 20, about a quarter of retraining's compute).
   double replay_ratio = 2.0;
 
   // Replay by observation (frequent triples more often) or by unique triple.
@@ -133,17 +134,16 @@ struct OnlineTrainerOptions {
 
   // Passes each fresh observation gets (its first plus fresh_passes - 1
   // later ones, at random among the recent observations still owed).
-  // Default: 10 (with adaptive steps, 20 learnt no better on robocse-thor-u
-  // and LKGE: docs/continual.md). More costs proportionally more.
-  uint32_t fresh_passes = 10;
+  // Default: 20. More learns new data better and costs proportionally more.
+  uint32_t fresh_passes = 20;
 
   // Consolidation: once no fresh observation is pending, replay-only steps
   // (batch_size x (1 + replay_ratio) replayed positives each) continue
   // until they have drawn idle_epochs x the history's size (observations,
   // or unique triples under kByUniqueTriple) positives since the last fresh
   // observation; then the trainer idles and the model stops changing.
-  // Needs replay_ratio > 0. 0 disables. Default: 2.
-  double idle_epochs = 2.0;
+  // Needs replay_ratio > 0. 0 disables. Default: 5.
+  double idle_epochs = 5.0;
 
   // The most observations owed further passes; beyond it owed passes are
   // dropped at random (the observations remain in replay). Bounds memory

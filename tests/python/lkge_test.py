@@ -73,8 +73,10 @@ class LkgeTest(unittest.TestCase):
         make_cut(LKGE_FACT, cls.cut)
         # One training thread: the run is then the same on every run (Hogwild
         # threads race), so the comparison below cannot flip with the load.
+        # A cut's snapshot is a burst of 600 triples on a trained model:
+        # steps that adapt to it (--min-batch 32) learn it in small steps.
         rc, out, err = run("--data", cls.cut, "--json", "--seeds", "1", "--dim", "24", "--epochs", "20",
-                           "--threads", "1")
+                           "--threads", "1", "--min-batch", "32")
         if rc != 0:
             raise AssertionError(f"robocse experiment lkge failed ({rc}): {err}")
         cls.result = json.loads(out)
@@ -87,9 +89,9 @@ class LkgeTest(unittest.TestCase):
         # Replay keeps what earlier snapshots taught: after the last snapshot
         # the online method ranks better on the first snapshot's test and
         # over every snapshot's, and has the better backward transfer (seeds
-        # 1-4: test 0 MRR 0.120-0.136 against 0.098-0.120, weighted MRR
-        # 0.109-0.121 against 0.092-0.099, BWT 0.041-0.054 against
-        # 0.021-0.031).
+        # 1-4: test 0 MRR 0.127-0.155 against 0.088-0.117, weighted MRR
+        # 0.114-0.125 against 0.082-0.093, BWT 0.040-0.053 against
+        # 0.013-0.024).
         seed = self.result["seeds"][0]["methods"]
         online, finetune = seed["online"], seed["finetune"]
         self.assertGreater(online["per_test"][0]["mrr"], finetune["per_test"][0]["mrr"],
