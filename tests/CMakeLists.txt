@@ -45,8 +45,9 @@ endif()
 if(TARGET robocse_server)
   robocse_tests(server LIBS robocse_server robocse_train)
 endif()
-if(TARGET robocse_client)
-  robocse_tests(client LIBS robocse_client)
+# The client against real servers in the process (tests/server/test_util.h).
+if(TARGET robocse_client AND TARGET robocse_server)
+  robocse_tests(client LIBS robocse_client robocse_server)
 endif()
 # Tests that drive the built programs (robocse, robocsed) as a user would.
 robocse_tests(tools LIBS robocse_common)

@@ -6,6 +6,28 @@ reconnect, send again) and, after the last retry, raises Unavailable. A
 batch of observations always carries a (source, batch_id) pair, so a retried
 `observe` is acknowledged again by the daemon, never stored twice.
 
+Several endpoints (a fleet of daemons serving the same versions): give a
+comma-separated string or a list,
+
+    Client("tcp://10.0.0.1:5555,tcp://10.0.0.2:5555")
+    Client(["tcp://10.0.0.1:5555", "tcp://10.0.0.2:5555"])
+
+Requests go to one endpoint at a time, the first to begin with, and stay
+with the one that last answered (`endpoint`). An attempt with no reply
+within the timeout moves to the next endpoint, round robin; a request makes
+max(retries + 1, number of endpoints) attempts, so each endpoint is tried
+at least once, and Unavailable names the endpoints tried. An observe, query
+or score answered `unavailable` or `not_ready` also moves to the next
+endpoint; once every endpoint answered so (or the attempts are spent) the
+last such error is raised. Observe sends the same (source, batch_id) on
+every attempt, so a batch that reaches two nodes is stored once. With
+several endpoints the client also records the highest snapshot version a
+query or score was answered from (`highest_version`) and sends it as
+`min_version` in each query and score that pins no `version` and gives no
+`min_version`: a node still serving an older snapshot answers `not_ready`
+and the next one is asked, so versions never go backwards. One endpoint
+behaves as before: nothing is added, error replies are raised at once.
+
 Needs Debian's python3-zmq and python3-msgpack: run with /usr/bin/python3.
 
 Against a daemon with CurveZMQ on, pass its public key and this client's key
@@ -103,17 +125,41 @@ def read_key_file(path: str) -> tuple[str, str]:
     return public, keys["secret"]
 
 
-class Client:
-    """A connection to one daemon. Not thread-safe: use one Client per thread."""
+def split_endpoints(endpoints: str | Sequence[str]) -> list[str]:
+    """The endpoints of a comma-separated string or a list, spaces around each dropped.
 
-    def __init__(self, endpoint: str = DEFAULT_ENDPOINT, timeout: float = 2.5, retries: int = 3,
+    Raises ValueError for an empty list or an empty entry."""
+    items = endpoints.split(",") if isinstance(endpoints, str) else list(endpoints)
+    out = [e.strip() for e in items]
+    if not any(out):
+        raise ValueError("the endpoint is empty")
+    if not all(out):
+        raise ValueError(f"the endpoint list {endpoints!r} has an empty entry")
+    return out
+
+
+# The error codes that, with several endpoints, send these ops on to the next node.
+_FAILOVER_OPS = ("observe", "query", "score")
+_FAILOVER_CODES = ("unavailable", "not_ready")
+
+
+class Client:
+    """A connection to one daemon, or to the first answering one of several.
+
+    Not thread-safe: use one Client per thread."""
+
+    def __init__(self, endpoint: str | Sequence[str] = DEFAULT_ENDPOINT, timeout: float = 2.5, retries: int = 3,
                  source: Optional[str] = None, context: Optional[zmq.Context] = None,
                  server_key: Optional[str] = None, key_file: Optional[str] = None):
-        """`server_key` (the daemon's Z85 public key) and `key_file` (this
-        client's key pair) turn on CurveZMQ; give both or neither."""
+        """`endpoint`: one endpoint, several separated by commas, or a list
+        of them. `server_key` (the daemon's Z85 public key) and `key_file`
+        (this client's key pair) turn on CurveZMQ; give both or neither."""
         if (server_key is None) != (key_file is None):
             raise ValueError("CurveZMQ needs both server_key and key_file")
-        self.endpoint = endpoint
+        self.endpoints = split_endpoints(endpoint)
+        self._current = 0
+        # The highest version a query or score reply came from (several endpoints only).
+        self.highest_version: Optional[int] = None
         self._server_key = server_key
         self._keys = read_key_file(key_file) if key_file else None
         self.timeout_ms = int(timeout * 1000)
@@ -125,6 +171,11 @@ class Client:
         self._batches = itertools.count(1)
         self._sock: Optional[zmq.Socket] = None
 
+    @property
+    def endpoint(self) -> str:
+        """The endpoint the next request goes to: the one that answered last."""
+        return self.endpoints[self._current]
+
     # -- plumbing -----------------------------------------------------------
 
     def _connect(self) -> zmq.Socket:
@@ -134,7 +185,7 @@ class Client:
             s.curve_serverkey = self._server_key.encode()
             s.curve_publickey = self._keys[0].encode()
             s.curve_secretkey = self._keys[1].encode()
-        s.connect(self.endpoint)
+        s.connect(self.endpoint)  # the current endpoint
         return s
 
     def close(self) -> None:
@@ -149,28 +200,65 @@ class Client:
         self.close()
 
     def call(self, op: str, **fields: Any) -> dict[str, Any]:
-        """Sends one request and returns the reply map; raises RobocseError on an error reply."""
+        """Sends one request and returns the reply map; raises RobocseError on an error reply.
+
+        With several endpoints, fails over and adds min_version as the module docstring says."""
+        fleet = len(self.endpoints) > 1
+        if (fleet and op in ("query", "score") and self.highest_version is not None
+                and fields.get("version") is None and fields.get("min_version") is None):
+            fields["min_version"] = self.highest_version
         request = {"op": op, "id": next(self._ids)}
         request.update({k: v for k, v in fields.items() if v is not None})
-        payload = msgpack.packb(request, use_bin_type=True)
-        attempts = self.retries + 1
+        payload = msgpack.packb(request, use_bin_type=True)  # one payload: the same batch_id on every attempt
+        attempts = max(self.retries + 1, len(self.endpoints))
+        tried: list[str] = []
+        silent: list[str] = []
+        refused: set[int] = set()
+        last_refusal: Optional[RobocseError] = None
         for attempt in range(attempts):
+            endpoint = self.endpoint
+            if endpoint not in tried:
+                tried.append(endpoint)
             if self._sock is None:
                 self._sock = self._connect()
             self._sock.send(payload)
-            if self._sock.poll(self.timeout_ms, zmq.POLLIN):
-                reply = msgpack.unpackb(self._sock.recv(), raw=False)
-                if reply.get("id") not in (None, request["id"]):
-                    # A late reply to an earlier attempt cannot reach a fresh REQ socket; be strict.
-                    raise RobocseError("internal", f"reply id {reply.get('id')} != request id {request['id']}")
-                if not reply.get("ok", False):
-                    err = reply.get("error") or {}
-                    raise RobocseError(err.get("code", "internal"), err.get("message", "no message"))
+            if not self._sock.poll(self.timeout_ms, zmq.POLLIN):
+                # Lazy Pirate: the REQ socket is stuck waiting for a reply; drop it and start over,
+                # on the next endpoint when there are several.
+                if endpoint not in silent:
+                    silent.append(endpoint)
+                self._move_on()
+                continue
+            if endpoint in silent:
+                silent.remove(endpoint)
+            reply = msgpack.unpackb(self._sock.recv(), raw=False)
+            if reply.get("id") not in (None, request["id"]):
+                # A late reply to an earlier attempt cannot reach a fresh REQ socket; be strict.
+                raise RobocseError("internal", f"reply id {reply.get('id')} != request id {request['id']}")
+            if reply.get("ok", False):
+                if fleet and op in ("query", "score") and isinstance(reply.get("version"), int):
+                    self.highest_version = max(self.highest_version or 0, reply["version"])
                 return reply
-            # Lazy Pirate: the REQ socket is stuck waiting for a reply; drop it and start over.
-            self.close()
-        raise Unavailable(f"no reply from {self.endpoint} after {attempts} attempts "
+            err = reply.get("error") or {}
+            code, message = err.get("code", "internal"), err.get("message", "no message")
+            if not (fleet and op in _FAILOVER_OPS and code in _FAILOVER_CODES):
+                raise RobocseError(code, message)
+            last_refusal = RobocseError(code, f"{message} (from {endpoint})")
+            refused.add(self._current)
+            self._move_on()
+            if len(refused) == len(self.endpoints):
+                break
+        if last_refusal is not None:
+            if silent:
+                raise RobocseError(last_refusal.code, f"{last_refusal.message}; no reply from {', '.join(silent)}")
+            raise last_refusal
+        raise Unavailable(f"no reply from {', '.join(tried)} after {attempts} attempts "
                           f"of {self.timeout_ms} ms each")
+
+    def _move_on(self) -> None:
+        """Drops the socket; the next attempt goes to the next endpoint (the same one when there is one)."""
+        self.close()
+        self._current = (self._current + 1) % len(self.endpoints)
 
     # -- ops ----------------------------------------------------------------
 
@@ -185,15 +273,18 @@ class Client:
         return ObserveResult(int(r["accepted"]), int(r["seq"]), bool(r.get("duplicate", False)))
 
     def query(self, h: Optional[str] = None, r: Optional[str] = None, t: Optional[str] = None,
-              k: int = 10, version: Optional[int] = None, exclude_known: bool = False) -> QueryResult:
-        reply = self.call("query", h=h, r=r, t=t, k=k, version=version, exclude_known=exclude_known)
+              k: int = 10, version: Optional[int] = None, exclude_known: bool = False,
+              min_version: Optional[int] = None) -> QueryResult:
+        reply = self.call("query", h=h, r=r, t=t, k=k, version=version, exclude_known=exclude_known,
+                          min_version=min_version)
         return QueryResult(int(reply["version"]),
                            [Completion(x["name"], float(x["score"]), float(x["confidence"]),
                                        float(x.get("probability", 0.0)))
                             for x in reply["results"]])
 
-    def score(self, triples: Iterable[Sequence[str]], version: Optional[int] = None) -> tuple[int, list[float]]:
-        reply = self.call("score", triples=[list(t) for t in triples], version=version)
+    def score(self, triples: Iterable[Sequence[str]], version: Optional[int] = None,
+              min_version: Optional[int] = None) -> tuple[int, list[float]]:
+        reply = self.call("score", triples=[list(t) for t in triples], version=version, min_version=min_version)
         return int(reply["version"]), [float(s) for s in reply["scores"]]
 
     def snapshots(self) -> list[SnapshotInfo]:

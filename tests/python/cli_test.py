@@ -220,6 +220,19 @@ class CliWithoutDaemon(unittest.TestCase):
             finally:
                 d.proc.send_signal(18)  # SIGCONT
 
+    def test_connect_takes_a_list_and_the_next_endpoint_answers(self):
+        with Daemon(BIN_DIR) as d:
+            dead = f"tcp://127.0.0.1:{free_port()}"
+            code, out, err = run("ping", "--connect", f"{dead},{d.endpoint}", "--timeout", "0.3", "--retries", "0")
+            self.assertEqual(code, 0, err)
+            self.assertIn(f"at {d.endpoint}:", out)  # the endpoint that answered
+            code, out, err = run("observe", *TRIPLES[:3], "--connect", f"{dead},{d.endpoint}", "--timeout", "0.3")
+            self.assertEqual(code, 0, err)
+        other = f"tcp://127.0.0.1:{free_port()}"
+        code, _, err = run("ping", "--connect", f"{dead},{other}", "--timeout", "0.2", "--retries", "0")
+        self.assertEqual(code, 3)
+        self.assertIn(f"no reply from {dead}, {other} after 2 attempts", err)
+
 
 class TrainFromAModel(unittest.TestCase):
     """`robocse train --init`: continues from a model file, keeping its names' ids."""

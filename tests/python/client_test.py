@@ -169,5 +169,89 @@ class ClientFailures(unittest.TestCase):
                 d2.kill()
 
 
+class ClientFailover(unittest.TestCase):
+    """Several endpoints: the next one is asked when one does not answer or refuses."""
+
+    def test_a_dead_endpoint_fails_over_to_a_live_one(self):
+        with Daemon(BIN_DIR) as d:
+            dead = f"tcp://127.0.0.1:{free_port()}"
+            for endpoints in (f"{dead}, {d.endpoint}", [dead, d.endpoint]):
+                c = Client(endpoints, timeout=0.5, retries=0)
+                self.assertEqual(c.endpoints, [dead, d.endpoint])
+                self.assertEqual(c.endpoint, dead)
+                start = time.monotonic()
+                self.assertEqual(c.ping()["protocol"], 1)
+                self.assertGreaterEqual(time.monotonic() - start, 0.45)  # the dead one had its attempt
+                self.assertEqual(c.endpoint, d.endpoint)
+                # It stays with the endpoint that answered.
+                start = time.monotonic()
+                c.ping()
+                self.assertLess(time.monotonic() - start, 0.45)
+                self.assertEqual(c.endpoint, d.endpoint)
+                c.close()
+        with self.assertRaises(ValueError):
+            Client(f"{dead},,{dead}")
+
+    def test_no_endpoint_answering_names_every_endpoint(self):
+        a, b = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
+        c = Client(f"{a},{b}", timeout=0.2, retries=0)
+        with self.assertRaises(Unavailable) as e:
+            c.ping()
+        self.assertEqual(e.exception.message, f"no reply from {a}, {b} after 2 attempts of 200 ms each")
+        c.close()
+
+    def test_a_stopped_daemon_fails_over_to_a_live_one(self):
+        with Daemon(BIN_DIR) as a, Daemon(BIN_DIR) as b:
+            c = Client([a.endpoint, b.endpoint], timeout=0.5, retries=1)
+            self.assertFalse(c.observe(HOUSEHOLD[:3], batch_id="f-1").duplicate)
+            self.assertEqual(c.endpoint, a.endpoint)
+            a.kill()
+            ack = c.observe(HOUSEHOLD[3:6], batch_id="f-2")
+            self.assertFalse(ack.duplicate)
+            self.assertEqual(ack.seq, 3)
+            self.assertEqual(c.endpoint, b.endpoint)
+            # The batch went to B under the same (source, batch_id): resent, it is a duplicate.
+            self.assertTrue(c.observe(HOUSEHOLD[3:6], batch_id="f-2").duplicate)
+            self.assertEqual(c.stats()["observations"], 3)
+            c.close()
+
+    def test_min_version_is_sent_after_a_multi_endpoint_answer(self):
+        with Daemon(BIN_DIR) as trainer:
+            t = Client(trainer.endpoint, timeout=5.0)
+            t.observe(HOUSEHOLD)
+            q = wait_model(t)
+            self.assertIsNotNone(q, "no model was published")
+            _, data = t.export(q.version)
+            t.close()
+        with Daemon(BIN_DIR, "--train", "false") as a, Daemon(BIN_DIR, "--train", "false") as b:
+            ca, cb = Client(a.endpoint, timeout=5.0), Client(b.endpoint, timeout=5.0)
+            self.assertEqual([ca.restore(data) for _ in range(3)], [1, 2, 3])
+            self.assertEqual(cb.restore(data), 1)
+            c = Client([a.endpoint, b.endpoint], timeout=0.5, retries=0)
+            self.assertEqual(c.query(h="mug", r="atLocation", k=3).version, 3)
+            self.assertEqual(c.highest_version, 3)
+            self.assertEqual(c.endpoint, a.endpoint)
+            a.kill()
+            # B serves version 1: asked with min_version 3 it refuses, and the client never sees 1.
+            with self.assertRaises(RobocseError) as e:
+                c.query(h="mug", r="atLocation", k=3)
+            self.assertEqual(e.exception.code, "not_ready")
+            self.assertIn("older than the request's min_version 3", e.exception.message)
+            self.assertIn(f"(from {b.endpoint}); no reply from {a.endpoint}", e.exception.message)
+            with self.assertRaises(RobocseError) as e:
+                c.score([("mug", "atLocation", "kitchen")])
+            self.assertEqual(e.exception.code, "not_ready")
+            # A pinned version is the caller's choice; a client of B alone adds nothing.
+            self.assertEqual(c.score([("mug", "atLocation", "kitchen")], version=1)[0], 1)
+            self.assertEqual(cb.query(h="mug", r="atLocation", k=3).version, 1)
+            self.assertIsNone(cb.highest_version)
+            # Once B serves version 3, it answers.
+            self.assertEqual([cb.restore(data) for _ in range(2)], [2, 3])
+            self.assertEqual(c.query(h="mug", r="atLocation", k=3).version, 3)
+            self.assertEqual(c.endpoint, b.endpoint)
+            for x in (ca, cb, c):
+                x.close()
+
+
 if __name__ == "__main__":
     unittest.main(argv=[sys.argv[0], "-v"])

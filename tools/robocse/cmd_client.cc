@@ -1,5 +1,6 @@
 // The subcommands that talk to a running robocsed: ping, observe, query,
-// score, snapshots, export, restore, stats. All share --connect, --timeout,
+// score, snapshots, export, restore, stats. All share --connect (one
+// endpoint or a comma-separated list, include/robocse/client.h), --timeout,
 // --retries, --json, the CURVE options --server-key and --key-file, and the
 // exit codes of command.h.
 #include <chrono>
@@ -29,7 +30,10 @@ struct Connection {
 };
 
 void AddConnectionOptions(CLI::App& app, Connection* c) {
-  app.add_option("--connect", c->endpoint, "the daemon's endpoint")->capture_default_str();
+  app.add_option("--connect", c->endpoint,
+                 "the daemon's endpoint, or several separated by commas (a fleet: a request goes on to the "
+                 "next when one does not answer)")
+      ->capture_default_str();
   app.add_option("--timeout", c->timeout_s, "seconds to wait for each attempt's reply")
       ->capture_default_str()
       ->check(CLI::PositiveNumber);
@@ -105,7 +109,7 @@ Command ping("ping", "Check that the daemon answers; print its version and lates
     auto r = client->Ping();
     if (!r.ok()) return Fail("ping", r.status());
     double ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start).count();
-    std::printf("%s at %s: protocol 1, %s, %.2f ms\n", r->server.c_str(), c->endpoint.c_str(),
+    std::printf("%s at %s: protocol 1, %s, %.2f ms\n", r->server.c_str(), client->endpoint().c_str(),
                 r->version ? ("snapshot v" + std::to_string(*r->version)).c_str() : "no snapshot yet", ms);
     return kExitOk;
   };

@@ -78,7 +78,9 @@ Command reg("embeddings",
             [](CLI::App& app) {
   auto a = std::make_shared<EmbeddingsArgs>();
   auto* model = app.add_option("--model", a->model, "a model or snapshot file");
-  auto* connect = app.add_option("--connect", a->connect, "take the snapshot from this running daemon instead");
+  auto* connect = app.add_option("--connect", a->connect,
+                                 "take the snapshot from this running daemon instead (several endpoints "
+                                 "separated by commas: the next one is asked when one does not answer)");
   model->excludes(connect);
   app.add_option("--version", a->version, "with --connect: a retained snapshot version (default: the latest)");
   app.add_option("--timeout", a->timeout_s, "with --connect: seconds to wait for the export")->capture_default_str();
