@@ -40,6 +40,10 @@ find_package(Catch2 2 REQUIRED)
 # robocsed's Prometheus endpoint (prometheus-cpp's pull exposer; only the
 # daemon links it).
 find_package(prometheus-cpp CONFIG REQUIRED)
+# Debian's cnats CMake config names a static library the package does not
+# ship, so the C client is found through pkg-config.
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(NATS REQUIRED IMPORTED_TARGET libnats)
 
 # Per-target warning and sanitizer settings, applied through one interface
 # target instead of global flag edits.

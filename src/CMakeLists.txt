@@ -46,6 +46,9 @@ robocse_part(server   HEADERS server.h
                       DEPS robocse_common robocse_protocol robocse_snapshot robocse_store cppzmq spdlog::spdlog)
 robocse_part(client   HEADERS client.h
                       DEPS robocse_common robocse_protocol cppzmq)
+robocse_part(fleet    HEADERS fleet.h
+                      DEPS robocse_common robocse_protocol robocse_snapshot robocse_store robocse_client
+                           PkgConfig::NATS nlohmann_json::nlohmann_json spdlog::spdlog)
 
 # The check runs before any part compiles.
 get_property(parts GLOBAL PROPERTY robocse_parts)
@@ -65,6 +68,6 @@ if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/daemon/main.cc)
   file(GLOB daemon_sources CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/daemon/*.cc)
   add_executable(robocsed ${daemon_sources})
   target_include_directories(robocsed PRIVATE ${PROJECT_SOURCE_DIR}/src)
-  target_link_libraries(robocsed PRIVATE robocse_server robocse_train CLI11::CLI11 nlohmann_json::nlohmann_json
+  target_link_libraries(robocsed PRIVATE robocse_server robocse_train robocse_fleet CLI11::CLI11 nlohmann_json::nlohmann_json
     spdlog::spdlog prometheus-cpp::pull robocse_build_flags)
 endif()

@@ -243,6 +243,22 @@ struct TrainingStats {
   std::string last_error;               // "" when none
 };
 
+// Fleet mode's state (robocse/fleet.h, docs/fleet.md), when it is on.
+struct FleetStatsReply {
+  std::string node;
+  bool trainer = false;                 // this node holds the trainer lease
+  std::string lease_holder;             // the node that holds it, as last seen; "" when none
+  bool connected = false;               // to NATS
+  uint64_t applied_stream_seq = 0;      // the replicated log's last message in this node's store
+  uint64_t stream_last_seq = 0;         // the newest message this node published or saw acknowledged
+  uint64_t announced_version = 0;       // the newest version announced in the fleet
+  uint64_t installed = 0;               // announced snapshots this node fetched and serves
+  uint64_t takeovers = 0;               // times this node took the trainer lease
+  uint64_t skipped_messages = 0;        // messages of the log that were no valid batch
+  uint64_t publish_errors = 0;          // observes the replicated log did not take
+  std::string last_error;               // "" when none
+};
+
 struct StatsReply {
   uint64_t entities = 0;
   uint64_t relations = 0;
@@ -261,6 +277,7 @@ struct StatsReply {
   uint64_t store_bytes = 0;             // the store's files on disk (SST and WAL)
   uint64_t log_records = 0;             // observations the raw log holds (older ones are folded)
   std::optional<TrainingStats> training;  // nullopt when no trainer runs
+  std::optional<FleetStatsReply> fleet;   // nullopt outside fleet mode
   // Per op, every reply to a request naming that op, refusals while
   // decoding its fields included.
   std::vector<OpStats> ops;

@@ -15,6 +15,7 @@
 #include <atomic>
 #include <condition_variable>
 #include <cstdint>
+#include <functional>
 #include <memory>
 #include <mutex>
 #include <optional>
@@ -91,6 +92,19 @@ class Publisher {
   Result<uint64_t> PublishServeFirst(std::shared_ptr<const Snapshot> snapshot);
   static constexpr uint64_t kVersionReserve = 16;
 
+  // Fleet mode (robocse/fleet.h). `guard` is called with every version
+  // about to be published (Publish, PublishServeFirst), under the publish
+  // lock; when it fails, nothing is published and the call fails with its
+  // Status. Empty: none (the default).
+  void SetVersionGuard(std::function<Status(uint64_t version)> guard);
+  // Later publishes get versions above `version`.
+  void RaiseVersions(uint64_t version);
+  // Serves `snapshot` as its own meta().version (another node's, fetched),
+  // persisting it first as Publish does. InvalidArgument when that version
+  // is not above every version published here; IOError as Publish.
+  // REQUIRES: snapshot != nullptr.
+  Status Install(std::shared_ptr<const Snapshot> snapshot);
+
   // Blocks until every snapshot handed to PublishServeFirst before the call
   // was persisted (or superseded by a newer one that was), without waiting
   // for persist_every_seconds. Returns the first persist error since the
@@ -139,6 +153,7 @@ class Publisher {
   // and the store's version floor as last written.
   uint64_t max_version_ = 0;
   uint64_t version_floor_ = 0;
+  std::function<Status(uint64_t)> version_guard_;
 
   std::atomic<uint64_t> publishes_{0};
 

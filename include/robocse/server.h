@@ -145,6 +145,10 @@ struct CurveServerOptions {
 struct ServiceHooks {
   // After an observe batch was acknowledged (durable), with its last seq.
   std::function<void(Seq last_seq)> observed;
+  // Fleet mode (robocse/fleet.h): observe goes here instead of the store
+  // (the replicated log, which applies it to the store); `observed` is then
+  // not called.
+  std::function<Result<protocol::ObserveReply>(const protocol::ObserveRequest&)> observe;
   // Around the publication of a restored snapshot: `before_restore` once
   // the file was validated, `after_restore` with what was published (or
   // nullptr when publishing failed). Restores are serialised.

@@ -129,6 +129,11 @@ struct ObserveBatch {
   std::string source;     // may be empty: no source
   std::string batch_id;   // may be empty: no deduplication
   int64_t time_unix_ms = 0;  // observation time, stored as given
+  // Fleet mode: the replicated log's sequence of the message this batch
+  // came in (docs/fleet.md); recorded in the same atomic write, also when
+  // the batch is a duplicate, so stream_seq() says which messages are in.
+  // 0: none.
+  uint64_t stream_seq = 0;
 };
 
 struct ObserveResult {
@@ -220,6 +225,22 @@ class Store {
   // The first seq the log holds: 1, or one past the records retention
   // folded into the counts (StoreOptions::retention_*). Never decreases.
   virtual Seq log_start_seq() const = 0;
+
+  // Fleet mode: the highest ObserveBatch::stream_seq (or NoteStreamSeq)
+  // durably applied; 0 when none. Never decreases.
+  virtual uint64_t stream_seq() const = 0;
+  // Records `seq` as applied with no observation (a message of the
+  // replicated log that is not a valid batch, skipped the same way on
+  // every node). A synced write; a seq not above stream_seq() writes
+  // nothing. Fails with IOError as Observe.
+  virtual Status NoteStreamSeq(uint64_t seq) = 0;
+
+  // The figures a batch with this (source, batch_id) was stored with, as a
+  // duplicate's reply gives them (duplicate: true); nullopt when the dedup
+  // window holds no such batch. IOError or Corruption when it cannot be
+  // read.
+  virtual Result<std::optional<ObserveResult>> FindBatch(std::string_view source,
+                                                         std::string_view batch_id) const = 0;
 
   // Replaces *out with the observations with seq >= max(from,
   // log_start_seq()), ascending, at most `max` of them, none beyond

@@ -25,7 +25,12 @@
 #include <type_traits>
 #include <vector>
 
+#include <unistd.h>
+
+#include <cctype>
+
 #include "daemon/metrics.h"
+#include "robocse/fleet.h"
 #include "robocse/server.h"
 #include "robocse/snapshot.h"
 #include "robocse/store.h"
@@ -54,6 +59,9 @@ struct DaemonOptions {
   ServerOptions server;
   StoreOptions store;
   OnlineTrainerOptions trainer;
+  // Fleet mode (docs/fleet.md): on when fleet.servers is not empty.
+  FleetOptions fleet;
+  std::string nats;  // --nats, comma-separated
 };
 
 // Exit codes.
@@ -134,6 +142,17 @@ ServiceHooks HooksFor(TrainerLink* link) {
     r->training = out;
   };
   return h;
+}
+
+// A node name from the host and the bound port: "host-5555".
+std::string DefaultNodeName(const std::string& endpoint) {
+  char host[256] = {};
+  if (gethostname(host, sizeof(host) - 1) != 0 || !host[0]) std::snprintf(host, sizeof(host), "node");
+  std::string name;
+  for (const char* c = host; *c; ++c) name += std::isalnum(static_cast<unsigned char>(*c)) ? *c : '-';
+  const size_t colon = endpoint.rfind(':');
+  if (colon != std::string::npos) name += "-" + endpoint.substr(colon + 1);
+  return name;
 }
 
 // Whether the endpoint can be reached only from this machine.
@@ -226,6 +245,41 @@ int Run(const DaemonOptions& o) {
                                             [srv] { return static_cast<size_t>(srv->counters().in_flight); });
   }
 
+  // Fleet mode: the replicated log takes the observes; the trainer runs
+  // while this node holds the lease.
+  std::unique_ptr<Fleet> fleet;
+  if (!o.fleet.servers.empty()) {
+    FleetOptions fo = o.fleet;
+    if (fo.advertise.empty()) fo.advertise = (*server)->endpoint();
+    if (fo.node.empty()) fo.node = DefaultNodeName((*server)->endpoint());
+    if (opts.curve) {
+      fo.curve_public_key = opts.curve->keys.public_key;
+      fo.curve_secret_key = opts.curve->keys.secret_key;
+      fo.curve_server_key = opts.curve->keys.public_key;
+    }
+    Fleet::Hooks fh;
+    TrainerLink* t = trainer.get();
+    fh.role = [t, node = fo.node](bool lead) {
+      if (!t) return;
+      if (lead) {
+        if (Status s = t->Start(); !s.ok()) spdlog::error("fleet: cannot start the trainer: {}", s.ToString());
+      } else {
+        t->Stop();
+      }
+    };
+    fh.applied = [t](Seq seq) {
+      if (t) t->NoteAcknowledged(seq);
+    };
+    Result<std::unique_ptr<Fleet>> f = Fleet::Start(fo, store->get(), (*server)->service()->publisher(), fh);
+    if (!f.ok()) {
+      spdlog::error("cannot join the fleet: {}", f.status().ToString());
+      return f.status().code() == StatusCode::kInvalidArgument ? kExitUsage : kExitFailure;
+    }
+    fleet = std::move(f).value();
+    spdlog::info("fleet: node {} on NATS {} (stream {}, {} replicas), reachable at {}", fo.node, o.nats,
+                 fo.stream, fo.replicas, fo.advertise);
+  }
+
   std::unique_ptr<MetricsEndpoint> metrics;
   if (!o.metrics_bind.empty()) {
     MetricsSources sources;
@@ -248,7 +302,30 @@ int Run(const DaemonOptions& o) {
   if (metrics) std::printf("robocsed metrics on %s\n", metrics->url().c_str());
   std::fflush(stdout);
 
-  if (trainer) {
+  if (fleet) {
+    ServiceHooks h = trainer ? HooksFor(trainer.get()) : ServiceHooks{};
+    Fleet* f = fleet.get();
+    h.observe = [f](const protocol::ObserveRequest& r) { return f->Observe(r); };
+    h.stats = [f, trained = h.stats](protocol::StatsReply* r) {
+      if (trained) trained(r);
+      const FleetStats s = f->Stats();
+      protocol::FleetStatsReply out;
+      out.node = s.node;
+      out.trainer = s.trainer;
+      out.lease_holder = s.lease_holder;
+      out.connected = s.connected;
+      out.applied_stream_seq = s.applied_stream_seq;
+      out.stream_last_seq = s.stream_last_seq;
+      out.announced_version = s.announced_version;
+      out.installed = s.installed;
+      out.takeovers = s.takeovers;
+      out.skipped_messages = s.skipped_messages;
+      out.publish_errors = s.publish_errors;
+      out.last_error = s.last_error;
+      r->fleet = std::move(out);
+    };
+    (*server)->service()->SetHooks(std::move(h));
+  } else if (trainer) {
     (*server)->service()->SetHooks(HooksFor(trainer.get()));
     Status s = trainer->Start();
     if (!s.ok()) {
@@ -263,6 +340,9 @@ int Run(const DaemonOptions& o) {
   metrics.reset();
 
   (*server)->Stop();
+  // Releases the lease (stopping the trainer, which publishes its last
+  // state while the versions are still its own).
+  if (fleet) fleet->Stop();
   if (trainer) {
     // Publishes the model's last state, so a restart resumes from it.
     (*server)->service()->SetHooks({});
@@ -472,6 +552,35 @@ int main(int argc, char** argv) {
   app.add_option("--admin-keys", o.admin_keys,
                  "With CURVE: file of client public keys that may also run restore (admin ops)");
 
+  FleetOptions& fl = o.fleet;
+  app.add_option("--nats", o.nats,
+                 "Fleet mode (docs/fleet.md): NATS server URLs, comma-separated (nats://host:4222,...); off when "
+                 "empty");
+  app.add_option("--node", fl.node, "Fleet: this node's name, unique in the fleet (default: host-port)");
+  app.add_option("--advertise", fl.advertise,
+                 "Fleet: the ZeroMQ endpoint other nodes reach this one at (default: the bound endpoint)");
+  app.add_option("--nats-replicas", fl.replicas, "Fleet: copies of the replicated log (3 on a 3-server cluster)")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 5));
+  app.add_option("--nats-stream", fl.stream, "Fleet: the JetStream stream of observations")->capture_default_str();
+  app.add_option("--nats-subject", fl.subject, "Fleet: the stream's subject")->capture_default_str();
+  app.add_option("--nats-max-bytes", fl.max_bytes,
+                 "Fleet: the stream's size limit in bytes; beyond it observes are refused (-1: none)")
+      ->capture_default_str();
+  app.add_option("--nats-duplicate-window", fl.duplicate_window_seconds,
+                 "Fleet: seconds within which the stream drops a batch resent with the same (source, batch_id)")
+      ->capture_default_str()
+      ->check(CLI::PositiveNumber);
+  app.add_option("--lease-seconds", fl.lease_seconds,
+                 "Fleet: the trainer lease's life without a refresh; another node trains after it lapses")
+      ->capture_default_str()
+      ->check(CLI::Range(0.5, 600.0));
+  app.add_option("--nats-user", fl.user, "Fleet: NATS user name");
+  app.add_option("--nats-password", fl.password, "Fleet: NATS password");
+  app.add_option("--nats-token", fl.token, "Fleet: NATS authentication token");
+  app.add_option("--nats-creds", fl.creds_file, "Fleet: NATS credentials file (JWT and NKey seed)");
+  app.add_option("--nats-tls-ca", fl.tls_ca_file, "Fleet: CA certificate file; turns on TLS to NATS");
+
   std::vector<std::string> args;
   for (int i = 1; i < argc; ++i) args.emplace_back(argv[i]);
   // The config file, if named, is read first; its values go before the
@@ -505,6 +614,11 @@ int main(int argc, char** argv) {
                  "robocsed: CURVE is on (--curve-secret-key-file) but there is no allowlist: give --allow-keys FILE "
                  "with the client public keys to admit\n");
     return kExitUsage;
+  }
+  for (size_t start = 0; !o.nats.empty() && start <= o.nats.size();) {
+    const size_t comma = std::min(o.nats.find(',', start), o.nats.size());
+    if (comma > start) fl.servers.push_back(o.nats.substr(start, comma - start));
+    start = comma + 1;
   }
   // One bound for a request's batch and the store's.
   o.store.max_batch_triples = sv.limits.max_batch_triples;

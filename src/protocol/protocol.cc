@@ -685,7 +685,7 @@ std::string EncodeRestoreReply(std::string_view id, const RestoreReply& reply) {
 
 std::string EncodeStatsReply(std::string_view id, const StatsReply& r) {
   Writer w;
-  w.ReplyHead(id, 19);
+  w.ReplyHead(id, 20);
   w.Str("entities").Uint(r.entities);
   w.Str("relations").Uint(r.relations);
   w.Str("observations").Uint(r.observations);
@@ -726,6 +726,25 @@ std::string EncodeStatsReply(std::string_view id, const StatsReply& r) {
     w.Str("backoffs").Uint(t.backoffs);
     w.Str("errors").Uint(t.errors);
     w.Str("last_error").Str(t.last_error);
+  }
+  w.Str("fleet");
+  if (!r.fleet) {
+    w.Nil();
+  } else {
+    const FleetStatsReply& f = *r.fleet;
+    w.Map(12);
+    w.Str("node").Str(f.node);
+    w.Str("trainer").Bool(f.trainer);
+    w.Str("lease_holder").Str(f.lease_holder);
+    w.Str("connected").Bool(f.connected);
+    w.Str("applied_stream_seq").Uint(f.applied_stream_seq);
+    w.Str("stream_last_seq").Uint(f.stream_last_seq);
+    w.Str("announced_version").Uint(f.announced_version);
+    w.Str("installed").Uint(f.installed);
+    w.Str("takeovers").Uint(f.takeovers);
+    w.Str("skipped_messages").Uint(f.skipped_messages);
+    w.Str("publish_errors").Uint(f.publish_errors);
+    w.Str("last_error").Str(f.last_error);
   }
   w.Str("ops").Map(r.ops.size());
   for (const auto& o : r.ops) {

@@ -314,6 +314,23 @@ Result<StatsReply> DecodeStatsReply(std::string_view bytes) {
     ROBOCSE_RETURN_IF_ERROR(GetString(*t, "last_error", &ts.last_error));
     r.training = std::move(ts);
   }
+  if (const object* f = Field(m, "fleet"); f && f->type == type::MAP) {
+    FleetStatsReply fs;
+    ROBOCSE_RETURN_IF_ERROR(GetString(*f, "node", &fs.node));
+    ROBOCSE_RETURN_IF_ERROR(GetBool(*f, "trainer", &fs.trainer));
+    ROBOCSE_RETURN_IF_ERROR(GetString(*f, "lease_holder", &fs.lease_holder));
+    ROBOCSE_RETURN_IF_ERROR(GetBool(*f, "connected", &fs.connected));
+    for (auto [key, out] : {std::pair{"applied_stream_seq", &fs.applied_stream_seq},
+                            std::pair{"stream_last_seq", &fs.stream_last_seq},
+                            std::pair{"announced_version", &fs.announced_version},
+                            std::pair{"installed", &fs.installed}, std::pair{"takeovers", &fs.takeovers},
+                            std::pair{"skipped_messages", &fs.skipped_messages},
+                            std::pair{"publish_errors", &fs.publish_errors}}) {
+      ROBOCSE_RETURN_IF_ERROR(GetCount(*f, key, out));
+    }
+    ROBOCSE_RETURN_IF_ERROR(GetString(*f, "last_error", &fs.last_error));
+    r.fleet = std::move(fs);
+  }
   const object* ops = Field(m, "ops");
   if (!ops || ops->type != type::MAP) return Malformed("ops is not a map");
   for (uint32_t i = 0; i < ops->via.map.size; ++i) {

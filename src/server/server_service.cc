@@ -101,6 +101,7 @@ Result<protocol::PingReply> Service::Ping(const protocol::PingRequest&) {
 }
 
 Result<protocol::ObserveReply> Service::Observe(const protocol::ObserveRequest& req) {
+  if (auto hooks = Hooks(); hooks->observe) return hooks->observe(req);
   ObserveBatch batch;
   batch.triples.reserve(req.triples.size());
   for (const auto& t : req.triples) batch.triples.push_back({t.h, t.r, t.t});

@@ -89,6 +89,7 @@ Result<uint64_t> Publisher::Publish(std::shared_ptr<const Snapshot> snapshot) {
   assert(snapshot != nullptr);
   std::lock_guard<std::mutex> lock(publish_mu_);
   const uint64_t version = max_version_ + 1;
+  if (version_guard_) ROBOCSE_RETURN_IF_ERROR(version_guard_(version));
   if (snapshot->meta().version != version) snapshot = WithVersion(*snapshot, version);
   ROBOCSE_RETURN_IF_ERROR(Persist(snapshot));
   max_version_ = version;
@@ -104,6 +105,7 @@ Result<uint64_t> Publisher::PublishServeFirst(std::shared_ptr<const Snapshot> sn
   {
     std::lock_guard<std::mutex> lock(publish_mu_);
     const uint64_t version = max_version_ + 1;
+    if (version_guard_) ROBOCSE_RETURN_IF_ERROR(version_guard_(version));
     if (version > version_floor_) {
       const uint64_t floor = version + kVersionReserve - 1;
       ROBOCSE_RETURN_IF_ERROR(
@@ -125,6 +127,38 @@ Result<uint64_t> Publisher::PublishServeFirst(std::shared_ptr<const Snapshot> sn
                 snapshot->meta().version, snapshot->meta().num_entities, snapshot->meta().num_relations,
                 snapshot->meta().trained_through_seq);
   return snapshot->meta().version;
+}
+
+void Publisher::SetVersionGuard(std::function<Status(uint64_t)> guard) {
+  std::lock_guard<std::mutex> lock(publish_mu_);
+  version_guard_ = std::move(guard);
+}
+
+void Publisher::RaiseVersions(uint64_t version) {
+  std::lock_guard<std::mutex> lock(publish_mu_);
+  max_version_ = std::max(max_version_, version);
+}
+
+Status Publisher::Install(std::shared_ptr<const Snapshot> snapshot) {
+  assert(snapshot != nullptr);
+  std::lock_guard<std::mutex> lock(publish_mu_);
+  const uint64_t version = snapshot->meta().version;
+  if (version <= max_version_) {
+    return Status::InvalidArgument("version " + std::to_string(version) + " is not above " +
+                                   std::to_string(max_version_) + ", the newest published here");
+  }
+  if (version > version_floor_) {
+    ROBOCSE_RETURN_IF_ERROR(store_->SetSnapshotVersionFloor(version).WithContext(
+        "installing snapshot version " + std::to_string(version)));
+    version_floor_ = version;
+  }
+  ROBOCSE_RETURN_IF_ERROR(Persist(snapshot));
+  max_version_ = version;
+  registry_.Publish(snapshot);
+  publishes_.fetch_add(1, std::memory_order_relaxed);
+  spdlog::info("serving snapshot {} from the fleet ({} entities, trained through seq {})", version,
+               snapshot->meta().num_entities, snapshot->meta().trained_through_seq);
+  return Status::OK();
 }
 
 Status Publisher::Persist(const std::shared_ptr<const Snapshot>& snapshot) {

@@ -40,6 +40,8 @@ inline constexpr std::string_view kMetaSnapshotPrefix = "snapshot:";
 // The first seq the log still holds (retention folds the records below it
 // into the counts); absent means 1.
 inline constexpr std::string_view kMetaLogStart = "log_start_seq";
+// Fleet mode: the highest replicated-log sequence applied (LE64).
+inline constexpr std::string_view kMetaStreamSeq = "stream_seq";
 // "seq_time:" + seq (BE64) -> Unix ms (LE64) at which the commit group
 // starting at that seq was stored: the clock of the age horizon.
 inline constexpr std::string_view kMetaSeqTimePrefix = "seq_time:";

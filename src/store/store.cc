@@ -141,6 +141,12 @@ class StoreImpl final : public Store {
     std::shared_lock l(state_mu_);
     return log_start_;
   }
+  uint64_t stream_seq() const override {
+    std::shared_lock l(state_mu_);
+    return stream_seq_;
+  }
+  Status NoteStreamSeq(uint64_t seq) override;
+  Result<std::optional<ObserveResult>> FindBatch(std::string_view source, std::string_view batch_id) const override;
 
   Status ReadLog(Seq from, size_t max, std::vector<LoggedObservation>* out) const override;
 
@@ -290,6 +296,7 @@ class StoreImpl final : public Store {
   store::WeightedSampler sampler_;  // weights: unique_[i].second
   Seq last_seq_ = 0;
   Seq log_start_ = 1;  // retention has folded the records below it
+  uint64_t stream_seq_ = 0;  // fleet mode: the replicated log's seq applied
   // Seq -> Unix ms of the commit group starting there, a mark at most every
   // retention_mark_seconds (meta "seq_time:"); the age horizon's clock.
   std::map<Seq, int64_t> seq_times_;
@@ -470,6 +477,13 @@ Status StoreImpl::Load() {
     auto start = store::DecodeLE64(v);
     if (!start || *start < 1) return Status::Corruption("log start record damaged");
     log_start_ = *start;
+  }
+  s = db_->Get(ro, meta_cf_, store::kMetaStreamSeq, &v);
+  if (!s.IsNotFound()) {
+    ROBOCSE_RETURN_IF_ERROR(FromRocks(s, "read stream seq"));
+    auto applied = store::DecodeLE64(v);
+    if (!applied) return Status::Corruption("stream seq record damaged");
+    stream_seq_ = *applied;
   }
   s = db_->Get(ro, meta_cf_, store::kMetaNextSeq, &v);
   ROBOCSE_RETURN_IF_ERROR(FromRocks(s, "read next seq"));
@@ -731,6 +745,33 @@ void StoreImpl::WriterLoop() {
   }
 }
 
+Result<std::optional<ObserveResult>> StoreImpl::FindBatch(std::string_view source,
+                                                         std::string_view batch_id) const {
+  std::string v;
+  rocksdb::Status s = db_->Get(rocksdb::ReadOptions(), dedup_cf_, store::DedupKey(source, batch_id), &v);
+  if (s.IsNotFound()) return std::optional<ObserveResult>();
+  ROBOCSE_RETURN_IF_ERROR(FromRocks(s, "read dedup record"));
+  if (!store::IsDedupValue(v.size())) return Status::Corruption("dedup record damaged");
+  ObserveResult r;
+  r.first_seq = store::GetLE64(v.data());
+  r.last_seq = store::GetLE64(v.data() + 8);
+  r.accepted = store::GetLE32(v.data() + 16);
+  r.duplicate = true;
+  return std::optional<ObserveResult>(r);
+}
+
+Status StoreImpl::NoteStreamSeq(uint64_t seq) {
+  // Through the writer's queue would order it with Observe; its one caller
+  // (the fleet's consumer) calls both from one thread, in stream order.
+  if (seq <= stream_seq()) return Status::OK();
+  rocksdb::WriteBatch wb;
+  wb.Put(meta_cf_, store::kMetaStreamSeq, store::EncodeLE64(seq));
+  ROBOCSE_RETURN_IF_ERROR(WriteSynced(&wb, "note the replicated log's seq"));
+  std::unique_lock l(state_mu_);
+  stream_seq_ = std::max(stream_seq_, seq);
+  return Status::OK();
+}
+
 Status StoreImpl::WriteSynced(rocksdb::WriteBatch* wb, std::string_view what) {
   {
     std::shared_lock l(state_mu_);
@@ -869,8 +910,23 @@ void StoreImpl::CommitGroup(const std::vector<Waiter*>& group) {
     stored.push_back(gi);
   }
 
-  if (stored.empty()) {  // only duplicates and refusals: nothing to write
+  // The replicated log's seq of the group's batches (duplicates included).
+  uint64_t group_stream = 0;
+  for (const Waiter* w : group) {
+    if (w->result->ok()) group_stream = std::max(group_stream, w->batch->stream_seq);
+  }
+  const bool stream_moves = group_stream > stream_seq_;
+  if (stream_moves) wb.Put(meta_cf_, store::kMetaStreamSeq, store::EncodeLE64(group_stream));
+
+  if (stored.empty()) {  // only duplicates and refusals: nothing to write but the stream seq
+    if (stream_moves) {
+      if (Status ws = WriteSynced(&wb, "observe: synced write"); !ws.ok()) {
+        for (Waiter* w : group) w->result.emplace(ws);
+        return;
+      }
+    }
     std::unique_lock l(state_mu_);
+    if (stream_moves) stream_seq_ = group_stream;
     for (Waiter* w : group) duplicates_ += w->result->ok() ? 1 : 0;
     return;
   }
@@ -921,6 +977,7 @@ void StoreImpl::CommitGroup(const std::vector<Waiter*>& group) {
     sampler_.Append(n->second.add);
   }
   last_seq_ = seq - 1;
+  if (stream_moves) stream_seq_ = group_stream;
   if (mark) {
     seq_times_[group_first] = now_ms;
     last_mark_ms_ = now_ms;
