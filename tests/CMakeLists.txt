@@ -74,7 +74,7 @@ endif()
 # the PyTorch-BigGraph checkpoints).
 find_program(ROBOCSE_DEBIAN_PYTHON NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
 if(ROBOCSE_DEBIAN_PYTHON AND TARGET robocsed)
-  foreach(pytest client cli schema retention examples pbg lkge)
+  foreach(pytest client cli schema retention examples pbg lkge fleet)
     add_test(NAME python/${pytest}
       COMMAND ${ROBOCSE_DEBIAN_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/python/${pytest}_test.py
               ${CMAKE_RUNTIME_OUTPUT_DIRECTORY} ${PROJECT_SOURCE_DIR})
@@ -82,6 +82,10 @@ if(ROBOCSE_DEBIAN_PYTHON AND TARGET robocsed)
   endforeach()
   # Trains three methods over five snapshots: minutes under the sanitizers.
   set_tests_properties(python/lkge PROPERTIES TIMEOUT 900)
+  # Three NATS servers and three daemons on loopback, with kills and
+  # restarts: its own ports, run alone so that the takeover is not timed on
+  # a machine busy with other tests.
+  set_tests_properties(python/fleet PROPERTIES TIMEOUT 900 RUN_SERIAL TRUE)
 endif()
 
 # robocsed's Prometheus endpoint: promtool checks the exposition and a real

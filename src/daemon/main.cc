@@ -575,6 +575,11 @@ int main(int argc, char** argv) {
                  "Fleet: the trainer lease's life without a refresh; another node trains after it lapses")
       ->capture_default_str()
       ->check(CLI::Range(0.5, 600.0));
+  app.add_option("--nats-timeout", fl.publish_timeout_seconds,
+                 "Fleet: seconds an observe waits for the replicated log's acknowledgement, then for this node to "
+                 "apply it")
+      ->capture_default_str()
+      ->check(CLI::Range(0.05, 600.0));
   app.add_option("--nats-user", fl.user, "Fleet: NATS user name");
   app.add_option("--nats-password", fl.password, "Fleet: NATS password");
   app.add_option("--nats-token", fl.token, "Fleet: NATS authentication token");
