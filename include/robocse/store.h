@@ -204,6 +204,10 @@ class Store {
   // earlier write failed (see the top of this file), NotReady while the
   // store is closing.
   virtual Result<ObserveResult> Observe(const ObserveBatch& batch) = 0;
+  // Observe for each batch in their order, queued together so that they
+  // commit in as few synced writes as the group limits allow; one result
+  // per batch, in order, each what Observe would have returned.
+  virtual std::vector<Result<ObserveResult>> ObserveMany(const std::vector<ObserveBatch>& batches) = 0;
 
   // Ids of known names, or nullopt. Consistent with last_seq().
   virtual std::optional<EntityId> FindEntity(std::string_view name) const = 0;

@@ -74,6 +74,7 @@ struct Fleet::Impl {
   std::condition_variable cv;  // applied progress; stopping
   bool stopping = false;                       // guarded by mu
   std::map<uint64_t, ObserveResult> recent;    // guarded by mu: stream seq -> what it stored
+  uint64_t applied_seq = 0;                    // guarded by mu: every message up to it is in `recent` or skipped
   FleetStats st;                               // guarded by mu
 
   std::atomic<bool> is_trainer{false};
@@ -112,6 +113,8 @@ struct Fleet::Impl {
     nc = nullptr;
     if (nopts) natsOptions_Destroy(nopts);
     nopts = nullptr;
+    // The library's own threads and memory (a daemon runs one Fleet).
+    nats_Close();
   }
 
   bool Stopping() const {
@@ -262,56 +265,94 @@ struct Fleet::Impl {
 
   // --- the consumer: the stream into the store, in order, once each ---
 
-  // Applies message `seq`; an error is the store's (I/O), to retry.
-  Status Apply(uint64_t seq, const char* data, int size, int64_t stream_time_ns) {
+  struct Message {
+    uint64_t seq = 0;
+    int64_t time_ns = 0;
+    natsMsg* msg = nullptr;
+  };
+
+  // Decodes a message into a batch; a message that is no observe batch
+  // (a robot publishing something else) is refused the same on every node.
+  static Status Decode(const Message& m, ObserveBatch* b) {
     protocol::Request req;
     protocol::DecodeLimits limits;
-    Status d = protocol::DecodeRequest(data, static_cast<size_t>(std::max(size, 0)), limits, &req);
-    if (d.ok() && req.op() != protocol::Op::kObserve) d = Status::InvalidArgument("not an observe request");
-    std::optional<ObserveResult> stored;
-    if (d.ok()) {
-      const auto& ob = std::get<protocol::ObserveRequest>(req.body);
-      ObserveBatch b;
-      b.triples.reserve(ob.triples.size());
-      for (const auto& t : ob.triples) b.triples.push_back({t.h, t.r, t.t});
-      b.env = ob.env;
-      b.source = ob.source;
-      b.batch_id = ob.batch_id.value_or("");
-      // Nodes fill in `time`; a robot publishing directly may not: the
-      // stream's own timestamp is the same on every node.
-      b.time_unix_ms = ob.time ? static_cast<int64_t>(std::llround(*ob.time * 1000.0)) : stream_time_ns / 1000000;
-      b.stream_seq = seq;
-      Result<ObserveResult> r = store->Observe(b);
-      if (r.ok()) {
-        stored = *r;
-      } else {
-        const StatusCode c = r.status().code();
-        if (c == StatusCode::kIOError || c == StatusCode::kNotReady || c == StatusCode::kInternal ||
-            c == StatusCode::kCorruption) {
-          return r.status();
-        }
-        d = r.status();  // the batch itself is refused: the same on every node
-      }
-    }
-    if (!d.ok()) {
-      spdlog::warn("fleet: message {} of {} is not a valid observe batch, skipped: {}", seq, o.stream, d.ToString());
-      ROBOCSE_RETURN_IF_ERROR(store->NoteStreamSeq(seq));
-      std::lock_guard<std::mutex> l(mu);
-      ++st.skipped_messages;
-      cv.notify_all();
-      return Status::OK();
-    }
-    {
-      std::lock_guard<std::mutex> l(mu);
-      recent[seq] = *stored;
-      while (recent.size() > kRecentResults) recent.erase(recent.begin());
-      cv.notify_all();
-    }
-    if (!stored->duplicate && hooks.applied) hooks.applied(stored->last_seq);
+    const int size = natsMsg_GetDataLength(m.msg);
+    ROBOCSE_RETURN_IF_ERROR(
+        protocol::DecodeRequest(natsMsg_GetData(m.msg), static_cast<size_t>(std::max(size, 0)), limits, &req));
+    if (req.op() != protocol::Op::kObserve) return Status::InvalidArgument("not an observe request");
+    const auto& ob = std::get<protocol::ObserveRequest>(req.body);
+    b->triples.reserve(ob.triples.size());
+    for (const auto& t : ob.triples) b->triples.push_back({t.h, t.r, t.t});
+    b->env = ob.env;
+    b->source = ob.source;
+    b->batch_id = ob.batch_id.value_or("");
+    // Nodes fill in `time`; a robot publishing directly may not: the
+    // stream's own timestamp is the same on every node.
+    b->time_unix_ms = ob.time ? static_cast<int64_t>(std::llround(*ob.time * 1000.0)) : m.time_ns / 1000000;
+    b->stream_seq = m.seq;
     return Status::OK();
   }
 
+  static bool Retryable(StatusCode c) {
+    return c == StatusCode::kIOError || c == StatusCode::kNotReady || c == StatusCode::kInternal ||
+           c == StatusCode::kCorruption;
+  }
+
+  // Applies the messages above the store's stream seq, in order, committed
+  // together; an error is the store's (I/O), to retry.
+  Status Apply(const std::vector<Message>& messages) {
+    const uint64_t applied = store->stream_seq();
+    std::vector<ObserveBatch> batches;
+    std::vector<uint64_t> seqs;
+    uint64_t skipped_max = 0, skipped = 0;
+    for (const Message& m : messages) {
+      if (m.seq <= applied) continue;
+      ObserveBatch b;
+      if (Status d = Decode(m, &b); !d.ok()) {
+        spdlog::warn("fleet: message {} of {} is not a valid observe batch, skipped: {}", m.seq, o.stream,
+                     d.ToString());
+        skipped_max = std::max(skipped_max, m.seq);
+        ++skipped;
+        continue;
+      }
+      batches.push_back(std::move(b));
+      seqs.push_back(m.seq);
+    }
+    std::vector<Result<ObserveResult>> results = store->ObserveMany(batches);
+    Seq last = 0;
+    Status failed;
+    {
+      std::lock_guard<std::mutex> l(mu);
+      for (size_t i = 0; i < results.size(); ++i) {
+        if (results[i].ok()) {
+          recent[seqs[i]] = *results[i];
+          if (!results[i]->duplicate) last = std::max(last, results[i]->last_seq);
+        } else if (Retryable(results[i].status().code())) {
+          if (failed.ok()) failed = results[i].status();
+        } else {
+          // The batch itself is refused (a name too long, ...): the same on
+          // every node.
+          spdlog::warn("fleet: message {} of {} is refused by the store, skipped: {}", seqs[i], o.stream,
+                       results[i].status().ToString());
+          skipped_max = std::max(skipped_max, seqs[i]);
+          ++skipped;
+        }
+      }
+      while (recent.size() > kRecentResults) recent.erase(recent.begin());
+      st.skipped_messages += skipped;
+    }
+    if (failed.ok() && skipped_max > 0) failed = store->NoteStreamSeq(skipped_max);
+    {
+      std::lock_guard<std::mutex> l(mu);
+      applied_seq = std::max(applied_seq, store->stream_seq());
+    }
+    cv.notify_all();
+    if (last > 0 && hooks.applied) hooks.applied(last);
+    return failed;
+  }
+
   void ConsumerLoop() {
+    std::vector<Message> messages;
     while (!Stopping()) {
       natsMsgList list{};
       jsErrCode jerr = static_cast<jsErrCode>(0);
@@ -322,27 +363,26 @@ struct Fleet::Impl {
         if (Sleep(0.2)) return;
         continue;
       }
+      messages.clear();
       for (int i = 0; i < list.Count; ++i) {
-        natsMsg* m = list.Msgs[i];
         jsMsgMetaData* meta = nullptr;
-        if (natsMsg_GetMetaData(&meta, m) != NATS_OK) continue;
-        const uint64_t seq = meta->Sequence.Stream;
-        const int64_t ts = meta->Timestamp;
+        if (natsMsg_GetMetaData(&meta, list.Msgs[i]) != NATS_OK) continue;
+        messages.push_back({meta->Sequence.Stream, meta->Timestamp, list.Msgs[i]});
         jsMsgMetaData_Destroy(meta);
-        if (seq > store->stream_seq()) {
-          for (;;) {
-            Status a = Apply(seq, natsMsg_GetData(m), natsMsg_GetDataLength(m), ts);
-            if (a.ok()) break;
-            spdlog::error("fleet: cannot apply message {} to the store: {}; retrying", seq, a.ToString());
-            NoteError("applying message " + std::to_string(seq) + ": " + a.ToString());
-            if (Sleep(1.0)) {
-              natsMsgList_Destroy(&list);
-              return;
-            }
-          }
-        }
-        (void)natsMsg_Ack(m, nullptr);
       }
+      // Delivered in stream order; a redelivery may repeat an older one.
+      std::sort(messages.begin(), messages.end(), [](const Message& a, const Message& b) { return a.seq < b.seq; });
+      for (;;) {
+        Status a = Apply(messages);
+        if (a.ok()) break;
+        spdlog::error("fleet: cannot apply messages to the store: {}; retrying", a.ToString());
+        NoteError("applying messages: " + a.ToString());
+        if (Sleep(1.0)) {
+          natsMsgList_Destroy(&list);
+          return;
+        }
+      }
+      for (const Message& m : messages) (void)natsMsg_Ack(m.msg, nullptr);
       natsMsgList_Destroy(&list);
     }
   }
@@ -626,6 +666,7 @@ Result<std::unique_ptr<Fleet>> Fleet::Start(const FleetOptions& options, Store* 
   impl->publisher = publisher;
   impl->hooks = std::move(hooks);
   impl->st.node = options.node;
+  impl->applied_seq = store->stream_seq();
   ROBOCSE_RETURN_IF_ERROR(impl->Connect());
   ROBOCSE_RETURN_IF_ERROR(impl->EnsureStream());
   ROBOCSE_RETURN_IF_ERROR(
@@ -715,9 +756,9 @@ Result<protocol::ObserveReply> Fleet::Observe(const protocol::ObserveRequest& re
   {
     std::unique_lock<std::mutex> l(m.mu);
     const bool applied = m.cv.wait_for(l, std::chrono::duration<double>(m.o.publish_timeout_seconds), [&] {
-      return m.stopping || m.store->stream_seq() >= seq;
+      return m.stopping || m.applied_seq >= seq;
     });
-    if (!applied || m.store->stream_seq() < seq) {
+    if (!applied || m.applied_seq < seq) {
       return Status::Unavailable("observe: the batch is in the replicated log (message " + std::to_string(seq) +
                                  ") but this node has not applied it yet; resend it with the same batch_id to "
                                  "learn its seq");

@@ -96,6 +96,7 @@ class StoreImpl final : public Store {
   Status Init(const std::string& dir, const StoreOptions& options);
 
   Result<ObserveResult> Observe(const ObserveBatch& batch) override;
+  std::vector<Result<ObserveResult>> ObserveMany(const std::vector<ObserveBatch>& batches) override;
 
   std::optional<EntityId> FindEntity(std::string_view name) const override {
     std::shared_lock l(state_mu_);
@@ -554,6 +555,52 @@ Status StoreImpl::LatchedError() const {
   if (latched_.ok()) return latched_;
   return Status::IOError("the store refuses writes after an earlier write error (reopen it): " +
                          latched_.message());
+}
+
+std::vector<Result<ObserveResult>> StoreImpl::ObserveMany(const std::vector<ObserveBatch>& batches) {
+  std::vector<std::optional<Result<ObserveResult>>> early(batches.size());
+  std::vector<std::unique_ptr<Waiter>> waiters(batches.size());
+  {
+    std::shared_lock l(state_mu_);
+    for (size_t b = 0; b < batches.size(); ++b) {
+      if (Status v = ValidateBatch(batches[b], options_.max_batch_triples); !v.ok()) {
+        early[b].emplace(v);
+        continue;
+      }
+      auto w = std::make_unique<Waiter>();
+      w->batch = &batches[b];
+      w->ids.resize(batches[b].triples.size());
+      for (size_t i = 0; i < batches[b].triples.size(); ++i) {
+        const auto& x = batches[b].triples[i];
+        w->ids[i] = {entities_.Find(x[0]).value_or(kUnresolved), relations_.Find(x[1]).value_or(kUnresolved),
+                     entities_.Find(x[2]).value_or(kUnresolved)};
+      }
+      waiters[b] = std::move(w);
+    }
+  }
+  {
+    std::unique_lock l(queue_mu_);
+    if (stopping_) {
+      for (size_t b = 0; b < batches.size(); ++b) {
+        if (!early[b]) early[b].emplace(Status::NotReady("the store is closing"));
+      }
+    } else {
+      const bool was_empty = queue_.empty();
+      for (auto& w : waiters) {
+        if (w) queue_.push_back(w.get());
+      }
+      if (was_empty && !queue_.empty()) queue_cv_.notify_one();
+      for (auto& w : waiters) {
+        if (w) w->cv.wait(l, [&] { return w->done; });
+      }
+    }
+  }
+  std::vector<Result<ObserveResult>> out;
+  out.reserve(batches.size());
+  for (size_t b = 0; b < batches.size(); ++b) {
+    out.push_back(early[b] ? std::move(*early[b]) : std::move(*waiters[b]->result));
+  }
+  return out;
 }
 
 Result<ObserveResult> StoreImpl::Observe(const ObserveBatch& batch) {

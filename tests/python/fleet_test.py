@@ -62,69 +62,7 @@ def wait_for(pred, timeout, what):
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
-class Writer(threading.Thread):
-    """A robot: batches of unique triples through every endpoint, each
-    resent with the same batch_id until acknowledged."""
-
-    def __init__(self, endpoints, index, batch=20):
-        super().__init__(daemon=True)
-        self.endpoints, self.index, self.batch = endpoints, index, batch
-        self.stop = threading.Event()
-        self.acked = 0        # observations acknowledged
-        self.batches = 0
-        self.retries = 0
-        self.duplicates = 0
-        self.triples = set()
-
-    def run(self):
-        c = Client(self.endpoints, timeout=1.0, retries=0, source=f"writer{self.index}")
-        n = 0
-        while not self.stop.is_set():
-            triples = [(f"w{self.index}_o{n + i}", "atLocation", f"room{(n + i) % 7}") for i in range(self.batch)]
-            batch_id = f"b{n}"
-            while True:
-                try:
-                    r = c.observe(triples, batch_id=batch_id)
-                    break
-                except RobocseError:
-                    self.retries += 1
-                    time.sleep(0.05)
-            self.duplicates += r.duplicate
-            self.acked += r.accepted
-            self.batches += 1
-            self.triples.update(triples)
-            n += self.batch
-            time.sleep(0.02)
-        c.close()
-
-
-class Reader(threading.Thread):
-    """A client querying through every endpoint: versions seen, the longest
-    gap between answers, errors."""
-
-    def __init__(self, endpoints):
-        super().__init__(daemon=True)
-        self.endpoints = endpoints
-        self.stop = threading.Event()
-        self.versions = []
-        self.errors = 0
-        self.longest_gap = 0.0
-
-    def run(self):
-        c = Client(self.endpoints, timeout=0.5, retries=0)
-        last = time.monotonic()
-        while not self.stop.is_set():
-            try:
-                r = c.query(h="w0_o0", r="atLocation", k=3)
-                self.versions.append(r.version)
-                now = time.monotonic()
-                self.longest_gap = max(self.longest_gap, now - last)
-                last = now
-            except RobocseError:
-                self.errors += 1
-            time.sleep(0.01)
-        self.longest_gap = max(self.longest_gap, time.monotonic() - last)
-        c.close()
+Writer, Reader = cluster_mod.Writer, cluster_mod.Reader
 
 
 class FleetTest(unittest.TestCase):

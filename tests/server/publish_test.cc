@@ -231,3 +231,46 @@ TEST_CASE("a restart serves the newest snapshot at once and reads older persiste
   q.version = 0;
   CHECK((*service)->Query(q).status().code() == StatusCode::kUnknownVersion);
 }
+
+TEST_CASE("fleet seams: a version guard refuses publishes, RaiseVersions skips versions, Install keeps a version") {
+  TempDir dir;
+  auto store = OpenStore(dir.path() + "/db");
+  ObserveHousehold(store.get());
+  auto pub = OpenPublisher(store.get());
+  std::vector<uint64_t> asked;
+  bool allow = false;
+  pub->SetVersionGuard([&](uint64_t v) {
+    asked.push_back(v);
+    return allow ? Status::OK() : Status::NotReady("not the trainer");
+  });
+  // Refused: nothing served, nothing persisted, and the version not used.
+  CHECK(pub->PublishServeFirst(MakeSnapshot(*store, 1)).status().code() == StatusCode::kNotReady);
+  CHECK(pub->Publish(MakeSnapshot(*store, 1)).status().code() == StatusCode::kNotReady);
+  CHECK(pub->Latest() == nullptr);
+  CHECK(store->SnapshotVersions().empty());
+  allow = true;
+  pub->RaiseVersions(64);
+  Result<uint64_t> v = pub->PublishServeFirst(MakeSnapshot(*store, 2));
+  REQUIRE(v.ok());
+  CHECK(*v == 65);
+  CHECK(asked == std::vector<uint64_t>{1, 1, 65});
+  // Another node's version, served as itself: above the newest only.
+  SnapshotMeta meta = MakeSnapshot(*store, 3)->meta();
+  auto theirs = MakeSnapshot(*store, 3);
+  meta.version = 70;
+  auto at70 = std::make_shared<const Snapshot>(meta, theirs->entities(), theirs->relations(), theirs->model());
+  REQUIRE(pub->Install(at70).ok());
+  CHECK(pub->Latest()->meta().version == 70);
+  CHECK(EncodeSnapshot(*pub->Latest()) == EncodeSnapshot(*at70));
+  const auto stored = store->SnapshotVersions();
+  CHECK(std::find(stored.begin(), stored.end(), 70) != stored.end());
+  CHECK(pub->Install(at70).code() == StatusCode::kInvalidArgument);  // not above 70
+  meta.version = 69;
+  CHECK(pub->Install(std::make_shared<const Snapshot>(meta, theirs->entities(), theirs->relations(),
+                                                      theirs->model()))
+            .code() == StatusCode::kInvalidArgument);
+  // Later publishes go above the installed version.
+  Result<uint64_t> next = pub->Publish(MakeSnapshot(*store, 4));
+  REQUIRE(next.ok());
+  CHECK(*next == 71);
+}

@@ -179,6 +179,56 @@ TEST_CASE("Store acknowledges a re-sent (source, batch_id) with its original seq
   CHECK(s->Verify().ok());
 }
 
+TEST_CASE("Store applies a replicated log's messages once: stream seqs, ObserveMany, FindBatch") {
+  TempDir tmp("store_stream");
+  {
+    auto s = OpenOrDie(tmp.db());
+    CHECK(s->stream_seq() == 0);
+    std::vector<ObserveBatch> batches = {MakeBatch({{"a", "r", "b"}}, "", "robot", "m1"),
+                                         MakeBatch({{"", "r", "b"}}, "", "robot", "m2"),  // refused
+                                         MakeBatch({{"b", "r", "c"}, {"c", "r", "d"}}, "", "robot", "m3"),
+                                         MakeBatch({{"a", "r", "b"}}, "", "robot", "m1")};  // a duplicate
+    for (size_t i = 0; i < batches.size(); ++i) batches[i].stream_seq = 10 + i;
+    auto results = s->ObserveMany(batches);
+    REQUIRE(results.size() == 4);
+    REQUIRE(results[0].ok());
+    CHECK(results[0]->first_seq == 1);
+    CHECK(results[1].status().code() == StatusCode::kInvalidArgument);
+    REQUIRE(results[2].ok());
+    CHECK(results[2]->first_seq == 2);
+    CHECK(results[2]->last_seq == 3);
+    REQUIRE(results[3].ok());
+    CHECK(results[3]->duplicate);
+    CHECK(results[3]->last_seq == 1);
+    // The duplicate's message counts as applied; the refused one does not.
+    CHECK(s->stream_seq() == 13);
+    CHECK(s->last_seq() == 3);
+    // A refused message is noted on its own; a lower seq changes nothing.
+    REQUIRE(s->NoteStreamSeq(14).ok());
+    REQUIRE(s->NoteStreamSeq(12).ok());
+    CHECK(s->stream_seq() == 14);
+    auto found = s->FindBatch("robot", "m3");
+    REQUIRE(found.ok());
+    REQUIRE(found->has_value());
+    CHECK((*found)->first_seq == 2);
+    CHECK((*found)->accepted == 2);
+    CHECK((*found)->duplicate);
+    auto none = s->FindBatch("robot", "m9");
+    REQUIRE(none.ok());
+    CHECK_FALSE(none->has_value());
+    // A duplicate alone still moves the stream seq.
+    ObserveBatch dup = MakeBatch({{"a", "r", "b"}}, "", "robot", "m1");
+    dup.stream_seq = 15;
+    REQUIRE(s->Observe(dup).ok());
+    CHECK(s->stream_seq() == 15);
+    CHECK(s->last_seq() == 3);
+  }
+  auto s = OpenOrDie(tmp.db());
+  CHECK(s->stream_seq() == 15);  // durable
+  CHECK(s->last_seq() == 3);
+  CHECK(s->Verify().ok());
+}
+
 TEST_CASE("Store prunes (source, batch_id) records past the dedup window, by age and by count") {
   TempDir tmp("store_dedup_window");
   auto now_ms = std::make_shared<std::atomic<int64_t>>(1'700'000'000'000);
