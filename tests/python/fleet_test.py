@@ -234,5 +234,41 @@ class FullStreamTest(unittest.TestCase):
             cl.stop()
 
 
+class CurveFleetTest(unittest.TestCase):
+    def test_followers_fetch_the_trainers_snapshots_over_curve(self):
+        import subprocess
+        import tempfile
+        with tempfile.TemporaryDirectory() as keys:
+            def keygen(name):
+                out = subprocess.run([os.path.join(BIN_DIR, "robocse"), "keygen", "--out",
+                                      os.path.join(keys, name + ".key")], capture_output=True, text=True, check=True)
+                return out.stdout.strip()
+            server_pub = keygen("server")
+            robot_pub = keygen("robot")
+            with open(os.path.join(keys, "fleet.keys"), "w") as f:
+                f.write(server_pub + "\n" + robot_pub + "\n")
+            args = NODE_ARGS + ["--curve-secret-key-file", os.path.join(keys, "server.key"),
+                                "--allow-keys", os.path.join(keys, "fleet.keys")]
+            cl = cluster_mod.Cluster(BIN_DIR, nodes=2, servers=1, extra=args).start()
+            try:
+                follower = cl.nodes[1]
+                with Client(cl.endpoints, timeout=5, retries=1, server_key=server_pub,
+                            key_file=os.path.join(keys, "robot.key")) as c:
+                    c.observe([("mug", "atLocation", "kitchen"), ("cup", "atLocation", "sink")], batch_id="c1")
+
+                    def served():
+                        with Client(follower.endpoint, timeout=2, retries=0, server_key=server_pub,
+                                    key_file=os.path.join(keys, "robot.key")) as f:
+                            s = f.stats()
+                            return s["fleet"]["installed"] >= 1 and s["version"]
+                    wait_for(served, 60, "the follower serving a version fetched over CURVE")
+                # Without the key, nothing answers.
+                with Client(follower.endpoint, timeout=0.5, retries=0) as plain:
+                    with self.assertRaises(Unavailable):
+                        plain.ping()
+            finally:
+                cl.stop()
+
+
 if __name__ == "__main__":
     unittest.main(argv=[sys.argv[0]], verbosity=2)
