@@ -72,8 +72,8 @@ struct FleetOptions {
   // Followers check the announced version this often. Default: 0.2 s.
   double poll_seconds = 0.2;
   // The trainer announces its newest version at most this often.
-  // Default: 1 s.
-  double announce_every_seconds = 1;
+  // Default: 0.25 s.
+  double announce_every_seconds = 0.25;
   // NATS authentication: user and password, a token, or a credentials
   // file (.creds, JWT + NKey); TLS with a CA file. Defaults: none.
   std::string user, password, token, creds_file, tls_ca_file;
@@ -132,6 +132,11 @@ class Fleet {
 
   // Whether this node holds the trainer lease now.
   bool trainer() const;
+  // On the trainer, the newest version a live follower serves (followers
+  // write it to the versions bucket as they install); nullopt when this
+  // node does not train or no follower reported lately (a lone node
+  // serves its newest version).
+  std::optional<uint64_t> ServeCap() const;
   FleetStats Stats() const;
 
   // Releases the lease (when held), stops the threads, closes NATS.

@@ -306,6 +306,7 @@ int Run(const DaemonOptions& o) {
     ServiceHooks h = trainer ? HooksFor(trainer.get()) : ServiceHooks{};
     Fleet* f = fleet.get();
     h.observe = [f](const protocol::ObserveRequest& r) { return f->Observe(r); };
+    h.serve_cap = [f] { return f->ServeCap(); };
     h.stats = [f, trained = h.stats](protocol::StatsReply* r) {
       if (trained) trained(r);
       const FleetStats s = f->Stats();

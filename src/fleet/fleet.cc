@@ -9,9 +9,11 @@
 #include <chrono>
 #include <cmath>
 #include <condition_variable>
+#include <cstdio>
 #include <map>
 #include <mutex>
 #include <nlohmann/json.hpp>
+#include <optional>
 #include <thread>
 
 #include "robocse/client.h"
@@ -87,6 +89,9 @@ struct Fleet::Impl {
   uint64_t reserved_rev = 0;   // guarded by reserve_mu
 
   uint64_t announced = 0;      // follower thread: the newest version this node announced
+  std::optional<uint64_t> cap;  // guarded by mu: ServeCap()
+  Clock::time_point last_report{};  // follower thread: when this node last wrote its installed version
+  uint64_t reported = 0;            // follower thread: the version it wrote
   Clock::time_point last_announce{};
 
   std::thread consumer_thread, lease_thread, follower_thread;
@@ -608,12 +613,62 @@ struct Fleet::Impl {
     return Status::OK();
   }
 
+  // Followers' "installed.NODE" keys: "VERSION UNIX_MS", rewritten every
+  // second; the trainer caps what it serves at the newest fresh one.
+  void ReportInstalled() {
+    std::shared_ptr<const Snapshot> latest = publisher->Latest();
+    if (!latest || (latest->meta().version == reported && SecondsSince(last_report) < 1.0)) return;
+    const int64_t now = std::chrono::duration_cast<std::chrono::milliseconds>(
+                            std::chrono::system_clock::now().time_since_epoch())
+                            .count();
+    const std::string text = std::to_string(latest->meta().version) + " " + std::to_string(now);
+    uint64_t rev = 0;
+    if (kvStore_PutString(&rev, versions_kv, ("installed." + o.node).c_str(), text.c_str()) == NATS_OK) {
+      last_report = Clock::now();
+      reported = latest->meta().version;
+    }
+  }
+
+  void ReadCap() {
+    kvKeysList keys{};
+    std::optional<uint64_t> best;
+    kvWatchOptions wo;
+    kvWatchOptions_Init(&wo);
+    wo.Timeout = 1000;
+    if (kvStore_Keys(&keys, versions_kv, &wo) == NATS_OK) {
+      const int64_t now = std::chrono::duration_cast<std::chrono::milliseconds>(
+                              std::chrono::system_clock::now().time_since_epoch())
+                              .count();
+      for (int i = 0; i < keys.Count; ++i) {
+        const std::string key = keys.Keys[i];
+        if (key.rfind("installed.", 0) != 0 || key == "installed." + o.node) continue;
+        kvEntry* e = nullptr;
+        if (kvStore_Get(&e, versions_kv, key.c_str()) != NATS_OK) continue;
+        unsigned long long v = 0;
+        long long at = 0;
+        if (std::sscanf(kvEntry_ValueString(e), "%llu %lld", &v, &at) == 2 && now - at < Millis(3 * o.lease_seconds)) {
+          best = std::max<uint64_t>(best.value_or(0), v);
+        }
+        kvEntry_Destroy(e);
+      }
+      kvKeysList_Destroy(&keys);
+    }
+    std::lock_guard<std::mutex> l(mu);
+    cap = best;
+  }
+
   void FollowerLoop() {
     while (!Sleep(o.poll_seconds)) {
       if (is_trainer.load()) {
         Announce();
+        ReadCap();
         continue;
       }
+      {
+        std::lock_guard<std::mutex> l(mu);
+        cap.reset();
+      }
+      ReportInstalled();
       auto a = ReadLatest();
       if (!a.ok()) {
         NoteError(a.status().message());
@@ -697,6 +752,12 @@ void Fleet::Stop() {
 }
 
 bool Fleet::trainer() const { return impl_->is_trainer.load(); }
+
+std::optional<uint64_t> Fleet::ServeCap() const {
+  if (!impl_->is_trainer.load()) return std::nullopt;
+  std::lock_guard<std::mutex> l(impl_->mu);
+  return impl_->cap;
+}
 
 FleetStats Fleet::Stats() const {
   FleetStats s;

@@ -68,6 +68,11 @@ Result<std::shared_ptr<const Snapshot>> Service::Resolve(const std::optional<uin
                             "them (or its full first pass, when the daemon started with stored observations): "
                             "retry shortly");
   }
+  if (auto hooks = Hooks(); hooks->serve_cap) {
+    if (std::optional<uint64_t> cap = hooks->serve_cap(); cap && *cap < latest->meta().version) {
+      if (auto capped = publisher_->Get(*cap); capped.ok()) latest = *capped;
+    }
+  }
   if (min_version && latest->meta().version < *min_version) {
     return Status::NotReady("this daemon serves version " + std::to_string(latest->meta().version) +
                             ", older than the request's min_version " + std::to_string(*min_version) +

@@ -145,8 +145,10 @@ class FleetTest(unittest.TestCase):
         for r in readers:
             self.assertTrue(r.versions, "a reader got no answer")
             self.assertEqual(r.versions, sorted(r.versions), "a client saw a version go backwards")
-        # Queries kept being answered through the change.
-        self.assertLess(max(r.longest_gap for r in readers), LEASE_S + 7)
+        # Queries kept being answered through the change: the trainer
+        # serves no version that no follower has, so the followers answer
+        # while the lease lapses (the gap stays below the lease's life).
+        self.assertLess(max(r.longest_gap for r in readers), LEASE_S)
         # The killed node comes back as a follower and catches up.
         old.start()
         self.settle(base + acked)
