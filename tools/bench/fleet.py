@@ -113,6 +113,7 @@ def kills(a, cluster):
     for t in writers + readers:
         t.start()
     takeovers = []
+    kill_times = []
     for k in range(a.kills):
         time.sleep(2.0)
         trainer = next(n for n in cluster.nodes if n.running() and stats(n.endpoint)["fleet"]["trainer"])
@@ -124,6 +125,7 @@ def kills(a, cluster):
                 break
             time.sleep(0.05)
         takeovers.append(time.monotonic() - t0)
+        kill_times.append(t0)
         print(f"  kill {k + 1}: {trainer.name} killed, another node trains after {takeovers[-1]:.2f} s",
               file=sys.stderr)
         trainer.start()
@@ -146,7 +148,10 @@ def kills(a, cluster):
            "acknowledged": acked, "distinct_acknowledged": distinct, "store_counts": counts, "expected": expected,
            "exactly_once": all(c == expected for c in counts) and distinct == acked,
            "versions_monotone": monotone, "queries_answered": sum(len(r.versions) for r in readers),
-           "query_errors": sum(r.errors for r in readers), "longest_gap_s": max(r.longest_gap for r in readers)}
+           "query_errors": sum(r.errors for r in readers), "longest_gap_s": max(r.longest_gap for r in readers),
+           "query_error_codes": [r.error_codes for r in readers],
+           "gap_end_after_kill_s": [min((r.gap_end - t for t in kill_times if r.gap_end >= t), default=None)
+                                    for r in readers]}
     print(f"  takeover max {out['takeover_max_s']:.2f} s; {acked} observations acknowledged, every store at "
           f"{counts} (expected {expected}): exactly once {out['exactly_once']}; versions monotone {monotone}; "
           f"queries {out['queries_answered']} answered, {out['query_errors']} errors, longest gap "
