@@ -150,9 +150,10 @@ struct ServiceHooks {
   // not called.
   std::function<Result<protocol::ObserveReply>(const protocol::ObserveRequest&)> observe;
   // Fleet mode: queries and scores that pin no version are answered from
-  // no version above this one (the newest a follower already serves, so
-  // that no client sees a version that dies with this node); nullopt: no
-  // cap. A capped version no longer retained falls back to the latest.
+  // no version above this one or the request's min_version, whichever is
+  // higher (the newest a follower already serves, so that no client sees a
+  // version that dies with this node); nullopt: no cap. A capped version
+  // no longer retained falls back to the latest.
   std::function<std::optional<uint64_t>()> serve_cap;
   // Around the publication of a restored snapshot: `before_restore` once
   // the file was validated, `after_restore` with what was published (or

@@ -310,8 +310,11 @@ struct Fleet::Impl {
     std::vector<ObserveBatch> batches;
     std::vector<uint64_t> seqs;
     uint64_t skipped_max = 0, skipped = 0;
+    uint64_t next = applied + 1;
     for (const Message& m : messages) {
-      if (m.seq <= applied) continue;
+      if (m.seq < next) continue;
+      if (m.seq > next) break;  // never past a gap
+      ++next;
       ObserveBatch b;
       if (Status d = Decode(m, &b); !d.ok()) {
         spdlog::warn("fleet: message {} of {} is not a valid observe batch, skipped: {}", m.seq, o.stream,
@@ -375,10 +378,50 @@ struct Fleet::Impl {
         messages.push_back({meta->Sequence.Stream, meta->Timestamp, list.Msgs[i]});
         jsMsgMetaData_Destroy(meta);
       }
-      // Delivered in stream order; a redelivery may repeat an older one.
+      // Usually delivered in stream order; a redelivery may repeat an older
+      // one, and after a NATS server's loss one may come late. The stream's
+      // seqs are dense (no deletes, discard new), and every store must
+      // apply them in order: a gap is filled by reading the missing
+      // messages by seq before anything after it is applied.
       std::sort(messages.begin(), messages.end(), [](const Message& a, const Message& b) { return a.seq < b.seq; });
+      std::vector<natsMsg*> read_by_seq;
+      std::vector<Message> ordered;
+      bool gap = true;
+      for (int attempt = 0; gap && !Stopping(); ++attempt) {
+        if (attempt > 0 && Sleep(0.5)) break;
+        for (natsMsg* g : read_by_seq) natsMsg_Destroy(g);
+        read_by_seq.clear();
+        ordered.clear();
+        gap = false;
+        uint64_t expect = store->stream_seq() + 1;
+        for (const Message& m : messages) {
+          while (!gap && expect < m.seq) {
+            natsMsg* g = nullptr;
+            jsErrCode gerr = static_cast<jsErrCode>(0);
+            natsStatus gs = js_GetMsg(&g, js, o.stream.c_str(), expect, nullptr, &gerr);
+            if (gs != NATS_OK) {
+              NoteError("reading message " + std::to_string(expect) + " of " + o.stream + ": " + NatsText(gs, gerr));
+              gap = true;  // apply nothing past it; read it again shortly
+              break;
+            }
+            read_by_seq.push_back(g);
+            ordered.push_back({expect, natsMsg_GetTime(g), g});
+            ++expect;
+          }
+          if (gap) break;
+          if (m.seq >= expect) {
+            ordered.push_back(m);
+            expect = m.seq + 1;
+          }
+        }
+      }
+      if (gap) {  // stopping
+        for (natsMsg* g : read_by_seq) natsMsg_Destroy(g);
+        natsMsgList_Destroy(&list);
+        return;
+      }
       for (;;) {
-        Status a = Apply(messages);
+        Status a = Apply(ordered);
         if (a.ok()) break;
         spdlog::error("fleet: cannot apply messages to the store: {}; retrying", a.ToString());
         NoteError("applying messages: " + a.ToString());
@@ -388,6 +431,7 @@ struct Fleet::Impl {
         }
       }
       for (const Message& m : messages) (void)natsMsg_Ack(m.msg, nullptr);
+      for (natsMsg* g : read_by_seq) natsMsg_Destroy(g);
       natsMsgList_Destroy(&list);
     }
   }

@@ -69,8 +69,12 @@ Result<std::shared_ptr<const Snapshot>> Service::Resolve(const std::optional<uin
                             "retry shortly");
   }
   if (auto hooks = Hooks(); hooks->serve_cap) {
-    if (std::optional<uint64_t> cap = hooks->serve_cap(); cap && *cap < latest->meta().version) {
-      if (auto capped = publisher_->Get(*cap); capped.ok()) latest = *capped;
+    // Never below what the client was already answered with: that version
+    // is no news to it (a follower that became the trainer holds versions
+    // the other followers may not).
+    if (std::optional<uint64_t> cap = hooks->serve_cap(); cap && std::max(*cap, min_version.value_or(0)) <
+                                                                     latest->meta().version) {
+      if (auto capped = publisher_->Get(std::max(*cap, min_version.value_or(0))); capped.ok()) latest = *capped;
     }
   }
   if (min_version && latest->meta().version < *min_version) {

@@ -160,18 +160,20 @@ class FleetTest(unittest.TestCase):
         writer.start()
         time.sleep(1.0)
         victim = self.cluster.servers[0]
+        at_kill = writer.acked
         victim.kill()
-        time.sleep(2.0)
-        during = writer.acked
-        time.sleep(2.0)
-        self.assertGreater(writer.acked, during, "ingest stopped with one of three NATS servers down")
+        killed = time.monotonic()
+        # The stream's leader may have been on it: JetStream elects another
+        # in a few seconds, then ingest goes on through the other two.
+        wait_for(lambda: writer.acked >= at_kill + 200, 30, "ingest going on with one of three NATS servers down")
+        resumed = time.monotonic() - killed
         victim.start()
         wait_for(victim.healthy, 30, "the NATS server back")
         time.sleep(1.0)
         writer.stop.set()
         writer.join(30)
-        print(f"\none NATS server killed and restarted: {writer.acked} observations acknowledged, "
-              f"{writer.retries} resends", file=sys.stderr)
+        print(f"\none NATS server killed and restarted: 200 more observations acknowledged {resumed:.2f} s "
+              f"after the kill; {writer.acked} in all, {writer.retries} resends", file=sys.stderr)
         self.settle(before + writer.acked)
 
     def test_3_a_batch_resent_to_another_node_is_stored_once(self):
