@@ -109,7 +109,15 @@ def kills(a, cluster):
     exactly-once check at the end."""
     writers = [cl.Writer(cluster.endpoints, i) for i in range(3)]
     readers = [cl.Reader(cluster.endpoints) for _ in range(2)]
-    base = stats(cluster.nodes[0].endpoint)["observations"]
+    # The count before: every store settled on the same one (the ingest
+    # before may still be applying on the nodes that did not acknowledge).
+    stream_last = max(stats(n.endpoint)["fleet"]["stream_last_seq"] for n in cluster.nodes)
+    cl.wait_for(lambda: all(stats(n.endpoint)["fleet"]["applied_stream_seq"] >= stream_last for n in cluster.nodes),
+                120, "every store at the log's end")
+    counts = {stats(n.endpoint)["observations"] for n in cluster.nodes}
+    if len(counts) != 1:
+        raise RuntimeError(f"the stores disagree before the kills: {sorted(counts)}")
+    base = counts.pop()
     for t in writers + readers:
         t.start()
     takeovers = []
