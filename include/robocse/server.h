@@ -213,11 +213,15 @@ class Service : public Handler {
 
  private:
   Service(Store* store, const ServiceOptions& options, std::unique_ptr<Publisher> publisher);
-  // The snapshot a request asks for: the pinned version or the latest (not
-  // older than min_version: NotReady). A pinned version persisted but not
-  // in memory is read back from the store.
+  // The snapshot a request asks for: the pinned version or the latest,
+  // capped at max(cap, min_version) (ServiceHooks::serve_cap), not older
+  // than min_version (NotReady). A pinned version persisted but not in
+  // memory is read back from the store.
   Result<std::shared_ptr<const Snapshot>> Resolve(const std::optional<uint64_t>& version,
-                                                  const std::optional<uint64_t>& min_version = std::nullopt) const;
+                                                  const std::optional<uint64_t>& min_version = std::nullopt,
+                                                  const std::optional<uint64_t>& cap = std::nullopt) const;
+  // The hooks' serve_cap, nullopt without one.
+  std::optional<uint64_t> ServeCap() const;
 
   // Constant after construction.
   Store* const store_;

@@ -58,8 +58,14 @@ Result<std::unique_ptr<Service>> Service::Open(Store* store, const ServiceOption
 
 std::shared_ptr<const Snapshot> Service::Latest() const { return publisher_->Latest(); }
 
+std::optional<uint64_t> Service::ServeCap() const {
+  auto hooks = Hooks();
+  return hooks->serve_cap ? hooks->serve_cap() : std::nullopt;
+}
+
 Result<std::shared_ptr<const Snapshot>> Service::Resolve(const std::optional<uint64_t>& version,
-                                                         const std::optional<uint64_t>& min_version) const {
+                                                         const std::optional<uint64_t>& min_version,
+                                                         const std::optional<uint64_t>& cap) const {
   if (version) return publisher_->Get(*version);
   std::shared_ptr<const Snapshot> latest = publisher_->Latest();
   if (!latest) {
@@ -68,13 +74,13 @@ Result<std::shared_ptr<const Snapshot>> Service::Resolve(const std::optional<uin
                             "them (or its full first pass, when the daemon started with stored observations): "
                             "retry shortly");
   }
-  if (auto hooks = Hooks(); hooks->serve_cap) {
+  if (cap) {
     // Never below what the client was already answered with: that version
     // is no news to it (a follower that became the trainer holds versions
     // the other followers may not).
-    if (std::optional<uint64_t> cap = hooks->serve_cap(); cap && std::max(*cap, min_version.value_or(0)) <
-                                                                     latest->meta().version) {
-      if (auto capped = publisher_->Get(std::max(*cap, min_version.value_or(0))); capped.ok()) latest = *capped;
+    const uint64_t served = std::max(*cap, min_version.value_or(0));
+    if (served < latest->meta().version) {
+      if (auto capped = publisher_->Get(served); capped.ok()) latest = *capped;
     }
   }
   if (min_version && latest->meta().version < *min_version) {
@@ -170,10 +176,11 @@ std::vector<Result<protocol::QueryReply>> Service::QueryBatch(
   };
   std::vector<std::optional<Result<protocol::QueryReply>>> out(requests.size());
   std::vector<std::optional<Pending>> pending(requests.size());
+  const std::optional<uint64_t> cap = ServeCap();  // once for the batch
   for (size_t i = 0; i < requests.size(); ++i) {
     const protocol::QueryRequest& q = *requests[i];
     auto prepared = [&]() -> Status {
-      ROBOCSE_ASSIGN_OR_RETURN(std::shared_ptr<const Snapshot> snap, Resolve(q.version, q.min_version));
+      ROBOCSE_ASSIGN_OR_RETURN(std::shared_ptr<const Snapshot> snap, Resolve(q.version, q.min_version, cap));
       Pending p;
       // With exclude_known, a candidate is dropped when the completed triple
       // is known to the store, which includes every acknowledged observe (the
@@ -277,7 +284,7 @@ std::vector<Result<protocol::QueryReply>> Service::QueryBatch(
 }
 
 Result<protocol::ScoreReply> Service::Score(const protocol::ScoreRequest& req) {
-  ROBOCSE_ASSIGN_OR_RETURN(std::shared_ptr<const Snapshot> snap, Resolve(req.version, req.min_version));
+  ROBOCSE_ASSIGN_OR_RETURN(std::shared_ptr<const Snapshot> snap, Resolve(req.version, req.min_version, ServeCap()));
   protocol::ScoreReply reply;
   reply.version = snap->meta().version;
   reply.scores.reserve(req.triples.size());
