@@ -51,6 +51,9 @@ inline constexpr uint32_t kNoSource = 0xFFFFFFFFu;
 // any other version is refused at open.
 inline constexpr uint32_t kStoreSchemaVersion = 1;
 
+// The part of a triple a completion query asks for.
+enum class AnswerSlot : uint8_t { kHead, kRelation, kTail };
+
 struct StoreOptions {
   // Create the database (and its column families) when `dir` holds none.
   // When false, opening a missing database fails with IOError.
@@ -256,14 +259,16 @@ class Store {
   // Whether the triple was ever observed (in memory; includes every
   // acknowledged batch).
   virtual bool IsKnown(const Triple& triple) const = 0;
-  // The names of the known answers of a completion query with one slot
-  // missing: the distinct tails of (h, r, ?), heads of (?, r, t) or
-  // relations of (h, ?, t), in the order first observed; empty when there
-  // are none (or an id is outside the vocabularies). One shared lock for
-  // the whole list: the query op's exclude_known reads it once per query.
-  virtual std::vector<std::string> KnownTails(EntityId h, RelationId r) const = 0;
-  virtual std::vector<std::string> KnownHeads(RelationId r, EntityId t) const = 0;
-  virtual std::vector<std::string> KnownRelations(EntityId h, EntityId t) const = 0;
+  // Calls fn(name) for every known answer of a completion query with one
+  // part missing, whose two given parts are named a and b: the distinct
+  // tails of (a, b, ?) for kTail, heads of (?, a, b) for kHead, relations
+  // of (a, ?, b) for kRelation, in the order first observed; no call when
+  // there are none or a name is unknown. Takes none of the store's locks
+  // (the index is append-only and read lock-free): every triple of an
+  // Observe that has returned is seen, one being committed meanwhile may
+  // or may not be. fn must not call into the store's writing methods.
+  virtual void ForEachKnownAnswer(AnswerSlot missing, std::string_view a, std::string_view b,
+                                  const std::function<void(std::string_view)>& fn) const = 0;
   // Times the triple was observed; 0 for an unknown triple.
   virtual uint64_t Count(const Triple& triple) const = 0;
   // Every observed triple once, with its count. The order is fixed while

@@ -170,9 +170,6 @@ std::vector<Result<protocol::QueryReply>> Service::QueryBatch(
   struct Pending {
     std::shared_ptr<const Snapshot> snap;
     CompletionQuery query;
-    // With exclude_known: the store's ids of the known slots.
-    std::optional<EntityId> sh, st;
-    std::optional<RelationId> sr;
   };
   std::vector<std::optional<Result<protocol::QueryReply>>> out(requests.size());
   std::vector<std::optional<Pending>> pending(requests.size());
@@ -182,15 +179,6 @@ std::vector<Result<protocol::QueryReply>> Service::QueryBatch(
     auto prepared = [&]() -> Status {
       ROBOCSE_ASSIGN_OR_RETURN(std::shared_ptr<const Snapshot> snap, Resolve(q.version, q.min_version, cap));
       Pending p;
-      // With exclude_known, a candidate is dropped when the completed triple
-      // is known to the store, which includes every acknowledged observe (the
-      // snapshot may be older). The store's ids are looked up by name, since
-      // a restored snapshot may number its vocabulary differently.
-      if (q.exclude_known) {
-        if (q.h) p.sh = store_->FindEntity(*q.h);
-        if (q.r) p.sr = store_->FindRelation(*q.r);
-        if (q.t) p.st = store_->FindEntity(*q.t);
-      }
       CompletionQuery& c = p.query;
       c.k = q.k;
       switch (q.missing) {
@@ -219,30 +207,26 @@ std::vector<Result<protocol::QueryReply>> Service::QueryBatch(
     }();
     if (!prepared.ok()) out[i] = prepared;
   }
-  // With exclude_known: the store's known answers (one read of its index
-  // per query), as ids of the query's snapshot; answers observed after the
-  // snapshot was made are not among its candidates.
-  for (auto& slot : pending) {
-    if (!slot) continue;
-    Pending& p = *slot;
+  // With exclude_known, a candidate is dropped when the completed triple
+  // is known to the store, which includes every acknowledged observe (the
+  // snapshot may be older). The store's index is read by name without its
+  // locks, and its answers found in the query's snapshot by name, since a
+  // restored snapshot may number its vocabulary differently; answers
+  // observed after the snapshot was made are not among its candidates.
+  for (size_t i = 0; i < requests.size(); ++i) {
+    if (!pending[i] || !requests[i]->exclude_known) continue;
+    const protocol::QueryRequest& q = *requests[i];
+    Pending& p = *pending[i];
     const Snapshot& snap = *p.snap;
-    std::vector<std::string> known;
-    const Vocabulary* names = &snap.entities();
-    switch (p.query.missing) {
-      case Missing::kRelation:
-        if (p.sh && p.st) known = store_->KnownRelations(*p.sh, *p.st);
-        names = &snap.relations();
-        break;
-      case Missing::kHead:
-        if (p.sr && p.st) known = store_->KnownHeads(*p.sr, *p.st);
-        break;
-      case Missing::kTail:
-        if (p.sh && p.sr) known = store_->KnownTails(*p.sh, *p.sr);
-        break;
-    }
     std::vector<uint32_t>& excluded = p.query.excluded;
-    for (const std::string& name : known) {
-      if (auto id = names->Find(name)) excluded.push_back(*id);
+    const Vocabulary& names = p.query.missing == Missing::kRelation ? snap.relations() : snap.entities();
+    const auto add = [&](std::string_view name) {
+      if (auto id = names.Find(name)) excluded.push_back(*id);
+    };
+    switch (p.query.missing) {
+      case Missing::kRelation: store_->ForEachKnownAnswer(AnswerSlot::kRelation, *q.h, *q.t, add); break;
+      case Missing::kHead: store_->ForEachKnownAnswer(AnswerSlot::kHead, *q.r, *q.t, add); break;
+      case Missing::kTail: store_->ForEachKnownAnswer(AnswerSlot::kTail, *q.h, *q.r, add); break;
     }
     std::sort(excluded.begin(), excluded.end());
     excluded.erase(std::unique(excluded.begin(), excluded.end()), excluded.end());

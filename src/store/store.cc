@@ -22,6 +22,7 @@
 #include <unordered_map>
 
 #include "store/encoding.h"
+#include "store/known_index.h"
 #include "store/weighted_sampler.h"
 
 namespace robocse {
@@ -155,17 +156,9 @@ class StoreImpl final : public Store {
     std::shared_lock l(state_mu_);
     return unique_index_.count(t) != 0;
   }
-  std::vector<std::string> KnownTails(EntityId h, RelationId r) const override {
-    std::shared_lock l(state_mu_);
-    return AnswerNames(known_tails_, h, r, entities_);
-  }
-  std::vector<std::string> KnownHeads(RelationId r, EntityId t) const override {
-    std::shared_lock l(state_mu_);
-    return AnswerNames(known_heads_, r, t, entities_);
-  }
-  std::vector<std::string> KnownRelations(EntityId h, EntityId t) const override {
-    std::shared_lock l(state_mu_);
-    return AnswerNames(known_relations_, h, t, relations_);
+  void ForEachKnownAnswer(AnswerSlot missing, std::string_view a, std::string_view b,
+                          const std::function<void(std::string_view)>& fn) const override {
+    known_.ForEach(missing, a, b, fn);  // lock-free
   }
   uint64_t Count(const Triple& t) const override {
     std::shared_lock l(state_mu_);
@@ -271,28 +264,15 @@ class StoreImpl final : public Store {
   Vocabulary entities_, relations_, envs_, sources_;
   std::vector<std::pair<Triple, uint64_t>> unique_;
   std::unordered_map<Triple, uint32_t, TripleHash> unique_index_;
-  // The known answers of each (h, r, ?), (?, r, t) and (h, ?, t), keyed by
-  // Key2 of the two known ids; ids in first-observed order.
-  using AnswerIndex = std::unordered_map<uint64_t, std::vector<uint32_t>>;
-  AnswerIndex known_tails_, known_heads_, known_relations_;
-  static uint64_t Key2(uint32_t a, uint32_t b) { return (uint64_t{a} << 32) | b; }
+  // The known answers of each (h, r, ?), (?, r, t) and (h, ?, t), read
+  // without state_mu_ (written under it, like the members above).
+  store::KnownIndex known_;
   // Indexes a triple seen for the first time. REQUIRES: state_mu_ held
   // exclusively (or not yet shared).
   void AddUnique(const Triple& t, uint64_t count) {
     unique_index_.emplace(t, static_cast<uint32_t>(unique_.size()));
     unique_.emplace_back(t, count);
-    known_tails_[Key2(t.h, t.r)].push_back(t.t);
-    known_heads_[Key2(t.r, t.t)].push_back(t.h);
-    known_relations_[Key2(t.h, t.t)].push_back(t.r);
-  }
-  static std::vector<std::string> AnswerNames(const AnswerIndex& index, uint32_t a, uint32_t b,
-                                              const Vocabulary& names) {
-    std::vector<std::string> out;
-    auto it = index.find(Key2(a, b));
-    if (it == index.end()) return out;
-    out.reserve(it->second.size());
-    for (uint32_t id : it->second) out.push_back(names.Name(id));
-    return out;
+    known_.Add(t, entities_, relations_);
   }
   store::WeightedSampler sampler_;  // weights: unique_[i].second
   Seq last_seq_ = 0;

@@ -3,6 +3,7 @@
 #include <rocksdb/db.h>
 
 #include <catch2/catch.hpp>
+#include <algorithm>
 #include <atomic>
 #include <chrono>
 #include <map>
@@ -29,6 +30,12 @@ std::unique_ptr<Store> OpenOrDie(const std::string& dir, StoreOptions o = {}) {
 
 Triple T(const Store& s, const std::string& h, const std::string& r, const std::string& t) {
   return Triple{s.FindEntity(h).value(), s.FindRelation(r).value(), s.FindEntity(t).value()};
+}
+
+std::vector<std::string> KnownAnswers(const Store& s, AnswerSlot missing, std::string_view a, std::string_view b) {
+  std::vector<std::string> out;
+  s.ForEachKnownAnswer(missing, a, b, [&](std::string_view name) { out.emplace_back(name); });
+  return out;
 }
 
 }  // namespace
@@ -510,11 +517,12 @@ TEST_CASE("Store lists the known answers of each completion query, also after re
   TempDir tmp("store_known");
   using Names = std::vector<std::string>;
   auto check = [](const Store& s) {
-    CHECK(s.KnownTails(*s.FindEntity("mug"), *s.FindRelation("in")) == Names{"kitchen", "sink"});
-    CHECK(s.KnownHeads(*s.FindRelation("in"), *s.FindEntity("kitchen")) == Names{"mug", "plate"});
-    CHECK(s.KnownRelations(*s.FindEntity("mug"), *s.FindEntity("kitchen")) == Names{"in", "near"});
-    CHECK(s.KnownTails(*s.FindEntity("plate"), *s.FindRelation("near")).empty());
-    CHECK(s.KnownTails(1000, 1000).empty());
+    CHECK(KnownAnswers(s, AnswerSlot::kTail, "mug", "in") == Names{"kitchen", "sink"});
+    CHECK(KnownAnswers(s, AnswerSlot::kHead, "in", "kitchen") == Names{"mug", "plate"});
+    CHECK(KnownAnswers(s, AnswerSlot::kRelation, "mug", "kitchen") == Names{"in", "near"});
+    CHECK(KnownAnswers(s, AnswerSlot::kTail, "plate", "near").empty());
+    CHECK(KnownAnswers(s, AnswerSlot::kTail, "kitchen", "mug").empty());  // parts swapped
+    CHECK(KnownAnswers(s, AnswerSlot::kTail, "nothing", "in").empty());
   };
   {
     auto s = OpenOrDie(tmp.db());
@@ -524,6 +532,58 @@ TEST_CASE("Store lists the known answers of each completion query, also after re
   }
   auto s = OpenOrDie(tmp.db());
   check(*s);
+}
+
+TEST_CASE("Store's known answers are read without its locks while a writer commits") {
+  // Readers run against a writer that keeps adding keys (so the index's
+  // table grows under them) and answers to one hub (so its list spans many
+  // blocks). Every triple of a returned Observe must be seen by a read that
+  // starts after it, and every name read must be one that was observed.
+  TempDir tmp("store_known_lockfree");
+  auto s = OpenOrDie(tmp.db());
+  constexpr int kBatches = 300, kPerBatch = 20;
+  std::atomic<int> acknowledged{0};  // batches whose Observe returned
+  std::atomic<bool> stop{false};
+  std::atomic<long> bad{0}, reads{0};
+  auto reader = [&] {
+    while (!stop.load()) {
+      const int done = acknowledged.load(std::memory_order_acquire);
+      if (done == 0) continue;
+      // Batches are indexed in order (within one batch in any order), so
+      // the first done * kPerBatch answers are the acknowledged batches'.
+      const std::vector<std::string> hub = KnownAnswers(*s, AnswerSlot::kTail, "hub", "has");
+      const size_t expected = static_cast<size_t>(done * kPerBatch);
+      std::set<std::string> first(hub.begin(), hub.begin() + std::min(hub.size(), expected));
+      for (size_t i = 0; i < expected; ++i) bad += first.count(Num("thing", static_cast<long long>(i))) != 1;
+      for (const std::string& name : hub) bad += name.rfind("thing", 0) != 0;
+      const int b = done - 1;  // a key of the last acknowledged batch
+      std::vector<std::string> room;
+      for (int i = 0; i < kPerBatch; ++i) room.push_back(Num("thing", b * kPerBatch + i));
+      std::vector<std::string> got = KnownAnswers(*s, AnswerSlot::kHead, "in", Num("room", b));
+      std::sort(got.begin(), got.end());
+      std::sort(room.begin(), room.end());
+      if (got != room) ++bad;
+      ++reads;
+    }
+  };
+  std::thread r1(reader), r2(reader);
+  for (int b = 0; b < kBatches; ++b) {
+    ObserveBatch batch;
+    for (int i = 0; i < kPerBatch; ++i) {
+      const std::string thing = Num("thing", b * kPerBatch + i);
+      batch.triples.push_back({"hub", "has", thing});
+      batch.triples.push_back({thing, "in", Num("room", b)});
+    }
+    REQUIRE(s->Observe(batch).ok());
+    acknowledged.store(b + 1, std::memory_order_release);
+  }
+  stop = true;
+  r1.join();
+  r2.join();
+  CHECK(bad.load() == 0);
+  CHECK(reads.load() > 0);
+  CHECK(KnownAnswers(*s, AnswerSlot::kTail, "hub", "has").size() == size_t{kBatches * kPerBatch});
+  CHECK(KnownAnswers(*s, AnswerSlot::kRelation, "thing7", "room0") == std::vector<std::string>{"in"});
 }
 
 TEST_CASE("Store samples observations by count and unique triples uniformly") {
