@@ -7,6 +7,7 @@
 // safe, any Add() needs external locking.
 #pragma once
 
+#include <array>
 #include <cstddef>
 #include <cstdint>
 #include <functional>
@@ -57,22 +58,44 @@ class Vocabulary {
   uint32_t Add(std::string_view name);
   // The id of `name`, or nullopt.
   std::optional<uint32_t> Find(std::string_view name) const;
-  // REQUIRES: id < size(). The view lives as long as this Vocabulary.
-  const std::string& Name(uint32_t id) const { return names_[id]; }
-  size_t size() const { return names_.size(); }
-  const std::vector<std::string>& names() const { return names_; }
+  // REQUIRES: id < size(). The view lives until the next Add() (or the
+  // Vocabulary's end).
+  std::string_view Name(uint32_t id) const {
+    return {bytes_.data() + offsets_[id], static_cast<size_t>(offsets_[id + 1] - offsets_[id])};
+  }
+  size_t size() const { return offsets_.size() - 1; }
+  // A copy of every name, by id.
+  std::vector<std::string> names() const;
+  // Makes room for `names` more names of `bytes` bytes in all.
+  void Reserve(size_t names, size_t bytes);
+  // Gives back the memory reserved beyond the names held.
+  void ShrinkToFit();
+  // Bytes of memory held (names, their offsets and the index).
+  size_t MemoryBytes() const {
+    return bytes_.capacity() + offsets_.capacity() * sizeof(uint64_t) + slots_.capacity() * sizeof(uint32_t);
+  }
 
-  friend bool operator==(const Vocabulary& a, const Vocabulary& b) { return a.names_ == b.names_; }
+  friend bool operator==(const Vocabulary& a, const Vocabulary& b) {
+    return a.offsets_ == b.offsets_ && a.bytes_ == b.bytes_;
+  }
 
  private:
   static constexpr uint32_t kEmptySlot = UINT32_MAX;
   void Rehash(size_t slots);
-  std::vector<std::string> names_;
+  // The names back to back, by id: name i is bytes_[offsets_[i],
+  // offsets_[i + 1]). Each name is held once, in one allocation for all.
+  std::string bytes_;
+  std::vector<uint64_t> offsets_{0};
   // The index: an open-addressing table of ids (linear probing, a power of
-  // two in size, at most half full) hashed by their names, so that each
-  // name is held once, in names_.
+  // two in size, at most half full) hashed by their names.
   std::vector<uint32_t> slots_;
 };
+
+// The names of x's head, relation and tail.
+inline std::array<std::string, 3> TripleNames(const Triple& x, const Vocabulary& entities,
+                                              const Vocabulary& relations) {
+  return {std::string(entities.Name(x.h)), std::string(relations.Name(x.r)), std::string(entities.Name(x.t))};
+}
 
 // What ReadTripleFile does with a name not yet in a vocabulary.
 enum class UnknownNames {

@@ -50,9 +50,10 @@ Status ValidateName(std::string_view name) {
 
 uint32_t Vocabulary::Add(std::string_view name) {
   if (auto id = Find(name)) return *id;
-  if (2 * (names_.size() + 1) > slots_.size()) Rehash(slots_.empty() ? 16 : 2 * slots_.size());
-  const auto id = static_cast<uint32_t>(names_.size());
-  names_.emplace_back(name);
+  if (2 * (size() + 1) > slots_.size()) Rehash(slots_.empty() ? 16 : 2 * slots_.size());
+  const auto id = static_cast<uint32_t>(size());
+  bytes_.append(name);
+  offsets_.push_back(bytes_.size());
   const size_t mask = slots_.size() - 1;
   size_t i = std::hash<std::string_view>{}(name) & mask;
   while (slots_[i] != kEmptySlot) i = (i + 1) & mask;
@@ -66,15 +67,35 @@ std::optional<uint32_t> Vocabulary::Find(std::string_view name) const {
   for (size_t i = std::hash<std::string_view>{}(name) & mask;; i = (i + 1) & mask) {
     const uint32_t id = slots_[i];
     if (id == kEmptySlot) return std::nullopt;
-    if (names_[id] == name) return id;
+    if (Name(id) == name) return id;
   }
+}
+
+std::vector<std::string> Vocabulary::names() const {
+  std::vector<std::string> out;
+  out.reserve(size());
+  for (uint32_t id = 0; id < size(); ++id) out.emplace_back(Name(id));
+  return out;
+}
+
+void Vocabulary::Reserve(size_t names, size_t bytes) {
+  bytes_.reserve(bytes_.size() + bytes);
+  offsets_.reserve(offsets_.size() + names);
+  size_t slots = slots_.empty() ? 16 : slots_.size();
+  while (2 * (size() + names) > slots) slots *= 2;
+  if (slots != slots_.size()) Rehash(slots);
+}
+
+void Vocabulary::ShrinkToFit() {
+  bytes_.shrink_to_fit();
+  offsets_.shrink_to_fit();
 }
 
 void Vocabulary::Rehash(size_t slots) {
   slots_.assign(slots, kEmptySlot);
   const size_t mask = slots - 1;
-  for (uint32_t id = 0; id < names_.size(); ++id) {
-    size_t i = std::hash<std::string_view>{}(names_[id]) & mask;
+  for (uint32_t id = 0; id < size(); ++id) {
+    size_t i = std::hash<std::string_view>{}(Name(id)) & mask;
     while (slots_[i] != kEmptySlot) i = (i + 1) & mask;
     slots_[i] = id;
   }

@@ -256,7 +256,7 @@ std::vector<Result<protocol::QueryReply>> Service::QueryBatch(
       const Vocabulary& names = q.missing == Slot::kRelation ? snap.relations() : snap.entities();
       reply.results.reserve(answers[g].size());
       for (const RankedAnswer& a : answers[g]) {
-        reply.results.push_back({names.Name(a.id), a.score, a.confidence, a.probability});
+        reply.results.push_back({std::string(names.Name(a.id)), a.score, a.confidence, a.probability});
       }
       out[members[g]] = std::move(reply);
     }

@@ -57,7 +57,8 @@ void GetFloats(const char* p, size_t n, float* out) {
 }
 
 void PutVocabulary(std::string* out, const Vocabulary& v) {
-  for (const auto& name : v.names()) {
+  for (uint32_t id = 0; id < v.size(); ++id) {
+    const std::string_view name = v.Name(id);
     PutU32(out, static_cast<uint32_t>(name.size()));
     out->append(name);
   }
@@ -66,6 +67,7 @@ void PutVocabulary(std::string* out, const Vocabulary& v) {
 // Reads `count` length-prefixed names from bytes[*pos, end) into `vocab`.
 Status GetVocabulary(std::string_view bytes, size_t* pos, size_t end, uint64_t count,
                      const char* what, Vocabulary* vocab) {
+  vocab->Reserve(static_cast<size_t>(std::min<uint64_t>(count, (end - *pos) / 5)), 0);  // a name takes >= 5 bytes
   for (uint64_t i = 0; i < count; ++i) {
     if (end - *pos < 4) {
       return Status::Corruption(std::string(what) + " vocabulary truncated at name " +
@@ -251,6 +253,8 @@ Snapshot::Snapshot(SnapshotMeta meta, Vocabulary entities, Vocabulary relations,
       entities_(std::move(entities)),
       relations_(std::move(relations)),
       model_(std::move(model)) {
+  entities_.ShrinkToFit();  // a vocabulary built by Add() holds up to twice its names' bytes
+  relations_.ShrinkToFit();
   if (meta_.dim == 0) {
     meta_.dim = model_.dim();
     meta_.kind = model_.kind();
@@ -270,12 +274,7 @@ Snapshot::Snapshot(SnapshotMeta meta, Vocabulary entities, Vocabulary relations,
 }
 
 size_t Snapshot::MemoryBytes() const {
-  // A name costs its bytes twice (the id -> name vector and the name -> id
-  // map) plus roughly 64 bytes of string and hash-node overhead.
-  size_t names = 0;
-  for (const auto* v : {&entities_, &relations_}) {
-    for (const auto& n : v->names()) names += 2 * n.size() + 64;
-  }
+  const size_t names = entities_.MemoryBytes() + relations_.MemoryBytes();
   // The compact table counts whether or not it is built yet: every served
   // snapshot has one (SnapshotRegistry::Publish builds it).
   const size_t compact = CompactTable::BytesFor(model_.num_entities(), model_.dim());

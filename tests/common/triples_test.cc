@@ -119,6 +119,27 @@ TEST_CASE("Vocabulary finds every name through rehashes, and copies keep the ind
   CHECK(copy == v);
 }
 
+TEST_CASE("Vocabulary keeps its names back to back: names, reserve and shrink change no answer") {
+  Vocabulary v;
+  v.Reserve(3, 64);
+  for (const char* n : {"mug", "a fairly long name of forty-one bytes....", "\xc3\xa9t\xc3\xa9"}) v.Add(n);
+  CHECK(v.Name(0) == "mug");
+  CHECK(v.Name(1) == "a fairly long name of forty-one bytes....");
+  CHECK(v.Name(2) == "\xc3\xa9t\xc3\xa9");
+  CHECK(v.names() == std::vector<std::string>{"mug", "a fairly long name of forty-one bytes....", "\xc3\xa9t\xc3\xa9"});
+  CHECK(v.Add(v.Name(1)) == 1u);  // a name of its own is found, not added
+  Vocabulary w = v;
+  w.ShrinkToFit();
+  CHECK(w == v);
+  CHECK(w.MemoryBytes() <= v.MemoryBytes());
+  CHECK(*w.Find("mug") == 0u);
+  Vocabulary x;
+  x.Add("mug");
+  x.Add("a fairly long name of forty-one bytes...");  // one byte shorter: not equal
+  x.Add(".\xc3\xa9t\xc3\xa9");
+  CHECK_FALSE(x == v);
+}
+
 TEST_CASE("TripleMapper carries triples to another vocabulary by name, and refuses what it lacks") {
   Vocabulary fe, fr, te, tr;
   for (const char* n : {"mug", "kitchen", "towel"}) fe.Add(n);

@@ -65,7 +65,7 @@ std::vector<Names> ReadNames(const std::string& file) {
   auto f = ReadTripleFile(kDataset + "/" + file, &e, &r, UnknownNames::kAdd);
   REQUIRE(f.ok());
   std::vector<Names> out;
-  for (const Triple& x : f->triples) out.push_back({e.Name(x.h), r.Name(x.r), e.Name(x.t)});
+  for (const Triple& x : f->triples) out.push_back({std::string(e.Name(x.h)), std::string(r.Name(x.r)), std::string(e.Name(x.t))});
   return out;
 }
 

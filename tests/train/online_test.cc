@@ -40,7 +40,7 @@ std::vector<Names> ReadNames(const std::string& file) {
   auto f = ReadTripleFile(std::string(ROBOCSE_DATA_DIR) + "/" + file, &e, &r, UnknownNames::kAdd);
   REQUIRE(f.ok());
   std::vector<Names> out;
-  for (const Triple& x : f->triples) out.push_back({e.Name(x.h), r.Name(x.r), e.Name(x.t)});
+  for (const Triple& x : f->triples) out.push_back(TripleNames(x, e, r));
   return out;
 }
 

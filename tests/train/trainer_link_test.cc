@@ -41,7 +41,7 @@ Seq ObserveFile(Store* store, const std::string& file, size_t max_lines) {
   b.source = "robot";
   for (const Triple& x : f->triples) {
     if (b.triples.size() == max_lines) break;
-    b.triples.push_back({e.Name(x.h), r.Name(x.r), e.Name(x.t)});
+    b.triples.push_back(TripleNames(x, e, r));
   }
   auto o = store->Observe(b);
   REQUIRE(o.ok());

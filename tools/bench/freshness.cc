@@ -101,7 +101,7 @@ std::vector<NamedTriple> ReadNamedTriples(const std::string& path) {
   if (!f.ok()) Fail(f.status().ToString());
   std::vector<NamedTriple> out;
   out.reserve(f->triples.size());
-  for (const Triple& x : f->triples) out.push_back({e.Name(x.h), r.Name(x.r), e.Name(x.t)});
+  for (const Triple& x : f->triples) out.push_back({std::string(e.Name(x.h)), std::string(r.Name(x.r)), std::string(e.Name(x.t))});
   return out;
 }
 

@@ -223,7 +223,7 @@ Breakdown MeasureBreakdown(const Snapshot& snap, uint32_t k, double budget_s) {
     const auto t3 = Clock::now();
     protocol::QueryReply reply;
     reply.version = 1;
-    for (const ScoredId& s : top) reply.results.push_back({snap.entities().Name(s.id), s.score, Confidence(s.score), 0.0f});
+    for (const ScoredId& s : top) reply.results.push_back({std::string(snap.entities().Name(s.id)), s.score, Confidence(s.score), 0.0f});
     const std::string out = protocol::EncodeQueryReply(req.id, reply);
     const auto t4 = Clock::now();
     auto us = [](auto a, auto b) { return std::chrono::duration<double, std::micro>(b - a).count(); };

@@ -246,8 +246,8 @@ int main(int argc, char** argv) {
   app.add_option("--relations", relations, "Relations")->check(CLI::Range(1, 100000))->capture_default_str();
   app.add_option("--dim", dim, "Embedding dimension d")->check(CLI::Range(2, 8192))->capture_default_str();
   app.add_option("--name-bytes", name_lengths,
-                 "Lengths of the entity and relation names, comma separated, one table row each (names of 15 bytes "
-                 "or less live inside std::string; the shared datasets' entity names average 8-18 bytes)")
+                 "Lengths of the entity and relation names, comma separated, one table row each (the shared "
+                 "datasets' entity names average 8-18 bytes)")
       ->delimiter(',')
       ->capture_default_str();
   app.add_option("--retain", retain, "Versions the Service retains (the daemon's --retain)")

@@ -89,7 +89,7 @@ Result<std::vector<NameTriple>> ReadNames(const std::string& path) {
   ROBOCSE_ASSIGN_OR_RETURN(TripleFile f, ReadTripleFile(path, &e, &r, UnknownNames::kAdd));
   std::vector<NameTriple> out;
   out.reserve(f.triples.size());
-  for (const Triple& x : f.triples) out.push_back({e.Name(x.h), r.Name(x.r), e.Name(x.t)});
+  for (const Triple& x : f.triples) out.push_back({std::string(e.Name(x.h)), std::string(r.Name(x.r)), std::string(e.Name(x.t))});
   return out;
 }
 
@@ -287,8 +287,9 @@ Result<RunResult> RunOnce(const Args& a, uint64_t seed, const std::vector<NameTr
   // Names, the model's vocabulary (train only) and the filter.
   Vocabulary ev, rv;
   for (const auto& x : train) ev.Add(x.h), rv.Add(x.r), ev.Add(x.t);
-  std::unordered_set<std::string> entities(ev.names().begin(), ev.names().end());
-  std::unordered_set<std::string> relations(rv.names().begin(), rv.names().end());
+  const std::vector<std::string> entity_names = ev.names(), relation_names = rv.names();
+  std::unordered_set<std::string> entities(entity_names.begin(), entity_names.end());
+  std::unordered_set<std::string> relations(relation_names.begin(), relation_names.end());
   NameSet known;
   for (const auto* split : {&train, &valid, &test_all}) {
     for (const auto& x : *split) known.insert(x);

@@ -417,7 +417,7 @@ inline std::string ScanBatches(
     if (group.empty()) return {};
     const LoggedObservation& g0 = group.front();
     if (g0.source == kNoSource || g0.source >= srcs.size()) return "a log record without a known source";
-    const std::string& src = srcs.Name(g0.source);
+    const std::string src(srcs.Name(g0.source));
     if (g0.time_unix_ms < 0 || g0.time_unix_ms % 1000 != 0) return "a log record with an unexpected time";
     const uint64_t n = static_cast<uint64_t>(g0.time_unix_ms / 1000);
     const protocol::ObserveRequest b = expected(src, n);

@@ -406,7 +406,7 @@ inline Report Run(const Options& o) {
       const bool may_be_tail = group.front().seq == log_start && log_start > 1;
       const auto& g0 = group.front();
       if (g0.source == kNoSource || g0.source >= srcs.size()) return "log record without a known source";
-      const std::string& src = srcs.Name(g0.source);
+      const std::string src(srcs.Name(g0.source));
       const int w = std::atoi(src.c_str() + 6);  // "writer<w>"
       const uint64_t n = uint64_t(g0.time_unix_ms);
       const ObserveBatch b = BatchFor(w, n, o.max_batch);
@@ -501,7 +501,7 @@ inline Report Run(const Options& o) {
         auto counts = s->EnvTripleCounts(envs.Name(uint32_t(e)));
         if (!counts.ok()) return fail("EnvTripleCounts: " + counts.status().ToString());
         for (const auto& [t, c] : *counts) {
-          auto it = want_env.find({envs.Name(uint32_t(e)), {ents.Name(t.h), rels.Name(t.r), ents.Name(t.t)}});
+          auto it = want_env.find({std::string(envs.Name(uint32_t(e))), TripleNames(t, ents, rels)});
           if (it == want_env.end() || it->second != c) return fail("an (env, triple) count is lost or doubled");
           ++env_entries;
         }

@@ -127,7 +127,7 @@ Result<Names> ReadNamesFile(const std::string& path) {
   names.relations = relations.names();
   names.triples.reserve(file.triples.size());
   for (const Triple& t : file.triples) {
-    names.triples.push_back({entities.Name(t.h), relations.Name(t.r), entities.Name(t.t)});
+    names.triples.push_back({std::string(entities.Name(t.h)), std::string(relations.Name(t.r)), std::string(entities.Name(t.t))});
   }
   return names;
 }

@@ -50,7 +50,7 @@ Status ObserveTriples(Store* store, const Vocabulary& entities, const Vocabulary
     batch.triples.clear();
     for (size_t j = i; j < std::min(triples.size(), i + batch_size); ++j) {
       const Triple& x = triples[j];
-      batch.triples.push_back({entities.Name(x.h), relations.Name(x.r), entities.Name(x.t)});
+      batch.triples.push_back(TripleNames(x, entities, relations));
     }
     batch.batch_id = batch_prefix + "-b" + std::to_string(k++);
     ROBOCSE_ASSIGN_OR_RETURN(ObserveResult r, store->Observe(batch));

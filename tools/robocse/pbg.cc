@@ -978,7 +978,7 @@ Result<std::shared_ptr<const Snapshot>> ReadCheckpoint(const std::string& dir_na
         if (!fit.ok()) {
           fit = Status::InvalidArgument(std::string(ModelKindName(k)) + ": " +
                                         (cfg.dynamic ? std::string(sides[s]) + " operator of " : "") +
-                                        "relation '" + cfg.relations.Name(static_cast<uint32_t>(i)) + "' (#" +
+                                        "relation '" + std::string(cfg.relations.Name(static_cast<uint32_t>(i))) + "' (#" +
                                         std::to_string(i) + "): " + fit.message());
         }
       }
