@@ -124,8 +124,7 @@ struct OnlineTrainerOptions {
   static constexpr size_t kOwedPerStep = 8;
 
   // Replayed positives per fresh one (stochastically rounded per step).
-  // 0 is plain fine-tuning, which forgets. Default: 2 (docs/continual.md:
-  // with fresh_passes 20, about a quarter of retraining's compute).
+  // 0 is plain fine-tuning, which forgets. Default: 2 (docs/continual.md).
   double replay_ratio = 2.0;
 
   // Replay by observation (frequent triples more often) or by unique triple.
@@ -134,8 +133,10 @@ struct OnlineTrainerOptions {
 
   // Passes each fresh observation gets (its first plus fresh_passes - 1
   // later ones, at random among the recent observations still owed).
-  // Default: 20. More learns new data better and costs proportionally more.
-  uint32_t fresh_passes = 20;
+  // Default: 10 (on LKGE's growing graphs 10 and 20 passes reach the same
+  // MRR within 0.001, and 10 costs under a third of retraining's updates:
+  // docs/continual.md). More costs proportionally more.
+  uint32_t fresh_passes = 10;
 
   // Consolidation: once no fresh observation is pending, replay-only steps
   // (batch_size x (1 + replay_ratio) replayed positives each) continue
