@@ -8,6 +8,10 @@
 #include <cstring>
 #include <limits>
 
+#if defined(__linux__)
+#include <sys/mman.h>
+#endif
+
 namespace robocse {
 
 namespace {
@@ -290,6 +294,48 @@ void GemmNN(const float* a, const float* b, size_t m, size_t n, size_t k, float*
 }  // namespace kernels
 
 // ---- Model ----
+
+void AdviseHugePages(void* data, size_t bytes) {
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
+  constexpr uintptr_t kHuge = uintptr_t{2} << 20;
+  if (data == nullptr || bytes < 2 * kHuge) return;
+  const uintptr_t begin = reinterpret_cast<uintptr_t>(data);
+  const uintptr_t lo = (begin + kHuge - 1) & ~(kHuge - 1);
+  const uintptr_t hi = (begin + bytes) & ~(kHuge - 1);
+  // Advice only: a kernel without transparent huge pages says EINVAL and
+  // the buffer keeps its small pages.
+  if (hi > lo) (void)madvise(reinterpret_cast<void*>(lo), hi - lo, MADV_HUGEPAGE);
+#else
+  (void)data;
+  (void)bytes;
+#endif
+}
+
+namespace {
+
+std::vector<float> CopyTable(const std::vector<float>& from) {
+  std::vector<float> to;
+  to.reserve(from.size());  // allocated, not yet touched
+  AdviseHugePages(to.data(), from.size() * sizeof(float));
+  to.assign(from.begin(), from.end());
+  return to;
+}
+
+}  // namespace
+
+Model::Model(const Model& other)
+    : options_(other.options_),
+      real_dims_(other.real_dims_),
+      num_entities_(other.num_entities_),
+      num_relations_(other.num_relations_),
+      entities_(CopyTable(other.entities_)),
+      relations_(CopyTable(other.relations_)),
+      inverse_relations_(CopyTable(other.inverse_relations_)) {}
+
+Model& Model::operator=(const Model& other) {
+  if (this != &other) *this = Model(other);
+  return *this;
+}
 
 Result<Model> Model::Create(const ModelOptions& options, size_t num_entities,
                             size_t num_relations, uint64_t seed) {

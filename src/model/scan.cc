@@ -185,6 +185,7 @@ CompactTable CompactTable::Build(const float* rows, size_t n, uint32_t dim) {
   auto* mem = static_cast<uint8_t*>(std::aligned_alloc(64, (bytes + 63) / 64 * 64));
   if (mem == nullptr) throw std::bad_alloc();
   t.codes_.reset(mem);
+  AdviseHugePages(mem, bytes);
   std::memset(mem, 128, bytes);
   t.scales_.assign(n + 8, 0.0f);
   t.residuals_.assign(n + 8, 0.0f);
