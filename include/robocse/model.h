@@ -97,19 +97,20 @@ class Rng {
   uint64_t s_[4];
 };
 
-// Asks the kernel to back the 2 MiB-aligned pages inside [data, data +
-// bytes) with transparent huge pages (madvise MADV_HUGEPAGE, Linux; a
-// no-op elsewhere, for buffers under 4 MiB, or where the kernel refuses).
-// Call it on a fresh allocation before writing it: filling a 12 MB table
-// then takes six page faults instead of 3,000, which on a virtual machine
-// is the difference between about 9 and 40 ms.
-void AdviseHugePages(void* data, size_t bytes);
+// Readies a fresh allocation of `bytes` that is about to be filled whole:
+// asks the kernel to back its 2 MiB-aligned part with transparent huge
+// pages (madvise MADV_HUGEPAGE) and to map all its pages at once
+// (MADV_POPULATE_WRITE). Linux only, advice only (a kernel that refuses
+// leaves the buffer as it was), nothing for buffers under 2 MiB. Filling a
+// 12 MB table then takes a few page faults instead of 3,000, which on a
+// virtual machine is about 4 ms against 40.
+void PrepareForFill(void* data, size_t bytes);
 
 class Model {
  public:
   // An empty model (no entities, no relations, dim 0); assign one from Create.
   Model() = default;
-  // A copy's tables are allocated with AdviseHugePages (a served snapshot
+  // A copy's tables are allocated with PrepareForFill (a served snapshot
   // copies the trainer's model on every publish).
   Model(const Model& other);
   Model& operator=(const Model& other);

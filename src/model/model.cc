@@ -295,16 +295,19 @@ void GemmNN(const float* a, const float* b, size_t m, size_t n, size_t k, float*
 
 // ---- Model ----
 
-void AdviseHugePages(void* data, size_t bytes) {
+void PrepareForFill(void* data, size_t bytes) {
 #if defined(__linux__) && defined(MADV_HUGEPAGE)
-  constexpr uintptr_t kHuge = uintptr_t{2} << 20;
-  if (data == nullptr || bytes < 2 * kHuge) return;
-  const uintptr_t begin = reinterpret_cast<uintptr_t>(data);
-  const uintptr_t lo = (begin + kHuge - 1) & ~(kHuge - 1);
-  const uintptr_t hi = (begin + bytes) & ~(kHuge - 1);
-  // Advice only: a kernel without transparent huge pages says EINVAL and
-  // the buffer keeps its small pages.
+  constexpr uintptr_t kHuge = uintptr_t{2} << 20, kPage = 4096;
+  if (data == nullptr || bytes < kHuge) return;
+  const uintptr_t begin = reinterpret_cast<uintptr_t>(data), end = begin + bytes;
+  // Advice only: a kernel without transparent huge pages or without
+  // MADV_POPULATE_WRITE (5.14) says EINVAL and the buffer keeps its pages.
+  const uintptr_t lo = (begin + kHuge - 1) & ~(kHuge - 1), hi = end & ~(kHuge - 1);
   if (hi > lo) (void)madvise(reinterpret_cast<void*>(lo), hi - lo, MADV_HUGEPAGE);
+#ifdef MADV_POPULATE_WRITE
+  const uintptr_t plo = (begin + kPage - 1) & ~(kPage - 1), phi = end & ~(kPage - 1);
+  if (phi > plo) (void)madvise(reinterpret_cast<void*>(plo), phi - plo, MADV_POPULATE_WRITE);
+#endif
 #else
   (void)data;
   (void)bytes;
@@ -316,7 +319,7 @@ namespace {
 std::vector<float> CopyTable(const std::vector<float>& from) {
   std::vector<float> to;
   to.reserve(from.size());  // allocated, not yet touched
-  AdviseHugePages(to.data(), from.size() * sizeof(float));
+  PrepareForFill(to.data(), from.size() * sizeof(float));
   to.assign(from.begin(), from.end());
   return to;
 }

@@ -170,6 +170,89 @@ inline bool Bounds8(float cr, float cn, const float* residuals, const float* nor
 #endif
 }
 
+// One row's codes (written to c) and terms.
+struct RowCode {
+  float scale, residual, norm;
+};
+
+// The codes of row v: c_i = clamp(round(v_i / s), -127, 127) + 128 with
+// s = max |v_i| / 127, its float scale, and upper bounds of its residual
+// norm ||v - s_f c|| and its norm. Any code is sound, since the residual
+// is measured against the codes chosen; the sums are taken in double, far
+// inside RoundUp's margin in any order. A row with a value that is not
+// finite (or so large that its norm overflows) gets infinite terms.
+RowCode QuantizeRow(const float* v, uint32_t dim, uint8_t* c) {
+  constexpr RowCode kUnbounded{1.0f, kInf, kInf};
+  uint32_t i = 0;
+#ifdef ROBOCSE_SCAN_VNNI
+  __m256 vmax = _mm256_setzero_ps(), bad = _mm256_setzero_ps();
+  __m256d n0 = _mm256_setzero_pd(), n1 = n0;
+  const __m256 sign = _mm256_set1_ps(-0.0f);
+  for (; i + 8 <= dim; i += 8) {
+    const __m256 x = _mm256_loadu_ps(v + i);
+    bad = _mm256_or_ps(bad, _mm256_cmp_ps(x, x, _CMP_UNORD_Q));
+    vmax = _mm256_max_ps(vmax, _mm256_andnot_ps(sign, x));
+    const __m256d lo = _mm256_cvtps_pd(_mm256_castps256_ps128(x)), hi = _mm256_cvtps_pd(_mm256_extractf128_ps(x, 1));
+    n0 = _mm256_fmadd_pd(lo, lo, n0);
+    n1 = _mm256_fmadd_pd(hi, hi, n1);
+  }
+  alignas(32) float mx[8];
+  alignas(32) double nn[4];
+  _mm256_store_ps(mx, vmax);
+  _mm256_store_pd(nn, _mm256_add_pd(n0, n1));
+  bool finite = _mm256_movemask_ps(bad) == 0;
+  double maxabs = 0, norm2 = nn[0] + nn[1] + nn[2] + nn[3];
+  for (float m : mx) maxabs = std::max(maxabs, static_cast<double>(m));
+#else
+  bool finite = true;
+  double maxabs = 0, norm2 = 0;
+#endif
+  for (uint32_t j = i; j < dim; ++j) {
+    finite = finite && std::isfinite(v[j]);
+    maxabs = std::max(maxabs, std::fabs(static_cast<double>(v[j])));
+    norm2 += static_cast<double>(v[j]) * v[j];
+  }
+  if (!finite || !std::isfinite(maxabs) || maxabs > 1e30) return kUnbounded;
+  const double s = maxabs > 0 ? maxabs / 127.0 : 1.0;
+  const float sf = static_cast<float>(s);
+  if (!(1.0 / s < 1e38)) {
+    // So small (|v_i| below about 1e-36) that 1 / s would overflow float:
+    // every code 0, the residual the row.
+    std::memset(c, 128, dim);
+    return RowCode{sf, RoundUp(std::sqrt(norm2)), RoundUp(std::sqrt(norm2))};
+  }
+  const float inv = static_cast<float>(1.0 / s);
+  double residual2 = 0;
+  i = 0;
+#ifdef ROBOCSE_SCAN_VNNI
+  __m256d r0 = _mm256_setzero_pd(), r1 = r0;
+  const __m256 vinv = _mm256_set1_ps(inv), lim = _mm256_set1_ps(127.0f);
+  const __m256d vsf = _mm256_set1_pd(static_cast<double>(sf));
+  for (; i + 8 <= dim; i += 8) {
+    const __m256 x = _mm256_loadu_ps(v + i);
+    __m256 q = _mm256_round_ps(_mm256_mul_ps(x, vinv), _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    q = _mm256_min_ps(_mm256_max_ps(q, _mm256_sub_ps(_mm256_setzero_ps(), lim)), lim);
+    const __m256i qi = _mm256_add_epi32(_mm256_cvtps_epi32(q), _mm256_set1_epi32(128));
+    _mm_storel_epi64(reinterpret_cast<__m128i*>(c + i), _mm256_cvtepi32_epi8(qi));
+    const __m256d xl = _mm256_cvtps_pd(_mm256_castps256_ps128(x)), xh = _mm256_cvtps_pd(_mm256_extractf128_ps(x, 1));
+    const __m256d ql = _mm256_cvtps_pd(_mm256_castps256_ps128(q)), qh = _mm256_cvtps_pd(_mm256_extractf128_ps(q, 1));
+    const __m256d dl = _mm256_fnmadd_pd(vsf, ql, xl), dh = _mm256_fnmadd_pd(vsf, qh, xh);
+    r0 = _mm256_fmadd_pd(dl, dl, r0);
+    r1 = _mm256_fmadd_pd(dh, dh, r1);
+  }
+  alignas(32) double rr[4];
+  _mm256_store_pd(rr, _mm256_add_pd(r0, r1));
+  residual2 = rr[0] + rr[1] + rr[2] + rr[3];
+#endif
+  for (uint32_t j = i; j < dim; ++j) {
+    const double q = std::clamp(static_cast<double>(std::nearbyint(v[j] * inv)), -127.0, 127.0);
+    c[j] = static_cast<uint8_t>(static_cast<int>(q) + 128);
+    const double r = v[j] - static_cast<double>(sf) * q;
+    residual2 += r * r;
+  }
+  return RowCode{sf, RoundUp(std::sqrt(residual2)), RoundUp(std::sqrt(norm2))};
+}
+
 }  // namespace
 
 void CompactTable::Free::operator()(uint8_t* p) const { std::free(p); }
@@ -185,40 +268,16 @@ CompactTable CompactTable::Build(const float* rows, size_t n, uint32_t dim) {
   auto* mem = static_cast<uint8_t*>(std::aligned_alloc(64, (bytes + 63) / 64 * 64));
   if (mem == nullptr) throw std::bad_alloc();
   t.codes_.reset(mem);
-  AdviseHugePages(mem, bytes);
+  PrepareForFill(mem, bytes);
   std::memset(mem, 128, bytes);
   t.scales_.assign(n + 8, 0.0f);
   t.residuals_.assign(n + 8, 0.0f);
   t.norms_.assign(n + 8, 0.0f);
   for (size_t e = 0; e < n; ++e) {
-    const float* v = rows + e * dim;
-    uint8_t* c = mem + e * t.stride_;
-    double maxabs = 0, norm2 = 0;
-    bool finite = true;
-    for (uint32_t i = 0; i < dim; ++i) {
-      finite = finite && std::isfinite(v[i]);
-      maxabs = std::max(maxabs, std::fabs(static_cast<double>(v[i])));
-      norm2 += static_cast<double>(v[i]) * v[i];
-    }
-    if (!finite || maxabs > 1e30) {
-      t.scales_[e] = 1.0f;
-      t.residuals_[e] = kInf;
-      t.norms_[e] = kInf;
-      continue;
-    }
-    const double s = maxabs > 0 ? maxabs / 127.0 : 1.0;
-    const float sf = static_cast<float>(s);
-    double residual2 = 0;
-    for (uint32_t i = 0; i < dim; ++i) {
-      const double q = std::clamp(std::nearbyint(v[i] / s), -127.0, 127.0);
-      c[i] = static_cast<uint8_t>(static_cast<int>(q) + 128);
-      // The residual against the float scale the scan multiplies by.
-      const double r = v[i] - static_cast<double>(sf) * q;
-      residual2 += r * r;
-    }
-    t.scales_[e] = sf;
-    t.residuals_[e] = RoundUp(std::sqrt(residual2));
-    t.norms_[e] = RoundUp(std::sqrt(norm2));
+    const RowCode rc = QuantizeRow(rows + e * dim, dim, mem + e * t.stride_);
+    t.scales_[e] = rc.scale;
+    t.residuals_[e] = rc.residual;
+    t.norms_[e] = rc.norm;
   }
   return t;
 }

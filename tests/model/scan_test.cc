@@ -239,3 +239,41 @@ TEST_CASE("small tables and large k are scored whole; the compact table costs ab
   AnswerEntityQueries(m, other, std::span<const EntityQuery>(&q, 1), a);
   CHECK_FALSE(a[0].compact);
 }
+
+TEST_CASE("each compact row's residual and norm bound its real ones, for tiny, huge and zero rows too", "[scan]") {
+  for (const uint32_t dim : {3u, 8u, 34u, 200u}) {
+    Model m = MakeModel(ModelKind::kDistMult, dim, 64, 1, false, dim);
+    std::mt19937_64 rng(dim);
+    std::normal_distribution<float> g(0.0f, 1.0f);
+    const float scales[] = {1.0f, 1e-35f, 1e-20f, 3e28f, 0.0f, 1e-3f, 1e-37f};
+    for (size_t e = 0; e < 64; ++e) {
+      const float s = scales[e % 7];
+      for (uint32_t i = 0; i < dim; ++i) m.entity(static_cast<EntityId>(e))[i] = s * g(rng);
+    }
+    m.entity(63)[dim - 1] = std::numeric_limits<float>::quiet_NaN();  // in the tail of a row of 34 or 3
+    const CompactTable t = CompactTable::Build(m);
+    for (size_t e = 0; e < 64; ++e) {
+      INFO("dim " << dim << " row " << e);
+      const float* v = m.entity(static_cast<EntityId>(e));
+      const CompactTable::Row row = t.row(e);
+      if (e == 63) {
+        CHECK(std::isinf(row.residual));
+        continue;
+      }
+      long double residual2 = 0, norm2 = 0;
+      for (uint32_t i = 0; i < dim; ++i) {
+        const int code = static_cast<int>(t.codes(e)[i]) - 128;
+        CHECK(code >= -127);
+        CHECK(code <= 127);
+        const long double r = static_cast<long double>(v[i]) - static_cast<long double>(row.scale) * code;
+        residual2 += r * r;
+        norm2 += static_cast<long double>(v[i]) * v[i];
+      }
+      CHECK(std::sqrt(residual2) <= static_cast<long double>(row.residual));
+      CHECK(std::sqrt(norm2) <= static_cast<long double>(row.norm));
+      // The codes carry the row: the residual is a small part of the norm
+      // (rows under about 1e-36 are coded as zeros).
+      if (norm2 > 1e-70L) CHECK(static_cast<long double>(row.residual) <= 0.05L * std::sqrt(norm2) + 1e-37L);
+    }
+  }
+}
