@@ -114,8 +114,8 @@ class AnswerTable {
       }
       delete l;
     }
-    DeleteTable(table_.load(std::memory_order_relaxed));
-    for (Table* t : retired_) DeleteTable(t);
+    delete table_.load(std::memory_order_relaxed);
+    for (Table* t : retired_) delete t;
   }
 
   // Writer only: appends `answer` to key (a, b), whose names hash to `hash`.
@@ -159,8 +159,6 @@ class AnswerTable {
     }
   }
 
-  size_t num_keys() const { return lists_.size(); }
-
  private:
   static constexpr size_t kInitialSlots = 64;
   static constexpr uint32_t kFirstChunk = 2;
@@ -195,7 +193,6 @@ class AnswerTable {
     for (size_t i = 0; i < slots; ++i) t->slots[i].store(nullptr, std::memory_order_relaxed);
     return t;
   }
-  static void DeleteTable(Table* t) { delete t; }
   static List* FindList(const Table* t, uint64_t hash, uint32_t a, uint32_t b) {
     for (size_t i = hash & t->mask;; i = (i + 1) & t->mask) {
       List* l = t->slots[i].load(std::memory_order_relaxed);
