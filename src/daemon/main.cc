@@ -376,8 +376,15 @@ int main(int argc, char** argv) {
   // times a second. glibc raises its mmap threshold after each such free
   // (up to 32 MiB), after which they come from the heap and a freed one
   // stays resident: under bench_soak RSS kept growing with nothing else
-  // growing. A fixed 1 MiB threshold keeps them mmapped, returned on free.
-  mallopt(M_MMAP_THRESHOLD, 1 << 20);
+  // growing. A fixed threshold keeps them mmapped, returned on free. It is
+  // 4 MiB, above the 1-2 MiB packing buffers that every matrix product of
+  // a training step allocates and frees: mmapped, each step paid for their
+  // pages again (page faults were a third of the trainer's time on a 14.5k-
+  // entity graph, bench_freshness). A fixed mmap threshold also fixes the
+  // trim threshold at 128 KiB, which returned the heap's top after every
+  // step; 16 MiB keeps it.
+  mallopt(M_MMAP_THRESHOLD, 4 << 20);
+  mallopt(M_TRIM_THRESHOLD, 16 << 20);
   spdlog::set_default_logger(spdlog::stderr_color_mt("robocsed"));
   spdlog::set_pattern("%Y-%m-%dT%H:%M:%S.%e %^%l%$ %v");
 
