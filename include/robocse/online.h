@@ -111,6 +111,14 @@ struct OnlineTrainerOptions {
   // sampling; smaller ones publish fresher models under load.
   uint32_t batch_size = 256;
 
+  // Fresh positives per step, at most, while observations stream in (catch
+  // up on, catch_up_lag_seconds > 0, and an observation acknowledged within
+  // the last second); at most batch_size. A shorter step lets a new
+  // observation start its first pass, and a publish come, that much
+  // sooner. The experiments' runners turn catch-up off, so their steps are
+  // batch_size. Default: 128 (bench_freshness: docs/benchmarks.md).
+  uint32_t streaming_batch_size = 128;
+
   // Steps that adapt to what is owed: a step takes 1/kOwedPerStep of the
   // observations still owed passes (backlog plus pool; for a consolidation
   // step, its remaining replay draws over 1 + replay_ratio), within
@@ -153,22 +161,35 @@ struct OnlineTrainerOptions {
 
   // When the oldest acknowledged observation not yet trained on is older
   // than this, steps do first passes only (no replay, no further passes)
-  // until the backlog is cleared, so freshness holds under a burst.
-  // 0 disables. Default: 0.1 s.
-  double catch_up_lag_seconds = 0.1;
+  // until the backlog is cleared, so freshness holds under a burst and a
+  // steady stream: first passes come before owed passes and replay, which
+  // get the time the stream leaves. 0 disables. Default: 0.01 s (with
+  // 0.1 s, a step of owed passes and replay started while a batch arrived
+  // and the batch then waited for it: bench_freshness, docs/benchmarks.md).
+  double catch_up_lag_seconds = 0.01;
+
+  // Sampled candidates of a catch-up step's softmax, when the steps sample
+  // theirs (sgd.candidates, resolved for the model's size, above this):
+  // a first pass then costs a fraction of a full step, so the trainer
+  // clears a backlog several times faster, and the observations' later
+  // passes (fresh_passes - 1) use the steps' own candidates. 0: the steps'
+  // own. Ignored on graphs small enough for every entity to be a candidate.
+  // Default: 512 (bench_freshness: docs/benchmarks.md).
+  uint32_t catch_up_candidates = 512;
 
   // Publish after this many steps since the last publish (0: no step
   // cadence), or this many seconds (0: no time cadence), when the model
-  // changed; the time cadence waits at least 4x the last publish's own
+  // changed; the time cadence waits at least 4x the CPU time of the last publish's
   // time, as below. Default: 0 steps, 0.5 s.
   uint64_t publish_every_steps = 0;
   double publish_every_seconds = 0.5;
   // Sooner when the model has trained on an acknowledged observation that
   // no served snapshot holds yet: this many seconds after the last publish,
-  // and at least 4x the last publish's own time after it (so publishing
+  // and at least 4x the last publish's own CPU time after it (so publishing
   // takes at most a fifth of the trainer's time on large models). 0: fresh
-  // data waits for publish_every_seconds too. Default: 0.1 s.
-  double publish_fresh_seconds = 0.1;
+  // data waits for publish_every_seconds too. Default: 0.02 s (on a large
+  // model the 4x rule sets the cadence: 0.05 s at 14.5k entities, d = 200).
+  double publish_fresh_seconds = 0.02;
 
   // Publish (when changed) at Stop(), so a restart resumes from the newest
   // state. Default: true.
@@ -246,6 +267,7 @@ struct OnlineStats {
 
   // Cumulative, since construction (the initial pass excluded).
   uint64_t steps = 0;
+  uint64_t catch_up_steps = 0;      // of them, first passes only (catch_up_lag_seconds)
   uint64_t sgd_updates = 0;         // triples (positive or negative) stepped
   uint64_t fresh_positives = 0;     // first passes + further passes
   uint64_t first_pass_positives = 0;

@@ -504,6 +504,10 @@ int main(int argc, char** argv) {
   app.add_option("--train-batch", tr.batch_size, "Fresh positives per online step, at most")
       ->capture_default_str()
       ->check(CLI::Range(1, 1 << 20));
+  app.add_option("--streaming-batch", tr.streaming_batch_size,
+                 "Fresh positives per online step, at most, while observations stream in (catch-up on)")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 1 << 20));
   app.add_option("--train-min-batch", tr.min_batch_size,
                  "Fresh positives per online step when little is owed (steps take 1/8 of what is owed)")
       ->capture_default_str()
@@ -526,6 +530,10 @@ int main(int argc, char** argv) {
                  "Seconds of backlog after which steps train only on new observations (0: never)")
       ->capture_default_str()
       ->check(CLI::NonNegativeNumber);
+  app.add_option("--catch-up-candidates", tr.catch_up_candidates,
+                 "Sampled candidates of a catch-up step's softmax (0: the steps' own)")
+      ->capture_default_str()
+      ->check(CLI::Range(0u, kAutoCandidates - 1));
   app.add_option("--publish-every-steps", tr.publish_every_steps, "Publish after this many steps (0: off)")
       ->capture_default_str();
   app.add_option("--publish-every-seconds", tr.publish_every_seconds,

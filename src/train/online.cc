@@ -56,6 +56,7 @@ Status ValidateOnlineTrainerOptions(const OnlineTrainerOptions& o) {
   online.sgd = o.sgd;
   ROBOCSE_RETURN_IF_ERROR(ValidateTrainOptions(online).WithContext("online steps"));
   if (o.batch_size == 0) return Status::InvalidArgument("batch_size must be >= 1");
+  if (o.streaming_batch_size == 0) return Status::InvalidArgument("streaming_batch_size must be >= 1");
   if (o.min_batch_size == 0) return Status::InvalidArgument("min_batch_size must be >= 1");
   if (!(o.replay_ratio >= 0) || !(o.replay_ratio <= 1000)) {
     return Status::InvalidArgument("replay_ratio must be in [0, 1000]");
@@ -65,6 +66,9 @@ Status ValidateOnlineTrainerOptions(const OnlineTrainerOptions& o) {
     return Status::InvalidArgument("idle_epochs must be in [0, 1e6]");
   }
   if (!(o.catch_up_lag_seconds >= 0)) return Status::InvalidArgument("catch_up_lag_seconds must be >= 0");
+  if (o.catch_up_candidates == kAutoCandidates) {
+    return Status::InvalidArgument("catch_up_candidates must be a count (0: the steps' own)");
+  }
   if (!(o.publish_every_seconds >= 0)) {
     return Status::InvalidArgument("publish_every_seconds must be >= 0");
   }
@@ -135,7 +139,7 @@ Status OnlineTrainer::State::Step(bool* worked) {
   const auto start = Clock::now();
   const Mix mix = MixBatch(start);
   if (batch.empty()) return Status::OK();
-  const StepStats s = worker.Step(opt.sgd, &filter, batch.data(), batch.size(), &model, &adagrad);
+  const StepStats s = worker.Step(StepSgd(mix), &filter, batch.data(), batch.size(), &model, &adagrad);
   if (mix.first > 0) trained_through = mix.first_through;
   if (mix.consolidating) {
     consolidated += mix.replay;
@@ -153,8 +157,18 @@ Status OnlineTrainer::State::Step(bool* worked) {
   return Status::OK();
 }
 
-size_t OnlineTrainer::State::StepSize(bool catch_up) const {
-  const size_t hi = opt.batch_size, lo = std::min(opt.min_batch_size, opt.batch_size);
+const SgdOptions& OnlineTrainer::State::StepSgd(const Mix& mix) {
+  if (!mix.catch_up || opt.catch_up_candidates == 0 || opt.sgd.mode != TrainMode::kOneVsAll) return opt.sgd;
+  const uint32_t own = ResolveCandidates(opt.sgd.candidates, model.num_entities());
+  if (own == 0 || own <= opt.catch_up_candidates) return opt.sgd;
+  catch_up_sgd = opt.sgd;
+  catch_up_sgd.candidates = opt.catch_up_candidates;
+  return catch_up_sgd;
+}
+
+size_t OnlineTrainer::State::StepSize(bool catch_up, bool streaming) const {
+  const size_t hi = streaming ? std::min(opt.batch_size, opt.streaming_batch_size) : opt.batch_size;
+  const size_t lo = std::min<size_t>(opt.min_batch_size, hi);
   if (catch_up || lo == hi) return hi;
   double owed = static_cast<double>(backlog.size() + pool.size());
   if (owed == 0) owed = ConsolidationOwed() / (1.0 + opt.replay_ratio);
@@ -171,7 +185,8 @@ OnlineTrainer::State::Mix OnlineTrainer::State::MixBatch(Clock::time_point start
       catch_up = Seconds(acked, start) > opt.catch_up_lag_seconds;
     }
   }
-  const size_t step = StepSize(catch_up);
+  mix.catch_up = catch_up;
+  const size_t step = StepSize(catch_up, Streaming(start));
   // First passes of the oldest fresh observations.
   batch.clear();
   const Triple* probe = nullptr;
@@ -250,6 +265,7 @@ void OnlineTrainer::State::RecordStep(const StepStats& s, const Mix& mix, Clock:
   w_replay += mix.replay;
   std::lock_guard<std::mutex> l(stats_mu);
   ++stats.steps;
+  if (mix.catch_up) ++stats.catch_up_steps;
   stats.sgd_updates += s.updates;
   stats.fresh_positives += mix.fresh;
   stats.first_pass_positives += mix.first;

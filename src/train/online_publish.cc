@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <cassert>
 #include <cmath>
+#include <ctime>
 #include <limits>
 #include <tuple>
 
@@ -123,14 +124,24 @@ std::shared_ptr<const Snapshot> OnlineTrainer::State::BuildSnapshot() {
   return std::make_shared<const Snapshot>(std::move(meta), entities, relations, model);
 }
 
+namespace {
+// CPU seconds of the calling thread: what a publish takes from the trainer
+// (a publish preempted by the query workers waits, and costs it nothing).
+double ThreadCpuSeconds() {
+  timespec ts{};
+  if (clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts) != 0) return 0;
+  return static_cast<double>(ts.tv_sec) + 1e-9 * static_cast<double>(ts.tv_nsec);
+}
+}  // namespace
+
 // Publishes when due (or, with `force`, whenever the model changed).
 Status OnlineTrainer::State::MaybePublish(const PublishFn& publish, bool force) {
   if (!changed || !prepared) return Status::OK();
   const auto now = Clock::now();
   const double since = Seconds(last_publish, now);
   // A publish copies the whole model, so on a large one neither cadence
-  // comes sooner than 4x the last publish's own time: publishing takes at
-  // most a fifth of the trainer.
+  // comes sooner than 4x the last publish's own CPU time: publishing takes
+  // at most a fifth of the trainer.
   const double spacing = 4 * last_publish_cost;
   bool due = force || (opt.publish_every_steps > 0 && steps_since_publish >= opt.publish_every_steps) ||
              (opt.publish_every_seconds > 0 && since >= std::max(opt.publish_every_seconds, spacing));
@@ -142,11 +153,12 @@ Status OnlineTrainer::State::MaybePublish(const PublishFn& publish, bool force) 
   }
   if (!due) return Status::OK();
   last_publish = now;
+  const double cpu_start = ThreadCpuSeconds();
   std::shared_ptr<const Snapshot> snap = BuildSnapshot();
   const Seq through = trained_through;
   Result<uint64_t> version = publish ? publish(snap) : Result<uint64_t>(next_version);
   const auto done = Clock::now();
-  last_publish_cost = Seconds(now, done);
+  last_publish_cost = ThreadCpuSeconds() - cpu_start;
   if (!version.ok()) return version.status().WithContext("publish");
   changed = false;
   steps_since_publish = 0;

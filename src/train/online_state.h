@@ -154,7 +154,7 @@ struct OnlineTrainer::State {
   bool changed_since_data = false;  // an online step ran since the model was prepared
   uint64_t steps_since_publish = 0;
   Clock::time_point last_publish = Clock::now();
-  double last_publish_cost = 0;  // seconds the last publish took, snapshot built and handed over
+  double last_publish_cost = 0;  // CPU seconds the last publish took, snapshot built and handed over
   uint64_t next_version = 0;
 
   // Prequential calibration (online.h): fresh observations scored before
@@ -180,6 +180,7 @@ struct OnlineTrainer::State {
   // acknowledged (or first seen); popped when served.
   std::deque<AckMark> acks;
   Seq ack_high = 0;
+  Clock::time_point last_ack{};  // of the newest mark
   std::vector<double> lag_ring;
   size_t lag_next = 0;
 
@@ -187,8 +188,17 @@ struct OnlineTrainer::State {
     std::lock_guard<std::mutex> l(ack_mu);
     if (seq <= ack_high) return;
     ack_high = seq;
+    last_ack = when;
     acks.push_back({seq, when});
     if (acks.size() > kMaxAckMarks) acks.pop_front();
+  }
+
+  // Observations are streaming in: catch-up is on and one was acknowledged
+  // (or first seen) within the last second.
+  bool Streaming(Clock::time_point now) {
+    if (opt.catch_up_lag_seconds <= 0) return false;
+    std::lock_guard<std::mutex> l(ack_mu);
+    return ack_high > 0 && now - last_ack < std::chrono::seconds(1);
   }
 
   // When observation `seq` was acknowledged (or first seen), if known.
@@ -259,7 +269,7 @@ struct OnlineTrainer::State {
   }
   bool ConsolidationDue() const { return ConsolidationOwed() > 0; }
   // Fresh positives of the next step (OnlineTrainerOptions::min_batch_size).
-  size_t StepSize(bool catch_up) const;
+  size_t StepSize(bool catch_up, bool streaming) const;
   bool Idle() const { return backlog.empty() && pool.empty() && !ConsolidationDue(); }
   bool CaughtUp() const { return Idle() && next_read > store->last_seq(); }
 
@@ -272,9 +282,14 @@ struct OnlineTrainer::State {
     size_t first = 0, fresh = 0, replay = 0;
     Seq first_through = 0;
     bool consolidating = false;
+    bool catch_up = false;  // first passes only (catch_up_lag_seconds)
   };
   // Fills `batch` for one step: first passes, owed passes, replay, shuffled.
   Mix MixBatch(Clock::time_point start);
+  // The step's loss: opt.sgd, or for a catch-up step with sampled
+  // candidates, catch_up_sgd (opt.sgd with catch_up_candidates).
+  const SgdOptions& StepSgd(const Mix& mix);
+  SgdOptions catch_up_sgd;
   // The step's figures into the rate window and the stats.
   void RecordStep(const StepStats& s, const Mix& mix, Clock::time_point start, Clock::time_point end);
 

@@ -9,6 +9,7 @@ namespace {
 template <typename Fn>
 void ForEachCounter(OnlineStats& a, const OnlineStats& b, Fn fn) {
   fn(a.steps, b.steps);
+  fn(a.catch_up_steps, b.catch_up_steps);
   fn(a.sgd_updates, b.sgd_updates);
   fn(a.fresh_positives, b.fresh_positives);
   fn(a.first_pass_positives, b.first_pass_positives);

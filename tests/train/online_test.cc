@@ -5,6 +5,7 @@
 #include <atomic>
 #include <catch2/catch.hpp>
 #include <chrono>
+#include <cmath>
 #include <filesystem>
 #include <map>
 #include <memory>
@@ -458,6 +459,50 @@ TEST_CASE("online: a small burst is learnt in small steps, a large one in full s
   CHECK(large_adaptive <= 2 * large_fixed);
 }
 
+TEST_CASE("online: behind an acknowledged stream, steps do first passes only, in streaming-sized steps",
+          "[online]") {
+  const auto train = ReadNames("robocse-thor-u/train.txt");
+  // catch_up_lag = 0 (as the experiments run) against a lag that every
+  // acknowledged observation exceeds at once; sampled candidates above
+  // catch_up_candidates, so the catch-up steps use the smaller softmax.
+  auto run = [&](double catch_up_lag) {
+    TempDir dir;
+    auto store = OpenStore(dir);
+    Observe(store.get(), train, 0, 400);
+    OnlineTrainerOptions o = SmallOptions();
+    o.initial.epochs = 2;
+    o.sgd.candidates = 64;
+    o.catch_up_candidates = 16;
+    o.streaming_batch_size = 32;
+    o.fresh_passes = 3;
+    o.catch_up_lag_seconds = catch_up_lag;
+    Published pub;
+    pub.store = store.get();
+    OnlineTrainer trainer(store.get(), o, pub.Fn());
+    REQUIRE(trainer.RunUntilCaughtUp().ok());
+    const OnlineStats before = trainer.Stats();
+    const Seq last = Observe(store.get(), train, 400, 700);
+    trainer.NoteAcknowledged(last);
+    std::this_thread::sleep_for(std::chrono::milliseconds(2));
+    REQUIRE(trainer.RunUntilCaughtUp().ok());
+    OnlineStats st = trainer.Stats();
+    st.steps -= before.steps;
+    st.catch_up_steps -= before.catch_up_steps;
+    st.first_pass_positives -= before.first_pass_positives;
+    st.fresh_positives -= before.fresh_positives;
+    CHECK(st.first_pass_positives == 300);
+    CHECK(st.fresh_positives == 900);
+    CHECK(std::isfinite(st.loss));
+    return st;
+  };
+  const OnlineStats off = run(0);
+  CHECK(off.catch_up_steps == 0);
+  const OnlineStats on = run(1e-6);
+  // 300 first passes in steps of at most 32, before any owed pass.
+  CHECK(on.catch_up_steps == (300 + 31) / 32);
+  CHECK(on.steps > off.steps);
+}
+
 TEST_CASE("online: the trainer backs off while the query queue is deep", "[online]") {
   TempDir dir;
   auto store = OpenStore(dir);
@@ -559,6 +604,8 @@ TEST_CASE("online: bad options are refused and Start is single", "[online]") {
   bad([](OnlineTrainerOptions& o) { o.publish_fresh_seconds = -1; });
   bad([](OnlineTrainerOptions& o) { o.batch_size = 0; });
   bad([](OnlineTrainerOptions& o) { o.min_batch_size = 0; });
+  bad([](OnlineTrainerOptions& o) { o.streaming_batch_size = 0; });
+  bad([](OnlineTrainerOptions& o) { o.catch_up_candidates = kAutoCandidates; });
   bad([](OnlineTrainerOptions& o) { o.sgd.learning_rate = 0; });
   bad([](OnlineTrainerOptions& o) { o.initial.model.dim = 3; });
   CHECK(ParseReplayWeighting("unique").value() == ReplayWeighting::kByUniqueTriple);

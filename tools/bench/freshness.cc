@@ -74,9 +74,11 @@ struct Options {
   double publish_every_seconds = 0.5;  // the daemon's default
   double publish_fresh_seconds = OnlineTrainerOptions{}.publish_fresh_seconds;  // the daemon's default
   double cpu_share = OnlineTrainerOptions{}.cpu_share;  // the daemon's default
-  uint32_t train_batch = 256;
+  uint32_t train_batch = OnlineTrainerOptions{}.batch_size;  // the daemon's default
+  uint32_t streaming_batch = OnlineTrainerOptions{}.streaming_batch_size;  // the daemon's default
   uint32_t fresh_passes = OnlineTrainerOptions{}.fresh_passes;  // the daemon's default
   double catch_up_lag = OnlineTrainerOptions{}.catch_up_lag_seconds;  // the daemon's default
+  uint32_t catch_up_candidates = OnlineTrainerOptions{}.catch_up_candidates;  // the daemon's default
   double replay_ratio = 2.0;
   uint32_t epochs = 100;
   uint32_t workers = 4;
@@ -311,8 +313,11 @@ int main(int argc, char** argv) {
       ->capture_default_str();
   app.add_option("--cpu-share", o.cpu_share, "robocsed --cpu-share")->capture_default_str();
   app.add_option("--train-batch", o.train_batch, "robocsed --train-batch")->capture_default_str();
+  app.add_option("--streaming-batch", o.streaming_batch, "robocsed --streaming-batch")->capture_default_str();
   app.add_option("--fresh-passes", o.fresh_passes, "robocsed --fresh-passes")->capture_default_str();
   app.add_option("--catch-up-lag", o.catch_up_lag, "robocsed --catch-up-lag")->capture_default_str();
+  app.add_option("--catch-up-candidates", o.catch_up_candidates, "robocsed --catch-up-candidates")
+      ->capture_default_str();
   app.add_option("--replay-ratio", o.replay_ratio, "robocsed --replay-ratio")->capture_default_str();
   app.add_option("--epochs", o.epochs, "robocsed --epochs (the first pass over the base graph)")->capture_default_str();
   app.add_option("--workers", o.workers, "robocsed --workers")->capture_default_str();
@@ -370,8 +375,10 @@ int main(int argc, char** argv) {
                                    "--publish-fresh-seconds", num(o.publish_fresh_seconds),
                                    "--cpu-share", num(o.cpu_share),
                                    "--train-batch", std::to_string(o.train_batch),
+                                   "--streaming-batch", std::to_string(o.streaming_batch),
                                    "--fresh-passes", std::to_string(o.fresh_passes),
                                    "--catch-up-lag", num(o.catch_up_lag),
+                                   "--catch-up-candidates", std::to_string(o.catch_up_candidates),
                                    "--replay-ratio", num(o.replay_ratio),
                                    "--seed", std::to_string(o.seed)};
   args.insert(args.end(), o.daemon_args.begin(), o.daemon_args.end());
@@ -677,8 +684,10 @@ int main(int argc, char** argv) {
           {"publish_fresh_seconds", o.publish_fresh_seconds},
           {"cpu_share", o.cpu_share},
           {"train_batch", o.train_batch},
+          {"streaming_batch", o.streaming_batch},
           {"fresh_passes", o.fresh_passes},
           {"catch_up_lag", o.catch_up_lag},
+          {"catch_up_candidates", o.catch_up_candidates},
           {"replay_ratio", o.replay_ratio},
           {"epochs", o.epochs},
           {"workers", o.workers},
