@@ -75,10 +75,20 @@ class NeighbourIndex {
   Map heads_, tails_;
 };
 
+// Every publish takes it over the AdaGrad table (a publish's metadata):
+// eight running sums, which the compiler vectorises, instead of one chain
+// of dependent adds (over a 14.5k x 200 table that chain was a fifth of
+// a publish's CPU time in a profile of the trainer).
 inline double TableMean(const float* x, size_t n) {
   if (n == 0) return 0;
+  double acc[8] = {};
+  size_t i = 0;
+  for (; i + 8 <= n; i += 8) {
+    for (size_t k = 0; k < 8; ++k) acc[k] += x[i + k];
+  }
   double s = 0;
-  for (size_t i = 0; i < n; ++i) s += x[i];
+  for (; i < n; ++i) s += x[i];
+  for (double a : acc) s += a;
   return s / static_cast<double>(n);
 }
 
