@@ -339,6 +339,18 @@ struct LargeGraphSettings {
   uint32_t eval_every = 4;
 };
 
+// The default recipe's settings for a graph of more than
+// kMidGraphEntities entities and at most kAutoFullSoftmaxEntities, where
+// 1-vs-all scores every entity: d = 400 and batches of 256. FB15k-237
+// (14,505 entities) reached test MRR 0.3389 at d = 400 against 0.3191 at
+// d = 200 (docs/accuracy.md); d = 800 with every entity a candidate would
+// cost twice that, about 3 minutes an epoch on 2 cores.
+inline constexpr size_t kMidGraphEntities = 8192;
+struct MidGraphSettings {
+  uint32_t dim = 400;
+  uint32_t batch_size = 256;
+};
+
 // OK when the options are usable, else InvalidArgument saying why.
 Status ValidateTrainOptions(const TrainOptions& options);
 

@@ -283,28 +283,32 @@ class TrainFromAModel(unittest.TestCase):
 
 class LargeGraphDefaults(unittest.TestCase):
     """`robocse train` on a graph above 16,384 entities takes the large-graph
-    settings of the default recipe for every one not given as a flag."""
+    settings of the default recipe, and one above 8,192 the mid-graph ones,
+    for every one not given as a flag."""
 
     def test_dimension_follows_the_graph_unless_given(self):
         with tempfile.TemporaryDirectory() as tmp:
-            train = os.path.join(tmp, "train.tsv")
-            pairs = 16384 // 2 + 1  # 16,386 entities
-            with open(train, "w") as f:
-                for i in range(pairs):
-                    f.write(f"e{2 * i}\tr{i % 3}\te{2 * i + 1}\n")
             shapes = {}
-            for name, extra in (("large", []), ("given", ["--dim", "8"])):
+            for name, pairs, extra in (("large", 16384 // 2 + 1, ["--candidates", "16"]),  # 16,386 entities
+                                       ("given", 16384 // 2 + 1, ["--candidates", "16", "--dim", "8"]),
+                                       ("mid", 8192 // 2 + 1, [])):  # 8,194 entities, every one a candidate
+                train = os.path.join(tmp, f"train-{pairs}.tsv")
+                with open(train, "w") as f:
+                    for i in range(pairs):
+                        f.write(f"e{2 * i}\tr{i % 3}\te{2 * i + 1}\n")
                 model, emb = os.path.join(tmp, name + ".model"), os.path.join(tmp, name + ".emb")
-                code, _, err = run("train", "--train", train, "--out", model, "--epochs", "1", "--candidates", "16",
-                                   "--quiet", *extra, timeout=300)
+                code, _, err = run("train", "--train", train, "--out", model, "--epochs", "1", "--quiet", *extra,
+                                   timeout=300)
                 self.assertEqual(code, 0, err)
                 code, _, err = run("embeddings", "--model", model, "--out", emb, timeout=120)
                 self.assertEqual(code, 0, err)
                 shapes[name] = np.load(os.path.join(emb, "entities.npy"), mmap_mode="r").shape
-            self.assertEqual(shapes["large"], (2 * pairs, 800))
-            self.assertEqual(shapes["given"], (2 * pairs, 8))
+            self.assertEqual(shapes["large"], (16386, 800))
+            self.assertEqual(shapes["given"], (16386, 8))
+            self.assertEqual(shapes["mid"], (8194, 400))
             code, out, _ = run("train", "--help")
             self.assertIn("more than 16384 entities it uses --dim 800", out)
+            self.assertIn("one of more than 8192 --dim 400", out)
 
 
 class ContinualExperiment(unittest.TestCase):

@@ -121,6 +121,11 @@ int RunTrain(TrainArgs& a) {
     if (a.batch_option->count() == 0) o.batch_size = large.batch_size;
     if (a.n3_option->count() == 0) o.sgd.n3 = large.n3;
     if (a.eval_every_option->count() == 0) o.eval_every = large.eval_every;
+  } else if (*recipe == TrainRecipe::kDefault && entities.size() > kMidGraphEntities) {
+    // Every entity a candidate, and room for it (robocse/train.h MidGraphSettings).
+    const MidGraphSettings mid;
+    if (a.dim_option->count() == 0 && !start) o.model.dim = mid.dim;
+    if (a.batch_option->count() == 0) o.batch_size = mid.batch_size;
   }
   std::vector<Triple> valid;
   size_t valid_skipped = 0;
@@ -196,12 +201,14 @@ cli::Command reg("train", "Train a model offline from triple files", [](CLI::App
   TrainOptions& o = a->options;
   {
     const LargeGraphSettings large;
-    char footer[320];
+    const MidGraphSettings mid;
+    char footer[480];
     std::snprintf(footer, sizeof footer,
                   "The defaults shown are the default recipe's. On a graph of more than %zu entities it "
-                  "uses --dim %u --batch %u --n3 %g --eval-every %u instead, each unless given.",
+                  "uses --dim %u --batch %u --n3 %g --eval-every %u instead, and on one of more than %zu "
+                  "--dim %u --batch %u, each unless given.",
                   kAutoFullSoftmaxEntities, large.dim, large.batch_size, static_cast<double>(large.n3),
-                  large.eval_every);
+                  large.eval_every, kMidGraphEntities, mid.dim, mid.batch_size);
     app.footer(footer);
   }
   app.add_option("--train", a->train, "Training triples (TSV head relation tail)")->required();
