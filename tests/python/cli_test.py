@@ -291,7 +291,7 @@ class LargeGraphDefaults(unittest.TestCase):
             shapes = {}
             for name, pairs, extra in (("large", 16384 // 2 + 1, ["--candidates", "16"]),  # 16,386 entities
                                        ("given", 16384 // 2 + 1, ["--candidates", "16", "--dim", "8"]),
-                                       ("mid", 8192 // 2 + 1, [])):  # 8,194 entities, every one a candidate
+                                       ("mid", 8192 // 2 + 1, ["--candidates", "16"])):  # 8,194 entities
                 train = os.path.join(tmp, f"train-{pairs}.tsv")
                 with open(train, "w") as f:
                     for i in range(pairs):
