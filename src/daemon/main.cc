@@ -28,6 +28,7 @@
 #include <unistd.h>
 
 #include <cctype>
+#include <cerrno>
 
 #include "daemon/metrics.h"
 #include "robocse/fleet.h"
@@ -335,8 +336,14 @@ int Run(const DaemonOptions& o) {
     }
   }
 
+  // Once a second, give the heap's free pages back (the 4 MiB mmap
+  // threshold, main(), leaves snapshots below it and the training steps'
+  // buffers in the heap; between trims a step reuses its buffers' pages).
   int sig = 0;
-  sigwait(&signals, &sig);
+  const timespec tick{1, 0};
+  while ((sig = sigtimedwait(&signals, nullptr, &tick)) < 0) {
+    if (errno == EAGAIN) malloc_trim(0);
+  }
   spdlog::info("received {}; finishing the requests in flight", sig == SIGINT ? "SIGINT" : "SIGTERM");
   metrics.reset();
 
@@ -382,7 +389,8 @@ int main(int argc, char** argv) {
   // pages again (page faults were a third of the trainer's time on a 14.5k-
   // entity graph, bench_freshness). A fixed mmap threshold also fixes the
   // trim threshold at 128 KiB, which returned the heap's top after every
-  // step; 16 MiB keeps it.
+  // step; 16 MiB keeps it, and a malloc_trim once a second returns what is
+  // free (Run).
   mallopt(M_MMAP_THRESHOLD, 4 << 20);
   mallopt(M_TRIM_THRESHOLD, 16 << 20);
   spdlog::set_default_logger(spdlog::stderr_color_mt("robocsed"));
