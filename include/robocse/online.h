@@ -179,8 +179,8 @@ struct OnlineTrainerOptions {
 
   // Publish after this many steps since the last publish (0: no step
   // cadence), or this many seconds (0: no time cadence), when the model
-  // changed; the time cadence waits at least 4x the CPU time of the last publish's
-  // time, as below. Default: 0 steps, 0.5 s.
+  // changed; the time cadence waits at least 4x the last publish's own
+  // CPU time, as below. Default: 0 steps, 0.5 s.
   uint64_t publish_every_steps = 0;
   double publish_every_seconds = 0.5;
   // Sooner when the model has trained on an acknowledged observation that

@@ -157,13 +157,13 @@ Status OnlineTrainer::State::Step(bool* worked) {
   return Status::OK();
 }
 
-const SgdOptions& OnlineTrainer::State::StepSgd(const Mix& mix) {
-  if (!mix.catch_up || opt.catch_up_candidates == 0 || opt.sgd.mode != TrainMode::kOneVsAll) return opt.sgd;
-  const uint32_t own = ResolveCandidates(opt.sgd.candidates, model.num_entities());
-  if (own == 0 || own <= opt.catch_up_candidates) return opt.sgd;
-  catch_up_sgd = opt.sgd;
-  catch_up_sgd.candidates = opt.catch_up_candidates;
-  return catch_up_sgd;
+SgdOptions OnlineTrainer::State::StepSgd(const Mix& mix) const {
+  SgdOptions o = opt.sgd;
+  if (mix.catch_up && opt.catch_up_candidates > 0 && o.mode == TrainMode::kOneVsAll) {
+    const uint32_t own = ResolveCandidates(o.candidates, model.num_entities());
+    if (own > opt.catch_up_candidates) o.candidates = opt.catch_up_candidates;
+  }
+  return o;
 }
 
 size_t OnlineTrainer::State::StepSize(bool catch_up, bool streaming) const {

@@ -296,10 +296,9 @@ struct OnlineTrainer::State {
   };
   // Fills `batch` for one step: first passes, owed passes, replay, shuffled.
   Mix MixBatch(Clock::time_point start);
-  // The step's loss: opt.sgd, or for a catch-up step with sampled
-  // candidates, catch_up_sgd (opt.sgd with catch_up_candidates).
-  const SgdOptions& StepSgd(const Mix& mix);
-  SgdOptions catch_up_sgd;
+  // The step's loss: opt.sgd, with catch_up_candidates for a catch-up
+  // step whose candidates are sampled.
+  SgdOptions StepSgd(const Mix& mix) const;
   // The step's figures into the rate window and the stats.
   void RecordStep(const StepStats& s, const Mix& mix, Clock::time_point start, Clock::time_point end);
 
