@@ -117,6 +117,14 @@ class Model {
   Model(Model&&) noexcept = default;
   Model& operator=(Model&&) noexcept = default;
 
+  // A copy of `other`, as the copy constructor makes, whose entity table is
+  // copied in blocks of rows: after_block(first_row, rows, copied) is called
+  // on each block right after it is copied, while it is in cache (a
+  // snapshot quantizes its compact table this way, robocse/scan.h), with
+  // `copied` the copy's rows [first_row, first_row + rows).
+  using RowBlockFn = std::function<void(size_t first_row, size_t rows, const float* copied)>;
+  static Model CopyByBlocks(const Model& other, const RowBlockFn& after_block);
+
   // A model with `num_entities` x dim and `num_relations` x dim parameters,
   // each row drawn from N(0, init_scale^2) by a generator seeded from
   // (seed, table, row), so Create(n) and Create(m).Resize(n) agree.

@@ -48,6 +48,14 @@ class CompactTable {
   static CompactTable Build(const Model& model) {
     return Build(model.entity_table(), model.num_entities(), model.dim());
   }
+  // The same table built in pieces: Start(n, dim), then FillRows for every
+  // row exactly once, in any order (a table copied block by block is
+  // quantized while each block is still in cache, see
+  // Model::CopyByBlocks). A row not yet filled holds garbage.
+  static CompactTable Start(size_t n, uint32_t dim);
+  // Quantizes rows [first, first + count) from `rows` (count x dim,
+  // row-major). REQUIRES: first + count <= rows().
+  void FillRows(size_t first, size_t count, const float* rows);
 
   size_t rows() const { return rows_; }
   uint32_t dim() const { return dim_; }

@@ -108,6 +108,14 @@ class Snapshot {
   // are bugs of the caller, not input errors. meta.num_entities and
   // meta.num_relations are set from the vocabularies.
   Snapshot(SnapshotMeta meta, Vocabulary entities, Vocabulary relations, Model model);
+  // The same with the compact table already built: `compact` must be
+  // CompactTable::Build(model) (aborts when its size disagrees).
+  Snapshot(SnapshotMeta meta, Vocabulary entities, Vocabulary relations, Model model, CompactTable compact);
+  // A snapshot of a copy of `model` whose compact table is quantized while
+  // the entity table is copied (one pass over the rows instead of two): what
+  // a trainer publishing its live model calls.
+  static std::shared_ptr<const Snapshot> CopyOf(SnapshotMeta meta, Vocabulary entities, Vocabulary relations,
+                                                const Model& model);
 
   const SnapshotMeta& meta() const { return meta_; }
   const Vocabulary& entities() const { return entities_; }

@@ -335,6 +335,29 @@ Model::Model(const Model& other)
       relations_(CopyTable(other.relations_)),
       inverse_relations_(CopyTable(other.inverse_relations_)) {}
 
+Model Model::CopyByBlocks(const Model& other, const RowBlockFn& after_block) {
+  Model m;
+  m.options_ = other.options_;
+  m.real_dims_ = other.real_dims_;
+  m.num_entities_ = other.num_entities_;
+  m.num_relations_ = other.num_relations_;
+  m.relations_ = CopyTable(other.relations_);
+  m.inverse_relations_ = CopyTable(other.inverse_relations_);
+  const size_t dim = other.options_.dim, n = other.num_entities_;
+  std::vector<float>& to = m.entities_;
+  to.reserve(other.entities_.size());  // allocated, not yet touched
+  PrepareForFill(to.data(), other.entities_.size() * sizeof(float));
+  // Blocks of about 64 KiB: they stay in the core's L2 cache until read back.
+  const size_t block = dim == 0 ? n : std::max<size_t>(1, (size_t{64} << 10) / (dim * sizeof(float)));
+  const float* from = other.entities_.data();
+  for (size_t first = 0; first < n; first += block) {
+    const size_t rows = std::min(block, n - first);
+    to.insert(to.end(), from + first * dim, from + (first + rows) * dim);  // within capacity: no reallocation
+    after_block(first, rows, to.data() + first * dim);
+  }
+  return m;
+}
+
 Model& Model::operator=(const Model& other) {
   if (this != &other) *this = Model(other);
   return *this;

@@ -257,7 +257,7 @@ RowCode QuantizeRow(const float* v, uint32_t dim, uint8_t* c) {
 
 void CompactTable::Free::operator()(uint8_t* p) const { std::free(p); }
 
-CompactTable CompactTable::Build(const float* rows, size_t n, uint32_t dim) {
+CompactTable CompactTable::Start(size_t n, uint32_t dim) {
   CompactTable t;
   t.rows_ = n;
   t.dim_ = dim;
@@ -269,16 +269,31 @@ CompactTable CompactTable::Build(const float* rows, size_t n, uint32_t dim) {
   if (mem == nullptr) throw std::bad_alloc();
   t.codes_.reset(mem);
   PrepareForFill(mem, bytes);
-  std::memset(mem, 128, bytes);
+  // Only what no row's codes cover: the padding rows and the bytes past the
+  // last. A row's bytes past dim are set by FillRows.
+  std::memset(mem + n * t.stride_, 128, bytes - n * t.stride_);
   t.scales_.assign(n + 8, 0.0f);
   t.residuals_.assign(n + 8, 0.0f);
   t.norms_.assign(n + 8, 0.0f);
-  for (size_t e = 0; e < n; ++e) {
-    const RowCode rc = QuantizeRow(rows + e * dim, dim, mem + e * t.stride_);
-    t.scales_[e] = rc.scale;
-    t.residuals_[e] = rc.residual;
-    t.norms_[e] = rc.norm;
+  return t;
+}
+
+void CompactTable::FillRows(size_t first, size_t count, const float* rows) {
+  uint8_t* mem = codes_.get();
+  for (size_t i = 0; i < count; ++i) {
+    const size_t e = first + i;
+    uint8_t* c = mem + e * stride_;
+    const RowCode rc = QuantizeRow(rows + i * dim_, dim_, c);
+    if (stride_ > dim_) std::memset(c + dim_, 128, stride_ - dim_);
+    scales_[e] = rc.scale;
+    residuals_[e] = rc.residual;
+    norms_[e] = rc.norm;
   }
+}
+
+CompactTable CompactTable::Build(const float* rows, size_t n, uint32_t dim) {
+  CompactTable t = Start(n, dim);
+  t.FillRows(0, n, rows);
   return t;
 }
 

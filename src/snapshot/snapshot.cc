@@ -273,6 +273,26 @@ Snapshot::Snapshot(SnapshotMeta meta, Vocabulary entities, Vocabulary relations,
   meta_.num_relations = relations_.size();
 }
 
+Snapshot::Snapshot(SnapshotMeta meta, Vocabulary entities, Vocabulary relations, Model model, CompactTable compact)
+    : Snapshot(std::move(meta), std::move(entities), std::move(relations), std::move(model)) {
+  if (compact.rows() != model_.num_entities() || compact.dim() != model_.dim()) {
+    std::fprintf(stderr, "robocse: Snapshot given a compact table of %zu x %u for a model of %zu x %u\n",
+                 compact.rows(), compact.dim(), model_.num_entities(), model_.dim());
+    std::abort();
+  }
+  std::call_once(compact_once_, [&] { compact_ = std::move(compact); });
+}
+
+std::shared_ptr<const Snapshot> Snapshot::CopyOf(SnapshotMeta meta, Vocabulary entities, Vocabulary relations,
+                                                 const Model& model) {
+  CompactTable compact = CompactTable::Start(model.num_entities(), model.dim());
+  Model copy = Model::CopyByBlocks(model, [&compact](size_t first, size_t rows, const float* copied) {
+    compact.FillRows(first, rows, copied);
+  });
+  return std::make_shared<const Snapshot>(std::move(meta), std::move(entities), std::move(relations),
+                                          std::move(copy), std::move(compact));
+}
+
 size_t Snapshot::MemoryBytes() const {
   const size_t names = entities_.MemoryBytes() + relations_.MemoryBytes();
   // The compact table counts whether or not it is built yet: every served

@@ -121,7 +121,7 @@ std::shared_ptr<const Snapshot> OnlineTrainer::State::BuildSnapshot() {
       g.num_relations() ? TableMean(g.relation(0), g.num_relations() * d) : 0.0;
   // The mirror always has exactly the model's rows (CoverIds, Resume, InitialPass).
   assert(entities.size() == model.num_entities() && relations.size() == model.num_relations());
-  return std::make_shared<const Snapshot>(std::move(meta), entities, relations, model);
+  return Snapshot::CopyOf(std::move(meta), entities, relations, model);
 }
 
 namespace {

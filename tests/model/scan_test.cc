@@ -1,5 +1,6 @@
 #include "robocse/scan.h"
 
+#include <algorithm>
 #include <catch2/catch.hpp>
 #include <cmath>
 #include <cstdio>
@@ -276,4 +277,45 @@ TEST_CASE("each compact row's residual and norm bound its real ones, for tiny, h
       if (norm2 > 1e-70L) CHECK(static_cast<long double>(row.residual) <= 0.05L * std::sqrt(norm2) + 1e-37L);
     }
   }
+}
+
+TEST_CASE("a compact table filled in blocks, in any order, equals one built whole", "[scan]") {
+  for (const uint32_t dim : {6u, 34u, 200u}) {
+    INFO("dim " << dim);
+    Model m = MakeModel(ModelKind::kAnalogy, dim, 1000, 3, false, dim);
+    const CompactTable whole = CompactTable::Build(m);
+    CompactTable pieces = CompactTable::Start(m.num_entities(), dim);
+    // Blocks of 37 rows, last block first.
+    std::vector<size_t> firsts;
+    for (size_t first = 0; first < m.num_entities(); first += 37) firsts.push_back(first);
+    for (auto it = firsts.rbegin(); it != firsts.rend(); ++it) {
+      const size_t rows = std::min<size_t>(37, m.num_entities() - *it);
+      pieces.FillRows(*it, rows, m.entity(static_cast<EntityId>(*it)));
+    }
+    REQUIRE(pieces.rows() == whole.rows());
+    REQUIRE(pieces.stride() == whole.stride());
+    // Every byte the scan reads, padding rows and the bytes past them included.
+    CHECK(std::memcmp(pieces.codes(0), whole.codes(0), (whole.rows() + 8) * whole.stride() + 64) == 0);
+    for (size_t e = 0; e < whole.rows() + 8; ++e) {
+      CHECK(pieces.scales()[e] == whole.scales()[e]);
+      CHECK(pieces.residuals()[e] == whole.residuals()[e]);
+      CHECK(pieces.norms()[e] == whole.norms()[e]);
+    }
+  }
+}
+
+TEST_CASE("a model copied by blocks equals its copy and shows every row once", "[scan]") {
+  Model m = MakeModel(ModelKind::kAnalogy, 200, 1000, 4, true, 5);
+  std::vector<int> seen(m.num_entities(), 0);
+  Model copy = Model::CopyByBlocks(m, [&](size_t first, size_t rows, const float* copied) {
+    for (size_t i = 0; i < rows; ++i) {
+      ++seen[first + i];
+      // The block handed over is the copy's, already filled.
+      CHECK(std::memcmp(copied + i * m.dim(), m.entity(static_cast<EntityId>(first + i)), m.dim() * sizeof(float)) == 0);
+    }
+  });
+  CHECK(copy == m);
+  CHECK(copy.reciprocal());
+  CHECK(std::memcmp(copy.inverse_relation_table(), m.inverse_relation_table(), m.num_relations() * m.dim() * sizeof(float)) == 0);
+  for (int s : seen) REQUIRE(s == 1);
 }

@@ -528,3 +528,41 @@ TEST_CASE("a snapshot answers completion queries with the model's scores, its ex
   CHECK(ts.confidence == Confidence(ts.score));
   CHECK(ts.probability == PlattProbability(ts.score, meta.calibration));
 }
+
+TEST_CASE("a snapshot copied with its compact table answers as one built the plain way", "[snapshot]") {
+  Vocabulary e, r;
+  for (int i = 0; i < 3000; ++i) e.Add("e" + std::to_string(i));
+  for (const char* n : {"atLocation", "hasMaterial"}) r.Add(n);
+  ModelOptions o;
+  o.dim = 40;
+  o.reciprocal = true;
+  auto m = Model::Create(o, e.size(), r.size(), 3);
+  REQUIRE(m.ok());
+  SnapshotMeta meta;
+  meta.version = 9;
+  auto plain = std::make_shared<const Snapshot>(meta, e, r, *m);
+  auto copied = Snapshot::CopyOf(meta, e, r, *m);
+  CHECK(copied->model() == plain->model());
+  CHECK(copied->meta().num_entities == 3000);
+  const CompactTable& a = plain->compact();
+  const CompactTable& b = copied->compact();
+  REQUIRE(a.rows() == b.rows());
+  CHECK(std::memcmp(a.codes(0), b.codes(0), a.rows() * a.stride()) == 0);
+  for (size_t i = 0; i < a.rows(); ++i) REQUIRE(a.row(i).residual == b.row(i).residual);
+  // The same answers, head and tail queries, on the compact path (3,000 rows).
+  for (uint32_t h = 0; h < 50; ++h) {
+    CompletionQuery tail{Missing::kTail, h, h % 2, 0, 10, {}};
+    CompletionQuery head{Missing::kHead, 0, h % 2, h, 10, {}};
+    const CompletionQuery* qs[] = {&tail, &head};
+    const auto x = plain->Answer(qs), y = copied->Answer(qs);
+    REQUIRE(x.size() == 2);
+    for (size_t q = 0; q < 2; ++q) {
+      REQUIRE(x[q].size() == y[q].size());
+      for (size_t k = 0; k < x[q].size(); ++k) {
+        CHECK(x[q][k].id == y[q][k].id);
+        CHECK(x[q][k].score == y[q][k].score);
+        CHECK(x[q][k].probability == y[q][k].probability);
+      }
+    }
+  }
+}
