@@ -179,17 +179,26 @@ struct OnlineTrainerOptions {
 
   // Publish after this many steps since the last publish (0: no step
   // cadence), or this many seconds (0: no time cadence), when the model
-  // changed; the time cadence waits at least 4x the last publish's own
-  // CPU time, as below. Default: 0 steps, 0.5 s.
+  // changed; the time cadence waits at least publish_spacing x the last
+  // publish's own CPU time, as below. Default: 0 steps, 0.5 s.
   uint64_t publish_every_steps = 0;
   double publish_every_seconds = 0.5;
   // Sooner when the model has trained on an acknowledged observation that
   // no served snapshot holds yet: this many seconds after the last publish,
-  // and at least 4x the last publish's own CPU time after it (so publishing
-  // takes at most a fifth of the trainer's time on large models). 0: fresh
-  // data waits for publish_every_seconds too. Default: 0.02 s (on a large
-  // model the 4x rule sets the cadence: 0.05 s at 14.5k entities, d = 200).
+  // and at least publish_spacing x the last publish's own CPU time after it.
+  // 0: fresh data waits for publish_every_seconds too. Default: 0.02 s (on
+  // a large model the spacing rule sets the cadence).
   double publish_fresh_seconds = 0.02;
+
+  // A publish copies the whole model (about 10 ms of CPU at 14.5k
+  // entities, d = 200; 20 ms at 60k), so no publish comes sooner than this
+  // many times the last one's CPU time after it: publishing then takes at
+  // most 1 / (1 + publish_spacing) of the trainer. Smaller serves
+  // acknowledged observations sooner and leaves the trainer less time to
+  // learn. 0: no such floor. Default: 2 (bench_freshness on the 14.5k-entity
+  // graph: ack -> served p99 0.16 s against 0.19-0.26 s with 4;
+  // docs/benchmarks.md).
+  double publish_spacing = 2.0;
 
   // Publish (when changed) at Stop(), so a restart resumes from the newest
   // state. Default: true.

@@ -553,6 +553,11 @@ int main(int argc, char** argv) {
                  "served (0: wait for --publish-every-seconds)")
       ->capture_default_str()
       ->check(CLI::NonNegativeNumber);
+  app.add_option("--publish-spacing", tr.publish_spacing,
+                 "No publish sooner than this many times the last publish's CPU time after it (publishing takes at "
+                 "most 1 / (1 + this) of the trainer; 0: no floor)")
+      ->capture_default_str()
+      ->check(CLI::NonNegativeNumber);
   app.add_option("--cpu-share", tr.cpu_share, "Share of one core the trainer may use, in (0, 1]")
       ->capture_default_str()
       ->check(CLI::Range(0.01, 1.0));

@@ -73,6 +73,9 @@ Status ValidateOnlineTrainerOptions(const OnlineTrainerOptions& o) {
     return Status::InvalidArgument("publish_every_seconds must be >= 0");
   }
   if (!(o.publish_fresh_seconds >= 0)) return Status::InvalidArgument("publish_fresh_seconds must be >= 0");
+  if (!(o.publish_spacing >= 0) || !std::isfinite(o.publish_spacing)) {
+    return Status::InvalidArgument("publish_spacing must be a finite number >= 0");
+  }
   if (o.nice < 0 || o.nice > 19) return Status::InvalidArgument("nice must be in 0..19");
   if (!(o.calibration_probes_per_second >= 0) || !std::isfinite(o.calibration_probes_per_second)) {
     return Status::InvalidArgument("calibration_probes_per_second must be finite and >= 0");

@@ -140,9 +140,8 @@ Status OnlineTrainer::State::MaybePublish(const PublishFn& publish, bool force) 
   const auto now = Clock::now();
   const double since = Seconds(last_publish, now);
   // A publish copies the whole model, so on a large one neither cadence
-  // comes sooner than 4x the last publish's own CPU time: publishing takes
-  // at most a fifth of the trainer.
-  const double spacing = 4 * last_publish_cost;
+  // comes sooner than publish_spacing x the last publish's own CPU time.
+  const double spacing = opt.publish_spacing * last_publish_cost;
   bool due = force || (opt.publish_every_steps > 0 && steps_since_publish >= opt.publish_every_steps) ||
              (opt.publish_every_seconds > 0 && since >= std::max(opt.publish_every_seconds, spacing));
   if (!due && opt.publish_fresh_seconds > 0 &&

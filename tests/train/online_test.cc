@@ -7,6 +7,7 @@
 #include <chrono>
 #include <cmath>
 #include <filesystem>
+#include <limits>
 #include <map>
 #include <memory>
 #include <mutex>
@@ -602,6 +603,8 @@ TEST_CASE("online: bad options are refused and Start is single", "[online]") {
   bad([](OnlineTrainerOptions& o) { o.fresh_passes = 0; });
   bad([](OnlineTrainerOptions& o) { o.replay_ratio = -1; });
   bad([](OnlineTrainerOptions& o) { o.publish_fresh_seconds = -1; });
+  bad([](OnlineTrainerOptions& o) { o.publish_spacing = -1; });
+  bad([](OnlineTrainerOptions& o) { o.publish_spacing = std::numeric_limits<double>::infinity(); });
   bad([](OnlineTrainerOptions& o) { o.batch_size = 0; });
   bad([](OnlineTrainerOptions& o) { o.min_batch_size = 0; });
   bad([](OnlineTrainerOptions& o) { o.streaming_batch_size = 0; });

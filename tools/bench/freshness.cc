@@ -3,7 +3,7 @@
 // stream does to query latency.
 //
 //   bench_freshness [--seconds 30] [--rate 10000] [--batch 500] [--observers 2]
-//                   [--query-rate 200] [--query-clients 2] [--idle-seconds 10]
+//                   [--query-rate 200] [--query-clients 2] [--idle-seconds S]
 //                   [--poll-ms 10] [--base FILE] [--stream FILE]
 //                   [--publish-every-seconds 0.5] [--cpu-share 1] ...
 //                   [--daemon PATH] [--daemon-arg ARG]... [--json]
@@ -13,7 +13,8 @@
 //    robocsed is started on it (loopback, ephemeral port, online training
 //    on); its first training pass publishes the first model.
 // 2. Idle: the query clients send (h, r, ?) and (?, r, t) queries at a
-//    steady rate for --idle-seconds while nothing is ingested.
+//    steady rate for --idle-seconds (default: --seconds, so that both
+//    phases' p99 rest on as many queries) while nothing is ingested.
 // 3. Streaming: for --seconds, observer clients send observe batches at
 //    --rate observations per second in all (open loop, each batch at its
 //    scheduled time), drawn from --stream (default: the graph's gt.txt, so
@@ -63,7 +64,7 @@ struct Options {
   double query_rate = 200;
   int query_clients = 2;
   uint32_t k = 10;
-  double idle_seconds = 10;
+  double idle_seconds = -1;  // -1: as long as the streaming phase
   int poll_ms = 10;
   double drain_seconds = 15;
   double ready_timeout = 300;
@@ -73,6 +74,7 @@ struct Options {
   // Daemon flags passed explicitly (printed with the results).
   double publish_every_seconds = 0.5;  // the daemon's default
   double publish_fresh_seconds = OnlineTrainerOptions{}.publish_fresh_seconds;  // the daemon's default
+  double publish_spacing = OnlineTrainerOptions{}.publish_spacing;  // the daemon's default
   double cpu_share = OnlineTrainerOptions{}.cpu_share;  // the daemon's default
   uint32_t train_batch = OnlineTrainerOptions{}.batch_size;  // the daemon's default
   uint32_t streaming_batch = OnlineTrainerOptions{}.streaming_batch_size;  // the daemon's default
@@ -298,9 +300,9 @@ int main(int argc, char** argv) {
       ->capture_default_str();
   app.add_option("--query-clients", o.query_clients, "Query clients (threads)")->check(CLI::Range(1, 64))->capture_default_str();
   app.add_option("--k", o.k, "k of every query")->check(CLI::Range(1, 1000))->capture_default_str();
-  app.add_option("--idle-seconds", o.idle_seconds, "Seconds of the same query load on the idle daemon")
-      ->check(CLI::PositiveNumber)
-      ->capture_default_str();
+  app.add_option("--idle-seconds", o.idle_seconds,
+                 "Seconds of the same query load on the idle daemon (default: --seconds, as many queries as streaming)")
+      ->check(CLI::PositiveNumber);
   app.add_option("--poll-ms", o.poll_ms, "Stats polling interval in ms")->check(CLI::Range(1, 1000))->capture_default_str();
   app.add_option("--drain-seconds", o.drain_seconds, "After streaming, how long to wait for the last batches to be served")
       ->capture_default_str();
@@ -311,6 +313,7 @@ int main(int argc, char** argv) {
   app.add_option("--publish-every-seconds", o.publish_every_seconds, "robocsed --publish-every-seconds")->capture_default_str();
   app.add_option("--publish-fresh-seconds", o.publish_fresh_seconds, "robocsed --publish-fresh-seconds")
       ->capture_default_str();
+  app.add_option("--publish-spacing", o.publish_spacing, "robocsed --publish-spacing")->capture_default_str();
   app.add_option("--cpu-share", o.cpu_share, "robocsed --cpu-share")->capture_default_str();
   app.add_option("--train-batch", o.train_batch, "robocsed --train-batch")->capture_default_str();
   app.add_option("--streaming-batch", o.streaming_batch, "robocsed --streaming-batch")->capture_default_str();
@@ -327,6 +330,7 @@ int main(int argc, char** argv) {
   app.add_flag("--keep", o.keep, "Keep the temp folder (store and daemon log)");
   app.add_flag("--json", o.json, "Print one JSON object on stdout (the text goes to stderr)");
   CLI11_PARSE(app, argc, argv);
+  if (o.idle_seconds < 0) o.idle_seconds = o.seconds;
   if (o.json) g_text = stderr;
 
   if (o.base.empty()) o.base = bench::FindDataFile("robocse-thor-u/train.txt");
@@ -373,6 +377,7 @@ int main(int argc, char** argv) {
                                    "--epochs", std::to_string(o.epochs),
                                    "--publish-every-seconds", num(o.publish_every_seconds),
                                    "--publish-fresh-seconds", num(o.publish_fresh_seconds),
+                                   "--publish-spacing", num(o.publish_spacing),
                                    "--cpu-share", num(o.cpu_share),
                                    "--train-batch", std::to_string(o.train_batch),
                                    "--streaming-batch", std::to_string(o.streaming_batch),
@@ -660,9 +665,9 @@ int main(int argc, char** argv) {
                backoffs, in_flight_max);
   std::fprintf(f,
                "publishing during streaming: %.0f publishes, interval p50 %.3f s, max %.3f s (--publish-every-seconds %s, "
-               "--publish-fresh-seconds %s)\n",
+               "--publish-fresh-seconds %s, --publish-spacing %s)\n",
                publishes, publish_interval_p50, publish_interval_max, num(o.publish_every_seconds).c_str(),
-               num(o.publish_fresh_seconds).c_str());
+               num(o.publish_fresh_seconds).c_str(), num(o.publish_spacing).c_str());
   std::fprintf(f, "  -> %s\n", bottleneck.c_str());
   std::fprintf(f, "query latency (k=%u, %.0f queries/s from %d clients):\n", o.k, o.query_rate, o.query_clients);
   std::fprintf(f, "  idle      n=%llu  p50 %.2f ms  p90 %.2f ms  p99 %.2f ms  max %.2f ms  errors %llu\n",
@@ -682,6 +687,7 @@ int main(int argc, char** argv) {
         {"daemon_flags",
          {{"publish_every_seconds", o.publish_every_seconds},
           {"publish_fresh_seconds", o.publish_fresh_seconds},
+          {"publish_spacing", o.publish_spacing},
           {"cpu_share", o.cpu_share},
           {"train_batch", o.train_batch},
           {"streaming_batch", o.streaming_batch},
