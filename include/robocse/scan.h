@@ -128,12 +128,54 @@ struct EntityAnswer {
   bool compact = false;
 };
 
+// A thread that takes half of a lone large scan: while one
+// AnswerEntityQueries call is scanning (and no other), the rows past the
+// middle of its table are scanned on this thread, so a lone query on a
+// large table reads the table with two cores. When scans overlap, each
+// runs alone on its own thread (the cores are busy already), and none is
+// split for 0.1 s after two overlapped. Thread-safe.
+class ScanHelper {
+ public:
+  ScanHelper();
+  // Waits for a task under way, then stops the thread.
+  ~ScanHelper();
+  ScanHelper(const ScanHelper&) = delete;
+  ScanHelper& operator=(const ScanHelper&) = delete;
+
+  // For AnswerEntityQueries: a scan is under way between Enter and Leave.
+  void Enter();
+  void Leave();
+  // Hands `task` to the helper thread when the caller's scan is the only one
+  // under way and the thread is idle, and returns true; false otherwise (the
+  // caller does the work itself). After true, the caller must Wait().
+  bool TryStart(std::function<void()> task);
+  // Waits for the task that TryStart handed over to end; a task the thread
+  // has not begun yet is withdrawn instead and never runs (so `task` should
+  // share its work with the caller, as the scan's chunks are).
+  void Wait();
+  // Tasks handed over so far (begun or withdrawn).
+  uint64_t helped() const;
+
+ private:
+  struct State;
+  std::unique_ptr<State> state_;
+};
+
 struct ScanOptions {
   // Tables with fewer rows are scored whole from float32 (the compact scan
   // gains nothing there). Default: 2048.
   size_t min_compact_rows = 2048;
   // Queries with k above rows / this are scored whole. Default: 16.
   size_t max_k_fraction = 16;
+  // Takes half of the rows of a lone scan of at least min_split_rows rows,
+  // of at most max_split_queries compact queries (a larger batch means other
+  // queries are waiting, and the cores are busy), in which no query has an
+  // `exclude` (it may only be called from the calling thread); the answers
+  // are the same either way, bit for bit. Null: none. Defaults: null,
+  // 32,768 rows, 1 query.
+  ScanHelper* helper = nullptr;
+  size_t min_split_rows = 32768;
+  size_t max_split_queries = 1;
 };
 
 // Answers `queries` against `model` (out: one answer per query, same order),

@@ -172,6 +172,11 @@ struct ServiceOptions {
   // When entity queries are answered from the compact scan
   // (robocse/scan.h); the answers are the same either way.
   ScanOptions scan;
+  // On a machine of 2 cores or more (and scan.helper null), the Service
+  // starts a ScanHelper thread (robocse/scan.h) that takes half of a lone
+  // large scan, so one query on a large table is read with two cores.
+  // Default: true.
+  bool scan_helper = true;
 };
 
 // The ops of protocol v1 over a Store and a SnapshotRegistry.
@@ -226,6 +231,8 @@ class Service : public Handler {
   // Constant after construction.
   Store* const store_;
   const ServiceOptions options_;
+  const std::unique_ptr<ScanHelper> scan_helper_;  // null: none
+  const ScanOptions scan_;                         // options_.scan, with scan_helper_
   const std::unique_ptr<Publisher> publisher_;
   const int64_t started_unix_ms_;
 

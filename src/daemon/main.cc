@@ -427,6 +427,10 @@ int main(int argc, char** argv) {
                  "entity table (1: one at a time)")
       ->capture_default_str()
       ->check(CLI::Range(1, 4096));
+  app.add_option("--scan-helper", sv.service.scan_helper,
+                 "A helper thread takes half of a lone query's scan of a large table (32,768 entities or more), "
+                 "so one query uses two cores")
+      ->capture_default_str();
   app.add_option("--query-threads", sv.query_threads,
                  "Workers that answer queries at once (0: every core for queries on 40,000 entities x 200 dims "
                  "or more, one fewer than the cores for smaller ones); queries arriving meanwhile form the "

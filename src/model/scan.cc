@@ -1,12 +1,17 @@
 #include "robocse/scan.h"
 
 #include <algorithm>
+#include <atomic>
 #include <cassert>
+#include <chrono>
 #include <cmath>
+#include <condition_variable>
 #include <cstdlib>
 #include <cstring>
 #include <limits>
+#include <mutex>
 #include <new>
+#include <thread>
 
 #include <Eigen/Core>
 
@@ -76,6 +81,15 @@ inline void Approx8(const int8_t* q, float scale, int32_t offset, const CompactT
 }
 
 // A query vector prepared for the compact scan.
+// A query's floor over a range of rows: the k best lower bounds seen among
+// the rows kept (a min-heap), and tau, the k-th of them once there are k
+// (else -inf). Lower bounds are each row's own, so the k best of two
+// ranges' heaps are the k best of both ranges.
+struct FloorState {
+  std::vector<float> heap;
+  float tau = 0;
+};
+
 struct PreparedQuery {
   // The float query vector (dim). An Eigen vector, as Model's own query
   // vectors are: Eigen's kernels take the same path (and round the same
@@ -88,10 +102,9 @@ struct PreparedQuery {
   float coef_residual = 0;   // multiplies a row's residual in err_e
   float coef_norm = 0;       // multiplies a row's norm in err_e
   bool compact = false;      // false: score the whole table from float32
-  // During the scan: the k best lower bounds seen among the rows kept (a
-  // min-heap), and tau, the k-th of them once there are k (else -inf).
-  std::vector<float> floor;
-  float tau = 0;
+  // During the scan of the rows before a split (all of them when the scan
+  // is not split): see FloorState.
+  FloorState lead;
 };
 
 double Norm(const float* x, uint32_t n) {
@@ -439,54 +452,199 @@ void AnswerEntityQueries(const Model& model, const CompactTable& table, std::spa
   // them. For each 8 rows: the compact scores, their bounds, and tau kept
   // up to date (rows whose lower bound beats it enter the query's floor).
   const size_t m = which.size();
-  thread_local std::vector<float> approx, upper;
+  thread_local std::vector<float> approx_storage, upper_storage;
   // Each query's scores padded to a multiple of 8 rows.
   const size_t n_pad = (n + 7) / 8 * 8;
-  approx.resize(m * n_pad);
-  upper.resize(m * n_pad);
+  approx_storage.resize(m * n_pad);
+  upper_storage.resize(m * n_pad);
+  // Named here, not through the thread_local names, so that a helper
+  // thread scanning part of the rows writes this thread's arrays.
+  float* const approx = approx_storage.data();
+  float* const upper = upper_storage.data();
+  std::vector<PreparedQuery>& prep = prepared;
+  const std::vector<size_t>& which_q = which;
   for (size_t j = 0; j < m; ++j) {
-    PreparedQuery& p = prepared[which[j]];
-    p.floor.clear();
-    p.tau = -kInf;
+    PreparedQuery& p = prep[which_q[j]];
+    p.lead.heap.clear();
+    p.lead.tau = -kInf;
   }
   const uint32_t chunks = qbytes / kStrideAlign;
   const float* residuals = table.residuals();
   const float* norms = table.norms();
   constexpr size_t kBlock = 64;
-  for (size_t base = 0; base < n; base += kBlock) {
-    const size_t end = std::min(n, base + kBlock);
-    for (size_t j = 0; j < m; ++j) {
-      PreparedQuery& p = prepared[which[j]];
-      const EntityQuery& q = queries[which[j]];
-      float* a = approx.data() + j * n_pad;
-      float* up = upper.data() + j * n_pad;
-      const float cr = p.coef_residual, cn = p.coef_norm;
-      // Rows past n are the table's zero padding; their scores land in
-      // the query's slack and are never read.
-      for (size_t e = base; e < end; e += 8) {
-        Approx8(p.codes, p.scale, p.offset, table, e, chunks, a + e);
-        alignas(32) float lo[8];
-        if (!Bounds8(cr, cn, residuals + e, norms + e, a + e, p.tau, lo, up + e)) continue;
-        for (int r = 0; r < 8; ++r) {
-          const size_t id = e + static_cast<size_t>(r);
-          if (!(lo[r] > p.tau) || id >= n) continue;
-          if (q.exclude && q.exclude(static_cast<uint32_t>(id))) continue;
-          p.floor.push_back(lo[r]);
-          std::push_heap(p.floor.begin(), p.floor.end(), std::greater<float>());
-          if (p.floor.size() > q.k) {
-            std::pop_heap(p.floor.begin(), p.floor.end(), std::greater<float>());
-            p.floor.pop_back();
+  // Rows [from, to) (from a multiple of kBlock) for every compact query,
+  // with each query's floor from floor_of(j).
+  auto scan = [&, approx, upper](size_t from, size_t to, auto floor_of) {
+    for (size_t base = from; base < to; base += kBlock) {
+      const size_t end = std::min(to, base + kBlock);
+      for (size_t j = 0; j < m; ++j) {
+        PreparedQuery& p = prep[which_q[j]];
+        const EntityQuery& q = queries[which_q[j]];
+        FloorState& f = floor_of(j);
+        float* a = approx + j * n_pad;
+        float* up = upper + j * n_pad;
+        const float cr = p.coef_residual, cn = p.coef_norm;
+        // Rows past n are the table's zero padding; their scores land in
+        // the query's slack and are never read.
+        for (size_t e = base; e < end; e += 8) {
+          Approx8(p.codes, p.scale, p.offset, table, e, chunks, a + e);
+          alignas(32) float lo[8];
+          if (!Bounds8(cr, cn, residuals + e, norms + e, a + e, f.tau, lo, up + e)) continue;
+          for (int r = 0; r < 8; ++r) {
+            const size_t id = e + static_cast<size_t>(r);
+            if (!(lo[r] > f.tau) || id >= n) continue;
+            if (q.exclude && q.exclude(static_cast<uint32_t>(id))) continue;
+            f.heap.push_back(lo[r]);
+            std::push_heap(f.heap.begin(), f.heap.end(), std::greater<float>());
+            if (f.heap.size() > q.k) {
+              std::pop_heap(f.heap.begin(), f.heap.end(), std::greater<float>());
+              f.heap.pop_back();
+            }
+            if (f.heap.size() == q.k) f.tau = f.heap.front();
           }
-          if (p.floor.size() == q.k) p.tau = p.floor.front();
         }
       }
     }
+  };
+  auto lead_of = [&](size_t j) -> FloorState& { return prep[which_q[j]].lead; };
+  bool split = options.helper != nullptr && m <= options.max_split_queries &&
+               n >= std::max<size_t>(options.min_split_rows, 2 * kBlock);
+  for (size_t j = 0; split && j < m; ++j) split = !queries[which_q[j]].exclude;
+  if (split) {
+    ScanHelper& helper = *options.helper;
+    helper.Enter();
+    // The rows in eight chunks that this thread and the helper claim in
+    // turn, each with a floor of its own: a helper that begins late (or is
+    // preempted) takes fewer chunks instead of holding this thread up.
+    const size_t chunk = std::max(kBlock, (n / 8 + kBlock - 1) / kBlock * kBlock);
+    const size_t chunks_n = (n + chunk - 1) / chunk;
+    std::atomic<size_t> next{0};
+    auto drain = [&](auto floor_of) {
+      for (size_t c; (c = next.fetch_add(1, std::memory_order_relaxed)) < chunks_n;) {
+        scan(c * chunk, std::min(n, (c + 1) * chunk), floor_of);
+      }
+    };
+    std::vector<FloorState> tail(m);
+    for (FloorState& f : tail) f.tau = -kInf;
+    const bool started = helper.TryStart([&] { drain([&](size_t j) -> FloorState& { return tail[j]; }); });
+    drain(lead_of);
+    if (started) helper.Wait();
+    helper.Leave();
+    // tau as the unsplit scan ends with it: the k-th best lower bound of
+    // the rows kept (-inf for fewer than k), from the two floors' k best.
+    // So the rows re-scored, and the answer, are the unsplit scan's, bit
+    // for bit.
+    for (size_t j = 0; j < m; ++j) {
+      FloorState& f = prep[which_q[j]].lead;
+      const size_t k = queries[which_q[j]].k;
+      std::vector<float>& both = f.heap;
+      both.insert(both.end(), tail[j].heap.begin(), tail[j].heap.end());
+      if (both.size() < k) {
+        f.tau = -kInf;
+      } else {
+        std::nth_element(both.begin(), both.begin() + static_cast<std::ptrdiff_t>(k - 1), both.end(),
+                         std::greater<float>());
+        f.tau = both[k - 1];
+      }
+    }
+  } else {
+    scan(0, n, lead_of);
   }
   for (size_t j = 0; j < m; ++j) {
-    const size_t i = which[j];
-    Finish(model, table, queries[i], prepared[i], prepared[i].tau, upper.data() + j * n_pad,
-           approx.data() + j * n_pad, &out[i]);
+    const size_t i = which_q[j];
+    Finish(model, table, queries[i], prep[i], prep[i].lead.tau, upper + j * n_pad, approx + j * n_pad, &out[i]);
   }
 }
+
+// ---- ScanHelper ----
+
+// How long after two scans overlapped no scan is split: 0.1 s.
+constexpr int64_t kQuietNanos = 100'000'000;
+
+struct ScanHelper::State {
+  std::mutex mu;
+  std::condition_variable cv;
+  std::function<void()> task;  // guarded by mu: set while a task waits or runs
+  bool running = false;        // guarded by mu
+  bool stop = false;           // guarded by mu
+  std::atomic<int> scans{0};
+  // When a scan last began while another was under way (steady clock).
+  std::atomic<int64_t> last_overlap_ns{std::numeric_limits<int64_t>::min() / 2};
+  std::atomic<uint64_t> helped{0};
+  std::thread thread;
+};
+
+ScanHelper::ScanHelper() : state_(std::make_unique<State>()) {
+  State* st = state_.get();
+  st->thread = std::thread([st] {
+    std::unique_lock<std::mutex> l(st->mu);
+    while (true) {
+      st->cv.wait(l, [st] { return st->stop || (st->task && !st->running); });
+      if (st->task && !st->running) {
+        st->running = true;
+        std::function<void()> task = st->task;
+        l.unlock();
+        task();
+        l.lock();
+        st->task = nullptr;
+        st->running = false;
+        st->cv.notify_all();
+        continue;
+      }
+      if (st->stop) return;
+    }
+  });
+}
+
+ScanHelper::~ScanHelper() {
+  {
+    std::lock_guard<std::mutex> l(state_->mu);
+    state_->stop = true;
+  }
+  state_->cv.notify_all();
+  state_->thread.join();
+}
+
+namespace {
+int64_t SteadyNanos() {
+  return std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::steady_clock::now().time_since_epoch())
+      .count();
+}
+}  // namespace
+
+void ScanHelper::Enter() {
+  if (state_->scans.fetch_add(1, std::memory_order_acq_rel) >= 1) {
+    state_->last_overlap_ns.store(SteadyNanos(), std::memory_order_relaxed);
+  }
+}
+void ScanHelper::Leave() { state_->scans.fetch_sub(1, std::memory_order_acq_rel); }
+
+bool ScanHelper::TryStart(std::function<void()> task) {
+  State& st = *state_;
+  if (st.scans.load(std::memory_order_acquire) != 1) return false;
+  // Scans overlapped lately: the queries come from many clients at once and
+  // the cores are busy with them; a split would only add a thread.
+  if (SteadyNanos() - st.last_overlap_ns.load(std::memory_order_relaxed) < kQuietNanos) return false;
+  {
+    std::lock_guard<std::mutex> l(st.mu);
+    if (st.task || st.stop) return false;
+    st.task = std::move(task);
+  }
+  st.cv.notify_all();
+  st.helped.fetch_add(1, std::memory_order_relaxed);
+  return true;
+}
+
+void ScanHelper::Wait() {
+  State& st = *state_;
+  std::unique_lock<std::mutex> l(st.mu);
+  if (st.task && !st.running) {
+    st.task = nullptr;  // not begun: withdrawn, never to run
+    return;
+  }
+  st.cv.wait(l, [&st] { return !st.task; });
+}
+
+uint64_t ScanHelper::helped() const { return state_->helped.load(std::memory_order_relaxed); }
 
 }  // namespace robocse

@@ -8,6 +8,7 @@
 #include <fstream>
 #include <functional>
 #include <optional>
+#include <thread>
 
 #include "robocse/server.h"
 #include "robocse/snapshot.h"
@@ -42,9 +43,22 @@ uint64_t ResidentBytes() {
 
 }  // namespace
 
+namespace {
+std::unique_ptr<ScanHelper> MakeScanHelper(const ServiceOptions& o) {
+  if (!o.scan_helper || o.scan.helper != nullptr || std::thread::hardware_concurrency() < 2) return nullptr;
+  return std::make_unique<ScanHelper>();
+}
+ScanOptions WithHelper(ScanOptions scan, ScanHelper* helper) {
+  if (helper != nullptr) scan.helper = helper;
+  return scan;
+}
+}  // namespace
+
 Service::Service(Store* store, const ServiceOptions& options, std::unique_ptr<Publisher> publisher)
     : store_(store),
       options_(options),
+      scan_helper_(MakeScanHelper(options)),
+      scan_(WithHelper(options.scan, scan_helper_.get())),
       publisher_(std::move(publisher)),
       started_unix_ms_(NowUnixMs()),
       hooks_(std::make_shared<const ServiceHooks>()) {}
@@ -247,7 +261,7 @@ std::vector<Result<protocol::QueryReply>> Service::QueryBatch(
         done[j] = true;
       }
     }
-    const std::vector<std::vector<RankedAnswer>> answers = snap.Answer(group, options_.scan);
+    const std::vector<std::vector<RankedAnswer>> answers = snap.Answer(group, scan_);
     for (size_t g = 0; g < members.size(); ++g) {
       const protocol::QueryRequest& q = *requests[members[g]];
       protocol::QueryReply reply;

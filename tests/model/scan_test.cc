@@ -1,12 +1,15 @@
 #include "robocse/scan.h"
 
 #include <algorithm>
+#include <atomic>
 #include <catch2/catch.hpp>
+#include <chrono>
 #include <cmath>
 #include <cstdio>
 #include <cstring>
 #include <limits>
 #include <random>
+#include <thread>
 #include <vector>
 
 #include "robocse/model.h"
@@ -318,4 +321,93 @@ TEST_CASE("a model copied by blocks equals its copy and shows every row once", "
   CHECK(copy.reciprocal());
   CHECK(std::memcmp(copy.inverse_relation_table(), m.inverse_relation_table(), m.num_relations() * m.dim() * sizeof(float)) == 0);
   for (int s : seen) REQUIRE(s == 1);
+}
+
+TEST_CASE("a scan split with a helper thread answers as the unsplit scan, bit for bit", "[scan]") {
+  std::mt19937_64 rng(23);
+  Model m = MakeModel(ModelKind::kAnalogy, 40, 3001, 3, true, 8);
+  Duplicate(&m, 5, 40, &rng);  // ties across the two halves
+  const CompactTable table = CompactTable::Build(m);
+  ScanHelper helper;
+  ScanOptions split;
+  split.helper = &helper;
+  split.min_split_rows = 256;
+  split.max_split_queries = 64;
+  std::vector<EntityQuery> queries;
+  for (int i = 0; i < 40; ++i) {
+    EntityQuery q;
+    q.head = i % 2 == 0;
+    q.h = static_cast<EntityId>(rng() % 3001);
+    q.t = static_cast<EntityId>(rng() % 3001);
+    q.r = static_cast<RelationId>(rng() % 3);
+    q.k = 1 + static_cast<size_t>(i % 20);
+    queries.push_back(q);
+  }
+  // Alone and as one batch.
+  for (size_t i = 0; i <= queries.size(); ++i) {
+    std::span<const EntityQuery> qs = i < queries.size() ? std::span<const EntityQuery>(&queries[i], 1)
+                                                          : std::span<const EntityQuery>(queries);
+    std::vector<EntityAnswer> plain(qs.size()), helped(qs.size());
+    AnswerEntityQueries(m, table, qs, plain);
+    const uint64_t before = helper.helped();
+    AnswerEntityQueries(m, table, qs, helped, split);
+    CHECK(helper.helped() == before + 1);
+    for (size_t j = 0; j < qs.size(); ++j) {
+      INFO("query " << (i < queries.size() ? i : j) << " plain " << Show(plain[j].top) << " split " << Show(helped[j].top));
+      REQUIRE(helped[j].compact);
+      REQUIRE(SameBits(helped[j].top, plain[j].top));
+      REQUIRE(std::memcmp(&helped[j].log_normalizer, &plain[j].log_normalizer, sizeof(double)) == 0);
+      REQUIRE(helped[j].rescored == plain[j].rescored);
+    }
+  }
+  // A query with an exclusion is never split (`exclude` is the caller's
+  // thread's), and answers as before.
+  EntityQuery q = queries[3];
+  q.exclude = [](uint32_t id) { return id % 3 == 0; };
+  std::vector<EntityAnswer> plain(1), helped(1);
+  AnswerEntityQueries(m, table, std::span<const EntityQuery>(&q, 1), plain);
+  const uint64_t before = helper.helped();
+  AnswerEntityQueries(m, table, std::span<const EntityQuery>(&q, 1), helped, split);
+  CHECK(helper.helped() == before);
+  CHECK(SameBits(helped[0].top, plain[0].top));
+}
+
+TEST_CASE("a scan helper splits only a lone scan", "[scan]") {
+  ScanHelper helper;
+  std::atomic<int> ran{0};
+  helper.Enter();
+  helper.Enter();  // two scans under way: no help
+  CHECK_FALSE(helper.TryStart([&] { ++ran; }));
+  helper.Leave();
+  // Alone again, but scans overlapped just now: none is split for 0.1 s.
+  CHECK_FALSE(helper.TryStart([&] { ++ran; }));
+  std::this_thread::sleep_for(std::chrono::milliseconds(150));
+  std::atomic<bool> begun{false}, release{false};
+  REQUIRE(helper.TryStart([&] {
+    begun = true;
+    while (!release) std::this_thread::yield();
+    ++ran;
+  }));
+  CHECK_FALSE(helper.TryStart([&] { ++ran; }));  // busy with the first
+  while (!begun) std::this_thread::yield();
+  release = true;
+  helper.Wait();  // begun: waits for it to end
+  CHECK(ran == 1);
+  CHECK(helper.helped() == 1);
+  helper.Leave();
+  // After Wait the task has ended or was withdrawn (not begun yet): it
+  // never runs later.
+  helper.Enter();
+  std::this_thread::sleep_for(std::chrono::milliseconds(150));
+  begun = false;
+  REQUIRE(helper.TryStart([&] {
+    begun = true;
+    ++ran;
+  }));
+  helper.Wait();
+  helper.Leave();
+  CHECK(ran == (begun ? 2 : 1));  // either it began before Wait (and ran) or it never runs
+  std::this_thread::sleep_for(std::chrono::milliseconds(50));
+  CHECK(ran == (begun ? 2 : 1));
+  CHECK(helper.helped() == 2);
 }
