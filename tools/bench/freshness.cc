@@ -3,7 +3,7 @@
 // stream does to query latency.
 //
 //   bench_freshness [--seconds 30] [--rate 10000] [--batch 500] [--observers 2]
-//                   [--query-rate 200] [--query-clients 2] [--idle-seconds S]
+//                   [--query-rate 200] [--query-clients 2] [--ping-rate 100] [--idle-seconds S]
 //                   [--poll-ms 10] [--base FILE] [--stream FILE]
 //                   [--publish-every-seconds 0.5] [--cpu-share 1] ...
 //                   [--daemon PATH] [--daemon-arg ARG]... [--json]
@@ -20,6 +20,9 @@
 //    scheduled time), drawn from --stream (default: the graph's gt.txt, so
 //    known facts observed again and some not seen before) with a fraction
 //    naming new entities; the same query load runs alongside.
+// In both phases one more client pings at --ping-rate: the ping is
+// answered on the daemon's front thread with no model work, so its p99
+// ratio is the floor of the query ratio on this machine under this load.
 // Throughout, one client polls `stats` every --poll-ms. For each
 // acknowledged batch (ack time, last seq), its lag is the time from the ack
 // to the first stats reply whose training.served_through_seq (trained-
@@ -62,6 +65,7 @@ struct Options {
   int observers = 2;
   double new_entity_fraction = 0.001;
   double query_rate = 200;
+  double ping_rate = 100;
   int query_clients = 2;
   uint32_t k = 10;
   double idle_seconds = -1;  // -1: as long as the streaming phase
@@ -151,12 +155,14 @@ std::unique_ptr<Client> MakeClient(const std::string& endpoint, int timeout_ms, 
   return bench::ConnectOrExit("bench_freshness", endpoint, timeout_ms, retries);
 }
 
-// Sends queries at a steady total rate from several clients until Stop().
+// Sends queries (or, with `ping`, pings: the daemon's floor, answered on
+// its front thread with no model work) at a steady total rate from several
+// clients until Stop().
 class QueryLoad {
  public:
   QueryLoad(const std::string& endpoint, const std::vector<NamedTriple>& pool, double rate, int clients,
-            uint32_t k, uint64_t seed)
-      : endpoint_(endpoint), pool_(pool), rate_(rate), clients_(clients), k_(k), seed_(seed) {}
+            uint32_t k, uint64_t seed, bool ping = false)
+      : endpoint_(endpoint), pool_(pool), rate_(rate), clients_(clients), k_(k), seed_(seed), ping_(ping) {}
 
   void Start() {
     stop_ = false;
@@ -196,9 +202,9 @@ class QueryLoad {
       const NamedTriple& x = pool_[rng() % pool_.size()];
       const protocol::QueryRequest q = bench::CompletionQueryOf(x, k_, rng);
       const auto s = Clock::now();
-      Result<protocol::QueryReply> r = client->Query(q);
+      const bool ok = ping_ ? client->Ping().ok() : client->Query(q).ok();
       const auto e = Clock::now();
-      if (r.ok()) {
+      if (ok) {
         latencies_[c].push_back(SecondsBetween(s, e));
       } else {
         ++errors_[c];
@@ -216,6 +222,7 @@ class QueryLoad {
   const int clients_;
   const uint32_t k_;
   const uint64_t seed_;
+  const bool ping_;
   std::atomic<bool> stop_{false};
   std::vector<std::thread> threads_;
   std::vector<std::vector<double>> latencies_;  // per client, written by its thread only
@@ -300,6 +307,11 @@ int main(int argc, char** argv) {
       ->capture_default_str();
   app.add_option("--query-clients", o.query_clients, "Query clients (threads)")->check(CLI::Range(1, 64))->capture_default_str();
   app.add_option("--k", o.k, "k of every query")->check(CLI::Range(1, 1000))->capture_default_str();
+  app.add_option("--ping-rate", o.ping_rate,
+                 "Pings per second from one more client in both phases: the daemon's floor, with no model work "
+                 "(0: none)")
+      ->check(CLI::NonNegativeNumber)
+      ->capture_default_str();
   app.add_option("--idle-seconds", o.idle_seconds,
                  "Seconds of the same query load on the idle daemon (default: --seconds, as many queries as streaming)")
       ->check(CLI::PositiveNumber);
@@ -440,14 +452,20 @@ int main(int argc, char** argv) {
 
   // 3. Idle phase.
   std::fprintf(stderr, "idle: %.0f queries/s for %.1f s\n", o.query_rate, o.idle_seconds);
-  LatencySummary idle;
+  LatencySummary idle, idle_ping;
   {
     QueryLoad load(*endpoint, base, o.query_rate, o.query_clients, o.k, o.seed);
+    QueryLoad pings(*endpoint, base, o.ping_rate, 1, o.k, o.seed + 2, true);
     load.Start();
+    if (o.ping_rate > 0) pings.Start();
     std::this_thread::sleep_for(std::chrono::duration<double>(o.idle_seconds));
     uint64_t errors = 0;
     std::vector<double> lat = load.Stop(&errors);
     idle = Summarise(std::move(lat), errors);
+    if (o.ping_rate > 0) {
+      lat = pings.Stop(&errors);
+      idle_ping = Summarise(std::move(lat), errors);
+    }
   }
 
   // 4. Streaming phase.
@@ -456,10 +474,11 @@ int main(int argc, char** argv) {
   std::vector<std::vector<Ack>> acks(o.observers);
   std::vector<uint64_t> observe_errors(o.observers, 0);
   std::atomic<uint64_t> new_entity_counter{0};
-  LatencySummary streaming;
+  LatencySummary streaming, streaming_ping;
   Clock::time_point t_stream0, t_stream1;
   {
     QueryLoad load(*endpoint, base, o.query_rate, o.query_clients, o.k, o.seed + 1);
+    QueryLoad pings(*endpoint, base, o.ping_rate, 1, o.k, o.seed + 3, true);
     std::atomic<bool> stop_observe{false};
     std::vector<std::thread> observers;
     t_stream0 = Clock::now();
@@ -499,11 +518,16 @@ int main(int argc, char** argv) {
       });
     }
     load.Start();
+    if (o.ping_rate > 0) pings.Start();
     for (auto& t : observers) t.join();
     t_stream1 = Clock::now();
     uint64_t errors = 0;
     std::vector<double> lat = load.Stop(&errors);
     streaming = Summarise(std::move(lat), errors);
+    if (o.ping_rate > 0) {
+      lat = pings.Stop(&errors);
+      streaming_ping = Summarise(std::move(lat), errors);
+    }
   }
 
   // 5. Drain: wait until the newest acknowledged batch is served.
@@ -677,6 +701,17 @@ int main(int argc, char** argv) {
                static_cast<unsigned long long>(streaming.count), streaming.p50_ms, streaming.p90_ms, streaming.p99_ms,
                streaming.max_ms, static_cast<unsigned long long>(streaming.errors));
   std::fprintf(f, "  streaming p99 / idle p99 = %.2f  [target <= 2: %s]\n", query_ratio, query_ok ? "met" : "MISSED");
+  const double ping_ratio = idle_ping.p99_ms > 0 ? streaming_ping.p99_ms / idle_ping.p99_ms : 0;
+  if (o.ping_rate > 0) {
+    std::fprintf(f, "ping latency, the daemon's floor (no model work; %.0f/s from 1 client, same phases):\n", o.ping_rate);
+    std::fprintf(f, "  idle      n=%llu  p50 %.2f ms  p90 %.2f ms  p99 %.2f ms  max %.2f ms  errors %llu\n",
+                 static_cast<unsigned long long>(idle_ping.count), idle_ping.p50_ms, idle_ping.p90_ms, idle_ping.p99_ms,
+                 idle_ping.max_ms, static_cast<unsigned long long>(idle_ping.errors));
+    std::fprintf(f, "  streaming n=%llu  p50 %.2f ms  p90 %.2f ms  p99 %.2f ms  max %.2f ms  errors %llu\n",
+                 static_cast<unsigned long long>(streaming_ping.count), streaming_ping.p50_ms, streaming_ping.p90_ms,
+                 streaming_ping.p99_ms, streaming_ping.max_ms, static_cast<unsigned long long>(streaming_ping.errors));
+    std::fprintf(f, "  streaming p99 / idle p99 = %.2f (the query ratio's floor on this machine and load)\n", ping_ratio);
+  }
   std::fprintf(f, "daemon: rss %.1f MiB (peak %.1f MiB), exit status %d\n", static_cast<double>(rss) / (1 << 20),
                static_cast<double>(hwm) / (1 << 20), exit_status);
 
@@ -743,6 +778,11 @@ int main(int argc, char** argv) {
           {"streaming", ToJson(streaming)},
           {"p99_ratio", query_ratio},
           {"met", query_ok}}},
+        {"ping",
+         {{"rate", o.ping_rate},
+          {"idle", ToJson(idle_ping)},
+          {"streaming", ToJson(streaming_ping)},
+          {"p99_ratio", ping_ratio}}},
         {"daemon_rss_bytes", rss},
         {"daemon_peak_rss_bytes", hwm},
         {"daemon_exit_status", exit_status},
