@@ -239,6 +239,7 @@ struct TrainingStats {
   double ack_to_served_p99_s = 0;
   uint64_t publishes = 0;
   uint64_t backoffs = 0;                // steps deferred for a deep request queue
+  uint64_t catch_up_steps = 0;          // steps of first passes only, behind the stream (0 from older daemons)
   uint64_t errors = 0;
   std::string last_error;               // "" when none
 };

@@ -138,6 +138,7 @@ ServiceHooks HooksFor(TrainerLink* link) {
     out.ack_to_served_p99_s = t.ack_to_served.p99_seconds;
     out.publishes = t.publishes;
     out.backoffs = t.backoffs;
+    out.catch_up_steps = t.catch_up_steps;
     out.errors = t.errors;
     out.last_error = t.last_error;
     r->training = out;

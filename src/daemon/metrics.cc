@@ -211,6 +211,9 @@ std::vector<MetricFamily> Collect(const MetricsSources& src) {
     x.Counter("robocse_training_publishes_total", "Snapshots the online trainer published.", D(t.publishes));
     x.Counter("robocse_training_backoffs_total", "Times the trainer waited because requests were queued.",
               D(t.backoffs));
+    x.Counter("robocse_training_catch_up_steps_total",
+              "Online steps of first passes only, taken while the trainer was behind the stream.",
+              D(t.catch_up_steps));
     x.Counter("robocse_training_errors_total", "Errors inside the trainer (each retried).", D(t.errors));
   }
 

@@ -707,7 +707,7 @@ std::string EncodeStatsReply(std::string_view id, const StatsReply& r) {
     w.Nil();
   } else {
     const TrainingStats& t = *r.training;
-    w.Map(18);
+    w.Map(19);
     w.Str("running").Bool(t.running);
     w.Str("caught_up").Bool(t.caught_up);
     w.Str("steps").Uint(t.steps);
@@ -724,6 +724,7 @@ std::string EncodeStatsReply(std::string_view id, const StatsReply& r) {
     w.Str("ack_to_served_p99_s").Double(t.ack_to_served_p99_s);
     w.Str("publishes").Uint(t.publishes);
     w.Str("backoffs").Uint(t.backoffs);
+    w.Str("catch_up_steps").Uint(t.catch_up_steps);
     w.Str("errors").Uint(t.errors);
     w.Str("last_error").Str(t.last_error);
   }

@@ -616,6 +616,7 @@ TEST_CASE("every reply round-trips through its encoder and the client's decoder"
     t.loss = 0.5;
     t.served_through_seq = 480;
     t.ack_to_served_p99_s = 0.4;
+    t.catch_up_steps = 5;
     t.last_error = "none really";
     st.training = t;
     st.ops.push_back({Op::kQuery, 10, 1, 0.1, 0.2, 0.3});
@@ -636,6 +637,7 @@ TEST_CASE("every reply round-trips through its encoder and the client's decoder"
     CHECK(r->training->sgd_updates == 70);
     CHECK(r->training->served_through_seq == 480);
     CHECK(r->training->ack_to_served_p99_s == 0.4);
+    CHECK(r->training->catch_up_steps == 5);
     CHECK(r->training->last_error == "none really");
     REQUIRE(r->ops.size() == 1);
     CHECK(r->ops[0].op == Op::kQuery);
@@ -665,6 +667,51 @@ TEST_CASE("every reply round-trips through its encoder and the client's decoder"
   CHECK(CheckReply("\xc1", 42).code() == StatusCode::kInternal);
   CHECK(CheckReply(std::string("\x91\x01", 2), 42).code() == StatusCode::kInternal);
   CHECK(DecodePingReply(EncodeObserveReply(id, {})).status().code() == StatusCode::kInternal);
+}
+
+TEST_CASE("a stats reply of a daemon without catch_up_steps still decodes to 0 catch-up steps") {
+  StatsReply st;
+  TrainingStats t;
+  t.steps = 3;
+  t.catch_up_steps = 2;
+  st.training = t;
+  const std::string bytes = EncodeStatsReply(std::string("\x01", 1), st);
+  // The same reply with the training map's catch_up_steps left out.
+  msgpack::object_handle h = msgpack::unpack(bytes.data(), bytes.size());
+  const msgpack::object& top = h.get();
+  REQUIRE(top.type == msgpack::type::MAP);
+  msgpack::sbuffer out;
+  msgpack::packer<msgpack::sbuffer> pk(&out);
+  pk.pack_map(top.via.map.size);
+  bool removed = false;
+  for (uint32_t i = 0; i < top.via.map.size; ++i) {
+    const msgpack::object_kv& kv = top.via.map.ptr[i];
+    pk.pack(kv.key);
+    if (kv.key.as<std::string>() != "training" || kv.val.type != msgpack::type::MAP) {
+      pk.pack(kv.val);
+      continue;
+    }
+    const msgpack::object_map& tm = kv.val.via.map;
+    pk.pack_map(tm.size - 1);
+    for (uint32_t j = 0; j < tm.size; ++j) {
+      if (tm.ptr[j].key.as<std::string>() == "catch_up_steps") {
+        removed = true;
+        continue;
+      }
+      pk.pack(tm.ptr[j].key);
+      pk.pack(tm.ptr[j].val);
+    }
+  }
+  REQUIRE(removed);
+  auto r = DecodeStatsReply(std::string(out.data(), out.size()));
+  REQUIRE(r.ok());
+  REQUIRE(r->training.has_value());
+  CHECK(r->training->steps == 3);
+  CHECK(r->training->catch_up_steps == 0);
+  // And with it, the figure.
+  auto full = DecodeStatsReply(bytes);
+  REQUIRE(full.ok());
+  CHECK(full->training->catch_up_steps == 2);
 }
 
 TEST_CASE("scores and confidences are always floats on the wire, even when integral") {

@@ -152,13 +152,17 @@ void Training(std::string* out, const json& t) {
   Line(out, "  publishes",
        CountOf(t, "publishes") + " (backoffs " + CountOf(t, "backoffs") + ", errors " + CountOf(t, "errors") +
            ")");
+  if (t.contains("catch_up_steps")) {
+    Line(out, "  catch-up steps", CountOf(t, "catch_up_steps") + " (first passes only, behind the stream)");
+  }
   if (auto it = t.find("last_error"); it != t.end() && it->is_string() && !it->get<std::string>().empty()) {
     Line(out, "  last error", it->get<std::string>());
   }
   Others(out, t,
          {"running", "caught_up", "steps", "sgd_updates", "steps_per_s", "updates_per_s", "loss",
           "fresh_fraction", "trained_through_seq", "served_through_seq", "lag_observations", "lag_s",
-          "ack_to_served_p50_s", "ack_to_served_p99_s", "publishes", "backoffs", "errors", "last_error"},
+          "ack_to_served_p50_s", "ack_to_served_p99_s", "publishes", "backoffs", "catch_up_steps", "errors",
+          "last_error"},
          "  ");
 }
 
