@@ -153,7 +153,7 @@ void Training(std::string* out, const json& t) {
        CountOf(t, "publishes") + " (backoffs " + CountOf(t, "backoffs") + ", errors " + CountOf(t, "errors") +
            ")");
   if (t.contains("catch_up_steps")) {
-    Line(out, "  catch-up steps", CountOf(t, "catch_up_steps") + " (first passes only, behind the stream)");
+    Line(out, "  catch-up", CountOf(t, "catch_up_steps") + " steps of first passes only, behind the stream");
   }
   if (auto it = t.find("last_error"); it != t.end() && it->is_string() && !it->get<std::string>().empty()) {
     Line(out, "  last error", it->get<std::string>());
