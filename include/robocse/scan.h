@@ -128,10 +128,10 @@ struct EntityAnswer {
   bool compact = false;
 };
 
-// A thread that takes half of a lone large scan: while one
-// AnswerEntityQueries call is scanning (and no other), the rows past the
-// middle of its table are scanned on this thread, so a lone query on a
-// large table reads the table with two cores. When scans overlap, each
+// A thread that takes part of a lone large scan: while one
+// AnswerEntityQueries call is scanning (and no other), it and this thread
+// claim the table's rows in chunks, so a lone query on a large table reads
+// the table with two cores. When scans overlap, each
 // runs alone on its own thread (the cores are busy already), and none is
 // split for 0.1 s after two overlapped. Thread-safe.
 class ScanHelper {
@@ -167,7 +167,7 @@ struct ScanOptions {
   size_t min_compact_rows = 2048;
   // Queries with k above rows / this are scored whole. Default: 16.
   size_t max_k_fraction = 16;
-  // Takes half of the rows of a lone scan of at least min_split_rows rows,
+  // Takes chunks of the rows of a lone scan of at least min_split_rows rows,
   // of at most max_split_queries compact queries (a larger batch means other
   // queries are waiting, and the cores are busy), in which no query has an
   // `exclude` (it may only be called from the calling thread); the answers

@@ -173,7 +173,7 @@ struct ServiceOptions {
   // (robocse/scan.h); the answers are the same either way.
   ScanOptions scan;
   // On a machine of 2 cores or more (and scan.helper null), the Service
-  // starts a ScanHelper thread (robocse/scan.h) that takes half of a lone
+  // starts a ScanHelper thread (robocse/scan.h) that takes part of a lone
   // large scan, so one query on a large table is read with two cores.
   // Default: true.
   bool scan_helper = true;

@@ -33,6 +33,7 @@
 #include <cstdint>
 #include <functional>
 #include <memory>
+#include <optional>
 #include <string>
 #include <string_view>
 #include <vector>
@@ -322,34 +323,42 @@ struct TrainOptions {
 // The options of a recipe (every other field at its TrainOptions default).
 TrainOptions RecipeOptions(TrainRecipe recipe);
 
-// The default recipe's settings for a graph of more than
-// kAutoFullSoftmaxEntities entities, where 1-vs-all samples its candidates:
-// d = 800, batches of 256, N3 0.1, validation every 4 epochs (patience 4:
-// 16 epochs without a better validation MRR). Such graphs (WN18RR: 40,559
-// entities, 2.1 triples an entity) are sparse and gain from the capacity
-// (docs/accuracy.md: test MRR 0.4377 at d = 200, 0.4649 at d = 800), and
-// an epoch costs what a sampled softmax costs, so the run stays within
-// the hour on 2 cores. `robocse train` applies each of them that is not
-// given as a flag; robocsed's first pass keeps its --dim, fixed before its
-// vocabulary grows.
-struct LargeGraphSettings {
-  uint32_t dim = 800;
-  uint32_t batch_size = 256;
-  float n3 = 0.1f;
-  uint32_t eval_every = 4;
+// What the default recipe changes on a graph of more than
+// `above_entities` entities. `robocse train` applies each of them that is
+// not given as a flag; robocsed's first pass keeps its --dim, fixed before
+// its vocabulary grows.
+struct GraphSizeSettings {
+  size_t above_entities = 0;
+  uint32_t dim = 0;
+  uint32_t batch_size = 0;
+  std::optional<float> n3;             // nullopt: the recipe's own
+  std::optional<uint32_t> eval_every;  // nullopt: the recipe's own
 };
 
-// The default recipe's settings for a graph of more than
-// kMidGraphEntities entities and at most kAutoFullSoftmaxEntities, where
-// 1-vs-all scores every entity: d = 400 and batches of 256. FB15k-237
+// Graphs of more than kAutoFullSoftmaxEntities entities, where 1-vs-all
+// samples its candidates: d = 800, batches of 256, N3 0.1, validation every
+// 4 epochs (patience 4: 16 epochs without a better validation MRR). Such
+// graphs (WN18RR: 40,559 entities, 2.1 triples an entity) are sparse and
+// gain from the capacity (docs/accuracy.md: test MRR 0.4377 at d = 200,
+// 0.4649 at d = 800), and an epoch costs what a sampled softmax costs, so
+// the run stays within the hour on 2 cores.
+inline constexpr GraphSizeSettings kLargeGraphSettings{kAutoFullSoftmaxEntities, 800, 256, 0.1f, 4u};
+
+// Graphs of more than 8,192 entities and at most kAutoFullSoftmaxEntities,
+// where 1-vs-all scores every entity: d = 400 and batches of 256. FB15k-237
 // (14,505 entities) reached test MRR 0.3389 at d = 400 against 0.3191 at
 // d = 200 (docs/accuracy.md); d = 800 with every entity a candidate would
 // cost twice that, about 3 minutes an epoch on 2 cores.
-inline constexpr size_t kMidGraphEntities = 8192;
-struct MidGraphSettings {
-  uint32_t dim = 400;
-  uint32_t batch_size = 256;
-};
+inline constexpr GraphSizeSettings kMidGraphSettings{8192, 400, 256, std::nullopt, std::nullopt};
+
+// The settings of the largest class `num_entities` is above (large, then
+// mid), or nullptr for a smaller graph.
+inline const GraphSizeSettings* GraphSizeSettingsFor(size_t num_entities) {
+  for (const GraphSizeSettings* s : {&kLargeGraphSettings, &kMidGraphSettings}) {
+    if (num_entities > s->above_entities) return s;
+  }
+  return nullptr;
+}
 
 // OK when the options are usable, else InvalidArgument saying why.
 Status ValidateTrainOptions(const TrainOptions& options);

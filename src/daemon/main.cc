@@ -429,7 +429,7 @@ int main(int argc, char** argv) {
       ->capture_default_str()
       ->check(CLI::Range(1, 4096));
   app.add_option("--scan-helper", sv.service.scan_helper,
-                 "A helper thread takes half of a lone query's scan of a large table (32,768 entities or more), "
+                 "A helper thread takes part of a lone query's scan of a large table (32,768 entities or more), "
                  "so one query uses two cores")
       ->capture_default_str();
   app.add_option("--query-threads", sv.query_threads,

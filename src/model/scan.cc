@@ -80,7 +80,6 @@ inline void Approx8(const int8_t* q, float scale, int32_t offset, const CompactT
 #endif
 }
 
-// A query vector prepared for the compact scan.
 // A query's floor over a range of rows: the k best lower bounds seen among
 // the rows kept (a min-heap), and tau, the k-th of them once there are k
 // (else -inf). Lower bounds are each row's own, so the k best of two
@@ -90,6 +89,7 @@ struct FloorState {
   float tau = 0;
 };
 
+// A query vector prepared for the compact scan.
 struct PreparedQuery {
   // The float query vector (dim). An Eigen vector, as Model's own query
   // vectors are: Eigen's kernels take the same path (and round the same

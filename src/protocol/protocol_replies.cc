@@ -312,7 +312,9 @@ Result<StatsReply> DecodeStatsReply(std::string_view bytes) {
       ROBOCSE_RETURN_IF_ERROR(GetDouble(*t, key, out));
     }
     // Newer than the other fields: absent from older daemons' replies.
-    if (Field(*t, "catch_up_steps") != nullptr) ROBOCSE_RETURN_IF_ERROR(GetCount(*t, "catch_up_steps", &ts.catch_up_steps));
+    if (Field(*t, "catch_up_steps") != nullptr) {
+      ROBOCSE_RETURN_IF_ERROR(GetCount(*t, "catch_up_steps", &ts.catch_up_steps));
+    }
     ROBOCSE_RETURN_IF_ERROR(GetString(*t, "last_error", &ts.last_error));
     r.training = std::move(ts);
   }

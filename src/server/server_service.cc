@@ -41,17 +41,16 @@ uint64_t ResidentBytes() {
   return pages_resident * static_cast<uint64_t>(sysconf(_SC_PAGESIZE));
 }
 
-}  // namespace
-
-namespace {
 std::unique_ptr<ScanHelper> MakeScanHelper(const ServiceOptions& o) {
   if (!o.scan_helper || o.scan.helper != nullptr || std::thread::hardware_concurrency() < 2) return nullptr;
   return std::make_unique<ScanHelper>();
 }
+
 ScanOptions WithHelper(ScanOptions scan, ScanHelper* helper) {
   if (helper != nullptr) scan.helper = helper;
   return scan;
 }
+
 }  // namespace
 
 Service::Service(Store* store, const ServiceOptions& options, std::unique_ptr<Publisher> publisher)

@@ -37,6 +37,7 @@
 #include <cstdio>
 #include <filesystem>
 #include <mutex>
+#include <optional>
 #include <nlohmann/json.hpp>
 #include <random>
 #include <string>
@@ -199,10 +200,10 @@ class QueryLoad {
       const auto due = bench::Plus(t0, next);
       std::this_thread::sleep_until(due);
       if (stop_) break;
-      const NamedTriple& x = pool_[rng() % pool_.size()];
-      const protocol::QueryRequest q = bench::CompletionQueryOf(x, k_, rng);
+      std::optional<protocol::QueryRequest> q;
+      if (!ping_) q = bench::CompletionQueryOf(pool_[rng() % pool_.size()], k_, rng);
       const auto s = Clock::now();
-      const bool ok = ping_ ? client->Ping().ok() : client->Query(q).ok();
+      const bool ok = q ? client->Query(*q).ok() : client->Ping().ok();
       const auto e = Clock::now();
       if (ok) {
         latencies_[c].push_back(SecondsBetween(s, e));
@@ -243,6 +244,35 @@ LatencySummary Summarise(std::vector<double> seconds, uint64_t errors) {
   s.p99_ms = bench::Percentile(seconds, 0.99) * 1000;
   s.max_ms = seconds.empty() ? 0 : seconds.back() * 1000;
   return s;
+}
+
+// One phase's request load: the queries and, at --ping-rate, the pings.
+struct PhaseLoad {
+  PhaseLoad(const std::string& endpoint, const std::vector<NamedTriple>& pool, const Options& o, uint64_t seed)
+      : queries(endpoint, pool, o.query_rate, o.query_clients, o.k, seed),
+        pings(endpoint, pool, o.ping_rate, 1, o.k, seed + 2, true),
+        ping(o.ping_rate > 0) {}
+  void Start() {
+    queries.Start();
+    if (ping) pings.Start();
+  }
+  void Stop(LatencySummary* query_latency, LatencySummary* ping_latency) {
+    uint64_t errors = 0;
+    std::vector<double> lat = queries.Stop(&errors);
+    *query_latency = Summarise(std::move(lat), errors);
+    if (ping) {
+      lat = pings.Stop(&errors);
+      *ping_latency = Summarise(std::move(lat), errors);
+    }
+  }
+  QueryLoad queries, pings;
+  const bool ping;
+};
+
+void PrintLatency(FILE* f, const char* phase, const LatencySummary& s) {
+  std::fprintf(f, "  %-9s n=%llu  p50 %.2f ms  p90 %.2f ms  p99 %.2f ms  max %.2f ms  errors %llu\n", phase,
+               static_cast<unsigned long long>(s.count), s.p50_ms, s.p90_ms, s.p99_ms, s.max_ms,
+               static_cast<unsigned long long>(s.errors));
 }
 
 nlohmann::json ToJson(const LatencySummary& s) {
@@ -454,18 +484,10 @@ int main(int argc, char** argv) {
   std::fprintf(stderr, "idle: %.0f queries/s for %.1f s\n", o.query_rate, o.idle_seconds);
   LatencySummary idle, idle_ping;
   {
-    QueryLoad load(*endpoint, base, o.query_rate, o.query_clients, o.k, o.seed);
-    QueryLoad pings(*endpoint, base, o.ping_rate, 1, o.k, o.seed + 2, true);
+    PhaseLoad load(*endpoint, base, o, o.seed);
     load.Start();
-    if (o.ping_rate > 0) pings.Start();
     std::this_thread::sleep_for(std::chrono::duration<double>(o.idle_seconds));
-    uint64_t errors = 0;
-    std::vector<double> lat = load.Stop(&errors);
-    idle = Summarise(std::move(lat), errors);
-    if (o.ping_rate > 0) {
-      lat = pings.Stop(&errors);
-      idle_ping = Summarise(std::move(lat), errors);
-    }
+    load.Stop(&idle, &idle_ping);
   }
 
   // 4. Streaming phase.
@@ -477,8 +499,7 @@ int main(int argc, char** argv) {
   LatencySummary streaming, streaming_ping;
   Clock::time_point t_stream0, t_stream1;
   {
-    QueryLoad load(*endpoint, base, o.query_rate, o.query_clients, o.k, o.seed + 1);
-    QueryLoad pings(*endpoint, base, o.ping_rate, 1, o.k, o.seed + 3, true);
+    PhaseLoad load(*endpoint, base, o, o.seed + 1);
     std::atomic<bool> stop_observe{false};
     std::vector<std::thread> observers;
     t_stream0 = Clock::now();
@@ -518,16 +539,9 @@ int main(int argc, char** argv) {
       });
     }
     load.Start();
-    if (o.ping_rate > 0) pings.Start();
     for (auto& t : observers) t.join();
     t_stream1 = Clock::now();
-    uint64_t errors = 0;
-    std::vector<double> lat = load.Stop(&errors);
-    streaming = Summarise(std::move(lat), errors);
-    if (o.ping_rate > 0) {
-      lat = pings.Stop(&errors);
-      streaming_ping = Summarise(std::move(lat), errors);
-    }
+    load.Stop(&streaming, &streaming_ping);
   }
 
   // 5. Drain: wait until the newest acknowledged batch is served.
@@ -694,22 +708,14 @@ int main(int argc, char** argv) {
                num(o.publish_fresh_seconds).c_str(), num(o.publish_spacing).c_str());
   std::fprintf(f, "  -> %s\n", bottleneck.c_str());
   std::fprintf(f, "query latency (k=%u, %.0f queries/s from %d clients):\n", o.k, o.query_rate, o.query_clients);
-  std::fprintf(f, "  idle      n=%llu  p50 %.2f ms  p90 %.2f ms  p99 %.2f ms  max %.2f ms  errors %llu\n",
-               static_cast<unsigned long long>(idle.count), idle.p50_ms, idle.p90_ms, idle.p99_ms, idle.max_ms,
-               static_cast<unsigned long long>(idle.errors));
-  std::fprintf(f, "  streaming n=%llu  p50 %.2f ms  p90 %.2f ms  p99 %.2f ms  max %.2f ms  errors %llu\n",
-               static_cast<unsigned long long>(streaming.count), streaming.p50_ms, streaming.p90_ms, streaming.p99_ms,
-               streaming.max_ms, static_cast<unsigned long long>(streaming.errors));
+  PrintLatency(f, "idle", idle);
+  PrintLatency(f, "streaming", streaming);
   std::fprintf(f, "  streaming p99 / idle p99 = %.2f  [target <= 2: %s]\n", query_ratio, query_ok ? "met" : "MISSED");
   const double ping_ratio = idle_ping.p99_ms > 0 ? streaming_ping.p99_ms / idle_ping.p99_ms : 0;
   if (o.ping_rate > 0) {
     std::fprintf(f, "ping latency, the daemon's floor (no model work; %.0f/s from 1 client, same phases):\n", o.ping_rate);
-    std::fprintf(f, "  idle      n=%llu  p50 %.2f ms  p90 %.2f ms  p99 %.2f ms  max %.2f ms  errors %llu\n",
-                 static_cast<unsigned long long>(idle_ping.count), idle_ping.p50_ms, idle_ping.p90_ms, idle_ping.p99_ms,
-                 idle_ping.max_ms, static_cast<unsigned long long>(idle_ping.errors));
-    std::fprintf(f, "  streaming n=%llu  p50 %.2f ms  p90 %.2f ms  p99 %.2f ms  max %.2f ms  errors %llu\n",
-                 static_cast<unsigned long long>(streaming_ping.count), streaming_ping.p50_ms, streaming_ping.p90_ms,
-                 streaming_ping.p99_ms, streaming_ping.max_ms, static_cast<unsigned long long>(streaming_ping.errors));
+    PrintLatency(f, "idle", idle_ping);
+    PrintLatency(f, "streaming", streaming_ping);
     std::fprintf(f, "  streaming p99 / idle p99 = %.2f (the query ratio's floor on this machine and load)\n", ping_ratio);
   }
   std::fprintf(f, "daemon: rss %.1f MiB (peak %.1f MiB), exit status %d\n", static_cast<double>(rss) / (1 << 20),

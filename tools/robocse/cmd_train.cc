@@ -114,18 +114,13 @@ int RunTrain(TrainArgs& a) {
   }
   auto train = ReadTripleFile(a.train, &entities, &relations, UnknownNames::kAdd, a.counts);
   if (!train.ok()) return Fail(train.status());
-  if (*recipe == TrainRecipe::kDefault && entities.size() > kAutoFullSoftmaxEntities) {
-    // The default recipe on a large graph (robocse/train.h LargeGraphSettings).
-    const LargeGraphSettings large;
-    if (a.dim_option->count() == 0 && !start) o.model.dim = large.dim;
-    if (a.batch_option->count() == 0) o.batch_size = large.batch_size;
-    if (a.n3_option->count() == 0) o.sgd.n3 = large.n3;
-    if (a.eval_every_option->count() == 0) o.eval_every = large.eval_every;
-  } else if (*recipe == TrainRecipe::kDefault && entities.size() > kMidGraphEntities) {
-    // Every entity a candidate, and room for it (robocse/train.h MidGraphSettings).
-    const MidGraphSettings mid;
-    if (a.dim_option->count() == 0 && !start) o.model.dim = mid.dim;
-    if (a.batch_option->count() == 0) o.batch_size = mid.batch_size;
+  // The default recipe on a larger graph (robocse/train.h GraphSizeSettings).
+  if (const GraphSizeSettings* g =
+          *recipe == TrainRecipe::kDefault ? GraphSizeSettingsFor(entities.size()) : nullptr) {
+    if (a.dim_option->count() == 0 && !start) o.model.dim = g->dim;
+    if (a.batch_option->count() == 0) o.batch_size = g->batch_size;
+    if (g->n3 && a.n3_option->count() == 0) o.sgd.n3 = *g->n3;
+    if (g->eval_every && a.eval_every_option->count() == 0) o.eval_every = *g->eval_every;
   }
   std::vector<Triple> valid;
   size_t valid_skipped = 0;
@@ -200,15 +195,15 @@ cli::Command reg("train", "Train a model offline from triple files", [](CLI::App
   cli::RecipeFlags& f = *a->flags;
   TrainOptions& o = a->options;
   {
-    const LargeGraphSettings large;
-    const MidGraphSettings mid;
+    const GraphSizeSettings& large = kLargeGraphSettings;
+    const GraphSizeSettings& mid = kMidGraphSettings;
     char footer[480];
     std::snprintf(footer, sizeof footer,
                   "The defaults shown are the default recipe's. On a graph of more than %zu entities it "
                   "uses --dim %u --batch %u --n3 %g --eval-every %u instead, and on one of more than %zu "
                   "--dim %u --batch %u, each unless given.",
-                  kAutoFullSoftmaxEntities, large.dim, large.batch_size, static_cast<double>(large.n3),
-                  large.eval_every, kMidGraphEntities, mid.dim, mid.batch_size);
+                  large.above_entities, large.dim, large.batch_size, static_cast<double>(*large.n3),
+                  *large.eval_every, mid.above_entities, mid.dim, mid.batch_size);
     app.footer(footer);
   }
   app.add_option("--train", a->train, "Training triples (TSV head relation tail)")->required();
