@@ -7,6 +7,7 @@
 // read it, and it is safe to read from any number of threads.
 #pragma once
 
+#include <atomic>
 #include <chrono>
 #include <cstddef>
 #include <cstdint>
@@ -223,6 +224,7 @@ class SnapshotRegistry {
   // REQUIRES: snapshot != nullptr.
   void Adopt(std::shared_ptr<const Snapshot> snapshot);
   // The latest published snapshot, or nullptr before the first Publish.
+  // Takes no lock that Publish holds: a query never waits for a publish.
   std::shared_ptr<const Snapshot> Latest() const;
   // The retained snapshot with meta().version == version, else
   // UnknownVersion. A hit counts as a use: the version stays retained for
@@ -256,6 +258,9 @@ class SnapshotRegistry {
   // Guarded by mu_: oldest first, and their bytes summed.
   mutable std::vector<Entry> retained_;
   size_t bytes_ = 0;
+  // retained_.back().snapshot (nullptr when empty), stored under mu_ after
+  // every change and read without it.
+  std::atomic<std::shared_ptr<const Snapshot>> latest_;
 };
 
 }  // namespace robocse

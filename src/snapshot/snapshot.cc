@@ -588,6 +588,7 @@ void SnapshotRegistry::Publish(std::shared_ptr<const Snapshot> snapshot) {
   retained_.push_back(std::move(entry));
   bytes_ += bytes;
   PruneLocked(now, &dropped);
+  latest_.store(retained_.back().snapshot);
 }
 
 void SnapshotRegistry::Adopt(std::shared_ptr<const Snapshot> snapshot) {
@@ -603,6 +604,7 @@ void SnapshotRegistry::Adopt(std::shared_ptr<const Snapshot> snapshot) {
   bytes_ += entry.bytes;
   retained_.insert(it, std::move(entry));
   PruneLocked(now, &dropped);
+  latest_.store(retained_.back().snapshot);
 }
 
 void SnapshotRegistry::PruneLocked(Clock::time_point now, std::vector<std::shared_ptr<const Snapshot>>* dropped) {
@@ -633,10 +635,7 @@ void SnapshotRegistry::PruneLocked(Clock::time_point now, std::vector<std::share
   }
 }
 
-std::shared_ptr<const Snapshot> SnapshotRegistry::Latest() const {
-  std::lock_guard<std::mutex> lock(mu_);
-  return retained_.empty() ? nullptr : retained_.back().snapshot;
-}
+std::shared_ptr<const Snapshot> SnapshotRegistry::Latest() const { return latest_.load(); }
 
 Result<std::shared_ptr<const Snapshot>> SnapshotRegistry::Get(uint64_t version) const {
   const Clock::time_point now = Now();
