@@ -357,22 +357,25 @@ OnlineStats OnlineTrainer::Stats() const {
   }
   s.last_seq = store_->last_seq();
   s.lag_observations = s.last_seq > s.served_through_seq ? s.last_seq - s.served_through_seq : 0;
+  std::vector<double> lags;
   {
+    // Only copies under the lock: NoteAck (on an observe reply's path) and
+    // publishes wait for it.
     std::lock_guard<std::mutex> l(state_->ack_mu);
     // Oldest acknowledged observation not yet served, as of now.
     s.lag_seconds = state_->acks.empty() ? 0 : Seconds(state_->acks.front().when, Clock::now());
-    std::vector<double> lags = state_->lag_ring;
-    s.ack_to_served.samples = lags.size();
-    if (!lags.empty()) {
-      std::sort(lags.begin(), lags.end());
-      auto at = [&](double q) {
-        size_t i = static_cast<size_t>(std::ceil(q * static_cast<double>(lags.size()))) ;
-        return lags[std::min(lags.size() - 1, i == 0 ? 0 : i - 1)];
-      };
-      s.ack_to_served.p50_seconds = at(0.50);
-      s.ack_to_served.p99_seconds = at(0.99);
-      s.ack_to_served.max_seconds = lags.back();
-    }
+    lags = state_->lag_ring;
+  }
+  s.ack_to_served.samples = lags.size();
+  if (!lags.empty()) {
+    std::sort(lags.begin(), lags.end());
+    auto at = [&](double q) {
+      size_t i = static_cast<size_t>(std::ceil(q * static_cast<double>(lags.size())));
+      return lags[std::min(lags.size() - 1, i == 0 ? 0 : i - 1)];
+    };
+    s.ack_to_served.p50_seconds = at(0.50);
+    s.ack_to_served.p99_seconds = at(0.99);
+    s.ack_to_served.max_seconds = lags.back();
   }
   return s;
 }
