@@ -350,7 +350,9 @@ void Finish(const Model& model, const CompactTable& table, const EntityQuery& q,
   thread_local std::vector<uint32_t> cands;
   // Blocks of 16 rows whose upper bounds are all below tau are skipped
   // whole (a plain maximum that vectorizes).
-  cands.resize(n);
+  // Grown only: resizing down and up again would zero the whole table's
+  // worth each query.
+  if (cands.size() < n) cands.resize(n);
   uint32_t* cand = cands.data();
   const float* up = upper;
   size_t count = 0;
@@ -369,22 +371,21 @@ void Finish(const Model& model, const CompactTable& table, const EntityQuery& q,
     cand[count] = static_cast<uint32_t>(e);
     count += !(up[e] < tau);
   }
-  cands.resize(count);
-  cand_scores.resize(cands.size());
-  for (size_t i = 0; i < cands.size(); ++i) {
-    const float s = ExactScore(model, q, p.q.data(), cands[i]);
+  if (cand_scores.size() < count) cand_scores.resize(count);
+  for (size_t i = 0; i < count; ++i) {
+    const float s = ExactScore(model, q, p.q.data(), cand[i]);
     cand_scores[i] = s;
-    approx[cands[i]] = s;
+    approx[cand[i]] = s;
   }
   // Candidates are in ascending id order, so TopK's tie rule (smaller index
   // first) is the full scan's (smaller id first).
   std::function<bool(uint32_t)> exclude;
-  if (q.exclude) exclude = [&](uint32_t i) { return q.exclude(cands[i]); };
-  std::vector<ScoredId> top = TopK(cand_scores.data(), cands.size(), q.k, exclude);
-  for (ScoredId& s : top) s.id = cands[s.id];
+  if (q.exclude) exclude = [&](uint32_t i) { return q.exclude(cand[i]); };
+  std::vector<ScoredId> top = TopK(cand_scores.data(), count, q.k, exclude);
+  for (ScoredId& s : top) s.id = cand[s.id];
   out->top = std::move(top);
   out->log_normalizer = out->top.empty() ? 0.0 : LogSumExp(approx, n, q.temperature);
-  out->rescored = cands.size();
+  out->rescored = count;
   out->compact = true;
 }
 
@@ -472,6 +473,11 @@ void AnswerEntityQueries(const Model& model, const CompactTable& table, std::spa
   const float* residuals = table.residuals();
   const float* norms = table.norms();
   constexpr size_t kBlock = 64;
+  // Several queries pass over each block in turn, which hides the table's
+  // stream from the hardware prefetcher: the first query fetches the rows
+  // ahead itself. (One query alone streams, which the hardware follows.)
+  constexpr size_t kPrefetchRows = 2 * kBlock;
+  const bool prefetch = m > 1;
   // Rows [from, to) (from a multiple of kBlock) for every compact query,
   // with each query's floor from floor_of(j).
   auto scan = [&, approx, upper](size_t from, size_t to, auto floor_of) {
@@ -487,6 +493,11 @@ void AnswerEntityQueries(const Model& model, const CompactTable& table, std::spa
         // Rows past n are the table's zero padding; their scores land in
         // the query's slack and are never read.
         for (size_t e = base; e < end; e += 8) {
+          if (prefetch && j == 0 && e + kPrefetchRows + 8 <= to) {
+            // The rows two blocks ahead, while the first query passes.
+            const char* rows = reinterpret_cast<const char*>(table.codes(e + kPrefetchRows));
+            for (size_t off = 0; off < 8 * size_t{table.stride()}; off += 64) __builtin_prefetch(rows + off, 0, 3);
+          }
           Approx8(p.codes, p.scale, p.offset, table, e, chunks, a + e);
           alignas(32) float lo[8];
           if (!Bounds8(cr, cn, residuals + e, norms + e, a + e, f.tau, lo, up + e)) continue;
