@@ -187,7 +187,7 @@ struct Breakdown {
   // What the daemon runs (robocse/scan.h): a query answered from the
   // compact table (scan, bounds, re-scoring, top-k, normalizer), alone and
   // per query in a batch of 16; and the rows re-scored from float32.
-  double compact_us = 0, compact16_us = 0;
+  double compact_us = 0, compact2_us = 0, compact16_us = 0;
   double rescored = 0;
 };
 
@@ -261,7 +261,7 @@ Breakdown MeasureBreakdown(const Snapshot& snap, uint32_t k, double budget_s) {
   }
   // The compact scan, as the service answers (snapshot compact table).
   const CompactTable& compact = snap.compact();
-  std::vector<double> alone, batch16;
+  std::vector<double> alone, batch2, batch16;
   std::vector<EntityQuery> eq(16);
   std::vector<EntityAnswer> answers(16);
   std::mt19937_64 qrng(5);
@@ -277,15 +277,20 @@ Breakdown MeasureBreakdown(const Snapshot& snap, uint32_t k, double budget_s) {
     AnswerEntityQueries(model, compact, std::span<const EntityQuery>(eq.data(), 1),
                         std::span<EntityAnswer>(answers.data(), 1));
     const auto t1 = Clock::now();
-    AnswerEntityQueries(model, compact, eq, answers);
+    AnswerEntityQueries(model, compact, std::span<const EntityQuery>(eq.data(), 2),
+                        std::span<EntityAnswer>(answers.data(), 2));
     const auto t2 = Clock::now();
+    AnswerEntityQueries(model, compact, eq, answers);
+    const auto t3 = Clock::now();
     alone.push_back(std::chrono::duration<double, std::micro>(t1 - t0).count());
-    batch16.push_back(std::chrono::duration<double, std::micro>(t2 - t1).count() / 16);
+    batch2.push_back(std::chrono::duration<double, std::micro>(t2 - t1).count() / 2);
+    batch16.push_back(std::chrono::duration<double, std::micro>(t3 - t2).count() / 16);
     for (const auto& a : answers) rescored += a.rescored;
     answered += answers.size();
   }
   Breakdown b;
   b.compact_us = best(alone);
+  b.compact2_us = best(batch2);
   b.compact16_us = best(batch16);
   b.rescored = static_cast<double>(rescored) / static_cast<double>(answered);
   b.batch16_score_us = best(batch);
@@ -552,6 +557,7 @@ int main(int argc, char** argv) {
                                 {"half_table_score_us", b.half_table_score_us},
                                 {"read_table_us", b.read_table_us},
                                 {"compact_answer_us", b.compact_us},
+                                {"compact_answer_us_per_query_batch2", b.compact2_us},
                                 {"compact_answer_us_per_query_batch16", b.compact16_us},
                                 {"rescored_rows_per_query", b.rescored},
                                 {"iterations", b.iterations},
@@ -562,19 +568,21 @@ int main(int argc, char** argv) {
     std::printf("%s\n", j.dump(2).c_str());
   } else {
     std::printf("\none query handled in this process, one thread, no sockets (us, best of many):\n");
-    std::printf("%8s %9s %9s %9s %9s %9s %10s %12s %11s %11s %9s %10s %9s\n", "entities", "decode", "score", "top-k",
-                "encode", "total", "restore_s", "score/16q", "score/2", "read_table", "compact", "compact/16", "rescored");
+    std::printf("%8s %9s %9s %9s %9s %9s %10s %12s %11s %11s %9s %10s %10s %9s\n", "entities", "decode", "score",
+                "top-k", "encode", "total", "restore_s", "score/16q", "score/2", "read_table", "compact", "compact/2q",
+                "compact/16", "rescored");
     for (size_t i = 0; i < breakdowns.size(); ++i) {
       const Breakdown& b = breakdowns[i];
-      std::printf("%8zu %9.1f %9.1f %9.1f %9.1f %9.1f %10.2f %12.1f %11.1f %11.1f %9.1f %10.1f %9.1f\n", b.entities,
-                  b.decode_us, b.score_us, b.topk_us, b.encode_us, b.total_us, restore_seconds[i], b.batch16_score_us,
-                  b.half_table_score_us, b.read_table_us, b.compact_us, b.compact16_us, b.rescored);
+      std::printf("%8zu %9.1f %9.1f %9.1f %9.1f %9.1f %10.2f %12.1f %11.1f %11.1f %9.1f %10.1f %10.1f %9.1f\n",
+                  b.entities, b.decode_us, b.score_us, b.topk_us, b.encode_us, b.total_us, restore_seconds[i],
+                  b.batch16_score_us, b.half_table_score_us, b.read_table_us, b.compact_us, b.compact2_us,
+                  b.compact16_us, b.rescored);
     }
     std::printf("(score, top-k: the full float32 scan; score/16q: per query when 16 queries are scored in one matrix\n"
                 " product; score/2: half the entity table, i.e. one query split over 2 cores; read_table: summing the\n"
-                " float32 entity table once, the memory floor of any exact scan of it; compact, compact/16: what the\n"
-                " daemon runs, an exact answer from the compact scan (robocse/scan.h), alone and per query in a batch\n"
-                " of 16; rescored: rows per query scored again from float32)\n\n");
+                " float32 entity table once, the memory floor of any exact scan of it; compact: what the\n"
+                " daemon runs, an exact answer from the compact scan (robocse/scan.h), alone; compact/2q, compact/16:\n"
+                " per query in a batch of 2 and of 16; rescored: rows per query scored again from float32)\n\n");
     std::printf("robocsed's own p50 (start of handling to reply, its stats; log buckets, +-19%%) beside the clients':\n");
     for (const Run& r : runs) {
       if (r.server_p50_us < 0) continue;
