@@ -29,6 +29,16 @@ Model MakeModel(ModelKind kind, uint32_t dim, size_t ne, size_t nr, bool recipro
   return std::move(m).value();
 }
 
+// A query of random head, tail and relation (drawn in that order); the
+// caller sets the side, k and any exclusion.
+EntityQuery RandomQuery(std::mt19937_64* rng, size_t entities, size_t relations) {
+  EntityQuery q;
+  q.h = static_cast<EntityId>((*rng)() % entities);
+  q.t = static_cast<EntityId>((*rng)() % entities);
+  q.r = static_cast<RelationId>((*rng)() % relations);
+  return q;
+}
+
 // Copies rows so that ties occur: every `every`-th row repeats an earlier
 // one, and the first row is repeated `copies_of_first` times from the end.
 void Duplicate(Model* m, size_t every, size_t copies_of_first, std::mt19937_64* rng) {
@@ -94,11 +104,8 @@ TEST_CASE("the compact scan's top k equals the full float32 scan's on random mod
           REQUIRE(table.rows() == n);
           std::vector<EntityQuery> queries;
           for (int i = 0; i < 12; ++i) {
-            EntityQuery q;
+            EntityQuery q = RandomQuery(&rng, n, 5);
             q.head = i % 2 == 1;
-            q.h = static_cast<EntityId>(rng() % n);
-            q.t = static_cast<EntityId>(rng() % n);
-            q.r = static_cast<RelationId>(rng() % 5);
             const size_t ks[] = {1, 3, 10, 40};
             q.k = ks[i % 4];
             q.temperature = i % 3 == 0 ? 0.5f : 1.0f;
@@ -146,11 +153,8 @@ TEST_CASE("a batched answer equals the same query answered alone, bit for bit", 
   const CompactTable table = CompactTable::Build(m);
   std::vector<EntityQuery> queries;
   for (int i = 0; i < 17; ++i) {
-    EntityQuery q;
+    EntityQuery q = RandomQuery(&rng, 2500, 4);
     q.head = i % 3 == 0;
-    q.h = static_cast<EntityId>(rng() % 2500);
-    q.t = static_cast<EntityId>(rng() % 2500);
-    q.r = static_cast<RelationId>(rng() % 4);
     q.k = 1 + i % 12;
     if (i % 4 == 1) q.exclude = [](uint32_t id) { return id % 2 == 0; };
     queries.push_back(q);
@@ -335,11 +339,8 @@ TEST_CASE("a scan split with a helper thread answers as the unsplit scan, bit fo
   split.max_split_queries = 64;
   std::vector<EntityQuery> queries;
   for (int i = 0; i < 40; ++i) {
-    EntityQuery q;
+    EntityQuery q = RandomQuery(&rng, 3001, 3);
     q.head = i % 2 == 0;
-    q.h = static_cast<EntityId>(rng() % 3001);
-    q.t = static_cast<EntityId>(rng() % 3001);
-    q.r = static_cast<RelationId>(rng() % 3);
     q.k = 1 + static_cast<size_t>(i % 20);
     queries.push_back(q);
   }

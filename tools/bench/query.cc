@@ -273,18 +273,16 @@ Breakdown MeasureBreakdown(const Snapshot& snap, uint32_t k, double budget_s) {
       q.r = static_cast<RelationId>(qrng() % model.num_relations());
       q.k = k;
     }
-    const auto t0 = Clock::now();
-    AnswerEntityQueries(model, compact, std::span<const EntityQuery>(eq.data(), 1),
-                        std::span<EntityAnswer>(answers.data(), 1));
-    const auto t1 = Clock::now();
-    AnswerEntityQueries(model, compact, std::span<const EntityQuery>(eq.data(), 2),
-                        std::span<EntityAnswer>(answers.data(), 2));
-    const auto t2 = Clock::now();
-    AnswerEntityQueries(model, compact, eq, answers);
-    const auto t3 = Clock::now();
-    alone.push_back(std::chrono::duration<double, std::micro>(t1 - t0).count());
-    batch2.push_back(std::chrono::duration<double, std::micro>(t2 - t1).count() / 2);
-    batch16.push_back(std::chrono::duration<double, std::micro>(t3 - t2).count() / 16);
+    // Microseconds per query of the first `count` queries answered as one batch.
+    auto per_query = [&](size_t count) {
+      const auto t0 = Clock::now();
+      AnswerEntityQueries(model, compact, std::span<const EntityQuery>(eq.data(), count),
+                          std::span<EntityAnswer>(answers.data(), count));
+      return std::chrono::duration<double, std::micro>(Clock::now() - t0).count() / static_cast<double>(count);
+    };
+    alone.push_back(per_query(1));
+    batch2.push_back(per_query(2));
+    batch16.push_back(per_query(eq.size()));
     for (const auto& a : answers) rescored += a.rescored;
     answered += answers.size();
   }
