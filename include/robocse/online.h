@@ -247,8 +247,10 @@ struct OnlineTrainerOptions {
   // 10 s once 64 have come in; the initial pass's model and a model that
   // has seen none keep the calibration they had (unfitted at first). A
   // probe is a triple's first observation between entities the model
-  // already knew. Each costs two scans of the entity table. 0 turns
-  // probing off. Default: 20.
+  // already knew. Each costs two scans of the entity table, so probes also
+  // come at least 20x the last one's own time apart (at most 5 % of the
+  // trainer: on a large table, fewer than this rate). 0 turns probing off.
+  // Default: 20.
   double calibration_probes_per_second = 20.0;
 
   // Neighbours averaged to initialise a new entity. Default: 32.

@@ -205,9 +205,11 @@ OnlineTrainer::State::Mix OnlineTrainer::State::MixBatch(Clock::time_point start
     ++mix.first;
   }
   if (probe && opt.calibration_probes_per_second > 0 &&
-      Seconds(last_probe, start) >= 1.0 / opt.calibration_probes_per_second) {
+      Seconds(last_probe, start) >=
+          std::max(1.0 / opt.calibration_probes_per_second, last_probe_cost / kProbeShare)) {
     last_probe = start;
     Probe(*probe);
+    last_probe_cost = Seconds(start, Clock::now());
   }
   // Further passes owed to recent observations.
   if (!catch_up) {

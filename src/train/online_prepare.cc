@@ -68,6 +68,7 @@ Status OnlineTrainer::State::Resume(const Snapshot& snap) {
     }
   }
   adagrad.Resize(model);
+  adagrad_mean_taken = false;
   auto fill = [&](const char* key, float* x, size_t n) {
     float v = 1.0f;
     auto it = snap.meta().hyperparameters.find(key);
@@ -110,6 +111,7 @@ Status OnlineTrainer::State::InitialPass(const std::function<bool(double)>& pace
   ROBOCSE_ASSIGN_OR_RETURN(model,
                            Model::Create(in.model, entities.size(), relations.size(), in.seed));
   adagrad = AdaGradState(model);
+  adagrad_mean_taken = false;
   entity_trained.assign(entities.size(), 0);
   for (const Triple& x : obs) entity_trained[x.h] = entity_trained[x.t] = 1;
   if (opt.replay_weighting == ReplayWeighting::kByUniqueTriple) {
@@ -159,6 +161,7 @@ Status OnlineTrainer::State::Prepare(const std::function<bool(double)>& pace) {
   } else {
     ROBOCSE_ASSIGN_OR_RETURN(model, Model::Create(opt.initial.model, 0, 0, opt.initial.seed));
     adagrad = AdaGradState(model);
+    adagrad_mean_taken = false;
   }
   prepared = true;
   last_publish = Clock::now();

@@ -7,48 +7,10 @@
 #include <limits>
 #include <tuple>
 
+#include "train/filtered_question.h"
 #include "train/online_state.h"
 
 namespace robocse {
-
-namespace {
-
-// The filtered question of a fresh observation's query (robocse/eval.h
-// FitCalibration): `scores` are every candidate's, `answer` the observed
-// one; the other candidates known to the store are removed where they can
-// matter, among those scoring at or above the answer or within the 256
-// best (the ones that hold the softmax's mass), so that the store is asked
-// about a bounded number of candidates. Returns the top-1 score of what is
-// left and whether it is the answer (a tie with the answer counts as it).
-template <typename Known>
-std::pair<float, bool> FilteredQuestion(std::vector<float>* scores, uint32_t answer, Known known) {
-  constexpr size_t kChecked = 256;
-  std::vector<float>& s = *scores;
-  const float at = s[answer];
-  float threshold = at;
-  if (s.size() > kChecked) {
-    thread_local std::vector<float> copy;
-    copy = s;
-    std::nth_element(copy.begin(), copy.begin() + (kChecked - 1), copy.end(), std::greater<float>());
-    threshold = std::min(threshold, copy[kChecked - 1]);
-  } else {
-    threshold = -std::numeric_limits<float>::infinity();
-  }
-  const float gone = -std::numeric_limits<float>::infinity();
-  float top = at;
-  for (uint32_t e = 0; e < s.size(); ++e) {
-    if (e == answer || !(s[e] >= threshold)) continue;
-    if (known(e)) {
-      s[e] = gone;
-    } else {
-      top = std::max(top, s[e]);
-    }
-  }
-  std::erase(s, gone);
-  return {top, !(top > at)};
-}
-
-}  // namespace
 
 // Scores a fresh observation the model has not trained on yet: its head
 // and tail queries and its relation query as filtered questions, it and
@@ -115,10 +77,15 @@ std::shared_ptr<const Snapshot> OnlineTrainer::State::BuildSnapshot() {
   hp["seed"] = static_cast<double>(opt.seed);
   hp["init_scale"] = model.options().init_scale;
   const uint32_t d = model.dim();
-  AdaGradState& g = adagrad;
-  hp["adagrad_entity_mean"] = TableMean(g.entity_table(), g.num_entities() * d);
-  hp["adagrad_relation_mean"] =
-      g.num_relations() ? TableMean(g.relation(0), g.num_relations() * d) : 0.0;
+  if (!adagrad_mean_taken || Seconds(adagrad_mean_at, Clock::now()) >= kAdaGradMeanSeconds) {
+    AdaGradState& g = adagrad;
+    adagrad_entity_mean = TableMean(g.entity_table(), g.num_entities() * d);
+    adagrad_relation_mean = g.num_relations() ? TableMean(g.relation(0), g.num_relations() * d) : 0.0;
+    adagrad_mean_at = Clock::now();
+    adagrad_mean_taken = true;
+  }
+  hp["adagrad_entity_mean"] = adagrad_entity_mean;
+  hp["adagrad_relation_mean"] = adagrad_relation_mean;
   // The mirror always has exactly the model's rows (CoverIds, Resume, InitialPass).
   assert(entities.size() == model.num_entities() && relations.size() == model.num_relations());
   return Snapshot::CopyOf(std::move(meta), entities, relations, model);

@@ -93,6 +93,11 @@ inline double TableMean(const float* x, size_t n) {
 }
 
 constexpr size_t kMaxAckMarks = 200000;
+// A calibration probe scores the whole entity table twice, so probes come
+// at most calibration_probes_per_second and at least 1 / kProbeShare x the
+// last probe's own time apart: they take at most this share of the trainer.
+constexpr double kProbeShare = 0.05;
+constexpr double kAdaGradMeanSeconds = 10.0;
 constexpr size_t kLagWindow = 4096;
 
 // Prequential calibration: the probes kept, the fewest that give a fit,
@@ -175,6 +180,14 @@ struct OnlineTrainer::State {
   uint64_t probes = 0;
   std::vector<float> probe_scores;
   Clock::time_point last_probe{}, last_fit{};
+  double last_probe_cost = 0;  // seconds the last probe took
+
+  // The AdaGrad tables' means a snapshot records (resume fills the
+  // accumulators with them), taken at most every kAdaGradMeanSeconds:
+  // over a large table they cost a publish more than its metadata is worth.
+  double adagrad_entity_mean = 0, adagrad_relation_mean = 0;
+  Clock::time_point adagrad_mean_at{};
+  bool adagrad_mean_taken = false;
 
   // Rate window.
   Clock::time_point window_start = Clock::now();

@@ -23,6 +23,7 @@
 #include "robocse/train.h"
 
 #include "temp_dir.h"
+#include "train/filtered_question.h"
 
 namespace {
 
@@ -626,3 +627,51 @@ TEST_CASE("online: bad options are refused and Start is single", "[online]") {
 }
 
 }  // namespace
+
+TEST_CASE("a probe's filtered question equals the brute-force one and asks the store about a bounded number",
+          "[online][calibration]") {
+  std::mt19937 gen(7);
+  for (int trial = 0; trial < 300; ++trial) {
+    const size_t n = trial % 3 == 0 ? 1 + gen() % 40 : 300 + gen() % 3000;
+    std::vector<float> scores(n);
+    // Few distinct values, so that ties with the answer occur.
+    for (float& x : scores) x = static_cast<float>(static_cast<int>(gen() % 50) - 25) * 0.5f;
+    const uint32_t answer = static_cast<uint32_t>(gen() % n);
+    // Known sets from none to nearly all, and one that knows the 300 best.
+    const unsigned known_per_mille = trial % 5 == 4 ? 1000 : static_cast<unsigned>(gen() % 1000);
+    std::vector<char> known(n);
+    for (size_t e = 0; e < n; ++e) known[e] = gen() % 1000 < known_per_mille;
+    known[answer] = 0;
+    std::vector<float> s = scores;
+    size_t asked = 0;
+    auto [top, correct] = FilteredQuestion(&s, answer, [&](uint32_t e) {
+      ++asked;
+      return known[e] != 0;
+    });
+    float want_top = scores[answer];
+    for (size_t e = 0; e < n; ++e) {
+      if (e != answer && !known[e]) want_top = std::max(want_top, scores[e]);
+    }
+    INFO("trial " << trial << " n " << n);
+    CHECK(top == want_top);
+    CHECK(correct == !(want_top > scores[answer]));
+    // The known candidates removed are among the 256 best; the answer stays.
+    CHECK(s.size() <= n);
+    CHECK(n - s.size() <= 256);
+    CHECK(std::count(s.begin(), s.end(), scores[answer]) >= 1);
+    if (known_per_mille < 1000) CHECK(asked <= 256 + n / 2);
+  }
+  // The answer ranked last among 100,000 candidates the store does not know:
+  // the 256 best are asked about, not the 99,999 above the answer.
+  std::vector<float> s(100000);
+  for (size_t e = 0; e < s.size(); ++e) s[e] = static_cast<float>(e);
+  size_t asked = 0;
+  auto [top, correct] = FilteredQuestion(&s, 0, [&](uint32_t) {
+    ++asked;
+    return false;
+  });
+  CHECK(top == 99999.0f);
+  CHECK_FALSE(correct);
+  CHECK(asked == 256);
+  CHECK(s.size() == 100000);
+}
