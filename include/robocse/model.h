@@ -122,8 +122,16 @@ class Model {
   // on each block right after it is copied, while it is in cache (a
   // snapshot quantizes its compact table this way, robocse/scan.h), with
   // `copied` the copy's rows [first_row, first_row + rows).
+  // With `reuse` (may be null), the entity table is copied into that
+  // vector's memory when its capacity is enough (a retired copy's: its pages
+  // are mapped already, so the copy faults and zeroes none), otherwise into
+  // a fresh allocation with 1/16 room to grow; *reuse is left empty.
   using RowBlockFn = std::function<void(size_t first_row, size_t rows, const float* copied)>;
-  static Model CopyByBlocks(const Model& other, const RowBlockFn& after_block);
+  static Model CopyByBlocks(const Model& other, const RowBlockFn& after_block,
+                            std::vector<float>* reuse = nullptr);
+  // Moves the entity table's memory out (for CopyByBlocks' `reuse`); the
+  // model is left with no entities and must only be destroyed or assigned.
+  std::vector<float> ReleaseEntityTable() && { return std::move(entities_); }
 
   // A model with `num_entities` x dim and `num_relations` x dim parameters,
   // each row drawn from N(0, init_scale^2) by a generator seeded from

@@ -274,7 +274,7 @@ struct StatsReply {
   uint64_t training_steps = 0;          // of the latest snapshot
   std::optional<double> training_loss;  // of the latest snapshot
   uint64_t rss_bytes = 0;               // resident memory of the process
-  uint64_t model_bytes = 0;             // parameters of the retained snapshots
+  uint64_t model_bytes = 0;             // retained snapshots and the spare tables (Snapshot::SpareTableBytes)
   uint64_t store_bytes = 0;             // the store's files on disk (SST and WAL)
   uint64_t log_records = 0;             // observations the raw log holds (older ones are folded)
   std::optional<TrainingStats> training;  // nullopt when no trainer runs

@@ -53,6 +53,10 @@ class CompactTable {
   // quantized while each block is still in cache, see
   // Model::CopyByBlocks). A row not yet filled holds garbage.
   static CompactTable Start(size_t n, uint32_t dim);
+  // The same in `reuse`'s memory when it is large enough (a retired
+  // table's: its pages are mapped already), otherwise in a fresh
+  // allocation with 1/16 room to grow; `reuse` is left empty.
+  static CompactTable Start(size_t n, uint32_t dim, CompactTable&& reuse);
   // Quantizes rows [first, first + count) from `rows` (count x dim,
   // row-major). REQUIRES: first + count <= rows().
   void FillRows(size_t first, size_t count, const float* rows);
@@ -87,10 +91,12 @@ class CompactTable {
   struct Free {
     void operator()(uint8_t* p) const;
   };
+  static CompactTable Start(size_t n, uint32_t dim, CompactTable* reuse_or_null);
   size_t rows_ = 0;
   uint32_t dim_ = 0;
   uint32_t stride_ = 0;
   std::unique_ptr<uint8_t[], Free> codes_;  // (rows_ + 8) x stride_ + 64 bytes, 64-byte aligned
+  size_t codes_capacity_ = 0;               // bytes allocated at codes_ (at least the above)
   // rows_ + 8 entries each (the padding rows' terms are zero).
   std::vector<float> scales_;
   std::vector<float> residuals_;

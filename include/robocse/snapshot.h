@@ -115,8 +115,15 @@ class Snapshot {
   // A snapshot of a copy of `model` whose compact table is quantized while
   // the entity table is copied (one pass over the rows instead of two): what
   // a trainer publishing its live model calls.
+  // Its tables are written into the memory of a retired snapshot that
+  // CopyOf made, when one large enough is spare (pages mapped already: a
+  // copy of a 100k x 200 table then zeroes no fresh page), and its own go
+  // spare when it retires (the largest one retired is kept, one at a time).
   static std::shared_ptr<const Snapshot> CopyOf(SnapshotMeta meta, Vocabulary entities, Vocabulary relations,
                                                 const Model& model);
+  // Resident bytes of the spare tables CopyOf keeps (0 or one snapshot's
+  // entity and compact tables).
+  static size_t SpareTableBytes();
 
   const SnapshotMeta& meta() const { return meta_; }
   const Vocabulary& entities() const { return entities_; }

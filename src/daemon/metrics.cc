@@ -160,7 +160,8 @@ std::vector<MetricFamily> Collect(const MetricsSources& src) {
   if (stats.ok()) {
     x.Gauge("robocse_snapshots_retained", "Snapshot versions retained for pinned queries.",
             D(stats->snapshots_retained));
-    x.Gauge("robocse_snapshot_memory_bytes", "Memory of the retained snapshots' parameters.",
+    x.Gauge("robocse_snapshot_memory_bytes",
+            "Memory of the retained snapshots and the spare tables a publish writes into.",
             D(stats->model_bytes));
   }
   x.Counter("robocse_snapshot_publishes_total",

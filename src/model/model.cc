@@ -335,7 +335,7 @@ Model::Model(const Model& other)
       relations_(CopyTable(other.relations_)),
       inverse_relations_(CopyTable(other.inverse_relations_)) {}
 
-Model Model::CopyByBlocks(const Model& other, const RowBlockFn& after_block) {
+Model Model::CopyByBlocks(const Model& other, const RowBlockFn& after_block, std::vector<float>* reuse) {
   Model m;
   m.options_ = other.options_;
   m.real_dims_ = other.real_dims_;
@@ -345,8 +345,17 @@ Model Model::CopyByBlocks(const Model& other, const RowBlockFn& after_block) {
   m.inverse_relations_ = CopyTable(other.inverse_relations_);
   const size_t dim = other.options_.dim, n = other.num_entities_;
   std::vector<float>& to = m.entities_;
-  to.reserve(other.entities_.size());  // allocated, not yet touched
-  PrepareForFill(to.data(), other.entities_.size() * sizeof(float));
+  const size_t want = other.entities_.size();
+  if (reuse != nullptr && reuse->capacity() >= want) {
+    to = std::move(*reuse);  // mapped already
+    to.clear();
+  } else {
+    // Allocated, not yet touched; the room to grow stays unmapped until a
+    // later copy that reuses this memory needs it.
+    to.reserve(reuse != nullptr ? want + want / 16 : want);
+    PrepareForFill(to.data(), want * sizeof(float));
+  }
+  if (reuse != nullptr) *reuse = {};
   // Blocks of about 64 KiB: they stay in the core's L2 cache until read back.
   const size_t block = dim == 0 ? n : std::max<size_t>(1, (size_t{64} << 10) / (dim * sizeof(float)));
   const float* from = other.entities_.data();

@@ -270,7 +270,15 @@ RowCode QuantizeRow(const float* v, uint32_t dim, uint8_t* c) {
 
 void CompactTable::Free::operator()(uint8_t* p) const { std::free(p); }
 
-CompactTable CompactTable::Start(size_t n, uint32_t dim) {
+CompactTable CompactTable::Start(size_t n, uint32_t dim) { return Start(n, dim, nullptr); }
+
+CompactTable CompactTable::Start(size_t n, uint32_t dim, CompactTable&& reuse) {
+  return Start(n, dim, &reuse);
+}
+
+CompactTable CompactTable::Start(size_t n, uint32_t dim, CompactTable* reuse_or_null) {
+  CompactTable none;
+  CompactTable& reuse = reuse_or_null != nullptr ? *reuse_or_null : none;
   CompactTable t;
   t.rows_ = n;
   t.dim_ = dim;
@@ -278,10 +286,24 @@ CompactTable CompactTable::Start(size_t n, uint32_t dim) {
   // Eight rows of padding at the end so that the scan's 8-row kernel never
   // needs a separate tail, and 64 bytes for its last loads past a row's end.
   const size_t bytes = (n + 8) * t.stride_ + 64;
-  auto* mem = static_cast<uint8_t*>(std::aligned_alloc(64, (bytes + 63) / 64 * 64));
-  if (mem == nullptr) throw std::bad_alloc();
-  t.codes_.reset(mem);
-  PrepareForFill(mem, bytes);
+  uint8_t* mem = nullptr;
+  if (reuse.codes_ != nullptr && reuse.codes_capacity_ >= bytes) {
+    t.codes_ = std::move(reuse.codes_);
+    t.codes_capacity_ = reuse.codes_capacity_;
+    mem = t.codes_.get();
+    t.scales_ = std::move(reuse.scales_);
+    t.residuals_ = std::move(reuse.residuals_);
+    t.norms_ = std::move(reuse.norms_);
+  } else {
+    // Room to grow when the memory is to be reused.
+    const size_t capacity = ((reuse_or_null != nullptr ? bytes + bytes / 16 : bytes) + 63) / 64 * 64;
+    mem = static_cast<uint8_t*>(std::aligned_alloc(64, capacity));
+    if (mem == nullptr) throw std::bad_alloc();
+    t.codes_.reset(mem);
+    t.codes_capacity_ = capacity;
+    PrepareForFill(mem, bytes);
+  }
+  reuse = CompactTable();
   // Only what no row's codes cover: the padding rows and the bytes past the
   // last. A row's bytes past dim are set by FillRows.
   std::memset(mem + n * t.stride_, 128, bytes - n * t.stride_);

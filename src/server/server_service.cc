@@ -368,7 +368,7 @@ Result<protocol::StatsReply> Service::Stats(const protocol::StatsRequest&) {
   r.ingest_per_s = uptime_s > 0 ? static_cast<double>(s.observations_committed) / uptime_s : 0;
   const std::vector<SnapshotMeta> retained = publisher_->registry().List();
   r.snapshots_retained = retained.size();
-  r.model_bytes = publisher_->registry().MemoryBytes();
+  r.model_bytes = publisher_->registry().MemoryBytes() + Snapshot::SpareTableBytes();
   if (auto latest = publisher_->Latest()) {
     r.version = latest->meta().version;
     r.training_steps = latest->meta().training_steps;

@@ -14,7 +14,10 @@
 #include <cstring>
 #include <functional>
 #include <limits>
+#include <memory>
+#include <mutex>
 #include <msgpack.hpp>
+#include <utility>
 
 #include "snapshot/crc32c.h"
 
@@ -283,14 +286,63 @@ Snapshot::Snapshot(SnapshotMeta meta, Vocabulary entities, Vocabulary relations,
   std::call_once(compact_once_, [&] { compact_ = std::move(compact); });
 }
 
+namespace {
+
+// The tables of the largest snapshot CopyOf made that has retired since the
+// last CopyOf took them: the next copy writes into memory that is mapped
+// already. Never destroyed (snapshots may retire during exit).
+struct SpareTables {
+  std::mutex mu;
+  std::vector<float> entities;  // guarded by mu
+  CompactTable compact;         // guarded by mu
+};
+
+SpareTables& Spare() {
+  static SpareTables* spare = new SpareTables;
+  return *spare;
+}
+
+}  // namespace
+
 std::shared_ptr<const Snapshot> Snapshot::CopyOf(SnapshotMeta meta, Vocabulary entities, Vocabulary relations,
                                                  const Model& model) {
-  CompactTable compact = CompactTable::Start(model.num_entities(), model.dim());
-  Model copy = Model::CopyByBlocks(model, [&compact](size_t first, size_t rows, const float* copied) {
+  std::vector<float> spare_entities;
+  CompactTable spare_compact;
+  {
+    SpareTables& spare = Spare();
+    std::lock_guard<std::mutex> l(spare.mu);
+    spare_entities = std::exchange(spare.entities, {});
+    spare_compact = std::exchange(spare.compact, CompactTable());
+  }
+  CompactTable compact = CompactTable::Start(model.num_entities(), model.dim(), std::move(spare_compact));
+  auto quantize = [&compact](size_t first, size_t rows, const float* copied) {
     compact.FillRows(first, rows, copied);
+  };
+  Model copy = Model::CopyByBlocks(model, quantize, &spare_entities);
+  auto* snap = new Snapshot(std::move(meta), std::move(entities), std::move(relations), std::move(copy),
+                            std::move(compact));
+  return std::shared_ptr<const Snapshot>(snap, [](const Snapshot* retired) {
+    // Made non-const by CopyOf's `new`; its tables move to the spare when
+    // they are larger than the spare's, and it is deleted.
+    Snapshot* s = const_cast<Snapshot*>(retired);
+    std::vector<float> dropped_entities = std::move(s->model_).ReleaseEntityTable();
+    CompactTable dropped_compact = std::move(s->compact_);
+    {
+      SpareTables& spare = Spare();
+      std::lock_guard<std::mutex> l(spare.mu);
+      if (dropped_entities.capacity() > spare.entities.capacity()) {
+        std::swap(dropped_entities, spare.entities);
+        std::swap(dropped_compact, spare.compact);
+      }
+    }
+    delete s;  // and what the spare did not keep is freed outside the lock
   });
-  return std::make_shared<const Snapshot>(std::move(meta), std::move(entities), std::move(relations),
-                                          std::move(copy), std::move(compact));
+}
+
+size_t Snapshot::SpareTableBytes() {
+  SpareTables& spare = Spare();
+  std::lock_guard<std::mutex> l(spare.mu);
+  return spare.entities.size() * sizeof(float) + (spare.compact.dim() == 0 ? 0 : spare.compact.MemoryBytes());
 }
 
 size_t Snapshot::MemoryBytes() const {

@@ -566,3 +566,55 @@ TEST_CASE("a snapshot copied with its compact table answers as one built the pla
     }
   }
 }
+
+TEST_CASE("a snapshot copied into a retired one's memory equals a fresh copy", "[snapshot]") {
+  auto vocab = [](int n) {
+    Vocabulary v;
+    for (int i = 0; i < n; ++i) v.Add("e" + std::to_string(i));
+    return v;
+  };
+  Vocabulary r;
+  r.Add("atLocation");
+  ModelOptions o;
+  o.dim = 40;
+  o.reciprocal = true;
+  auto check_copy = [&](const std::shared_ptr<const Snapshot>& copy, const Model& model) {
+    CHECK(copy->model() == model);
+    const CompactTable want = CompactTable::Build(model);
+    const CompactTable& got = copy->compact();
+    REQUIRE(got.rows() == want.rows());
+    // The rows and the padding the scan reads past them.
+    CHECK(std::memcmp(got.codes(0), want.codes(0), (want.rows() + 8) * want.stride()) == 0);
+    for (size_t i = 0; i < want.rows() + 8; ++i) {
+      REQUIRE(got.scales()[i] == want.scales()[i]);
+      REQUIRE(got.residuals()[i] == want.residuals()[i]);
+      REQUIRE(got.norms()[i] == want.norms()[i]);
+    }
+  };
+  SnapshotMeta meta;
+  meta.version = 1;
+  auto first = Model::Create(o, 3000, 1, 3);
+  REQUIRE(first.ok());
+  auto copy = Snapshot::CopyOf(meta, vocab(3000), r, *first);
+  check_copy(copy, *first);
+  const float* memory = copy->model().entity_table();
+  copy.reset();
+  CHECK(Snapshot::SpareTableBytes() >= 3000 * 40 * sizeof(float));
+  // A smaller model fits the retired memory: copied into it, with nothing of
+  // the old rows left.
+  auto second = Model::Create(o, 2800, 1, 4);
+  REQUIRE(second.ok());
+  copy = Snapshot::CopyOf(meta, vocab(2800), r, *second);
+  CHECK(copy->model().entity_table() == memory);
+  CHECK(Snapshot::SpareTableBytes() == 0);
+  check_copy(copy, *second);
+  // A larger one gets fresh memory, and the same copy.
+  auto third = Model::Create(o, 3500, 1, 5);
+  REQUIRE(third.ok());
+  auto copy3 = Snapshot::CopyOf(meta, vocab(3500), r, *third);
+  check_copy(copy3, *third);
+  // The spare keeps the larger of two retired tables.
+  copy.reset();
+  copy3.reset();
+  CHECK(Snapshot::SpareTableBytes() >= 3500 * 40 * sizeof(float));
+}
