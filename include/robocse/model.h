@@ -125,10 +125,15 @@ class Model {
   // With `reuse` (may be null), the entity table is copied into that
   // vector's memory when its capacity is enough (a retired copy's: its pages
   // are mapped already, so the copy faults and zeroes none), otherwise into
-  // a fresh allocation with 1/16 room to grow; *reuse is left empty.
+  // a fresh allocation with 1/16 room to grow; *reuse is left empty. With
+  // `keep_equal_rows` too, *reuse holds an older copy's rows (its size a
+  // multiple of dim) and must fit: a row equal to the old one, bit for bit,
+  // is left as it is and not passed to after_block, which is called on each
+  // run of other rows instead (a publish then re-quantizes only the rows
+  // that changed since the retired copy).
   using RowBlockFn = std::function<void(size_t first_row, size_t rows, const float* copied)>;
   static Model CopyByBlocks(const Model& other, const RowBlockFn& after_block,
-                            std::vector<float>* reuse = nullptr);
+                            std::vector<float>* reuse = nullptr, bool keep_equal_rows = false);
   // Moves the entity table's memory out (for CopyByBlocks' `reuse`); the
   // model is left with no entities and must only be destroyed or assigned.
   std::vector<float> ReleaseEntityTable() && { return std::move(entities_); }

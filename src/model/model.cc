@@ -335,7 +335,8 @@ Model::Model(const Model& other)
       relations_(CopyTable(other.relations_)),
       inverse_relations_(CopyTable(other.inverse_relations_)) {}
 
-Model Model::CopyByBlocks(const Model& other, const RowBlockFn& after_block, std::vector<float>* reuse) {
+Model Model::CopyByBlocks(const Model& other, const RowBlockFn& after_block, std::vector<float>* reuse,
+                          bool keep_equal_rows) {
   Model m;
   m.options_ = other.options_;
   m.real_dims_ = other.real_dims_;
@@ -346,6 +347,33 @@ Model Model::CopyByBlocks(const Model& other, const RowBlockFn& after_block, std
   const size_t dim = other.options_.dim, n = other.num_entities_;
   std::vector<float>& to = m.entities_;
   const size_t want = other.entities_.size();
+  if (keep_equal_rows && dim > 0 && reuse != nullptr && reuse->capacity() >= want && reuse->size() % dim == 0) {
+    to = std::move(*reuse);
+    *reuse = {};
+    const size_t old_rows = to.size() / dim;
+    to.resize(want);
+    const float* from = other.entities_.data();
+    const size_t row_bytes = dim * sizeof(float);
+    size_t run = n;  // first row of the current run of changed rows, n: none
+    for (size_t i = 0; i < n; ++i) {
+      float* dst = to.data() + i * dim;
+      const float* src = from + i * dim;
+      if (i < old_rows && std::memcmp(dst, src, row_bytes) == 0) {
+        if (run < i) after_block(run, i - run, to.data() + run * dim);
+        run = n;
+        continue;
+      }
+      std::memcpy(dst, src, row_bytes);
+      if (run == n) run = i;
+      // Runs of at most 64 KiB, quantized while in cache.
+      if ((i + 1 - run) * row_bytes >= (size_t{64} << 10)) {
+        after_block(run, i + 1 - run, to.data() + run * dim);
+        run = n;
+      }
+    }
+    if (run < n) after_block(run, n - run, to.data() + run * dim);
+    return m;
+  }
   if (reuse != nullptr && reuse->capacity() >= want) {
     to = std::move(*reuse);  // mapped already
     to.clear();

@@ -270,24 +270,37 @@ RowCode QuantizeRow(const float* v, uint32_t dim, uint8_t* c) {
 
 void CompactTable::Free::operator()(uint8_t* p) const { std::free(p); }
 
-CompactTable CompactTable::Start(size_t n, uint32_t dim) { return Start(n, dim, nullptr); }
+namespace {
+uint32_t StrideFor(uint32_t dim) {
+  return std::max<uint32_t>(kRowAlign, (dim + kRowAlign - 1) / kRowAlign * kRowAlign);
+}
+// Eight rows of padding at the end so that the scan's 8-row kernel never
+// needs a separate tail, and 64 bytes for its last loads past a row's end.
+size_t CodeBytesFor(size_t n, uint32_t dim) { return (n + 8) * StrideFor(dim) + 64; }
+}  // namespace
 
-CompactTable CompactTable::Start(size_t n, uint32_t dim, CompactTable&& reuse) {
-  return Start(n, dim, &reuse);
+CompactTable CompactTable::Start(size_t n, uint32_t dim) { return Start(n, dim, nullptr, false); }
+
+CompactTable CompactTable::Start(size_t n, uint32_t dim, CompactTable&& reuse, bool keep_rows) {
+  return Start(n, dim, &reuse, keep_rows);
 }
 
-CompactTable CompactTable::Start(size_t n, uint32_t dim, CompactTable* reuse_or_null) {
+bool CompactTable::Fits(size_t n, uint32_t dim) const {
+  return codes_ != nullptr && codes_capacity_ >= CodeBytesFor(n, dim);
+}
+
+CompactTable CompactTable::Start(size_t n, uint32_t dim, CompactTable* reuse_or_null, bool keep_rows) {
   CompactTable none;
   CompactTable& reuse = reuse_or_null != nullptr ? *reuse_or_null : none;
   CompactTable t;
   t.rows_ = n;
   t.dim_ = dim;
-  t.stride_ = std::max<uint32_t>(kRowAlign, (dim + kRowAlign - 1) / kRowAlign * kRowAlign);
-  // Eight rows of padding at the end so that the scan's 8-row kernel never
-  // needs a separate tail, and 64 bytes for its last loads past a row's end.
-  const size_t bytes = (n + 8) * t.stride_ + 64;
+  t.stride_ = StrideFor(dim);
+  const size_t bytes = CodeBytesFor(n, dim);
+  // Rows whose codes and terms stay as they are.
+  const size_t kept = keep_rows && reuse.dim_ == dim ? std::min(n, reuse.rows_) : 0;
   uint8_t* mem = nullptr;
-  if (reuse.codes_ != nullptr && reuse.codes_capacity_ >= bytes) {
+  if (reuse.Fits(n, dim)) {
     t.codes_ = std::move(reuse.codes_);
     t.codes_capacity_ = reuse.codes_capacity_;
     mem = t.codes_.get();
@@ -307,9 +320,10 @@ CompactTable CompactTable::Start(size_t n, uint32_t dim, CompactTable* reuse_or_
   // Only what no row's codes cover: the padding rows and the bytes past the
   // last. A row's bytes past dim are set by FillRows.
   std::memset(mem + n * t.stride_, 128, bytes - n * t.stride_);
-  t.scales_.assign(n + 8, 0.0f);
-  t.residuals_.assign(n + 8, 0.0f);
-  t.norms_.assign(n + 8, 0.0f);
+  for (std::vector<float>* terms : {&t.scales_, &t.residuals_, &t.norms_}) {
+    terms->resize(n + 8);
+    std::fill(terms->begin() + static_cast<std::ptrdiff_t>(kept), terms->end(), 0.0f);
+  }
   return t;
 }
 
@@ -333,8 +347,7 @@ CompactTable CompactTable::Build(const float* rows, size_t n, uint32_t dim) {
 }
 
 size_t CompactTable::BytesFor(size_t n, uint32_t dim) {
-  const size_t stride = std::max<size_t>(kRowAlign, (dim + kRowAlign - 1) / kRowAlign * kRowAlign);
-  return (n + 8) * (stride + 3 * sizeof(float)) + 64;
+  return (n + 8) * (StrideFor(dim) + 3 * sizeof(float)) + 64;
 }
 
 namespace {

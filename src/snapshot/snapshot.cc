@@ -314,11 +314,17 @@ std::shared_ptr<const Snapshot> Snapshot::CopyOf(SnapshotMeta meta, Vocabulary e
     spare_entities = std::exchange(spare.entities, {});
     spare_compact = std::exchange(spare.compact, CompactTable());
   }
-  CompactTable compact = CompactTable::Start(model.num_entities(), model.dim(), std::move(spare_compact));
+  // Both spare tables are of one retired snapshot: when both fit, the rows
+  // that have not changed since it keep their copy and their codes.
+  const size_t n = model.num_entities();
+  const uint32_t dim = model.dim();
+  const bool keep = spare_compact.dim() == dim && spare_compact.Fits(n, dim) &&
+                    spare_entities.size() == spare_compact.rows() * dim && spare_entities.capacity() >= n * dim;
+  CompactTable compact = CompactTable::Start(n, dim, std::move(spare_compact), keep);
   auto quantize = [&compact](size_t first, size_t rows, const float* copied) {
     compact.FillRows(first, rows, copied);
   };
-  Model copy = Model::CopyByBlocks(model, quantize, &spare_entities);
+  Model copy = Model::CopyByBlocks(model, quantize, &spare_entities, keep);
   auto* snap = new Snapshot(std::move(meta), std::move(entities), std::move(relations), std::move(copy),
                             std::move(compact));
   return std::shared_ptr<const Snapshot>(snap, [](const Snapshot* retired) {

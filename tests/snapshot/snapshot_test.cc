@@ -613,8 +613,17 @@ TEST_CASE("a snapshot copied into a retired one's memory equals a fresh copy", "
   REQUIRE(third.ok());
   auto copy3 = Snapshot::CopyOf(meta, vocab(3500), r, *third);
   check_copy(copy3, *third);
+  const float* memory3 = copy3->model().entity_table();
   // The spare keeps the larger of two retired tables.
   copy.reset();
   copy3.reset();
   CHECK(Snapshot::SpareTableBytes() >= 3500 * 40 * sizeof(float));
+  // The same model with a few rows changed and 100 more: the unchanged rows
+  // keep the retired copy and its codes, and the copy is still exact.
+  Model fourth = *third;
+  fourth.Resize(3600, 1, 6);
+  for (EntityId e : {0u, 1u, 63u, 64u, 1000u, 3499u}) fourth.entity(e)[e % 40] += 0.25f;
+  copy = Snapshot::CopyOf(meta, vocab(3600), r, fourth);
+  CHECK(copy->model().entity_table() == memory3);
+  check_copy(copy, fourth);
 }
