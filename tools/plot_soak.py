@@ -8,11 +8,30 @@ the observations streamed.
 
 import argparse
 import json
+import os
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+
+
+def daemon_flags(command):
+    """The daemon's command line without its folders: the binary's name and
+    the flags that set what was measured (not --db and --bind)."""
+    words = command.split()
+    if not words:
+        return ""
+    out = [os.path.basename(words[0])]
+    skip = False
+    for w in words[1:]:
+        if skip:
+            skip = False
+        elif w in ("--db", "--bind"):
+            skip = True
+        elif not w.startswith(("--db=", "--bind=")):
+            out.append(w)
+    return " ".join(out)
 
 
 def main():
@@ -58,7 +77,7 @@ def main():
     ing.set_xlabel("observations streamed (millions)")
     ing.legend(fontsize=8)
 
-    fig.suptitle(a.title or "bench_soak: " + r.get("command", "").split(" --db")[0])
+    fig.suptitle(a.title or "bench_soak: " + daemon_flags(r.get("command", "")))
     fig.tight_layout()
     fig.savefig(a.png, dpi=110)
 

@@ -27,6 +27,7 @@
 #include "robocse/client.h"
 #include "robocse/protocol.h"
 #include "robocse/status.h"
+#include "robocse/triples.h"
 
 namespace robocse::bench {
 
@@ -79,6 +80,30 @@ inline uint64_t DirectoryBytes(const std::string& dir) {
     if (it->is_regular_file(ec)) total += it->file_size(ec);
   }
   return total;
+}
+
+// x's names, as an observe request carries them.
+inline protocol::NamedTriple NamedOf(const Triple& x, const Vocabulary& entities, const Vocabulary& relations) {
+  return {std::string(entities.Name(x.h)), std::string(relations.Name(x.r)), std::string(entities.Name(x.t))};
+}
+
+// The first `limit` triples of a triple file, by name; on failure prints
+// "PROGRAM: error" and exits 1.
+inline std::vector<protocol::NamedTriple> ReadNamedTriplesOrExit(const char* program, const std::string& path,
+                                                                 size_t limit = SIZE_MAX) {
+  Vocabulary e, r;
+  Result<TripleFile> f = ReadTripleFile(path, &e, &r, UnknownNames::kAdd);
+  if (!f.ok()) {
+    std::fprintf(stderr, "%s: %s\n", program, f.status().ToString().c_str());
+    std::exit(1);
+  }
+  std::vector<protocol::NamedTriple> out;
+  out.reserve(std::min(limit, f->triples.size()));
+  for (const Triple& x : f->triples) {
+    if (out.size() == limit) break;
+    out.push_back(NamedOf(x, e, r));
+  }
+  return out;
 }
 
 // A client of `endpoint`; on failure prints "PROGRAM: error" and exits 1.

@@ -16,7 +16,6 @@
 #include <CLI/CLI.hpp>
 #include <cstdio>
 #include <filesystem>
-#include <fstream>
 #include <nlohmann/json.hpp>
 #include <sstream>
 #include <string>
@@ -51,21 +50,6 @@ void Fail(const std::string& what) {
   std::exit(1);
 }
 
-std::vector<NamedTriple> ReadTriples(const std::string& path, size_t limit) {
-  std::ifstream in(path);
-  if (!in) Fail("cannot read " + path);
-  std::vector<NamedTriple> out;
-  std::string line;
-  while (out.size() < limit && std::getline(in, line)) {
-    std::istringstream ss(line);
-    NamedTriple t;
-    if (std::getline(ss, t.h, '\t') && std::getline(ss, t.r, '\t') && std::getline(ss, t.t, '\t')) {
-      while (!t.t.empty() && (t.t.back() == '\r' || t.t.back() == '\n')) t.t.pop_back();
-      out.push_back(std::move(t));
-    }
-  }
-  return out;
-}
 
 double MiB(uint64_t b) { return static_cast<double>(b) / (1 << 20); }
 
@@ -170,7 +154,7 @@ int main(int argc, char** argv) {
     }
   }
   if (cadences.empty()) Fail("--persist-every names no value");
-  const std::vector<NamedTriple> triples = ReadTriples(o.data, o.triples);
+  const std::vector<NamedTriple> triples = bench::ReadNamedTriplesOrExit("bench_disk", o.data, o.triples);
   if (triples.empty()) Fail(o.data + " holds no triples");
   json runs = json::array();
   for (double c : cadences) runs.push_back(RunOne(o, triples, c));

@@ -104,15 +104,6 @@ void Fail(const std::string& what) {
   std::exit(1);
 }
 
-std::vector<NamedTriple> ReadNamedTriples(const std::string& path) {
-  Vocabulary e, r;
-  Result<TripleFile> f = ReadTripleFile(path, &e, &r, UnknownNames::kAdd);
-  if (!f.ok()) Fail(f.status().ToString());
-  std::vector<NamedTriple> out;
-  out.reserve(f->triples.size());
-  for (const Triple& x : f->triples) out.push_back({std::string(e.Name(x.h)), std::string(r.Name(x.r)), std::string(e.Name(x.t))});
-  return out;
-}
 
 // One acknowledged observe batch.
 struct Ack {
@@ -384,8 +375,8 @@ int main(int argc, char** argv) {
   if (o.daemon.empty()) o.daemon = bench::DefaultDaemonPath();
   if (!std::filesystem::exists(o.daemon)) Fail("no robocsed at " + o.daemon + " (build it, or pass --daemon)");
 
-  const std::vector<NamedTriple> base = ReadNamedTriples(o.base);
-  const std::vector<NamedTriple> stream_pool = ReadNamedTriples(o.stream);
+  const std::vector<NamedTriple> base = bench::ReadNamedTriplesOrExit("bench_freshness", o.base);
+  const std::vector<NamedTriple> stream_pool = bench::ReadNamedTriplesOrExit("bench_freshness", o.stream);
   if (base.empty() || stream_pool.empty()) Fail("empty base or stream file");
 
   const std::string tmp =

@@ -155,7 +155,7 @@ int main(int argc, char** argv) {
       protocol::ObserveRequest req;
       for (size_t j = i; j < std::min(d.train.size(), i + a.batch); ++j) {
         const Triple& x = d.train[j];
-        req.triples.push_back({std::string(d.entities.Name(x.h)), std::string(d.relations.Name(x.r)), std::string(d.entities.Name(x.t))});
+        req.triples.push_back(bench::NamedOf(x, d.entities, d.relations));
       }
       auto r = (*c)->Observe(std::move(req));
       if (!r.ok()) Fail("observe: " + r.status().ToString());
