@@ -153,7 +153,9 @@ class Snapshot {
   size_t MemoryBytes() const;
 
  private:
-  // Constant after construction.
+  // Constant after construction (until a CopyOf snapshot's deleter moves
+  // model_'s entity table and compact_ to the spare, just before it is
+  // deleted).
   SnapshotMeta meta_;
   Vocabulary entities_;
   Vocabulary relations_;

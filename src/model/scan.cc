@@ -298,7 +298,7 @@ CompactTable CompactTable::Start(size_t n, uint32_t dim, CompactTable* reuse_or_
   t.stride_ = StrideFor(dim);
   const size_t bytes = CodeBytesFor(n, dim);
   // Rows whose codes and terms stay as they are.
-  const size_t kept = keep_rows && reuse.dim_ == dim ? std::min(n, reuse.rows_) : 0;
+  const size_t kept = keep_rows && reuse.dim_ == dim && reuse.Fits(n, dim) ? std::min(n, reuse.rows_) : 0;
   uint8_t* mem = nullptr;
   if (reuse.Fits(n, dim)) {
     t.codes_ = std::move(reuse.codes_);

@@ -208,8 +208,9 @@ OnlineTrainer::State::Mix OnlineTrainer::State::MixBatch(Clock::time_point start
       Seconds(last_probe, start) >=
           std::max(1.0 / opt.calibration_probes_per_second, last_probe_cost / kProbeShare)) {
     last_probe = start;
+    const auto probe_start = Clock::now();
     Probe(*probe);
-    last_probe_cost = Seconds(start, Clock::now());
+    last_probe_cost = Seconds(probe_start, Clock::now());
   }
   // Further passes owed to recent observations.
   if (!catch_up) {

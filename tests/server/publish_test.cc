@@ -201,7 +201,7 @@ TEST_CASE("a restart serves the newest snapshot at once and reads older persiste
   // Only the newest is in memory.
   auto stats = (*service)->Stats(protocol::StatsRequest{});
   REQUIRE(stats.ok());
-  CHECK(stats->model_bytes == latest->MemoryBytes());
+  CHECK(stats->model_bytes == latest->MemoryBytes() + Snapshot::SpareTableBytes());
   // A pinned query of an older version reads it back and answers from it.
   protocol::QueryRequest q = TailQuery("mug", "atLocation", 3);
   q.version = published[1];
@@ -210,7 +210,7 @@ TEST_CASE("a restart serves the newest snapshot at once and reads older persiste
   CHECK(r->version == published[1]);
   stats = (*service)->Stats(protocol::StatsRequest{});
   REQUIRE(stats.ok());
-  CHECK(stats->model_bytes == 2 * latest->MemoryBytes());
+  CHECK(stats->model_bytes == 2 * latest->MemoryBytes() + Snapshot::SpareTableBytes());
   // The same answer as a fresh decode of what the store holds.
   auto bytes = (*store)->GetSnapshot(published[1]);
   REQUIRE(bytes.ok());

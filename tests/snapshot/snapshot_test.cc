@@ -583,8 +583,8 @@ TEST_CASE("a snapshot copied into a retired one's memory equals a fresh copy", "
     const CompactTable want = CompactTable::Build(model);
     const CompactTable& got = copy->compact();
     REQUIRE(got.rows() == want.rows());
-    // The rows and the padding the scan reads past them.
-    CHECK(std::memcmp(got.codes(0), want.codes(0), (want.rows() + 8) * want.stride()) == 0);
+    // The rows, the padding rows and the 64 bytes the scan reads past them.
+    CHECK(std::memcmp(got.codes(0), want.codes(0), (want.rows() + 8) * want.stride() + 64) == 0);
     for (size_t i = 0; i < want.rows() + 8; ++i) {
       REQUIRE(got.scales()[i] == want.scales()[i]);
       REQUIRE(got.residuals()[i] == want.residuals()[i]);
@@ -623,7 +623,19 @@ TEST_CASE("a snapshot copied into a retired one's memory equals a fresh copy", "
   Model fourth = *third;
   fourth.Resize(3600, 1, 6);
   for (EntityId e : {0u, 1u, 63u, 64u, 1000u, 3499u}) fourth.entity(e)[e % 40] += 0.25f;
+  // And a run of changed rows longer than one 64 KiB block (410 rows here).
+  for (EntityId e = 1500; e < 2400; ++e) fourth.entity(e)[0] -= 0.5f;
   copy = Snapshot::CopyOf(meta, vocab(3600), r, fourth);
   CHECK(copy->model().entity_table() == memory3);
   check_copy(copy, fourth);
+  // A smaller model whose rows are the first 3,000 of that one, one changed:
+  // rows kept below its size, the rest of the old table padding.
+  auto fifth = Model::Create(o, 3000, 1, 7);
+  REQUIRE(fifth.ok());
+  std::copy_n(fourth.entity(0), 3000 * 40, fifth->entity(0));
+  fifth->entity(2999)[1] += 1.0f;
+  copy.reset();  // the spare is now fourth's copy
+  copy = Snapshot::CopyOf(meta, vocab(3000), r, *fifth);
+  CHECK(copy->model().entity_table() == memory3);
+  check_copy(copy, *fifth);
 }

@@ -637,41 +637,70 @@ TEST_CASE("a probe's filtered question equals the brute-force one and asks the s
     // Few distinct values, so that ties with the answer occur.
     for (float& x : scores) x = static_cast<float>(static_cast<int>(gen() % 50) - 25) * 0.5f;
     const uint32_t answer = static_cast<uint32_t>(gen() % n);
-    // Known sets from none to nearly all, and one that knows the 300 best.
+    // Known sets from none to nearly all, and all.
     const unsigned known_per_mille = trial % 5 == 4 ? 1000 : static_cast<unsigned>(gen() % 1000);
     std::vector<char> known(n);
     for (size_t e = 0; e < n; ++e) known[e] = gen() % 1000 < known_per_mille;
     known[answer] = 0;
     std::vector<float> s = scores;
-    size_t asked = 0;
-    auto [top, correct] = FilteredQuestion(&s, answer, [&](uint32_t e) {
-      ++asked;
-      return known[e] != 0;
-    });
+    auto q = FilteredQuestion(&s, answer, [&](uint32_t e) { return known[e] != 0; });
+    // Fewer candidates than the walk's bound: always decided.
+    REQUIRE(q.has_value());
     float want_top = scores[answer];
     for (size_t e = 0; e < n; ++e) {
       if (e != answer && !known[e]) want_top = std::max(want_top, scores[e]);
     }
     INFO("trial " << trial << " n " << n);
-    CHECK(top == want_top);
-    CHECK(correct == !(want_top > scores[answer]));
+    CHECK(q->first == want_top);
+    CHECK(q->second == !(want_top > scores[answer]));
     // The known candidates removed are among the 256 best; the answer stays.
-    CHECK(s.size() <= n);
     CHECK(n - s.size() <= 256);
     CHECK(std::count(s.begin(), s.end(), scores[answer]) >= 1);
-    if (known_per_mille < 1000) CHECK(asked <= 256 + n / 2);
   }
   // The answer ranked last among 100,000 candidates the store does not know:
   // the 256 best are asked about, not the 99,999 above the answer.
   std::vector<float> s(100000);
   for (size_t e = 0; e < s.size(); ++e) s[e] = static_cast<float>(e);
   size_t asked = 0;
-  auto [top, correct] = FilteredQuestion(&s, 0, [&](uint32_t) {
+  auto q = FilteredQuestion(&s, 0, [&](uint32_t) {
     ++asked;
     return false;
   });
-  CHECK(top == 99999.0f);
-  CHECK_FALSE(correct);
+  REQUIRE(q.has_value());
+  CHECK(q->first == 99999.0f);
+  CHECK_FALSE(q->second);
   CHECK(asked == 256);
   CHECK(s.size() == 100000);
+  // The store knows the 300 best of 1,000: the walk goes on past the 256
+  // best to the first unknown one, 699, which beats the answer.
+  s.assign(1000, 0);
+  for (size_t e = 0; e < s.size(); ++e) s[e] = static_cast<float>(e);
+  asked = 0;
+  q = FilteredQuestion(&s, 0, [&](uint32_t e) {
+    ++asked;
+    return e >= 700;
+  });
+  REQUIRE(q.has_value());
+  CHECK(q->first == 699.0f);
+  CHECK_FALSE(q->second);
+  CHECK(asked == 256 + 45);  // the 256 best, then 743 down to 699
+  CHECK(s.size() == 1000 - 256);
+  // It knows every one above the answer: a tie with the answer is no loss.
+  s.assign(1000, 0);
+  for (size_t e = 0; e < s.size(); ++e) s[e] = static_cast<float>(e);
+  q = FilteredQuestion(&s, 500, [](uint32_t e) { return e > 500; });
+  REQUIRE(q.has_value());
+  CHECK(q->first == 500.0f);
+  CHECK(q->second);
+  // More known ones below the best than the walk's bound: left out, having
+  // asked about no more than the bound.
+  s.assign(20000, 0);
+  for (size_t e = 0; e < s.size(); ++e) s[e] = static_cast<float>(e);
+  asked = 0;
+  q = FilteredQuestion(&s, 0, [&](uint32_t e) {
+    ++asked;
+    return e >= 10000;
+  });
+  CHECK_FALSE(q.has_value());
+  CHECK(asked == kFilteredChecked + kFilteredWalk);
 }

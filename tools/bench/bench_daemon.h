@@ -84,7 +84,8 @@ inline uint64_t DirectoryBytes(const std::string& dir) {
 
 // x's names, as an observe request carries them.
 inline protocol::NamedTriple NamedOf(const Triple& x, const Vocabulary& entities, const Vocabulary& relations) {
-  return {std::string(entities.Name(x.h)), std::string(relations.Name(x.r)), std::string(entities.Name(x.t))};
+  auto [h, r, t] = TripleNames(x, entities, relations);
+  return {std::move(h), std::move(r), std::move(t)};
 }
 
 // The first `limit` triples of a triple file, by name; on failure prints

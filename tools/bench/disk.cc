@@ -50,7 +50,6 @@ void Fail(const std::string& what) {
   std::exit(1);
 }
 
-
 double MiB(uint64_t b) { return static_cast<double>(b) / (1 << 20); }
 
 json RunOne(const Options& o, const std::vector<NamedTriple>& triples, double persist_every) {

@@ -104,7 +104,6 @@ void Fail(const std::string& what) {
   std::exit(1);
 }
 
-
 // One acknowledged observe batch.
 struct Ack {
   Clock::time_point sent, acked;
