@@ -659,8 +659,13 @@ TEST_CASE("a probe's filtered question equals the brute-force one and asks the s
   }
   // The answer ranked last among 100,000 candidates the store does not know:
   // the 256 best are asked about, not the 99,999 above the answer.
-  std::vector<float> s(100000);
-  for (size_t e = 0; e < s.size(); ++e) s[e] = static_cast<float>(e);
+  // Candidate e scores e.
+  auto ramp = [](size_t n) {
+    std::vector<float> v(n);
+    for (size_t e = 0; e < n; ++e) v[e] = static_cast<float>(e);
+    return v;
+  };
+  std::vector<float> s = ramp(100000);
   size_t asked = 0;
   auto q = FilteredQuestion(&s, 0, [&](uint32_t) {
     ++asked;
@@ -673,8 +678,7 @@ TEST_CASE("a probe's filtered question equals the brute-force one and asks the s
   CHECK(s.size() == 100000);
   // The store knows the 300 best of 1,000: the walk goes on past the 256
   // best to the first unknown one, 699, which beats the answer.
-  s.assign(1000, 0);
-  for (size_t e = 0; e < s.size(); ++e) s[e] = static_cast<float>(e);
+  s = ramp(1000);
   asked = 0;
   q = FilteredQuestion(&s, 0, [&](uint32_t e) {
     ++asked;
@@ -686,16 +690,14 @@ TEST_CASE("a probe's filtered question equals the brute-force one and asks the s
   CHECK(asked == 256 + 45);  // the 256 best, then 743 down to 699
   CHECK(s.size() == 1000 - 256);
   // It knows every one above the answer: a tie with the answer is no loss.
-  s.assign(1000, 0);
-  for (size_t e = 0; e < s.size(); ++e) s[e] = static_cast<float>(e);
+  s = ramp(1000);
   q = FilteredQuestion(&s, 500, [](uint32_t e) { return e > 500; });
   REQUIRE(q.has_value());
   CHECK(q->first == 500.0f);
   CHECK(q->second);
   // More known ones below the best than the walk's bound: left out, having
   // asked about no more than the bound.
-  s.assign(20000, 0);
-  for (size_t e = 0; e < s.size(); ++e) s[e] = static_cast<float>(e);
+  s = ramp(20000);
   asked = 0;
   q = FilteredQuestion(&s, 0, [&](uint32_t e) {
     ++asked;
