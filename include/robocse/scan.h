@@ -55,7 +55,8 @@ class CompactTable {
   static CompactTable Start(size_t n, uint32_t dim);
   // The same in `reuse`'s memory when it is large enough (a retired
   // table's: its pages are mapped already), otherwise in a fresh
-  // allocation with 1/16 room to grow; `reuse` is left empty. With
+  // allocation (both overloads leave 1/16 room to grow, unmapped until a
+  // later table reuses it); `reuse` is left empty. With
   // `keep_rows` (REQUIRES: reuse.Fits(n, dim)), reuse's rows below n keep
   // their codes and terms, as filled, and only the others need FillRows.
   static CompactTable Start(size_t n, uint32_t dim, CompactTable&& reuse, bool keep_rows = false);
@@ -95,7 +96,6 @@ class CompactTable {
   struct Free {
     void operator()(uint8_t* p) const;
   };
-  static CompactTable Start(size_t n, uint32_t dim, CompactTable* reuse_or_null, bool keep_rows);
   size_t rows_ = 0;
   uint32_t dim_ = 0;
   uint32_t stride_ = 0;

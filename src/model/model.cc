@@ -347,10 +347,12 @@ Model Model::CopyByBlocks(const Model& other, const RowBlockFn& after_block, std
   const size_t dim = other.options_.dim, n = other.num_entities_;
   std::vector<float>& to = m.entities_;
   const size_t want = other.entities_.size();
-  if (keep_equal_rows && dim > 0 && reuse != nullptr && reuse->capacity() >= want && reuse->size() % dim == 0) {
+  if (reuse != nullptr && reuse->capacity() >= want) {
+    // Into memory mapped already, row by row; with keep_equal_rows, the
+    // rows equal to the old ones are left as they are.
     to = std::move(*reuse);
     *reuse = {};
-    const size_t old_rows = to.size() / dim;
+    const size_t old_rows = keep_equal_rows && dim > 0 && to.size() % dim == 0 ? to.size() / dim : 0;
     to.resize(want);
     const float* from = other.entities_.data();
     const size_t row_bytes = dim * sizeof(float);
@@ -374,15 +376,10 @@ Model Model::CopyByBlocks(const Model& other, const RowBlockFn& after_block, std
     if (run < n) after_block(run, n - run, to.data() + run * dim);
     return m;
   }
-  if (reuse != nullptr && reuse->capacity() >= want) {
-    to = std::move(*reuse);  // mapped already
-    to.clear();
-  } else {
-    // Allocated, not yet touched; the room to grow stays unmapped until a
-    // later copy that reuses this memory needs it.
-    to.reserve(reuse != nullptr ? want + want / 16 : want);
-    PrepareForFill(to.data(), want * sizeof(float));
-  }
+  // Allocated, not yet touched; the room to grow stays unmapped until a
+  // later copy that reuses this memory needs it.
+  to.reserve(reuse != nullptr ? want + want / 16 : want);
+  PrepareForFill(to.data(), want * sizeof(float));
   if (reuse != nullptr) *reuse = {};
   // Blocks of about 64 KiB: they stay in the core's L2 cache until read back.
   const size_t block = dim == 0 ? n : std::max<size_t>(1, (size_t{64} << 10) / (dim * sizeof(float)));

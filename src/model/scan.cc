@@ -279,19 +279,13 @@ uint32_t StrideFor(uint32_t dim) {
 size_t CodeBytesFor(size_t n, uint32_t dim) { return (n + 8) * StrideFor(dim) + 64; }
 }  // namespace
 
-CompactTable CompactTable::Start(size_t n, uint32_t dim) { return Start(n, dim, nullptr, false); }
-
-CompactTable CompactTable::Start(size_t n, uint32_t dim, CompactTable&& reuse, bool keep_rows) {
-  return Start(n, dim, &reuse, keep_rows);
-}
+CompactTable CompactTable::Start(size_t n, uint32_t dim) { return Start(n, dim, CompactTable(), false); }
 
 bool CompactTable::Fits(size_t n, uint32_t dim) const {
   return codes_ != nullptr && codes_capacity_ >= CodeBytesFor(n, dim);
 }
 
-CompactTable CompactTable::Start(size_t n, uint32_t dim, CompactTable* reuse_or_null, bool keep_rows) {
-  CompactTable none;
-  CompactTable& reuse = reuse_or_null != nullptr ? *reuse_or_null : none;
+CompactTable CompactTable::Start(size_t n, uint32_t dim, CompactTable&& reuse, bool keep_rows) {
   CompactTable t;
   t.rows_ = n;
   t.dim_ = dim;
@@ -308,8 +302,9 @@ CompactTable CompactTable::Start(size_t n, uint32_t dim, CompactTable* reuse_or_
     t.residuals_ = std::move(reuse.residuals_);
     t.norms_ = std::move(reuse.norms_);
   } else {
-    // Room to grow when the memory is to be reused.
-    const size_t capacity = ((reuse_or_null != nullptr ? bytes + bytes / 16 : bytes) + 63) / 64 * 64;
+    // Room to grow, for a later table that reuses this memory (mapped only
+    // when used).
+    const size_t capacity = (bytes + bytes / 16 + 63) / 64 * 64;
     mem = static_cast<uint8_t*>(std::aligned_alloc(64, capacity));
     if (mem == nullptr) throw std::bad_alloc();
     t.codes_.reset(mem);

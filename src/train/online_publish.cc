@@ -5,7 +5,6 @@
 #include <cmath>
 #include <ctime>
 #include <limits>
-#include <tuple>
 
 #include "train/filtered_question.h"
 #include "train/online_state.h"

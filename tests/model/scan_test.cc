@@ -12,6 +12,7 @@
 #include <thread>
 #include <vector>
 
+#include "model/compact_testing.h"
 #include "robocse/model.h"
 
 using namespace robocse;
@@ -299,15 +300,7 @@ TEST_CASE("a compact table filled in blocks, in any order, equals one built whol
       const size_t rows = std::min<size_t>(37, m.num_entities() - *it);
       pieces.FillRows(*it, rows, m.entity(static_cast<EntityId>(*it)));
     }
-    REQUIRE(pieces.rows() == whole.rows());
-    REQUIRE(pieces.stride() == whole.stride());
-    // Every byte the scan reads, padding rows and the bytes past them included.
-    CHECK(std::memcmp(pieces.codes(0), whole.codes(0), (whole.rows() + 8) * whole.stride() + 64) == 0);
-    for (size_t e = 0; e < whole.rows() + 8; ++e) {
-      CHECK(pieces.scales()[e] == whole.scales()[e]);
-      CHECK(pieces.residuals()[e] == whole.residuals()[e]);
-      CHECK(pieces.norms()[e] == whole.norms()[e]);
-    }
+    testing::CheckSameCompactTable(pieces, whole);
   }
 }
 

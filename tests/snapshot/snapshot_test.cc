@@ -15,6 +15,7 @@
 #include <vector>
 
 #include "robocse/snapshot.h"
+#include "model/compact_testing.h"
 #include "snapshot/crc32c.h"
 #include "temp_dir.h"
 
@@ -580,39 +581,32 @@ TEST_CASE("a snapshot copied into a retired one's memory equals a fresh copy", "
   o.reciprocal = true;
   auto check_copy = [&](const std::shared_ptr<const Snapshot>& copy, const Model& model) {
     CHECK(copy->model() == model);
-    const CompactTable want = CompactTable::Build(model);
-    const CompactTable& got = copy->compact();
-    REQUIRE(got.rows() == want.rows());
-    // The rows, the padding rows and the 64 bytes the scan reads past them.
-    CHECK(std::memcmp(got.codes(0), want.codes(0), (want.rows() + 8) * want.stride() + 64) == 0);
-    for (size_t i = 0; i < want.rows() + 8; ++i) {
-      REQUIRE(got.scales()[i] == want.scales()[i]);
-      REQUIRE(got.residuals()[i] == want.residuals()[i]);
-      REQUIRE(got.norms()[i] == want.norms()[i]);
-    }
+    testing::CheckSameCompactTable(copy->compact(), CompactTable::Build(model));
+  };
+  auto make_model = [&](size_t n, uint64_t seed) {
+    auto m = Model::Create(o, n, 1, seed);
+    REQUIRE(m.ok());
+    return std::move(m).value();
   };
   SnapshotMeta meta;
   meta.version = 1;
-  auto first = Model::Create(o, 3000, 1, 3);
-  REQUIRE(first.ok());
-  auto copy = Snapshot::CopyOf(meta, vocab(3000), r, *first);
-  check_copy(copy, *first);
+  const Model first = make_model(3000, 3);
+  auto copy = Snapshot::CopyOf(meta, vocab(3000), r, first);
+  check_copy(copy, first);
   const float* memory = copy->model().entity_table();
   copy.reset();
   CHECK(Snapshot::SpareTableBytes() >= 3000 * 40 * sizeof(float));
   // A smaller model fits the retired memory: copied into it, with nothing of
   // the old rows left.
-  auto second = Model::Create(o, 2800, 1, 4);
-  REQUIRE(second.ok());
-  copy = Snapshot::CopyOf(meta, vocab(2800), r, *second);
+  const Model second = make_model(2800, 4);
+  copy = Snapshot::CopyOf(meta, vocab(2800), r, second);
   CHECK(copy->model().entity_table() == memory);
   CHECK(Snapshot::SpareTableBytes() == 0);
-  check_copy(copy, *second);
+  check_copy(copy, second);
   // A larger one gets fresh memory, and the same copy.
-  auto third = Model::Create(o, 3500, 1, 5);
-  REQUIRE(third.ok());
-  auto copy3 = Snapshot::CopyOf(meta, vocab(3500), r, *third);
-  check_copy(copy3, *third);
+  const Model third = make_model(3500, 5);
+  auto copy3 = Snapshot::CopyOf(meta, vocab(3500), r, third);
+  check_copy(copy3, third);
   const float* memory3 = copy3->model().entity_table();
   // The spare keeps the larger of two retired tables.
   copy.reset();
@@ -620,7 +614,7 @@ TEST_CASE("a snapshot copied into a retired one's memory equals a fresh copy", "
   CHECK(Snapshot::SpareTableBytes() >= 3500 * 40 * sizeof(float));
   // The same model with a few rows changed and 100 more: the unchanged rows
   // keep the retired copy and its codes, and the copy is still exact.
-  Model fourth = *third;
+  Model fourth = third;
   fourth.Resize(3600, 1, 6);
   for (EntityId e : {0u, 1u, 63u, 64u, 1000u, 3499u}) fourth.entity(e)[e % 40] += 0.25f;
   // And a run of changed rows longer than one 64 KiB block (410 rows here).
@@ -630,12 +624,11 @@ TEST_CASE("a snapshot copied into a retired one's memory equals a fresh copy", "
   check_copy(copy, fourth);
   // A smaller model whose rows are the first 3,000 of that one, one changed:
   // rows kept below its size, the rest of the old table padding.
-  auto fifth = Model::Create(o, 3000, 1, 7);
-  REQUIRE(fifth.ok());
-  std::copy_n(fourth.entity(0), 3000 * 40, fifth->entity(0));
-  fifth->entity(2999)[1] += 1.0f;
+  Model fifth = make_model(3000, 7);
+  std::copy_n(fourth.entity(0), 3000 * 40, fifth.entity(0));
+  fifth.entity(2999)[1] += 1.0f;
   copy.reset();  // the spare is now fourth's copy
-  copy = Snapshot::CopyOf(meta, vocab(3000), r, *fifth);
+  copy = Snapshot::CopyOf(meta, vocab(3000), r, fifth);
   CHECK(copy->model().entity_table() == memory3);
-  check_copy(copy, *fifth);
+  check_copy(copy, fifth);
 }

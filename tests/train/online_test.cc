@@ -657,20 +657,24 @@ TEST_CASE("a probe's filtered question equals the brute-force one and asks the s
     CHECK(n - s.size() <= 256);
     CHECK(std::count(s.begin(), s.end(), scores[answer]) >= 1);
   }
-  // The answer ranked last among 100,000 candidates the store does not know:
-  // the 256 best are asked about, not the 99,999 above the answer.
-  // Candidate e scores e.
+  // Candidate e scores e; `ask` counts the store's questions.
   auto ramp = [](size_t n) {
     std::vector<float> v(n);
     for (size_t e = 0; e < n; ++e) v[e] = static_cast<float>(e);
     return v;
   };
-  std::vector<float> s = ramp(100000);
   size_t asked = 0;
-  auto q = FilteredQuestion(&s, 0, [&](uint32_t) {
-    ++asked;
-    return false;
-  });
+  auto ask = [&asked](std::vector<float>* s, uint32_t answer, auto known) {
+    asked = 0;
+    return FilteredQuestion(s, answer, [&](uint32_t e) {
+      ++asked;
+      return known(e);
+    });
+  };
+  // The answer ranked last among 100,000 candidates the store does not know:
+  // the 256 best are asked about, not the 99,999 above the answer.
+  std::vector<float> s = ramp(100000);
+  auto q = ask(&s, 0, [](uint32_t) { return false; });
   REQUIRE(q.has_value());
   CHECK(q->first == 99999.0f);
   CHECK_FALSE(q->second);
@@ -679,11 +683,7 @@ TEST_CASE("a probe's filtered question equals the brute-force one and asks the s
   // The store knows the 300 best of 1,000: the walk goes on past the 256
   // best to the first unknown one, 699, which beats the answer.
   s = ramp(1000);
-  asked = 0;
-  q = FilteredQuestion(&s, 0, [&](uint32_t e) {
-    ++asked;
-    return e >= 700;
-  });
+  q = ask(&s, 0, [](uint32_t e) { return e >= 700; });
   REQUIRE(q.has_value());
   CHECK(q->first == 699.0f);
   CHECK_FALSE(q->second);
@@ -691,18 +691,14 @@ TEST_CASE("a probe's filtered question equals the brute-force one and asks the s
   CHECK(s.size() == 1000 - 256);
   // It knows every one above the answer: a tie with the answer is no loss.
   s = ramp(1000);
-  q = FilteredQuestion(&s, 500, [](uint32_t e) { return e > 500; });
+  q = ask(&s, 500, [](uint32_t e) { return e > 500; });
   REQUIRE(q.has_value());
   CHECK(q->first == 500.0f);
   CHECK(q->second);
   // More known ones below the best than the walk's bound: left out, having
   // asked about no more than the bound.
   s = ramp(20000);
-  asked = 0;
-  q = FilteredQuestion(&s, 0, [&](uint32_t e) {
-    ++asked;
-    return e >= 10000;
-  });
+  q = ask(&s, 0, [](uint32_t e) { return e >= 10000; });
   CHECK_FALSE(q.has_value());
   CHECK(asked == kFilteredChecked + kFilteredWalk);
 }
