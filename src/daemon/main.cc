@@ -30,6 +30,7 @@
 #include <cctype>
 #include <cerrno>
 
+#include "common/thread_priority.h"
 #include "daemon/metrics.h"
 #include "robocse/fleet.h"
 #include "robocse/server.h"
@@ -52,6 +53,9 @@ struct DaemonOptions {
   std::string metrics_bind;
   bool train = true;
   std::string log_level = "info";
+  // The time slice every thread of the daemon asks of the kernel
+  // (common/thread_priority.h); 0: the kernel's default.
+  uint32_t reply_slice_us = 100;
   // CurveZMQ (schemas/config.md, "Security").
   std::string curve_secret_key_file;
   std::string allow_keys;
@@ -566,6 +570,12 @@ int main(int argc, char** argv) {
   app.add_option("--cpu-share", tr.cpu_share, "Share of one core the trainer may use, in (0, 1]")
       ->capture_default_str()
       ->check(CLI::Range(0.01, 1.0));
+  app.add_option("--reply-slice-us", o.reply_slice_us,
+                 "Time slice in microseconds that every thread of the daemon asks of the kernel (Linux 6.12 and "
+                 "later): a query worker that wakes while the cores are busy gets one within this time, not after "
+                 "the running thread's slice (1.4 ms by default on 2 cores); 0: the kernel's default")
+      ->capture_default_str()
+      ->check(CLI::Range(0u, 100000u));
   app.add_option("--trainer-nice", tr.nice,
                  "Nice value of the trainer's threads, 0..19 (0: the daemon's own priority)")
       ->capture_default_str()
@@ -666,6 +676,11 @@ int main(int argc, char** argv) {
   tr.initial.sgd = tr.sgd;
   tr.initial.seed = tr.seed;
   tr.initial.eval_every = 0;
+  // Before any thread starts: they all inherit it.
+  if (o.reply_slice_us > 0 && !SetThreadTimeSlice(std::chrono::microseconds{o.reply_slice_us})) {
+    spdlog::info("the kernel does not take a time slice of {} us (--reply-slice-us): its default stays",
+                 o.reply_slice_us);
+  }
   try {
     return Run(o);
   } catch (const std::exception& e) {

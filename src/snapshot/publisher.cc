@@ -1,9 +1,6 @@
 #include "robocse/publisher.h"
 
 #include <spdlog/spdlog.h>
-#include <sys/resource.h>
-#include <sys/syscall.h>
-#include <unistd.h>
 
 #include <algorithm>
 #include <cassert>
@@ -11,6 +8,8 @@
 #include <set>
 #include <string>
 #include <vector>
+
+#include "common/thread_priority.h"
 
 namespace robocse {
 namespace {
@@ -182,9 +181,8 @@ Status Publisher::Persist(const std::shared_ptr<const Snapshot>& snapshot) {
 
 void Publisher::PersisterLoop() {
   // Encoding and writing a snapshot is a burst of CPU that no reply waits
-  // for: the thread yields to the query workers (Linux: nice is per thread).
-  const auto tid = static_cast<id_t>(syscall(SYS_gettid));
-  (void)setpriority(PRIO_PROCESS, tid, std::min(19, getpriority(PRIO_PROCESS, tid) + 10));
+  // for: the thread yields to the query workers.
+  LowerThreadPriority(10);
   std::unique_lock<std::mutex> lock(queue_mu_);
   const auto period = std::chrono::duration_cast<std::chrono::steady_clock::duration>(
       std::chrono::duration<double>(std::max(0.0, options_.persist_every_seconds)));

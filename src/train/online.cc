@@ -1,8 +1,5 @@
 // The online trainer: follows the store's log, mixes fresh and replayed
 // positives, grows the tables for new names and publishes snapshots.
-#include <sys/resource.h>
-#include <sys/syscall.h>
-#include <unistd.h>
 
 #include <algorithm>
 #include <cassert>
@@ -16,13 +13,13 @@
 #include <variant>
 #include <vector>
 
+#include "common/thread_priority.h"
 #include "robocse/online.h"
 #include "robocse/snapshot.h"
 #include "robocse/store.h"
 #include "train/online_state.h"
 
 namespace robocse {
-
 
 std::string_view ReplayWeightingName(ReplayWeighting w) {
   return w == ReplayWeighting::kByUniqueTriple ? "unique" : "observation";
@@ -87,7 +84,6 @@ Status ValidateOnlineTrainerOptions(const OnlineTrainerOptions& o) {
   if (o.poll_interval_ms == 0) return Status::InvalidArgument("poll_interval_ms must be >= 1");
   return Status::OK();
 }
-
 
 
 // Reads one chunk of new log records into the backlog.
@@ -407,14 +403,8 @@ Status OnlineTrainer::RunUntilCaughtUp(uint64_t max_steps) {
 
 void OnlineTrainer::ThreadMain() {
   State& st = *state_;
-  if (options_.nice > 0) {
-    // On Linux the nice value is per thread: this one and those it starts.
-    const pid_t tid = static_cast<pid_t>(syscall(SYS_gettid));
-    const int base = getpriority(PRIO_PROCESS, static_cast<id_t>(tid));
-    // Lowering one's own priority is always permitted; a failure only
-    // leaves the thread at the process's priority.
-    (void)setpriority(PRIO_PROCESS, static_cast<id_t>(tid), std::min(19, base + options_.nice));
-  }
+  // This thread and those it starts yield to the query workers.
+  LowerThreadPriority(options_.nice);
   const double share = options_.cpu_share;
   // Pacing sleeps end only at Stop(); idle waits also at NoteAcknowledged().
   auto sleep_for = [this](double seconds) {
