@@ -28,7 +28,7 @@ function(robocse_part name)
   target_link_libraries(robocse_${name} PUBLIC ${ARG_DEPS} PRIVATE robocse_build_flags)
 endfunction()
 
-robocse_part(common   HEADERS status.h triples.h
+robocse_part(common   HEADERS status.h triples.h thread_priority.h
                       DEPS Threads::Threads)
 robocse_part(model    HEADERS model.h scan.h
                       DEPS robocse_common Eigen3::Eigen)

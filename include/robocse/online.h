@@ -207,8 +207,7 @@ struct OnlineTrainerOptions {
   // Trainer thread: fraction of wall time spent stepping, in (0, 1]; after
   // a step of t seconds it sleeps t (1 - cpu_share) / cpu_share. Ignored by
   // RunUntilCaughtUp. Default: 1 (no pacing sleeps). At `nice` 10 the
-  // scheduler already hands a core to a query worker the moment it wakes;
-  // a duty cycle below 1 makes the trainer sleep and wake thousands of
+  // query workers already get the larger share of the cores; a duty cycle below 1 makes the trainer sleep and wake thousands of
   // times a second, and a thread waking from a sleep is credited by the
   // scheduler and preempts the workers: bench_freshness measured query p99
   // under streaming at 4 ms with 0.5 against 1.6 ms with 1 (idle: 2 ms).
@@ -217,11 +216,11 @@ struct OnlineTrainerOptions {
   double cpu_share = 1.0;
 
   // Trainer thread (and the threads of its initial pass): the nice value
-  // it runs at, 0..19 (Linux: per thread). The scheduler then gives a query
-  // worker that becomes runnable the core at once instead of after the
-  // trainer's time slice, which keeps query tail latency while training;
-  // the trainer still gets the cores serving leaves idle. 0 keeps the
-  // process's own priority. Ignored by RunUntilCaughtUp. Default: 10.
+  // it runs at, 0..19 (Linux: per thread). The query workers then get the
+  // larger share of the cores while both are busy, and the trainer the
+  // cores serving leaves idle (that a worker that wakes gets a core soon
+  // is the time slice of robocse/thread_priority.h). 0 keeps the process's
+  // own priority. Ignored by RunUntilCaughtUp. Default: 10.
   int nice = 10;
 
   // Trainer thread: no step starts while queue_depth() >= this (0: never

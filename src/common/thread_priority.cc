@@ -1,11 +1,11 @@
-#include "common/thread_priority.h"
+#include "robocse/thread_priority.h"
 
 #include <algorithm>
-#include <cerrno>
 #include <cstdint>
 #include <cstring>
 
 #if defined(__linux__)
+#include <sched.h>
 #include <sys/resource.h>
 #include <sys/syscall.h>
 #include <unistd.h>
@@ -16,7 +16,8 @@ namespace robocse {
 #if defined(__linux__)
 namespace {
 
-// struct sched_attr of sched_setattr(2); glibc 2.36 has no wrapper.
+// struct sched_attr of sched_setattr(2) (SCHED_ATTR_SIZE_VER0); glibc 2.36
+// has no wrapper.
 struct SchedAttr {
   uint32_t size;
   uint32_t sched_policy;
@@ -27,38 +28,49 @@ struct SchedAttr {
   uint64_t sched_deadline;
   uint64_t sched_period;
 };
+static_assert(sizeof(SchedAttr) == 48, "SCHED_ATTR_SIZE_VER0");
+
+constexpr uint64_t kResetOnFork = 0x01;  // SCHED_FLAG_RESET_ON_FORK
 
 pid_t ThreadId() { return static_cast<pid_t>(syscall(SYS_gettid)); }
+
+// The calling thread's attributes, when it is of a fair (EEVDF) policy.
+std::optional<SchedAttr> FairAttr() {
+  SchedAttr attr;
+  std::memset(&attr, 0, sizeof attr);
+  if (syscall(SYS_sched_getattr, ThreadId(), &attr, static_cast<unsigned>(sizeof attr), 0u) != 0) return std::nullopt;
+  const uint32_t policy = attr.sched_policy;
+  if (policy != SCHED_OTHER && policy != SCHED_BATCH && policy != SCHED_IDLE) return std::nullopt;
+  return attr;
+}
 
 }  // namespace
 
 bool SetThreadTimeSlice(std::chrono::microseconds slice) {
-  const pid_t tid = ThreadId();
-  errno = 0;
-  const int nice = getpriority(PRIO_PROCESS, static_cast<id_t>(tid));
-  if (nice == -1 && errno != 0) return false;
-  SchedAttr attr;
-  std::memset(&attr, 0, sizeof attr);
-  attr.size = sizeof attr;
-  attr.sched_policy = 0;  // SCHED_OTHER
-  attr.sched_nice = nice;
-  // For SCHED_OTHER the kernel reads sched_runtime as the slice asked for
-  // (clamped to 0.1-100 ms); 0 is its default.
-  attr.sched_runtime = static_cast<uint64_t>(std::max<int64_t>(0, slice.count())) * 1000;
-  return syscall(SYS_sched_setattr, tid, &attr, 0u) == 0;
+  std::optional<SchedAttr> attr = FairAttr();
+  if (!attr) return false;
+  attr->size = sizeof(SchedAttr);
+  attr->sched_flags &= kResetOnFork;
+  attr->sched_priority = 0;
+  // For the fair policies the kernel reads sched_runtime as the slice asked
+  // for (clamped to 0.1-100 ms); 0 is its default.
+  const int64_t us = std::clamp<int64_t>(slice.count(), 0, 100000);
+  attr->sched_runtime = static_cast<uint64_t>(us) * 1000;
+  attr->sched_deadline = 0;
+  attr->sched_period = 0;
+  return syscall(SYS_sched_setattr, ThreadId(), &*attr, 0u) == 0;
 }
 
 std::optional<std::chrono::microseconds> ThreadTimeSlice() {
-  SchedAttr attr;
-  std::memset(&attr, 0, sizeof attr);
-  if (syscall(SYS_sched_getattr, ThreadId(), &attr, static_cast<unsigned>(sizeof attr), 0u) != 0) return std::nullopt;
-  if (attr.sched_runtime == 0) return std::nullopt;
-  return std::chrono::microseconds{static_cast<int64_t>(attr.sched_runtime / 1000)};
+  std::optional<SchedAttr> attr = FairAttr();
+  if (!attr || attr->sched_runtime == 0) return std::nullopt;
+  return std::chrono::microseconds{static_cast<int64_t>(attr->sched_runtime / 1000)};
 }
 
 void LowerThreadPriority(int increment) {
+  if (increment <= 0) return;
   const auto tid = static_cast<id_t>(ThreadId());
-  if (increment > 0) (void)setpriority(PRIO_PROCESS, tid, std::min(19, getpriority(PRIO_PROCESS, tid) + increment));
+  (void)setpriority(PRIO_PROCESS, tid, std::min(19, getpriority(PRIO_PROCESS, tid) + increment));
 }
 
 #else

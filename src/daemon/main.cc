@@ -16,6 +16,7 @@
 #include <condition_variable>
 #include <cstdio>
 #include <cstdlib>
+#include <cstring>
 #include <fstream>
 #include <mutex>
 #include <nlohmann/json.hpp>
@@ -30,7 +31,7 @@
 #include <cctype>
 #include <cerrno>
 
-#include "common/thread_priority.h"
+#include "robocse/thread_priority.h"
 #include "daemon/metrics.h"
 #include "robocse/fleet.h"
 #include "robocse/server.h"
@@ -54,7 +55,7 @@ struct DaemonOptions {
   bool train = true;
   std::string log_level = "info";
   // The time slice every thread of the daemon asks of the kernel
-  // (common/thread_priority.h); 0: the kernel's default.
+  // (robocse/thread_priority.h); 0: the kernel's default.
   uint32_t reply_slice_us = 100;
   // CurveZMQ (schemas/config.md, "Security").
   std::string curve_secret_key_file;
@@ -208,6 +209,16 @@ int Run(const DaemonOptions& o) {
   sigaddset(&signals, SIGINT);
   sigaddset(&signals, SIGTERM);
   pthread_sigmask(SIG_BLOCK, &signals, nullptr);
+  // The time slice too, before any other thread exists: they all inherit it.
+  errno = 0;
+  if (!SetThreadTimeSlice(std::chrono::microseconds{o.reply_slice_us})) {
+    spdlog::warn("the kernel did not take a time slice of {} us (--reply-slice-us): {}", o.reply_slice_us,
+                 errno != 0 ? std::strerror(errno) : "the daemon's scheduling policy has no time slices");
+  } else if (std::optional<std::chrono::microseconds> slice = ThreadTimeSlice()) {
+    spdlog::debug("time slice of every thread: {} us", slice->count());
+  } else {
+    spdlog::debug("this kernel keeps its own time slices (--reply-slice-us has no effect before Linux 6.12)");
+  }
 
   int curve_exit = kExitOk;
   std::optional<CurveServerOptions> curve = CurveOptions(o, &curve_exit);
@@ -572,8 +583,9 @@ int main(int argc, char** argv) {
       ->check(CLI::Range(0.01, 1.0));
   app.add_option("--reply-slice-us", o.reply_slice_us,
                  "Time slice in microseconds that every thread of the daemon asks of the kernel (Linux 6.12 and "
-                 "later): a query worker that wakes while the cores are busy gets one within this time, not after "
-                 "the running thread's slice (1.4 ms by default on 2 cores); 0: the kernel's default")
+                 "later; clamped to 100..100000): a query worker that wakes while the cores are busy usually gets "
+                 "one at once, not after the running thread's slice (about 1.4 ms by default on 2 cores); 0: the "
+                 "kernel's default")
       ->capture_default_str()
       ->check(CLI::Range(0u, 100000u));
   app.add_option("--trainer-nice", tr.nice,
@@ -676,11 +688,6 @@ int main(int argc, char** argv) {
   tr.initial.sgd = tr.sgd;
   tr.initial.seed = tr.seed;
   tr.initial.eval_every = 0;
-  // Before any thread starts: they all inherit it.
-  if (o.reply_slice_us > 0 && !SetThreadTimeSlice(std::chrono::microseconds{o.reply_slice_us})) {
-    spdlog::info("the kernel does not take a time slice of {} us (--reply-slice-us): its default stays",
-                 o.reply_slice_us);
-  }
   try {
     return Run(o);
   } catch (const std::exception& e) {

@@ -9,7 +9,7 @@
 #include <string>
 #include <vector>
 
-#include "common/thread_priority.h"
+#include "robocse/thread_priority.h"
 
 namespace robocse {
 namespace {

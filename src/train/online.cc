@@ -1,6 +1,5 @@
 // The online trainer: follows the store's log, mixes fresh and replayed
 // positives, grows the tables for new names and publishes snapshots.
-
 #include <algorithm>
 #include <cassert>
 #include <chrono>
@@ -13,7 +12,7 @@
 #include <variant>
 #include <vector>
 
-#include "common/thread_priority.h"
+#include "robocse/thread_priority.h"
 #include "robocse/online.h"
 #include "robocse/snapshot.h"
 #include "robocse/store.h"

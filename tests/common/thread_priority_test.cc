@@ -1,9 +1,10 @@
-#include "common/thread_priority.h"
+#include "robocse/thread_priority.h"
 
 #include <sys/resource.h>
 #include <sys/syscall.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <catch2/catch.hpp>
 #include <chrono>
 #include <optional>
@@ -16,22 +17,27 @@ namespace {
 int OwnNice() { return getpriority(PRIO_PROCESS, static_cast<id_t>(syscall(SYS_gettid))); }
 }  // namespace
 
-// Each case runs in a thread of its own, so the test binary's main thread
-// keeps its priority and slice for the cases after it.
+// Runs in a thread of its own, so the test binary's main thread keeps its
+// priority and slice for the cases after it.
 TEST_CASE("A thread's time slice is inherited by the threads it starts and kept when it lowers its priority") {
   std::thread([] {
-    const std::optional<microseconds> before = ThreadTimeSlice();
-    if (!SetThreadTimeSlice(microseconds{250}) || !before) {
-      WARN("this kernel takes no time slice request; nothing to check");
-      return;
-    }
-    const std::optional<microseconds> asked = ThreadTimeSlice();
-    if (asked == before) {
-      WARN("this kernel keeps its own slices (before Linux 6.12); nothing to check");
-      return;
-    }
-    CHECK(asked == microseconds{250});
+    // A nice value of its own first, so that a slice request that reset it
+    // would show.
+    LowerThreadPriority(2);
     const int nice = OwnNice();
+    const std::optional<microseconds> before = ThreadTimeSlice();
+    if (!before) {
+      WARN("this kernel reports no time slice (before Linux 6.12); nothing to check");
+      return;
+    }
+    if (!SetThreadTimeSlice(microseconds{250})) {
+      WARN("this system refuses time slice requests (seccomp or permissions); nothing to check");
+      return;
+    }
+    // A kernel that reports slices takes requests for them (both came in
+    // Linux 6.12).
+    REQUIRE(ThreadTimeSlice() == microseconds{250});
+    CHECK(OwnNice() == nice);
     std::optional<microseconds> child, lowered;
     int child_nice = 0, lowered_nice = 0;
     std::thread([&] {
@@ -45,12 +51,15 @@ TEST_CASE("A thread's time slice is inherited by the threads it starts and kept 
     CHECK(child_nice == nice);
     CHECK(lowered == microseconds{250});
     CHECK(lowered_nice == std::min(19, nice + 3));
-    CHECK(OwnNice() == nice);  // the parent's own is its own
+    CHECK(OwnNice() == nice);  // the child's nice is its own
+    // Out of the kernel's range: clamped.
+    CHECK(SetThreadTimeSlice(microseconds{5}));
+    CHECK(ThreadTimeSlice() == microseconds{100});
     // Zero asks for the kernel's default again, nice kept.
     CHECK(SetThreadTimeSlice(microseconds{0}));
     const std::optional<microseconds> reset = ThreadTimeSlice();
-    CHECK(reset != microseconds{250});
     CHECK(reset.has_value());
+    CHECK(reset != microseconds{100});
     CHECK(OwnNice() == nice);
   }).join();
 }
