@@ -7,6 +7,7 @@ against a real robocsed; and `robocse embeddings`, loaded with NumPy.
 
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -109,7 +110,10 @@ class CliAgainstDaemon(unittest.TestCase):
         self.assertRegex(out, r"(?m)^uptime +\d+(\.\d+)? (ms|s)$|^uptime +\d+m \d\ds$")
         self.assertRegex(out, r"(?m)^memory +\d+\.\d (KiB|MiB|GiB) resident$")
         self.assertRegex(out, r"(?m)^disk +\d+(\.\d)? (B|KiB|MiB|GiB) store, raw log of 10 observations ")
-        self.assertRegex(out, rf"(?m)^snapshot +v{j['version']} latest, \d+ retained \(\d+(\.\d)? (B|KiB|MiB)\)")
+        # The trainer may publish between the two requests: the version is j's or a later one.
+        m = re.search(r"(?m)^snapshot +v(\d+) latest, \d+ retained \(\d+(\.\d)? (B|KiB|MiB)\)", out)
+        self.assertIsNotNone(m, out)
+        self.assertGreaterEqual(int(m.group(1)), j["version"], out)
         self.assertRegex(out, r"(?m)^training +running")
         self.assertRegex(out, r"(?m)^  ack to served +p50 \d+(\.\d+)? (us|ms|s), p99 ")
         lines = out.splitlines()
