@@ -31,13 +31,13 @@
 #include <cctype>
 #include <cerrno>
 
-#include "robocse/thread_priority.h"
 #include "daemon/metrics.h"
 #include "robocse/fleet.h"
 #include "robocse/server.h"
 #include "robocse/snapshot.h"
 #include "robocse/store.h"
 #include "robocse/online.h"
+#include "robocse/thread_priority.h"
 #include "robocse/train.h"
 #include "robocse/trainer_link.h"
 

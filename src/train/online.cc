@@ -12,10 +12,10 @@
 #include <variant>
 #include <vector>
 
-#include "robocse/thread_priority.h"
 #include "robocse/online.h"
 #include "robocse/snapshot.h"
 #include "robocse/store.h"
+#include "robocse/thread_priority.h"
 #include "train/online_state.h"
 
 namespace robocse {
