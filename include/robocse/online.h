@@ -207,9 +207,10 @@ struct OnlineTrainerOptions {
   // Trainer thread: fraction of wall time spent stepping, in (0, 1]; after
   // a step of t seconds it sleeps t (1 - cpu_share) / cpu_share. Ignored by
   // RunUntilCaughtUp. Default: 1 (no pacing sleeps). At `nice` 10 the
-  // query workers already get the larger share of the cores; a duty cycle below 1 makes the trainer sleep and wake thousands of
-  // times a second, and a thread waking from a sleep is credited by the
-  // scheduler and preempts the workers: bench_freshness measured query p99
+  // query workers already get the larger share of the cores; a duty cycle
+  // below 1 makes the trainer sleep and wake thousands of times a second,
+  // and a thread waking from a sleep is credited by the scheduler and
+  // preempts the workers: bench_freshness measured query p99
   // under streaming at 4 ms with 0.5 against 1.6 ms with 1 (idle: 2 ms).
   // Below 1 it caps the trainer's CPU use on a machine shared with other
   // work.
