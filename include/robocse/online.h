@@ -244,7 +244,11 @@ struct OnlineTrainerOptions {
   // scored before their first pass (a head, a tail and a relation query,
   // and the triple against one corruption), the most recent 1,024 kept, and
   // the temperatures and the score op's Platt map refitted from them every
-  // 10 s once 64 have come in; the initial pass's model and a model that
+  // 10 s once 64 have come in (by the trainer thread on a thread of its
+  // own, below the trainer's priority: a fit costs up to 0.3 s of CPU, and
+  // a fresh observation would wait for it; the next publish after it ends
+  // takes its result, the publish at Stop waits for it; RunUntilCaughtUp
+  // refits in line); the initial pass's model and a model that
   // has seen none keep the calibration they had (unfitted at first). A
   // probe is a triple's first observation between entities the model
   // already knew. Each costs two scans of the entity table, so probes also

@@ -385,6 +385,7 @@ Status OnlineTrainer::RunUntilCaughtUp(uint64_t max_steps) {
     if (thread_.joinable()) return Status::NotReady("the online trainer thread is running");
   }
   State& st = *state_;
+  st.refit_in_background = false;
   ROBOCSE_RETURN_IF_ERROR(st.Prepare({}));
   uint64_t steps = 0;
   while (max_steps == 0 || steps < max_steps) {
@@ -404,6 +405,7 @@ void OnlineTrainer::ThreadMain() {
   State& st = *state_;
   // This thread and those it starts yield to the query workers.
   LowerThreadPriority(options_.nice);
+  st.refit_in_background = true;
   const double share = options_.cpu_share;
   // Pacing sleeps end only at Stop(); idle waits also at NoteAcknowledged().
   auto sleep_for = [this](double seconds) {

@@ -5,7 +5,9 @@
 #include <cmath>
 #include <ctime>
 #include <limits>
+#include <system_error>
 
+#include "robocse/thread_priority.h"
 #include "train/filtered_question.h"
 #include "train/online_state.h"
 
@@ -37,22 +39,38 @@ void OnlineTrainer::State::Probe(const Triple& x) {
 
 // Refits the calibration when enough new probes came in (at most every
 // kCalibrationRefitSeconds).
-void OnlineTrainer::State::MaybeRefitCalibration() {
+void OnlineTrainer::State::MaybeRefitCalibration(bool wait) {
+  if (calibration_fit.valid()) {
+    if (!wait && calibration_fit.wait_for(std::chrono::seconds(0)) != std::future_status::ready) return;
+    calibration = calibration_fit.get();
+  }
   if (probes < kMinCalibrationProbes || probes == probes_at_fit) return;
   const auto now = Clock::now();
   if (probes_at_fit > 0 && Seconds(last_fit, now) < kCalibrationRefitSeconds) return;
-  calibration = calibration_samples.Fit(calibration);
   probes_at_fit = probes;
   last_fit = now;
+  if (refit_in_background && !wait) {
+    try {
+      // Below the trainer: the fit has no deadline, a fresh observation has.
+      calibration_fit = std::async(std::launch::async, [samples = calibration_samples, start = calibration] {
+        LowerThreadPriority(kCalibrationFitNiceIncrement);
+        return samples.Fit(start);
+      });
+      return;
+    } catch (const std::system_error&) {
+      // No thread to be had: fit in line.
+    }
+  }
+  calibration = calibration_samples.Fit(calibration);
 }
 
-std::shared_ptr<const Snapshot> OnlineTrainer::State::BuildSnapshot() {
+std::shared_ptr<const Snapshot> OnlineTrainer::State::BuildSnapshot(bool final) {
   SnapshotMeta meta;
   meta.version = next_version;
   meta.created_unix_ms = NowUnixMs();
   meta.trained_through_seq = trained_through;
   meta.training_steps = base_training_steps + updates_total;
-  MaybeRefitCalibration();
+  MaybeRefitCalibration(final);
   meta.calibration = calibration;
   auto& hp = meta.hyperparameters;
   hp["trainer"] = std::string("online");
@@ -119,7 +137,7 @@ Status OnlineTrainer::State::MaybePublish(const PublishFn& publish, bool force) 
   if (!due) return Status::OK();
   last_publish = now;
   const double cpu_start = ThreadCpuSeconds();
-  std::shared_ptr<const Snapshot> snap = BuildSnapshot();
+  std::shared_ptr<const Snapshot> snap = BuildSnapshot(force);
   const Seq through = trained_through;
   Result<uint64_t> version = publish ? publish(snap) : Result<uint64_t>(next_version);
   const auto done = Clock::now();

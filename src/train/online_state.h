@@ -11,6 +11,7 @@
 #include <cstdint>
 #include <deque>
 #include <functional>
+#include <future>
 #include <memory>
 #include <mutex>
 #include <random>
@@ -105,6 +106,8 @@ constexpr size_t kLagWindow = 4096;
 constexpr size_t kCalibrationWindow = 1024;
 constexpr uint64_t kMinCalibrationProbes = 64;
 constexpr double kCalibrationRefitSeconds = 10.0;
+// Nice levels below the trainer's of a background refit.
+constexpr int kCalibrationFitNiceIncrement = 5;
 
 }  // namespace online_detail
 using namespace online_detail;
@@ -176,6 +179,12 @@ struct OnlineTrainer::State {
   // their first pass.
   CalibrationSamples calibration_samples{kCalibrationWindow};
   Calibration calibration;
+  // The trainer thread refits on a thread of its own (a fit over the
+  // window costs up to a few hundred ms of CPU, which a fresh observation
+  // would otherwise wait for); RunUntilCaughtUp refits in line, so the
+  // experiments' snapshots do not depend on timing. At most one in flight.
+  bool refit_in_background = false;
+  std::future<Calibration> calibration_fit;
   size_t probes_at_fit = 0;
   uint64_t probes = 0;
   std::vector<float> probe_scores;
@@ -320,10 +329,12 @@ struct OnlineTrainer::State {
   void Probe(const Triple& x);
 
   // Refits the calibration when enough new probes came in (at most every
-  // kCalibrationRefitSeconds).
-  void MaybeRefitCalibration();
+  // kCalibrationRefitSeconds); in the background with refit_in_background,
+  // its result taken by the first call after it is ready (or, with `wait`,
+  // waited for, and the refit then made in line).
+  void MaybeRefitCalibration(bool wait);
 
-  std::shared_ptr<const Snapshot> BuildSnapshot();
+  std::shared_ptr<const Snapshot> BuildSnapshot(bool final);
 
   // Publishes when due (or, with `force`, whenever the model changed).
   Status MaybePublish(const PublishFn& publish, bool force);

@@ -12,6 +12,7 @@
 #include <memory>
 #include <mutex>
 #include <random>
+#include <set>
 #include <string>
 #include <thread>
 #include <vector>
@@ -586,6 +587,79 @@ TEST_CASE("online: an acknowledged observation the model learnt is published wit
     }
     trainer.Stop();
     CHECK(trainer.Stats().served_through_seq >= seq);  // publish_on_stop
+  }
+}
+
+TEST_CASE("online: the calibration is refitted from the probes, in line and on the trainer thread",
+          "[online][calibration]") {
+  const auto train = ReadNames("robocse-thor-u/train.txt");
+  // New triples between trained entities: each batch's first is probed
+  // before its first pass (probes at most one a step, and spaced by their
+  // cost, so not every batch has one).
+  std::vector<std::string> names[2];
+  for (const Names& n : train) {
+    names[0].push_back(n[0]);
+    names[0].push_back(n[2]);
+    names[1].push_back(n[1]);
+  }
+  const std::set<Names> seen(train.begin(), train.end());
+  std::mt19937 gen(3);
+  std::vector<Names> held;
+  while (held.size() < 20000) {
+    Names n{names[0][gen() % names[0].size()], names[1][gen() % names[1].size()],
+            names[0][gen() % names[0].size()]};
+    if (!seen.count(n)) held.push_back(n);
+  }
+  constexpr uint64_t kMinProbes = 64;  // a fit's fewest (src/train/online_state.h)
+  for (bool thread : {false, true}) {
+    INFO((thread ? "trainer thread (the refit in the background)" : "RunUntilCaughtUp (in line)"));
+    TempDir dir;
+    auto store = OpenStore(dir);
+    Observe(store.get(), train, 0, train.size());
+    OnlineTrainerOptions o = SmallOptions();
+    o.initial.epochs = 5;
+    o.idle_epochs = 0;
+    o.calibration_probes_per_second = 1e6;
+    o.publish_fresh_seconds = 0.001;
+    Published pub;
+    pub.store = store.get();
+    OnlineTrainer trainer(store.get(), o, pub.Fn());
+    auto fitted = [&] {
+      auto s = pub.Latest();
+      return s != nullptr && s->meta().calibration.fitted_queries > 0;
+    };
+    if (thread) {
+      REQUIRE(trainer.Start().ok());
+      REQUIRE(WaitFor([&] { return trainer.Stats().initial_pass_done; }, kPatience));
+    } else {
+      REQUIRE(trainer.RunUntilCaughtUp().ok());
+    }
+    CHECK_FALSE(fitted());
+    size_t batches = 0;
+    for (size_t i = 0; i + 2 <= held.size() && !fitted(); i += 2, ++batches) {
+      const Seq seq = Observe(store.get(), held, i, i + 2);
+      if (thread) {
+        trainer.NoteAcknowledged(seq);
+        REQUIRE(WaitFor([&] { return trainer.Stats().served_through_seq >= seq; }, kPatience));
+      } else {
+        REQUIRE(trainer.RunUntilCaughtUp().ok());
+      }
+    }
+    INFO("batches " << batches);
+    REQUIRE(fitted());
+    const Calibration c = pub.Latest()->meta().calibration;
+    CHECK(c.fitted_queries >= kMinProbes);  // two queries a probe
+    CHECK(c.temperature != Calibration{}.temperature);
+    CHECK(std::isfinite(c.temperature));
+    CHECK(c.temperature > 0);
+    if (thread) {
+      // A fit still running at Stop is waited for: the last snapshot has
+      // the calibration of every probe before it.
+      trainer.Stop();
+      CHECK(pub.Latest()->meta().calibration.fitted_queries >= c.fitted_queries);
+    } else {
+      CHECK(batches >= kMinProbes);  // at most one probe a batch
+    }
   }
 }
 
