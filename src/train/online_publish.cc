@@ -40,6 +40,10 @@ void OnlineTrainer::State::Probe(const Triple& x) {
 // Refits the calibration when enough new probes came in (at most every
 // kCalibrationRefitSeconds).
 void OnlineTrainer::State::MaybeRefitCalibration(bool wait) {
+  // Without refit_in_background (RunUntilCaughtUp) a fit left in flight by
+  // the trainer thread is waited for too: the result must not depend on
+  // timing.
+  wait = wait || !refit_in_background;
   if (calibration_fit.valid()) {
     if (!wait && calibration_fit.wait_for(std::chrono::seconds(0)) != std::future_status::ready) return;
     calibration = calibration_fit.get();
@@ -49,7 +53,7 @@ void OnlineTrainer::State::MaybeRefitCalibration(bool wait) {
   if (probes_at_fit > 0 && Seconds(last_fit, now) < kCalibrationRefitSeconds) return;
   probes_at_fit = probes;
   last_fit = now;
-  if (refit_in_background && !wait) {
+  if (!wait) {
     try {
       // Below the trainer: the fit has no deadline, a fresh observation has.
       calibration_fit = std::async(std::launch::async, [samples = calibration_samples, start = calibration] {
