@@ -330,8 +330,9 @@ struct OnlineTrainer::State {
 
   // Refits the calibration when enough new probes came in (at most every
   // kCalibrationRefitSeconds); in the background with refit_in_background,
-  // its result taken by the first call after it is ready (or, with `wait`,
-  // waited for, and the refit then made in line).
+  // its result taken by the first call after it is ready (or, with `wait`
+  // or without refit_in_background, waited for, and the refit then made in
+  // line).
   void MaybeRefitCalibration(bool wait);
 
   std::shared_ptr<const Snapshot> BuildSnapshot(bool final);
