@@ -47,9 +47,11 @@ namespace robocse {
 inline constexpr uint32_t kNoEnv = 0xFFFFFFFFu;
 inline constexpr uint32_t kNoSource = 0xFFFFFFFFu;
 
-// The on-disk schema version this build reads and writes. A database with
-// any other version is refused at open.
-inline constexpr uint32_t kStoreSchemaVersion = 1;
+// The on-disk schema version this build writes. It also opens version 1
+// (snapshots in a column family, no snapshot files) and raises it to this
+// one at open, so that an older build refuses the store rather than miss
+// its snapshot files. A database with any other version is refused.
+inline constexpr uint32_t kStoreSchemaVersion = 2;
 
 // The part of a triple a completion query asks for.
 enum class AnswerSlot : uint8_t { kHead, kRelation, kTail };
@@ -291,16 +293,24 @@ class Store {
   virtual Triple SampleUniqueTriple(std::mt19937_64& rng) const = 0;
 
   // Stores snapshot `version` (opaque bytes, replacing one of the same
-  // version) and sets trained_through_seq() to `trained_through`, in one
-  // synced write. Fails with InvalidArgument when trained_through >
-  // last_seq(), IOError on a write error.
+  // version) and sets trained_through_seq() to `trained_through`. The
+  // bytes go to a file of their own in the store's snapshots/ folder,
+  // synced, outside the write-ahead log and the commit lock, so that
+  // observations keep committing meanwhile; then one small synced write
+  // indexes it and sets the seq. A crash in between leaves a file that the
+  // next open removes. Fails with InvalidArgument when trained_through >
+  // last_seq(), IOError on a write error (the file is removed, nothing
+  // changes, and unlike a failed log write the error does not latch).
   virtual Status PutSnapshot(uint64_t version, std::string_view bytes, Seq trained_through) = 0;
   // The bytes of snapshot `version`; UnknownVersion when absent, IOError on
-  // a read error.
+  // a read error, Corruption when its file is missing or not of the size
+  // indexed. (A store written before snapshot files keeps the bytes in a
+  // column family; they are read from there until deleted.)
   virtual Result<std::string> GetSnapshot(uint64_t version) const = 0;
   // The stored versions, ascending.
   virtual std::vector<uint64_t> SnapshotVersions() const = 0;
-  // Removes snapshot `version` (synced); UnknownVersion when absent.
+  // Removes snapshot `version` (the index entry synced, then its file);
+  // UnknownVersion when absent.
   virtual Status DeleteSnapshot(uint64_t version) = 0;
 
   // The version floor: no version at or below it may be given to a new

@@ -171,12 +171,36 @@ inline std::string EnvTripleCountKey(uint32_t env, const Triple& x) {
 }
 inline Triple DecodeTripleAt(const char* p) { return Triple{GetBE32(p), GetBE32(p + 4), GetBE32(p + 8)}; }
 
-// snapshots: version (BE64) -> opaque bytes. meta index: "snapshot:" +
-// version (BE64) -> byte size (LE64).
+// meta index: "snapshot:" + version (BE64) -> byte size (LE64). The bytes
+// are in the file SnapshotFileName(version) of the store's snapshots/
+// folder; stores written before those files keep them in the snapshots
+// column family, keyed version (BE64), and are read from there.
 inline std::string SnapshotKey(uint64_t version) {
   std::string k;
   PutBE64(&k, version);
   return k;
+}
+inline constexpr const char* kSnapshotDir = "snapshots";
+inline constexpr std::string_view kSnapshotFileSuffix = ".snap";
+inline constexpr std::string_view kTempSuffix = ".tmp";
+// "v" + version in 20 decimal digits + ".snap": names sort by version.
+inline std::string SnapshotFileName(uint64_t version) {
+  std::string digits = std::to_string(version);
+  return "v" + std::string(20 - digits.size(), '0') + digits + std::string(kSnapshotFileSuffix);
+}
+// The version a snapshot file's name gives, or nullopt for another name.
+inline std::optional<uint64_t> ParseSnapshotFileName(std::string_view name) {
+  if (name.size() != 1 + 20 + kSnapshotFileSuffix.size() || name[0] != 'v' || !name.ends_with(kSnapshotFileSuffix)) {
+    return std::nullopt;
+  }
+  uint64_t v = 0;
+  for (char c : name.substr(1, 20)) {
+    if (c < '0' || c > '9') return std::nullopt;
+    const uint64_t d = static_cast<uint64_t>(c - '0');
+    if (v > (UINT64_MAX - d) / 10) return std::nullopt;
+    v = v * 10 + d;
+  }
+  return v;
 }
 inline std::string SnapshotIndexKey(uint64_t version) {
   std::string k(kMetaSnapshotPrefix);

@@ -192,7 +192,10 @@ class StoreImpl final : public Store {
   Result<std::string> GetSnapshot(uint64_t version) const override;
   std::vector<uint64_t> SnapshotVersions() const override {
     std::shared_lock l(state_mu_);
-    return {snapshots_.begin(), snapshots_.end()};
+    std::vector<uint64_t> out;
+    out.reserve(snapshots_.size());
+    for (const auto& [v, bytes] : snapshots_) out.push_back(v);
+    return out;
   }
   Status DeleteSnapshot(uint64_t version) override;
   Seq trained_through_seq() const override {
@@ -224,6 +227,13 @@ class StoreImpl final : public Store {
   };
 
   Status Load();
+  std::string SnapshotPath(uint64_t version) const { return snap_dir_ + "/" + store::SnapshotFileName(version); }
+  // Writes `bytes` to the file of snapshot `version`, durably: a temp file
+  // synced, renamed into place, the folder synced.
+  Status WriteSnapshotFile(uint64_t version, std::string_view bytes);
+  // Removes from the snapshots folder what a crash can leave there: temp
+  // files, and files of versions the index does not name.
+  Status RemoveStraySnapshotFiles();
   bool DedupPassOn() const {
     return (options_.dedup_window_seconds > 0 || options_.dedup_window_observations > 0) &&
            options_.dedup_prune_every_seconds > 0;
@@ -251,6 +261,9 @@ class StoreImpl final : public Store {
   rocksdb::ColumnFamilyHandle* meta_cf_ = nullptr;
   rocksdb::ColumnFamilyHandle* dedup_cf_ = nullptr;
   std::vector<rocksdb::ColumnFamilyHandle*> handles_;
+  rocksdb::Env* env_ = nullptr;  // the database's; snapshot files go through it too
+  std::string snap_dir_;
+  std::unique_ptr<rocksdb::Directory> snap_dir_handle_;
   std::thread writer_;
   std::thread pruner_;  // the dedup window's and retention's background passes (when a bound is on)
 
@@ -285,7 +298,7 @@ class StoreImpl final : public Store {
   uint64_t folds_ = 0;
   Seq trained_through_ = 0;
   uint64_t version_floor_ = 0;
-  std::set<uint64_t> snapshots_;
+  std::map<uint64_t, uint64_t> snapshots_;  // version -> byte size, as the index says
   Status latched_;
   // Stats since open.
   uint64_t commit_groups_ = 0, batches_committed_ = 0, duplicates_ = 0, observations_committed_ = 0,
@@ -365,6 +378,10 @@ Status StoreImpl::Init(const std::string& dir, const StoreOptions& options) {
   meta_cf_ = handles_[5];
   dedup_cf_ = handles_[6];
 
+  env_ = dbo.env != nullptr ? dbo.env : rocksdb::Env::Default();
+  snap_dir_ = dir + "/" + store::kSnapshotDir;
+  ROBOCSE_RETURN_IF_ERROR(FromRocks(env_->CreateDirIfMissing(snap_dir_), "create " + snap_dir_));
+  ROBOCSE_RETURN_IF_ERROR(FromRocks(env_->NewDirectory(snap_dir_, &snap_dir_handle_), "open " + snap_dir_));
   ROBOCSE_RETURN_IF_ERROR(Load().WithContext("open store " + dir));
   if (options.verify_on_open) ROBOCSE_RETURN_IF_ERROR(Verify().WithContext("open store " + dir));
   writer_ = std::thread([this] { WriterLoop(); });
@@ -399,9 +416,18 @@ Status StoreImpl::Load() {
   ROBOCSE_RETURN_IF_ERROR(FromRocks(s, "read schema version"));
   auto version = store::DecodeLE32(v);
   if (!version) return Status::Corruption("the schema version record is not 4 bytes");
-  if (*version != kStoreSchemaVersion) {
-    return Status::Corruption("unknown schema version " + std::to_string(*version) + " (this build reads " +
+  if (*version != kStoreSchemaVersion && *version != 1) {
+    return Status::Corruption("unknown schema version " + std::to_string(*version) + " (this build reads 1 to " +
                               std::to_string(kStoreSchemaVersion) + ")");
+  }
+  if (*version != kStoreSchemaVersion) {
+    // Version 1 reads as it is (its snapshots stay in their column family
+    // until deleted); from now on snapshots are written as files.
+    rocksdb::WriteOptions wo;
+    wo.sync = true;
+    ROBOCSE_RETURN_IF_ERROR(FromRocks(
+        db_->Put(wo, meta_cf_, store::kMetaSchemaVersion, store::EncodeLE32(kStoreSchemaVersion)),
+        "raise the schema version"));
   }
 
   // Vocabularies: ids must be dense from 0 per kind.
@@ -512,10 +538,13 @@ Status StoreImpl::Load() {
     for (it->Seek(rocksdb::Slice(prefix.data(), prefix.size()));
          it->Valid() && it->key().starts_with(rocksdb::Slice(prefix.data(), prefix.size())); it->Next()) {
       if (it->key().size() != prefix.size() + 8) return Status::Corruption("snapshot index key of wrong size");
-      snapshots_.insert(GetBE64(it->key().data() + prefix.size()));
+      auto bytes = store::DecodeLE64(std::string_view(it->value().data(), it->value().size()));
+      if (!bytes) return Status::Corruption("snapshot index record damaged");
+      snapshots_[GetBE64(it->key().data() + prefix.size())] = *bytes;
     }
     ROBOCSE_RETURN_IF_ERROR(FromRocks(it->status(), "read snapshot index"));
   }
+  ROBOCSE_RETURN_IF_ERROR(RemoveStraySnapshotFiles());
   {
     std::unique_ptr<rocksdb::Iterator> it(db_->NewIterator(ro, meta_cf_));
     const std::string_view prefix = store::kMetaSeqTimePrefix;
@@ -1087,42 +1116,117 @@ Result<std::vector<Triple>> StoreImpl::EnvTriples(std::string_view env) const {
   return out;
 }
 
-Status StoreImpl::PutSnapshot(uint64_t version, std::string_view bytes, Seq trained_through) {
-  std::lock_guard commit(commit_mu_);
-  if (trained_through > last_seq_) {
-    return Status::InvalidArgument("snapshot trained through seq " + std::to_string(trained_through) +
-                                   " beyond the last seq " + std::to_string(last_seq_));
+Status StoreImpl::WriteSnapshotFile(uint64_t version, std::string_view bytes) {
+  const std::string path = SnapshotPath(version);
+  const std::string tmp = path + std::string(store::kTempSuffix);
+  // WriteStringToFile removes the file when a write or the sync fails.
+  ROBOCSE_RETURN_IF_ERROR(FromRocks(
+      rocksdb::WriteStringToFile(env_, rocksdb::Slice(bytes.data(), bytes.size()), tmp, /*should_sync=*/true),
+      "write " + tmp));
+  rocksdb::Status s = env_->RenameFile(tmp, path);
+  if (!s.ok()) {
+    env_->DeleteFile(tmp).PermitUncheckedError();
+    return FromRocks(s, "rename " + tmp);
   }
+  return FromRocks(snap_dir_handle_->Fsync(), "sync " + snap_dir_);
+}
+
+Status StoreImpl::RemoveStraySnapshotFiles() {
+  std::vector<std::string> names;
+  ROBOCSE_RETURN_IF_ERROR(FromRocks(env_->GetChildren(snap_dir_, &names), "list " + snap_dir_));
+  for (const std::string& name : names) {
+    const std::optional<uint64_t> v = store::ParseSnapshotFileName(name);
+    const bool stray = name.ends_with(store::kTempSuffix) || (v && snapshots_.count(*v) == 0);
+    if (stray) {
+      ROBOCSE_RETURN_IF_ERROR(FromRocks(env_->DeleteFile(snap_dir_ + "/" + name), "remove stray " + name));
+    }
+  }
+  return Status::OK();
+}
+
+Status StoreImpl::PutSnapshot(uint64_t version, std::string_view bytes, Seq trained_through) {
+  {
+    std::shared_lock l(state_mu_);
+    if (!latched_.ok()) return LatchedError();
+    if (trained_through > last_seq_) {
+      return Status::InvalidArgument("snapshot trained through seq " + std::to_string(trained_through) +
+                                     " beyond the last seq " + std::to_string(last_seq_));
+    }
+  }
+  // The bytes go to a file of their own, outside the write-ahead log and
+  // the commit lock: observations keep committing while a large snapshot
+  // is written. Only the small index entry that names it is a log write.
+  // A crash before that entry leaves a file that the next open removes.
+  ROBOCSE_RETURN_IF_ERROR(
+      WriteSnapshotFile(version, bytes).WithContext("persist snapshot " + std::to_string(version)));
+  std::lock_guard commit(commit_mu_);
   rocksdb::WriteBatch wb;
-  wb.Put(snapshots_cf_, store::SnapshotKey(version), rocksdb::Slice(bytes.data(), bytes.size()));
+  wb.Delete(snapshots_cf_, store::SnapshotKey(version));  // a copy from before snapshot files
   wb.Put(meta_cf_, store::SnapshotIndexKey(version), store::EncodeLE64(bytes.size()));
   wb.Put(meta_cf_, store::kMetaTrainedThrough, store::EncodeLE64(trained_through));
-  ROBOCSE_RETURN_IF_ERROR(WriteSynced(&wb, "put snapshot"));
+  Status s = WriteSynced(&wb, "put snapshot");
+  if (!s.ok()) {
+    if (snapshots_.count(version) == 0) env_->DeleteFile(SnapshotPath(version)).PermitUncheckedError();
+    return s;
+  }
   std::unique_lock l(state_mu_);
-  snapshots_.insert(version);
+  snapshots_[version] = bytes.size();
   trained_through_ = trained_through;
   return Status::OK();
 }
 
 Result<std::string> StoreImpl::GetSnapshot(uint64_t version) const {
+  uint64_t size = 0;
+  auto indexed = [&] {
+    std::shared_lock l(state_mu_);
+    auto it = snapshots_.find(version);
+    if (it == snapshots_.end()) return false;
+    size = it->second;
+    return true;
+  };
+  const std::string unknown = "no snapshot version " + std::to_string(version);
+  if (!indexed()) return Status::UnknownVersion(unknown);
+  const std::string path = SnapshotPath(version);
   std::string v;
-  rocksdb::Status s = db_->Get(rocksdb::ReadOptions(), snapshots_cf_, store::SnapshotKey(version), &v);
-  if (s.IsNotFound()) return Status::UnknownVersion("no snapshot version " + std::to_string(version));
-  ROBOCSE_RETURN_IF_ERROR(FromRocks(s, "read snapshot " + std::to_string(version)));
-  return v;
+  rocksdb::Status exists = env_->FileExists(path);
+  Status s;
+  if (exists.ok()) {
+    s = FromRocks(rocksdb::ReadFileToString(env_, path, &v), "read snapshot file " + path);
+    if (s.ok() && v.size() != size) {
+      s = Status::Corruption("snapshot file " + path + " holds " + std::to_string(v.size()) +
+                             " bytes; the index says " + std::to_string(size));
+    }
+  } else if (exists.IsNotFound()) {
+    // A store written before snapshot files keeps the bytes in its
+    // column family.
+    rocksdb::Status g = db_->Get(rocksdb::ReadOptions(), snapshots_cf_, store::SnapshotKey(version), &v);
+    s = g.IsNotFound() ? Status::Corruption("snapshot " + std::to_string(version) + " is indexed but its file " +
+                                            path + " is missing")
+                       : FromRocks(g, "read snapshot " + std::to_string(version));
+  } else {
+    s = FromRocks(exists, "look for snapshot file " + path);
+  }
+  if (s.ok()) return v;
+  // Deleted meanwhile: not an error of the store.
+  if (!indexed()) return Status::UnknownVersion(unknown);
+  return s;
 }
 
 Status StoreImpl::DeleteSnapshot(uint64_t version) {
-  std::lock_guard commit(commit_mu_);
-  if (snapshots_.count(version) == 0) {
-    return Status::UnknownVersion("no snapshot version " + std::to_string(version));
+  {
+    std::lock_guard commit(commit_mu_);
+    if (snapshots_.count(version) == 0) {
+      return Status::UnknownVersion("no snapshot version " + std::to_string(version));
+    }
+    rocksdb::WriteBatch wb;
+    wb.Delete(snapshots_cf_, store::SnapshotKey(version));
+    wb.Delete(meta_cf_, store::SnapshotIndexKey(version));
+    ROBOCSE_RETURN_IF_ERROR(WriteSynced(&wb, "delete snapshot"));
+    std::unique_lock l(state_mu_);
+    snapshots_.erase(version);
   }
-  rocksdb::WriteBatch wb;
-  wb.Delete(snapshots_cf_, store::SnapshotKey(version));
-  wb.Delete(meta_cf_, store::SnapshotIndexKey(version));
-  ROBOCSE_RETURN_IF_ERROR(WriteSynced(&wb, "delete snapshot"));
-  std::unique_lock l(state_mu_);
-  snapshots_.erase(version);
+  // Unindexed now; a file left by a failed removal goes at the next open.
+  env_->DeleteFile(SnapshotPath(version)).PermitUncheckedError();
   return Status::OK();
 }
 
@@ -1311,6 +1415,24 @@ Status StoreImpl::Verify() const {
       if (a < 1 || b > last || a > b || b - a + 1 != n) return Status::Corruption("dedup: range outside the log");
     }
     ROBOCSE_RETURN_IF_ERROR(FromRocks(it->status(), "verify: read dedup"));
+  }
+  // Every indexed snapshot has its file, of the indexed size (or, from a
+  // store written before snapshot files, its column-family entry).
+  for (const auto& [version, bytes] : snapshots_) {
+    const std::string path = SnapshotPath(version);
+    uint64_t size = 0;
+    rocksdb::Status s = env_->GetFileSize(path, &size);
+    if (s.ok()) {
+      if (size != bytes) {
+        return Status::Corruption("snapshot file " + path + " holds " + std::to_string(size) +
+                                  " bytes; the index says " + std::to_string(bytes));
+      }
+      continue;
+    }
+    std::string v;
+    rocksdb::Status g = db_->Get(ro, snapshots_cf_, store::SnapshotKey(version), &v);
+    if (g.IsNotFound()) return Status::Corruption("snapshot " + std::to_string(version) + " has no file " + path);
+    ROBOCSE_RETURN_IF_ERROR(FromRocks(g, "verify: read snapshot " + std::to_string(version)));
   }
   return Status::OK();
 }

@@ -2,9 +2,11 @@
 // caller, acknowledges nothing it did not persist, refuses later writes, and
 // the database opens cleanly afterwards.
 #include <catch2/catch.hpp>
+#include <filesystem>
 #include <thread>
 
 #include "robocse/store.h"
+#include "store/encoding.h"
 #include "store/test_util.h"
 
 using namespace robocse;
@@ -124,4 +126,43 @@ TEST_CASE("Store open reports an I/O error from a failing disk") {
   auto ok = Store::Open(tmp.db(), o);
   INFO(ok.status().ToString());
   CHECK(ok.ok());
+}
+
+TEST_CASE("Store refuses a snapshot it cannot write to a full disk or sync, changes nothing, and keeps taking observations") {
+  for (Fault fault : {Fault::kNoSpace, Fault::kSyncError}) {
+    TempDir tmp("store_fault_snap");
+    auto fs = std::make_shared<FaultFileSystem>(rocksdb::FileSystem::Default());
+    std::unique_ptr<rocksdb::Env> env = rocksdb::NewCompositeEnv(fs);
+    StoreOptions o;
+    o.env = env.get();
+    auto opened = Store::Open(tmp.db(), o);
+    REQUIRE(opened.ok());
+    auto s = std::move(opened).value();
+    REQUIRE(s->Observe(NumberedBatch(0, 0)).ok());
+    REQUIRE(s->PutSnapshot(1, "one", 1).ok());
+    const Seq before = s->last_seq();
+    fs->Arm(fault);
+    const Status st = s->PutSnapshot(2, std::string(4096, 'x'), before);
+    fs->Arm(Fault::kNone);
+    INFO(st.ToString());
+    CHECK(st.code() == StatusCode::kIOError);
+    CHECK(st.message().find("persist snapshot 2") != std::string::npos);
+    CHECK(fs->failures() > 0);
+    // Nothing changed: the versions, the trained-through seq, the folder.
+    CHECK(s->SnapshotVersions() == std::vector<uint64_t>{1});
+    CHECK(s->trained_through_seq() == 1);
+    size_t files = 0;
+    for (const auto& e : std::filesystem::directory_iterator(tmp.db() + "/" + store::kSnapshotDir)) {
+      CHECK(e.path().filename() == store::SnapshotFileName(1));
+      ++files;
+    }
+    CHECK(files == 1);
+    // The snapshot's file is not the log: the store keeps taking
+    // observations and snapshots once the disk is healthy.
+    CHECK(s->Stats().write_errors == 0);
+    REQUIRE(s->Observe(NumberedBatch(0, 1)).ok());
+    REQUIRE(s->PutSnapshot(2, "two", s->last_seq()).ok());
+    CHECK(s->GetSnapshot(2).value() == "two");
+    CHECK(s->Verify().ok());
+  }
 }

@@ -6,6 +6,8 @@
 #include <algorithm>
 #include <atomic>
 #include <chrono>
+#include <filesystem>
+#include <fstream>
 #include <map>
 #include <set>
 #include <thread>
@@ -663,6 +665,125 @@ TEST_CASE("Store persists snapshots and the trained-through seq") {
   CHECK(s->Stats().snapshots == 2);
 }
 
+namespace {
+
+// Runs `fn(db, handle of column family `cf`)` on the store's database
+// opened with RocksDB alone (the store closed).
+template <typename Fn>
+void WithRawColumnFamily(const std::string& dir, const char* cf, Fn fn) {
+  rocksdb::DBOptions o;
+  std::vector<rocksdb::ColumnFamilyDescriptor> cfs;
+  std::vector<std::string> names;
+  REQUIRE(rocksdb::DB::ListColumnFamilies(o, dir, &names).ok());
+  for (const auto& n : names) cfs.emplace_back(n, rocksdb::ColumnFamilyOptions());
+  std::vector<rocksdb::ColumnFamilyHandle*> hs;
+  rocksdb::DB* db = nullptr;
+  REQUIRE(rocksdb::DB::Open(o, dir, cfs, &hs, &db).ok());
+  rocksdb::ColumnFamilyHandle* h = nullptr;
+  for (size_t i = 0; i < names.size(); ++i) {
+    if (names[i] == cf) h = hs[i];
+  }
+  REQUIRE(h != nullptr);
+  fn(db, h);
+  for (auto* x : hs) REQUIRE(db->DestroyColumnFamilyHandle(x).ok());
+  delete db;
+}
+
+std::string SnapshotFile(const TempDir& tmp, uint64_t v) {
+  return tmp.db() + "/" + store::kSnapshotDir + "/" + store::SnapshotFileName(v);
+}
+
+}  // namespace
+
+TEST_CASE("Store keeps each snapshot in a file of its own and removes what a crash leaves beside them") {
+  TempDir tmp("store_snapfiles");
+  const std::string dir = tmp.db() + "/" + store::kSnapshotDir;
+  {
+    auto s = OpenOrDie(tmp.db());
+    REQUIRE(s->Observe(MakeBatch({{"a", "r", "b"}})).ok());
+    REQUIRE(s->PutSnapshot(3, "three", 1).ok());
+    REQUIRE(s->PutSnapshot(4, "four!", 1).ok());
+    CHECK(std::filesystem::file_size(SnapshotFile(tmp, 3)) == 5);
+    REQUIRE(s->DeleteSnapshot(3).ok());
+    CHECK_FALSE(std::filesystem::exists(SnapshotFile(tmp, 3)));
+  }
+  // What a crash can leave: a temp file of a write under way, the file of
+  // a version whose index entry was never written; and a file of another
+  // name, which is not the store's to remove.
+  auto write = [](const std::string& path, std::string_view bytes) {
+    std::ofstream(path, std::ios::binary) << bytes;
+  };
+  write(SnapshotFile(tmp, 9) + ".tmp", "half");
+  write(SnapshotFile(tmp, 7), "never indexed");
+  write(dir + "/notes.txt", "an operator's");
+  {
+    auto s = OpenOrDie(tmp.db());
+    CHECK(s->SnapshotVersions() == std::vector<uint64_t>{4});
+    CHECK(s->GetSnapshot(4).value() == "four!");
+    CHECK(s->GetSnapshot(7).status().code() == StatusCode::kUnknownVersion);
+    CHECK_FALSE(std::filesystem::exists(SnapshotFile(tmp, 9) + ".tmp"));
+    CHECK_FALSE(std::filesystem::exists(SnapshotFile(tmp, 7)));
+    CHECK(std::filesystem::exists(dir + "/notes.txt"));
+    CHECK(s->Verify().ok());
+  }
+  // A damaged file is reported, not served as it is.
+  std::filesystem::resize_file(SnapshotFile(tmp, 4), 2);
+  {
+    auto s = OpenOrDie(tmp.db());
+    auto got = s->GetSnapshot(4);
+    CHECK(got.status().code() == StatusCode::kCorruption);
+    CHECK(got.status().message().find("holds 2 bytes; the index says 5") != std::string::npos);
+    CHECK(s->Verify().code() == StatusCode::kCorruption);
+  }
+  std::filesystem::remove(SnapshotFile(tmp, 4));
+  auto s = OpenOrDie(tmp.db());
+  CHECK(s->GetSnapshot(4).status().message().find("is missing") != std::string::npos);
+  CHECK(s->Verify().message().find("has no file") != std::string::npos);
+  // Deleting it clears the index; the store is whole again.
+  REQUIRE(s->DeleteSnapshot(4).ok());
+  CHECK(s->Verify().ok());
+}
+
+TEST_CASE("Store opens a schema-1 store and reads, replaces and deletes the snapshots it holds in a column family") {
+  TempDir tmp("store_snaplegacy");
+  { auto s = OpenOrDie(tmp.db()); REQUIRE(s->Observe(MakeBatch({{"a", "r", "b"}})).ok()); }
+  const std::string old_bytes(1000, 'o');
+  WithRawColumnFamily(tmp.db(), store::kSnapshotsCf, [&](rocksdb::DB* db, rocksdb::ColumnFamilyHandle* h) {
+    REQUIRE(db->Put(rocksdb::WriteOptions(), h, store::SnapshotKey(5), old_bytes).ok());
+    REQUIRE(db->Put(rocksdb::WriteOptions(), h, store::SnapshotKey(6), "six").ok());
+  });
+  WithRawColumnFamily(tmp.db(), store::kMetaCf, [&](rocksdb::DB* db, rocksdb::ColumnFamilyHandle* h) {
+    REQUIRE(db->Put(rocksdb::WriteOptions(), h, store::SnapshotIndexKey(5), store::EncodeLE64(old_bytes.size())).ok());
+    REQUIRE(db->Put(rocksdb::WriteOptions(), h, store::SnapshotIndexKey(6), store::EncodeLE64(3)).ok());
+    REQUIRE(db->Put(rocksdb::WriteOptions(), h, store::kMetaSchemaVersion, store::EncodeLE32(1)).ok());
+  });
+  {
+    auto s = OpenOrDie(tmp.db());
+    CHECK(s->SnapshotVersions() == std::vector<uint64_t>{5, 6});
+    CHECK(s->GetSnapshot(5).value() == old_bytes);
+    CHECK(s->Verify().ok());
+    REQUIRE(s->DeleteSnapshot(5).ok());
+    REQUIRE(s->PutSnapshot(6, "six, in a file", 1).ok());
+    CHECK(s->GetSnapshot(6).value() == "six, in a file");
+  }
+  // Neither is left in the column family.
+  WithRawColumnFamily(tmp.db(), store::kSnapshotsCf, [&](rocksdb::DB* db, rocksdb::ColumnFamilyHandle* h) {
+    std::string v;
+    CHECK(db->Get(rocksdb::ReadOptions(), h, store::SnapshotKey(5), &v).IsNotFound());
+    CHECK(db->Get(rocksdb::ReadOptions(), h, store::SnapshotKey(6), &v).IsNotFound());
+  });
+  // Opened once, the store is of this build's schema version: an older
+  // build, which would miss the snapshot files, refuses it.
+  WithRawColumnFamily(tmp.db(), store::kMetaCf, [&](rocksdb::DB* db, rocksdb::ColumnFamilyHandle* h) {
+    std::string v;
+    REQUIRE(db->Get(rocksdb::ReadOptions(), h, store::kMetaSchemaVersion, &v).ok());
+    CHECK(store::DecodeLE32(v) == kStoreSchemaVersion);
+  });
+  auto s = OpenOrDie(tmp.db());
+  CHECK(s->SnapshotVersions() == std::vector<uint64_t>{6});
+  CHECK(s->GetSnapshot(6).value() == "six, in a file");
+}
+
 TEST_CASE("Store refuses an unknown schema version at open") {
   TempDir tmp("store_schema");
   { auto s = OpenOrDie(tmp.db()); }
@@ -680,13 +801,13 @@ TEST_CASE("Store refuses an unknown schema version at open") {
       if (names[i] == store::kMetaCf) meta = hs[i];
     }
     REQUIRE(meta != nullptr);
-    REQUIRE(db->Put(rocksdb::WriteOptions(), meta, store::kMetaSchemaVersion, store::EncodeLE32(2)).ok());
+    REQUIRE(db->Put(rocksdb::WriteOptions(), meta, store::kMetaSchemaVersion, store::EncodeLE32(3)).ok());
     for (auto* h : hs) REQUIRE(db->DestroyColumnFamilyHandle(h).ok());
     delete db;
   }
   auto r = Store::Open(tmp.db(), {});
   CHECK(r.status().code() == StatusCode::kCorruption);
-  CHECK(r.status().message().find("unknown schema version 2") != std::string::npos);
+  CHECK(r.status().message().find("unknown schema version 3") != std::string::npos);
 }
 
 TEST_CASE("Store open fails cleanly on a missing database without create_if_missing") {
