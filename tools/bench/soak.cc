@@ -2,9 +2,11 @@
 // Simulated robots stream observations of a slowly growing world while
 // clients query; every few million observations it prints the daemon's
 // resident memory, the store's size on disk and the bytes written per hour,
-// query p50/p99, ack -> served lag p50/p99 and the ingest rate, and at the
-// end compares the growth of memory and disk after warm-up with what the
-// vocabulary, the counts and the retained snapshots need.
+// query p50/p99, ack -> served lag p50/p99, the observe round trip's p99
+// (sent -> acknowledged, of the batches whose lag the row counts) and the
+// ingest rate, and at the end compares the growth of memory and disk after
+// warm-up with what the vocabulary, the counts and the retained snapshots
+// need.
 //
 //   bench_soak [--observations 50000000] [--rate 20000] [--batch 500]
 //              [--observers 4] [--entities-start 10000] [--entities-end 100000]
@@ -125,6 +127,7 @@ std::unique_ptr<Client> MakeClient(const std::string& endpoint, int timeout_ms, 
 struct Ack {
   Clock::time_point acked;
   Seq seq = 0;
+  double round_trip_s = 0;  // observe sent -> acknowledged
 };
 
 struct Poll {
@@ -137,7 +140,7 @@ struct Row {
   double seconds = 0;
   uint64_t rss = 0, store_dir = 0, model_bytes = 0, written = 0;
   double written_per_hour = 0, ingest_per_s = 0;
-  double query_p50_ms = 0, query_p99_ms = 0, lag_p50_s = 0, lag_p99_s = 0;
+  double query_p50_ms = 0, query_p99_ms = 0, lag_p50_s = 0, lag_p99_s = 0, observe_p99_ms = 0;
   uint64_t queries = 0, errors = 0, unserved = 0;
 };
 
@@ -149,7 +152,8 @@ nlohmann::json ToJson(const Row& r) {
           {"written_bytes", r.written},     {"written_per_hour_bytes", r.written_per_hour},
           {"ingest_per_s", r.ingest_per_s}, {"query_p50_ms", r.query_p50_ms},
           {"query_p99_ms", r.query_p99_ms}, {"lag_p50_s", r.lag_p50_s},
-          {"lag_p99_s", r.lag_p99_s},       {"queries", r.queries},
+          {"lag_p99_s", r.lag_p99_s},       {"observe_p99_ms", r.observe_p99_ms},
+          {"queries", r.queries},
           {"errors", r.errors},             {"unserved_batches", r.unserved}};
 }
 
@@ -300,6 +304,7 @@ int main(int argc, char** argv) {
           const uint64_t e = rng() % world;
           req.triples.push_back(Fact(o, e, static_cast<uint32_t>(rng() % o.facts_per_entity)));
         }
+        const auto sent_at = Clock::now();
         Result<protocol::ObserveReply> r = client->Observe(std::move(req));
         const auto t = Clock::now();
         std::lock_guard l(mu);
@@ -308,7 +313,7 @@ int main(int argc, char** argv) {
           std::fprintf(stderr, "observe: %s\n", r.status().ToString().c_str());
           continue;
         }
-        acks.push_back({t, r->seq});
+        acks.push_back({t, r->seq, SecondsBetween(sent_at, t)});
         sent += n;
       }
     });
@@ -364,9 +369,9 @@ int main(int argc, char** argv) {
   Clock::time_point last_t = t0;
   uint64_t last_obs = 0, last_written = bench::WrittenBytes(daemon.pid());
   const uint64_t written0 = last_written;
-  std::fprintf(g_text, "%12s %7s %8s %9s %9s %9s %9s %10s %9s %9s %9s %8s %8s %9s %6s\n", "observations", "min",
-               "entities", "unique", "log", "RSS MiB", "snap MiB", "store MiB", "GiB/hour", "q p50 ms", "q p99 ms",
-               "lag p50", "lag p99", "ingest/s", "errors");
+  std::fprintf(g_text, "%12s %7s %8s %9s %9s %9s %9s %10s %9s %9s %9s %8s %8s %10s %9s %6s\n", "observations",
+               "min", "entities", "unique", "log", "RSS MiB", "snap MiB", "store MiB", "GiB/hour", "q p50 ms",
+               "q p99 ms", "lag p50", "lag p99", "obs p99 ms", "ingest/s", "errors");
   auto report_client = MakeClient(*endpoint, 10000, 2);  // a client is used by one thread only
   auto report = [&](bool final_row) {
     Row r;
@@ -386,7 +391,7 @@ int main(int argc, char** argv) {
     const double dt = SecondsBetween(last_t, now);
     r.written_per_hour = dt > 0 ? static_cast<double>(r.written - (last_written - written0)) / dt * 3600 : 0;
     r.ingest_per_s = dt > 0 ? static_cast<double>(r.observations - last_obs) / dt : 0;
-    std::vector<double> q, lag;
+    std::vector<double> q, lag, rtt;
     {
       std::lock_guard l(mu);
       for (size_t i = query_from; i < query_latencies.size(); ++i) q.push_back(query_latencies[i].second);
@@ -399,6 +404,7 @@ int main(int argc, char** argv) {
                                    [](const Poll& p, Seq s) { return p.served < s; });
         if (it == polls.end()) break;  // not served yet: next interval
         lag.push_back(std::max(0.0, SecondsBetween(a.acked, it->t)));
+        rtt.push_back(a.round_trip_s);
       }
       r.unserved = acks.size() - i;
       ack_from = i;
@@ -409,16 +415,17 @@ int main(int argc, char** argv) {
     r.query_p99_ms = bench::Percentile(q, 0.99) * 1000;
     r.lag_p50_s = bench::Percentile(lag, 0.5);
     r.lag_p99_s = bench::Percentile(lag, 0.99);
+    r.observe_p99_ms = bench::Percentile(rtt, 0.99) * 1000;
     last_t = now;
     last_obs = r.observations;
     last_written = r.written + written0;
     rows.push_back(r);
-    std::fprintf(g_text, "%12llu %7.1f %8llu %9llu %9llu %9.1f %9.1f %10.1f %9.2f %9.2f %9.2f %8.3f %8.3f %9.0f %6llu%s\n",
+    std::fprintf(g_text, "%12llu %7.1f %8llu %9llu %9llu %9.1f %9.1f %10.1f %9.2f %9.2f %9.2f %8.3f %8.3f %10.1f %9.0f %6llu%s\n",
                  static_cast<unsigned long long>(r.observations), r.seconds / 60,
                  static_cast<unsigned long long>(r.entities), static_cast<unsigned long long>(r.unique_triples),
                  static_cast<unsigned long long>(r.log_records), MiB(r.rss), MiB(r.model_bytes), MiB(r.store_dir),
                  r.written_per_hour / (1 << 30), r.query_p50_ms, r.query_p99_ms, r.lag_p50_s, r.lag_p99_s,
-                 r.ingest_per_s, static_cast<unsigned long long>(r.errors), final_row ? "  (end)" : "");
+                 r.observe_p99_ms, r.ingest_per_s, static_cast<unsigned long long>(r.errors), final_row ? "  (end)" : "");
     std::fflush(g_text);
   };
   // The first minute's row is the baseline the flatness is measured against.
