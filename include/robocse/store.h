@@ -1,8 +1,9 @@
 // The durable observation store: one RocksDB database holding the
 // vocabularies (entity, relation, environment and source name <-> dense id),
 // the observation log by sequence number, counts per unique triple and per
-// (environment, triple), persisted model snapshots by version, and metadata
-// (schema version, next seq, trained-through seq). The on-disk layout is
+// (environment, triple), the index of the persisted model snapshots, and
+// metadata (schema version, next seq, trained-through seq); the snapshots'
+// bytes are files of its snapshots/ folder. The on-disk layout is
 // documented in schemas/storage.md.
 //
 // Ingest goes through one writer thread that group-commits: the batches of
@@ -48,9 +49,10 @@ inline constexpr uint32_t kNoEnv = 0xFFFFFFFFu;
 inline constexpr uint32_t kNoSource = 0xFFFFFFFFu;
 
 // The on-disk schema version this build writes. It also opens version 1
-// (snapshots in a column family, no snapshot files) and raises it to this
-// one at open, so that an older build refuses the store rather than miss
-// its snapshot files. A database with any other version is refused.
+// (snapshots in a column family, no snapshot files); the first snapshot
+// file it indexes raises the store to this version, so that an older build
+// refuses the store rather than miss its snapshot files. A database with
+// any other version is refused.
 inline constexpr uint32_t kStoreSchemaVersion = 2;
 
 // The part of a triple a completion query asks for.
@@ -168,7 +170,7 @@ struct StoreStats {
   Seq last_seq = 0;
   Seq trained_through_seq = 0;
   uint32_t schema_version = kStoreSchemaVersion;
-  uint64_t bytes_on_disk = 0;   // SST files + WAL files, as RocksDB reports them
+  uint64_t bytes_on_disk = 0;   // SST files + WAL files, as RocksDB reports them, + the snapshot files
   // Since this Store was opened:
   uint64_t commit_groups = 0;         // synced WriteBatches of observations
   uint64_t batches_committed = 0;     // Observe() batches stored (not duplicates)
@@ -294,13 +296,15 @@ class Store {
 
   // Stores snapshot `version` (opaque bytes, replacing one of the same
   // version) and sets trained_through_seq() to `trained_through`. The
-  // bytes go to a file of their own in the store's snapshots/ folder,
-  // synced, outside the write-ahead log and the commit lock, so that
-  // observations keep committing meanwhile; then one small synced write
-  // indexes it and sets the seq. A crash in between leaves a file that the
-  // next open removes. Fails with InvalidArgument when trained_through >
-  // last_seq(), IOError on a write error (the file is removed, nothing
-  // changes, and unlike a failed log write the error does not latch).
+  // bytes go to a new file of the store's snapshots/ folder, synced,
+  // outside the write-ahead log and the commit lock, so that observations
+  // keep committing meanwhile; then one small synced write indexes it and
+  // sets the seq, and the version's previous file, if any, is deleted. A
+  // crash in between leaves the index and the previous file as they were.
+  // Fails with InvalidArgument when trained_through > last_seq(), IOError
+  // on a write error: when the file could not be written or synced, it is
+  // removed, nothing changes and the error does not latch; a failed index
+  // write latches, as a failed log write does.
   virtual Status PutSnapshot(uint64_t version, std::string_view bytes, Seq trained_through) = 0;
   // The bytes of snapshot `version`; UnknownVersion when absent, IOError on
   // a read error, Corruption when its file is missing or not of the size

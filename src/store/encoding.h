@@ -171,10 +171,11 @@ inline std::string EnvTripleCountKey(uint32_t env, const Triple& x) {
 }
 inline Triple DecodeTripleAt(const char* p) { return Triple{GetBE32(p), GetBE32(p + 4), GetBE32(p + 8)}; }
 
-// meta index: "snapshot:" + version (BE64) -> byte size (LE64). The bytes
-// are in the file SnapshotFileName(version) of the store's snapshots/
-// folder; stores written before those files keep them in the snapshots
-// column family, keyed version (BE64), and are read from there.
+// meta index: "snapshot:" + version (BE64) -> byte size (LE64) + file id
+// (LE64): the bytes are in the file SnapshotFileName(version, file id) of
+// the store's snapshots/ folder. A value of the size alone (8 bytes) is an
+// entry of a schema-1 store, whose bytes are in the snapshots column
+// family, keyed version (BE64).
 inline std::string SnapshotKey(uint64_t version) {
   std::string k;
   PutBE64(&k, version);
@@ -183,24 +184,44 @@ inline std::string SnapshotKey(uint64_t version) {
 inline constexpr const char* kSnapshotDir = "snapshots";
 inline constexpr std::string_view kSnapshotFileSuffix = ".snap";
 inline constexpr std::string_view kTempSuffix = ".tmp";
-// "v" + version in 20 decimal digits + ".snap": names sort by version.
-inline std::string SnapshotFileName(uint64_t version) {
+// "v" + version in 20 decimal digits + "-" + file id in 16 hex digits +
+// ".snap": names sort by version; every write of a version has its own id.
+inline std::string SnapshotFileName(uint64_t version, uint64_t file_id) {
+  static const char* hex = "0123456789abcdef";
   std::string digits = std::to_string(version);
-  return "v" + std::string(20 - digits.size(), '0') + digits + std::string(kSnapshotFileSuffix);
+  std::string name = "v" + std::string(20 - digits.size(), '0') + digits + "-";
+  for (int shift = 60; shift >= 0; shift -= 4) name.push_back(hex[(file_id >> shift) & 0xF]);
+  return name + std::string(kSnapshotFileSuffix);
 }
-// The version a snapshot file's name gives, or nullopt for another name.
-inline std::optional<uint64_t> ParseSnapshotFileName(std::string_view name) {
-  if (name.size() != 1 + 20 + kSnapshotFileSuffix.size() || name[0] != 'v' || !name.ends_with(kSnapshotFileSuffix)) {
+struct SnapshotFileId {
+  uint64_t version = 0, file_id = 0;
+};
+// The version and file id a snapshot file's name gives, or nullopt for
+// another name.
+inline std::optional<SnapshotFileId> ParseSnapshotFileName(std::string_view name) {
+  if (name.size() != 1 + 20 + 1 + 16 + kSnapshotFileSuffix.size() || name[0] != 'v' || name[21] != '-' ||
+      !name.ends_with(kSnapshotFileSuffix)) {
     return std::nullopt;
   }
-  uint64_t v = 0;
+  SnapshotFileId id;
   for (char c : name.substr(1, 20)) {
     if (c < '0' || c > '9') return std::nullopt;
     const uint64_t d = static_cast<uint64_t>(c - '0');
-    if (v > (UINT64_MAX - d) / 10) return std::nullopt;
-    v = v * 10 + d;
+    if (id.version > (UINT64_MAX - d) / 10) return std::nullopt;
+    id.version = id.version * 10 + d;
   }
-  return v;
+  for (char c : name.substr(22, 16)) {
+    uint64_t d;
+    if (c >= '0' && c <= '9') {
+      d = static_cast<uint64_t>(c - '0');
+    } else if (c >= 'a' && c <= 'f') {
+      d = static_cast<uint64_t>(c - 'a' + 10);
+    } else {
+      return std::nullopt;
+    }
+    id.file_id = (id.file_id << 4) | d;
+  }
+  return id;
 }
 inline std::string SnapshotIndexKey(uint64_t version) {
   std::string k(kMetaSnapshotPrefix);

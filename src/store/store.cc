@@ -12,10 +12,13 @@
 #include <atomic>
 #include <chrono>
 #include <condition_variable>
+#include <cstring>
 #include <deque>
 #include <filesystem>
 #include <map>
 #include <mutex>
+#include <optional>
+#include <random>
 #include <set>
 #include <shared_mutex>
 #include <thread>
@@ -194,7 +197,7 @@ class StoreImpl final : public Store {
     std::shared_lock l(state_mu_);
     std::vector<uint64_t> out;
     out.reserve(snapshots_.size());
-    for (const auto& [v, bytes] : snapshots_) out.push_back(v);
+    for (const auto& [v, entry] : snapshots_) out.push_back(v);
     return out;
   }
   Status DeleteSnapshot(uint64_t version) override;
@@ -227,12 +230,29 @@ class StoreImpl final : public Store {
   };
 
   Status Load();
-  std::string SnapshotPath(uint64_t version) const { return snap_dir_ + "/" + store::SnapshotFileName(version); }
-  // Writes `bytes` to the file of snapshot `version`, durably: a temp file
-  // synced, renamed into place, the folder synced.
-  Status WriteSnapshotFile(uint64_t version, std::string_view bytes);
+  // One persisted snapshot, as the index names it.
+  struct SnapshotEntry {
+    uint64_t bytes = 0;
+    uint64_t file_id = 0;
+    bool in_file = false;  // false: a schema-1 entry, the bytes in snapshots_cf_
+  };
+  std::string SnapshotPath(uint64_t version, uint64_t file_id) const {
+    return snap_dir_ + "/" + store::SnapshotFileName(version, file_id);
+  }
+  std::optional<SnapshotEntry> FindSnapshot(uint64_t version) const {
+    std::shared_lock l(state_mu_);
+    auto it = snapshots_.find(version);
+    if (it == snapshots_.end()) return std::nullopt;
+    return it->second;
+  }
+  // Writes `bytes` to the file `path`, durably: a temp file synced, renamed
+  // into place, the folder synced. On failure no file is left (as far as
+  // the disk lets it be removed).
+  Status WriteSnapshotFile(const std::string& path, std::string_view bytes);
+  // The bytes of an indexed snapshot.
+  Result<std::string> ReadSnapshot(uint64_t version, const SnapshotEntry& e) const;
   // Removes from the snapshots folder what a crash can leave there: temp
-  // files, and files of versions the index does not name.
+  // files, and files that no index entry names.
   Status RemoveStraySnapshotFiles();
   bool DedupPassOn() const {
     return (options_.dedup_window_seconds > 0 || options_.dedup_window_observations > 0) &&
@@ -264,6 +284,11 @@ class StoreImpl final : public Store {
   rocksdb::Env* env_ = nullptr;  // the database's; snapshot files go through it too
   std::string snap_dir_;
   std::unique_ptr<rocksdb::Directory> snap_dir_handle_;
+  // Serialises PutSnapshot and DeleteSnapshot, whole (taken before
+  // commit_mu_): a file is written and the index switched to it by one
+  // caller at a time.
+  std::mutex snap_mu_;
+  std::mt19937_64 file_ids_;  // guarded by snap_mu_
   std::thread writer_;
   std::thread pruner_;  // the dedup window's and retention's background passes (when a bound is on)
 
@@ -298,7 +323,8 @@ class StoreImpl final : public Store {
   uint64_t folds_ = 0;
   Seq trained_through_ = 0;
   uint64_t version_floor_ = 0;
-  std::map<uint64_t, uint64_t> snapshots_;  // version -> byte size, as the index says
+  std::map<uint64_t, SnapshotEntry> snapshots_;  // by version, as the index says
+  uint32_t schema_on_disk_ = kStoreSchemaVersion;  // 1 until the first snapshot file is indexed
   Status latched_;
   // Stats since open.
   uint64_t commit_groups_ = 0, batches_committed_ = 0, duplicates_ = 0, observations_committed_ = 0,
@@ -381,7 +407,15 @@ Status StoreImpl::Init(const std::string& dir, const StoreOptions& options) {
   env_ = dbo.env != nullptr ? dbo.env : rocksdb::Env::Default();
   snap_dir_ = dir + "/" + store::kSnapshotDir;
   ROBOCSE_RETURN_IF_ERROR(FromRocks(env_->CreateDirIfMissing(snap_dir_), "create " + snap_dir_));
+  {
+    // The folder's own entry is durable before any index entry names a file in it.
+    std::unique_ptr<rocksdb::Directory> parent;
+    ROBOCSE_RETURN_IF_ERROR(FromRocks(env_->NewDirectory(dir, &parent), "open " + dir));
+    ROBOCSE_RETURN_IF_ERROR(FromRocks(parent->Fsync(), "sync " + dir));
+  }
   ROBOCSE_RETURN_IF_ERROR(FromRocks(env_->NewDirectory(snap_dir_, &snap_dir_handle_), "open " + snap_dir_));
+  file_ids_.seed(std::random_device{}() ^
+                 static_cast<uint64_t>(std::chrono::steady_clock::now().time_since_epoch().count()));
   ROBOCSE_RETURN_IF_ERROR(Load().WithContext("open store " + dir));
   if (options.verify_on_open) ROBOCSE_RETURN_IF_ERROR(Verify().WithContext("open store " + dir));
   writer_ = std::thread([this] { WriterLoop(); });
@@ -420,15 +454,9 @@ Status StoreImpl::Load() {
     return Status::Corruption("unknown schema version " + std::to_string(*version) + " (this build reads 1 to " +
                               std::to_string(kStoreSchemaVersion) + ")");
   }
-  if (*version != kStoreSchemaVersion) {
-    // Version 1 reads as it is (its snapshots stay in their column family
-    // until deleted); from now on snapshots are written as files.
-    rocksdb::WriteOptions wo;
-    wo.sync = true;
-    ROBOCSE_RETURN_IF_ERROR(FromRocks(
-        db_->Put(wo, meta_cf_, store::kMetaSchemaVersion, store::EncodeLE32(kStoreSchemaVersion)),
-        "raise the schema version"));
-  }
+  // Version 1 reads as it is (its snapshots stay in their column family
+  // until deleted); the first snapshot file indexed raises it.
+  schema_on_disk_ = *version;
 
   // Vocabularies: ids must be dense from 0 per kind.
   {
@@ -538,9 +566,18 @@ Status StoreImpl::Load() {
     for (it->Seek(rocksdb::Slice(prefix.data(), prefix.size()));
          it->Valid() && it->key().starts_with(rocksdb::Slice(prefix.data(), prefix.size())); it->Next()) {
       if (it->key().size() != prefix.size() + 8) return Status::Corruption("snapshot index key of wrong size");
-      auto bytes = store::DecodeLE64(std::string_view(it->value().data(), it->value().size()));
-      if (!bytes) return Status::Corruption("snapshot index record damaged");
-      snapshots_[GetBE64(it->key().data() + prefix.size())] = *bytes;
+      const std::string_view value(it->value().data(), it->value().size());
+      SnapshotEntry e;
+      if (value.size() == 16) {
+        e.bytes = store::GetLE64(value.data());
+        e.file_id = store::GetLE64(value.data() + 8);
+        e.in_file = true;
+      } else if (value.size() == 8) {
+        e.bytes = store::GetLE64(value.data());
+      } else {
+        return Status::Corruption("snapshot index record damaged");
+      }
+      snapshots_[GetBE64(it->key().data() + prefix.size())] = e;
     }
     ROBOCSE_RETURN_IF_ERROR(FromRocks(it->status(), "read snapshot index"));
   }
@@ -1116,8 +1153,7 @@ Result<std::vector<Triple>> StoreImpl::EnvTriples(std::string_view env) const {
   return out;
 }
 
-Status StoreImpl::WriteSnapshotFile(uint64_t version, std::string_view bytes) {
-  const std::string path = SnapshotPath(version);
+Status StoreImpl::WriteSnapshotFile(const std::string& path, std::string_view bytes) {
   const std::string tmp = path + std::string(store::kTempSuffix);
   // WriteStringToFile removes the file when a write or the sync fails.
   ROBOCSE_RETURN_IF_ERROR(FromRocks(
@@ -1128,15 +1164,62 @@ Status StoreImpl::WriteSnapshotFile(uint64_t version, std::string_view bytes) {
     env_->DeleteFile(tmp).PermitUncheckedError();
     return FromRocks(s, "rename " + tmp);
   }
-  return FromRocks(snap_dir_handle_->Fsync(), "sync " + snap_dir_);
+  s = snap_dir_handle_->Fsync();
+  if (!s.ok()) {
+    env_->DeleteFile(path).PermitUncheckedError();
+    return FromRocks(s, "sync " + snap_dir_);
+  }
+  return Status::OK();
+}
+
+Result<std::string> StoreImpl::ReadSnapshot(uint64_t version, const SnapshotEntry& e) const {
+  std::string out;
+  if (!e.in_file) {
+    // A schema-1 store keeps the bytes in its column family.
+    rocksdb::Status g = db_->Get(rocksdb::ReadOptions(), snapshots_cf_, store::SnapshotKey(version), &out);
+    if (g.IsNotFound()) return Status::Corruption("snapshot " + std::to_string(version) + " is indexed but not stored");
+    ROBOCSE_RETURN_IF_ERROR(FromRocks(g, "read snapshot " + std::to_string(version)));
+  } else {
+    const std::string path = SnapshotPath(version, e.file_id);
+    uint64_t size = 0;
+    rocksdb::Status st = env_->GetFileSize(path, &size);
+    if (st.IsNotFound() || st.IsPathNotFound()) {
+      return Status::Corruption("snapshot " + std::to_string(version) + " is indexed but its file " + path +
+                                " is missing");
+    }
+    ROBOCSE_RETURN_IF_ERROR(FromRocks(st, "read snapshot file " + path));
+    if (size != e.bytes) {
+      return Status::Corruption("snapshot file " + path + " holds " + std::to_string(size) +
+                                " bytes; the index says " + std::to_string(e.bytes));
+    }
+    std::unique_ptr<rocksdb::SequentialFile> f;
+    ROBOCSE_RETURN_IF_ERROR(FromRocks(env_->NewSequentialFile(path, &f, rocksdb::EnvOptions()), "open " + path));
+    out.resize(size);
+    size_t got = 0;
+    while (got < size) {
+      rocksdb::Slice r;
+      ROBOCSE_RETURN_IF_ERROR(FromRocks(f->Read(size - got, &r, out.data() + got), "read " + path));
+      if (r.empty()) return Status::Corruption("snapshot file " + path + " ends at byte " + std::to_string(got));
+      if (r.data() != out.data() + got) std::memcpy(out.data() + got, r.data(), r.size());
+      got += r.size();
+    }
+  }
+  if (out.size() != e.bytes) {
+    return Status::Corruption("snapshot " + std::to_string(version) + " holds " + std::to_string(out.size()) +
+                              " bytes; the index says " + std::to_string(e.bytes));
+  }
+  return out;
 }
 
 Status StoreImpl::RemoveStraySnapshotFiles() {
   std::vector<std::string> names;
   ROBOCSE_RETURN_IF_ERROR(FromRocks(env_->GetChildren(snap_dir_, &names), "list " + snap_dir_));
   for (const std::string& name : names) {
-    const std::optional<uint64_t> v = store::ParseSnapshotFileName(name);
-    const bool stray = name.ends_with(store::kTempSuffix) || (v && snapshots_.count(*v) == 0);
+    bool stray = name.ends_with(store::kTempSuffix);
+    if (const std::optional<store::SnapshotFileId> id = store::ParseSnapshotFileName(name)) {
+      auto it = snapshots_.find(id->version);
+      stray = it == snapshots_.end() || !it->second.in_file || it->second.file_id != id->file_id;
+    }
     if (stray) {
       ROBOCSE_RETURN_IF_ERROR(FromRocks(env_->DeleteFile(snap_dir_ + "/" + name), "remove stray " + name));
     }
@@ -1145,6 +1228,7 @@ Status StoreImpl::RemoveStraySnapshotFiles() {
 }
 
 Status StoreImpl::PutSnapshot(uint64_t version, std::string_view bytes, Seq trained_through) {
+  std::lock_guard snap(snap_mu_);
   {
     std::shared_lock l(state_mu_);
     if (!latched_.ok()) return LatchedError();
@@ -1156,68 +1240,65 @@ Status StoreImpl::PutSnapshot(uint64_t version, std::string_view bytes, Seq trai
   // The bytes go to a file of their own, outside the write-ahead log and
   // the commit lock: observations keep committing while a large snapshot
   // is written. Only the small index entry that names it is a log write.
-  // A crash before that entry leaves a file that the next open removes.
-  ROBOCSE_RETURN_IF_ERROR(
-      WriteSnapshotFile(version, bytes).WithContext("persist snapshot " + std::to_string(version)));
-  std::lock_guard commit(commit_mu_);
-  rocksdb::WriteBatch wb;
-  wb.Delete(snapshots_cf_, store::SnapshotKey(version));  // a copy from before snapshot files
-  wb.Put(meta_cf_, store::SnapshotIndexKey(version), store::EncodeLE64(bytes.size()));
-  wb.Put(meta_cf_, store::kMetaTrainedThrough, store::EncodeLE64(trained_through));
-  Status s = WriteSynced(&wb, "put snapshot");
-  if (!s.ok()) {
-    if (snapshots_.count(version) == 0) env_->DeleteFile(SnapshotPath(version)).PermitUncheckedError();
-    return s;
+  // A new file for every write, so that a version replaced keeps its old
+  // file until the index names the new one; a crash before that leaves a
+  // file that the next open removes.
+  const std::optional<SnapshotEntry> old = FindSnapshot(version);
+  SnapshotEntry e;
+  e.bytes = bytes.size();
+  e.in_file = true;
+  do {
+    e.file_id = file_ids_();
+  } while (old && old->in_file && old->file_id == e.file_id);
+  const std::string path = SnapshotPath(version, e.file_id);
+  ROBOCSE_RETURN_IF_ERROR(WriteSnapshotFile(path, bytes).WithContext("persist snapshot " + std::to_string(version)));
+  {
+    std::lock_guard commit(commit_mu_);
+    rocksdb::WriteBatch wb;
+    std::string index = store::EncodeLE64(e.bytes);
+    index += store::EncodeLE64(e.file_id);
+    wb.Delete(snapshots_cf_, store::SnapshotKey(version));  // a schema-1 copy
+    wb.Put(meta_cf_, store::SnapshotIndexKey(version), index);
+    wb.Put(meta_cf_, store::kMetaTrainedThrough, store::EncodeLE64(trained_through));
+    if (schema_on_disk_ != kStoreSchemaVersion) {
+      wb.Put(meta_cf_, store::kMetaSchemaVersion, store::EncodeLE32(kStoreSchemaVersion));
+    }
+    // On failure the file stays: the write may yet be in the log, and the
+    // store is latched; the next open keeps the file or removes it, as
+    // the index it finds says.
+    ROBOCSE_RETURN_IF_ERROR(WriteSynced(&wb, "put snapshot"));
+    std::unique_lock l(state_mu_);
+    snapshots_[version] = e;
+    trained_through_ = trained_through;
+    schema_on_disk_ = kStoreSchemaVersion;
   }
-  std::unique_lock l(state_mu_);
-  snapshots_[version] = bytes.size();
-  trained_through_ = trained_through;
+  if (old && old->in_file) env_->DeleteFile(SnapshotPath(version, old->file_id)).PermitUncheckedError();
   return Status::OK();
 }
 
 Result<std::string> StoreImpl::GetSnapshot(uint64_t version) const {
-  uint64_t size = 0;
-  auto indexed = [&] {
-    std::shared_lock l(state_mu_);
-    auto it = snapshots_.find(version);
-    if (it == snapshots_.end()) return false;
-    size = it->second;
-    return true;
-  };
   const std::string unknown = "no snapshot version " + std::to_string(version);
-  if (!indexed()) return Status::UnknownVersion(unknown);
-  const std::string path = SnapshotPath(version);
-  std::string v;
-  rocksdb::Status exists = env_->FileExists(path);
-  Status s;
-  if (exists.ok()) {
-    s = FromRocks(rocksdb::ReadFileToString(env_, path, &v), "read snapshot file " + path);
-    if (s.ok() && v.size() != size) {
-      s = Status::Corruption("snapshot file " + path + " holds " + std::to_string(v.size()) +
-                             " bytes; the index says " + std::to_string(size));
-    }
-  } else if (exists.IsNotFound()) {
-    // A store written before snapshot files keeps the bytes in its
-    // column family.
-    rocksdb::Status g = db_->Get(rocksdb::ReadOptions(), snapshots_cf_, store::SnapshotKey(version), &v);
-    s = g.IsNotFound() ? Status::Corruption("snapshot " + std::to_string(version) + " is indexed but its file " +
-                                            path + " is missing")
-                       : FromRocks(g, "read snapshot " + std::to_string(version));
-  } else {
-    s = FromRocks(exists, "look for snapshot file " + path);
-  }
-  if (s.ok()) return v;
-  // Deleted meanwhile: not an error of the store.
-  if (!indexed()) return Status::UnknownVersion(unknown);
-  return s;
+  std::optional<SnapshotEntry> e = FindSnapshot(version);
+  if (!e) return Status::UnknownVersion(unknown);
+  Result<std::string> bytes = ReadSnapshot(version, *e);
+  if (bytes.ok()) return bytes;
+  // Deleted or replaced meanwhile: what the index names now.
+  std::optional<SnapshotEntry> now = FindSnapshot(version);
+  if (!now) return Status::UnknownVersion(unknown);
+  if (now->in_file == e->in_file && now->file_id == e->file_id && now->bytes == e->bytes) return bytes;
+  return ReadSnapshot(version, *now);
 }
 
 Status StoreImpl::DeleteSnapshot(uint64_t version) {
+  std::lock_guard snap(snap_mu_);
+  SnapshotEntry e;
   {
     std::lock_guard commit(commit_mu_);
-    if (snapshots_.count(version) == 0) {
+    auto it = snapshots_.find(version);
+    if (it == snapshots_.end()) {
       return Status::UnknownVersion("no snapshot version " + std::to_string(version));
     }
+    e = it->second;
     rocksdb::WriteBatch wb;
     wb.Delete(snapshots_cf_, store::SnapshotKey(version));
     wb.Delete(meta_cf_, store::SnapshotIndexKey(version));
@@ -1226,7 +1307,7 @@ Status StoreImpl::DeleteSnapshot(uint64_t version) {
     snapshots_.erase(version);
   }
   // Unindexed now; a file left by a failed removal goes at the next open.
-  env_->DeleteFile(SnapshotPath(version)).PermitUncheckedError();
+  if (e.in_file) env_->DeleteFile(SnapshotPath(version, e.file_id)).PermitUncheckedError();
   return Status::OK();
 }
 
@@ -1265,6 +1346,7 @@ StoreStats StoreImpl::Stats() const {
     st.envs = envs_.size();
     st.sources = sources_.size();
     st.snapshots = snapshots_.size();
+    st.schema_version = schema_on_disk_;
     st.last_seq = last_seq_;
     st.trained_through_seq = trained_through_;
     st.commit_groups = commit_groups_;
@@ -1294,6 +1376,12 @@ StoreStats StoreImpl::Stats() const {
     for (const auto& f : files) wal += f->SizeFileBytes();
   }
   st.bytes_on_disk = sst + wal;
+  {
+    std::shared_lock l(state_mu_);
+    for (const auto& [v, e] : snapshots_) {
+      if (e.in_file) st.bytes_on_disk += e.bytes;
+    }
+  }
   return st;
 }
 
@@ -1416,23 +1504,31 @@ Status StoreImpl::Verify() const {
     }
     ROBOCSE_RETURN_IF_ERROR(FromRocks(it->status(), "verify: read dedup"));
   }
-  // Every indexed snapshot has its file, of the indexed size (or, from a
-  // store written before snapshot files, its column-family entry).
-  for (const auto& [version, bytes] : snapshots_) {
-    const std::string path = SnapshotPath(version);
-    uint64_t size = 0;
-    rocksdb::Status s = env_->GetFileSize(path, &size);
-    if (s.ok()) {
-      if (size != bytes) {
+  // Every indexed snapshot has its file, of the indexed size (or, in a
+  // schema-1 store, its column-family entry of that size).
+  for (const auto& [version, e] : snapshots_) {
+    if (e.in_file) {
+      const std::string path = SnapshotPath(version, e.file_id);
+      uint64_t size = 0;
+      rocksdb::Status s = env_->GetFileSize(path, &size);
+      if (s.IsNotFound() || s.IsPathNotFound()) {
+        return Status::Corruption("snapshot " + std::to_string(version) + " has no file " + path);
+      }
+      ROBOCSE_RETURN_IF_ERROR(FromRocks(s, "verify: snapshot file " + path));
+      if (size != e.bytes) {
         return Status::Corruption("snapshot file " + path + " holds " + std::to_string(size) +
-                                  " bytes; the index says " + std::to_string(bytes));
+                                  " bytes; the index says " + std::to_string(e.bytes));
       }
       continue;
     }
     std::string v;
     rocksdb::Status g = db_->Get(ro, snapshots_cf_, store::SnapshotKey(version), &v);
-    if (g.IsNotFound()) return Status::Corruption("snapshot " + std::to_string(version) + " has no file " + path);
+    if (g.IsNotFound()) return Status::Corruption("snapshot " + std::to_string(version) + " is indexed but not stored");
     ROBOCSE_RETURN_IF_ERROR(FromRocks(g, "verify: read snapshot " + std::to_string(version)));
+    if (v.size() != e.bytes) {
+      return Status::Corruption("snapshot " + std::to_string(version) + " holds " + std::to_string(v.size()) +
+                                " bytes; the index says " + std::to_string(e.bytes));
+    }
   }
   return Status::OK();
 }

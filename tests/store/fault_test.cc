@@ -128,7 +128,7 @@ TEST_CASE("Store open reports an I/O error from a failing disk") {
   CHECK(ok.ok());
 }
 
-TEST_CASE("Store refuses a snapshot it cannot write to a full disk or sync, changes nothing, and keeps taking observations") {
+TEST_CASE("Store refuses a snapshot it cannot write to a full disk or sync, changes nothing, and takes observations") {
   for (Fault fault : {Fault::kNoSpace, Fault::kSyncError}) {
     TempDir tmp("store_fault_snap");
     auto fs = std::make_shared<FaultFileSystem>(rocksdb::FileSystem::Default());
@@ -151,12 +151,22 @@ TEST_CASE("Store refuses a snapshot it cannot write to a full disk or sync, chan
     // Nothing changed: the versions, the trained-through seq, the folder.
     CHECK(s->SnapshotVersions() == std::vector<uint64_t>{1});
     CHECK(s->trained_through_seq() == 1);
-    size_t files = 0;
-    for (const auto& e : std::filesystem::directory_iterator(tmp.db() + "/" + store::kSnapshotDir)) {
-      CHECK(e.path().filename() == store::SnapshotFileName(1));
-      ++files;
-    }
-    CHECK(files == 1);
+    auto files = [&] {
+      std::vector<std::string> names;
+      for (const auto& e : std::filesystem::directory_iterator(tmp.db() + "/" + store::kSnapshotDir)) {
+        names.push_back(e.path().filename().string());
+      }
+      return names;
+    };
+    const std::vector<std::string> before_files = files();
+    REQUIRE(before_files.size() == 1);
+    CHECK(store::ParseSnapshotFileName(before_files[0])->version == 1);
+    // Writing version 1 again fails the same way and keeps the old bytes.
+    fs->Arm(fault);
+    CHECK(s->PutSnapshot(1, "uno", 1).code() == StatusCode::kIOError);
+    fs->Arm(Fault::kNone);
+    CHECK(s->GetSnapshot(1).value() == "one");
+    CHECK(files() == before_files);
     // The snapshot's file is not the log: the store keeps taking
     // observations and snapshots once the disk is healthy.
     CHECK(s->Stats().write_errors == 0);

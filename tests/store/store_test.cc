@@ -689,8 +689,20 @@ void WithRawColumnFamily(const std::string& dir, const char* cf, Fn fn) {
   delete db;
 }
 
+// The files of version `v` in the store's snapshots folder.
+std::vector<std::string> SnapshotFiles(const TempDir& tmp, uint64_t v) {
+  std::vector<std::string> out;
+  for (const auto& e : std::filesystem::directory_iterator(tmp.db() + "/" + store::kSnapshotDir)) {
+    auto id = store::ParseSnapshotFileName(e.path().filename().string());
+    if (id && id->version == v) out.push_back(e.path().string());
+  }
+  return out;
+}
+// The one file of version `v`.
 std::string SnapshotFile(const TempDir& tmp, uint64_t v) {
-  return tmp.db() + "/" + store::kSnapshotDir + "/" + store::SnapshotFileName(v);
+  std::vector<std::string> files = SnapshotFiles(tmp, v);
+  REQUIRE(files.size() == 1);
+  return files[0];
 }
 
 }  // namespace
@@ -702,10 +714,19 @@ TEST_CASE("Store keeps each snapshot in a file of its own and removes what a cra
     auto s = OpenOrDie(tmp.db());
     REQUIRE(s->Observe(MakeBatch({{"a", "r", "b"}})).ok());
     REQUIRE(s->PutSnapshot(3, "three", 1).ok());
-    REQUIRE(s->PutSnapshot(4, "four!", 1).ok());
+    REQUIRE(s->PutSnapshot(4, "four?", 1).ok());
     CHECK(std::filesystem::file_size(SnapshotFile(tmp, 3)) == 5);
+    const std::string three = SnapshotFile(tmp, 3);
     REQUIRE(s->DeleteSnapshot(3).ok());
-    CHECK_FALSE(std::filesystem::exists(SnapshotFile(tmp, 3)));
+    CHECK_FALSE(std::filesystem::exists(three));
+    CHECK(SnapshotFiles(tmp, 3).empty());
+    // A version written again gets a file of its own; the old one goes
+    // once the index names the new one.
+    const std::string first = SnapshotFile(tmp, 4);
+    REQUIRE(s->PutSnapshot(4, "four!", 1).ok());
+    CHECK(SnapshotFile(tmp, 4) != first);
+    CHECK(s->GetSnapshot(4).value() == "four!");
+    CHECK(s->Stats().bytes_on_disk >= 5);
   }
   // What a crash can leave: a temp file of a write under way, the file of
   // a version whose index entry was never written; and a file of another
@@ -713,21 +734,24 @@ TEST_CASE("Store keeps each snapshot in a file of its own and removes what a cra
   auto write = [](const std::string& path, std::string_view bytes) {
     std::ofstream(path, std::ios::binary) << bytes;
   };
-  write(SnapshotFile(tmp, 9) + ".tmp", "half");
-  write(SnapshotFile(tmp, 7), "never indexed");
+  const std::string four = SnapshotFile(tmp, 4);
+  write(dir + "/" + store::SnapshotFileName(9, 1) + ".tmp", "half");
+  write(dir + "/" + store::SnapshotFileName(7, 2), "never indexed");
+  write(dir + "/" + store::SnapshotFileName(4, 3), "a replaced copy");
   write(dir + "/notes.txt", "an operator's");
   {
     auto s = OpenOrDie(tmp.db());
     CHECK(s->SnapshotVersions() == std::vector<uint64_t>{4});
     CHECK(s->GetSnapshot(4).value() == "four!");
     CHECK(s->GetSnapshot(7).status().code() == StatusCode::kUnknownVersion);
-    CHECK_FALSE(std::filesystem::exists(SnapshotFile(tmp, 9) + ".tmp"));
-    CHECK_FALSE(std::filesystem::exists(SnapshotFile(tmp, 7)));
+    CHECK(SnapshotFiles(tmp, 7).empty());
+    CHECK(SnapshotFiles(tmp, 4) == std::vector<std::string>{four});
+    CHECK_FALSE(std::filesystem::exists(dir + "/" + store::SnapshotFileName(9, 1) + ".tmp"));
     CHECK(std::filesystem::exists(dir + "/notes.txt"));
     CHECK(s->Verify().ok());
   }
   // A damaged file is reported, not served as it is.
-  std::filesystem::resize_file(SnapshotFile(tmp, 4), 2);
+  std::filesystem::resize_file(four, 2);
   {
     auto s = OpenOrDie(tmp.db());
     auto got = s->GetSnapshot(4);
@@ -735,7 +759,7 @@ TEST_CASE("Store keeps each snapshot in a file of its own and removes what a cra
     CHECK(got.status().message().find("holds 2 bytes; the index says 5") != std::string::npos);
     CHECK(s->Verify().code() == StatusCode::kCorruption);
   }
-  std::filesystem::remove(SnapshotFile(tmp, 4));
+  std::filesystem::remove(four);
   auto s = OpenOrDie(tmp.db());
   CHECK(s->GetSnapshot(4).status().message().find("is missing") != std::string::npos);
   CHECK(s->Verify().message().find("has no file") != std::string::npos);
@@ -758,7 +782,9 @@ TEST_CASE("Store opens a schema-1 store and reads, replaces and deletes the snap
     REQUIRE(db->Put(rocksdb::WriteOptions(), h, store::kMetaSchemaVersion, store::EncodeLE32(1)).ok());
   });
   {
+    // Opened, a schema-1 store stays schema 1 (an older build still opens it).
     auto s = OpenOrDie(tmp.db());
+    CHECK(s->Stats().schema_version == 1);
     CHECK(s->SnapshotVersions() == std::vector<uint64_t>{5, 6});
     CHECK(s->GetSnapshot(5).value() == old_bytes);
     CHECK(s->Verify().ok());
@@ -772,8 +798,8 @@ TEST_CASE("Store opens a schema-1 store and reads, replaces and deletes the snap
     CHECK(db->Get(rocksdb::ReadOptions(), h, store::SnapshotKey(5), &v).IsNotFound());
     CHECK(db->Get(rocksdb::ReadOptions(), h, store::SnapshotKey(6), &v).IsNotFound());
   });
-  // Opened once, the store is of this build's schema version: an older
-  // build, which would miss the snapshot files, refuses it.
+  // Once a snapshot file is indexed, the store is of this build's schema
+  // version: an older build, which would miss the files, refuses it.
   WithRawColumnFamily(tmp.db(), store::kMetaCf, [&](rocksdb::DB* db, rocksdb::ColumnFamilyHandle* h) {
     std::string v;
     REQUIRE(db->Get(rocksdb::ReadOptions(), h, store::kMetaSchemaVersion, &v).ok());
