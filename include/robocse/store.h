@@ -170,7 +170,7 @@ struct StoreStats {
   Seq last_seq = 0;
   Seq trained_through_seq = 0;
   uint32_t schema_version = kStoreSchemaVersion;
-  uint64_t bytes_on_disk = 0;   // SST files + WAL files, as RocksDB reports them, + the snapshot files
+  uint64_t bytes_on_disk = 0;   // SST + WAL files, as RocksDB reports them, + the indexed snapshot files' sizes
   // Since this Store was opened:
   uint64_t commit_groups = 0;         // synced WriteBatches of observations
   uint64_t batches_committed = 0;     // Observe() batches stored (not duplicates)
@@ -309,7 +309,7 @@ class Store {
   // The bytes of snapshot `version`; UnknownVersion when absent, IOError on
   // a read error, Corruption when its file is missing or not of the size
   // indexed. (A store written before snapshot files keeps the bytes in a
-  // column family; they are read from there until deleted.)
+  // column family; they are read from there until deleted or written again.)
   virtual Result<std::string> GetSnapshot(uint64_t version) const = 0;
   // The stored versions, ascending.
   virtual std::vector<uint64_t> SnapshotVersions() const = 0;

@@ -1280,13 +1280,15 @@ Result<std::string> StoreImpl::GetSnapshot(uint64_t version) const {
   const std::string unknown = "no snapshot version " + std::to_string(version);
   std::optional<SnapshotEntry> e = FindSnapshot(version);
   if (!e) return Status::UnknownVersion(unknown);
-  Result<std::string> bytes = ReadSnapshot(version, *e);
-  if (bytes.ok()) return bytes;
-  // Deleted or replaced meanwhile: what the index names now.
-  std::optional<SnapshotEntry> now = FindSnapshot(version);
-  if (!now) return Status::UnknownVersion(unknown);
-  if (now->in_file == e->in_file && now->file_id == e->file_id && now->bytes == e->bytes) return bytes;
-  return ReadSnapshot(version, *now);
+  for (;;) {
+    Result<std::string> bytes = ReadSnapshot(version, *e);
+    if (bytes.ok()) return bytes;
+    // Deleted or replaced meanwhile: what the index names now.
+    std::optional<SnapshotEntry> now = FindSnapshot(version);
+    if (!now) return Status::UnknownVersion(unknown);
+    if (now->in_file == e->in_file && now->file_id == e->file_id && now->bytes == e->bytes) return bytes;
+    e = now;
+  }
 }
 
 Status StoreImpl::DeleteSnapshot(uint64_t version) {

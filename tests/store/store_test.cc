@@ -707,6 +707,30 @@ std::string SnapshotFile(const TempDir& tmp, uint64_t v) {
 
 }  // namespace
 
+TEST_CASE("Snapshot file names round-trip their version and file id and refuse other names") {
+  for (uint64_t v : {uint64_t{0}, uint64_t{42}, UINT64_MAX}) {
+    for (uint64_t id : {uint64_t{0}, uint64_t{0x9f3c0a1b22d4e5f6}, UINT64_MAX}) {
+      const std::string name = store::SnapshotFileName(v, id);
+      auto parsed = store::ParseSnapshotFileName(name);
+      REQUIRE(parsed.has_value());
+      CHECK(parsed->version == v);
+      CHECK(parsed->file_id == id);
+    }
+  }
+  CHECK(store::SnapshotFileName(42, 0x9f3c0a1b22d4e5f6) == "v00000000000000000042-9f3c0a1b22d4e5f6.snap");
+  const std::string good = store::SnapshotFileName(42, 0xab);
+  const std::vector<std::string> bad_names = {
+      good + ".tmp", "notes.txt", good.substr(1),
+      "v00000000000000000042_00000000000000ab.snap",  // separator
+      "v00000000000000000042-00000000000000AB.snap",  // upper-case hex
+      "v0000000000000000004x-00000000000000ab.snap",  // not a digit
+      "v99999999999999999999-00000000000000ab.snap"};  // over 2^64
+  for (const std::string& bad : bad_names) {
+    INFO(bad);
+    CHECK_FALSE(store::ParseSnapshotFileName(bad).has_value());
+  }
+}
+
 TEST_CASE("Store keeps each snapshot in a file of its own and removes what a crash leaves beside them") {
   TempDir tmp("store_snapfiles");
   const std::string dir = tmp.db() + "/" + store::kSnapshotDir;
@@ -723,10 +747,15 @@ TEST_CASE("Store keeps each snapshot in a file of its own and removes what a cra
     // A version written again gets a file of its own; the old one goes
     // once the index names the new one.
     const std::string first = SnapshotFile(tmp, 4);
-    REQUIRE(s->PutSnapshot(4, "four!", 1).ok());
+    const uint64_t disk_before = s->Stats().bytes_on_disk;
+    const std::string big(1 << 16, 'b');
+    REQUIRE(s->PutSnapshot(4, big, 1).ok());
     CHECK(SnapshotFile(tmp, 4) != first);
+    CHECK(s->GetSnapshot(4).value() == big);
+    // bytes_on_disk counts the snapshot files: 64 KiB in place of 5 bytes.
+    CHECK(s->Stats().bytes_on_disk >= disk_before + big.size() - 5);
+    REQUIRE(s->PutSnapshot(4, "four!", 1).ok());
     CHECK(s->GetSnapshot(4).value() == "four!");
-    CHECK(s->Stats().bytes_on_disk >= 5);
   }
   // What a crash can leave: a temp file of a write under way, the file of
   // a version whose index entry was never written; and a file of another
