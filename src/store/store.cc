@@ -249,6 +249,9 @@ class StoreImpl final : public Store {
   // into place, the folder synced. On failure no file is left (as far as
   // the disk lets it be removed).
   Status WriteSnapshotFile(const std::string& path, std::string_view bytes);
+  // Corruption unless the file of an indexed snapshot is there and of the
+  // indexed size.
+  Status CheckSnapshotFile(uint64_t version, const SnapshotEntry& e) const;
   // The bytes of an indexed snapshot.
   Result<std::string> ReadSnapshot(uint64_t version, const SnapshotEntry& e) const;
   // Removes from the snapshots folder what a crash can leave there: temp
@@ -1172,6 +1175,22 @@ Status StoreImpl::WriteSnapshotFile(const std::string& path, std::string_view by
   return Status::OK();
 }
 
+Status StoreImpl::CheckSnapshotFile(uint64_t version, const SnapshotEntry& e) const {
+  const std::string path = SnapshotPath(version, e.file_id);
+  uint64_t size = 0;
+  rocksdb::Status st = env_->GetFileSize(path, &size);
+  if (st.IsNotFound() || st.IsPathNotFound()) {
+    return Status::Corruption("snapshot " + std::to_string(version) + " is indexed but has no file " + path +
+                              ": it is missing");
+  }
+  ROBOCSE_RETURN_IF_ERROR(FromRocks(st, "read snapshot file " + path));
+  if (size != e.bytes) {
+    return Status::Corruption("snapshot file " + path + " holds " + std::to_string(size) + " bytes; the index says " +
+                              std::to_string(e.bytes));
+  }
+  return Status::OK();
+}
+
 Result<std::string> StoreImpl::ReadSnapshot(uint64_t version, const SnapshotEntry& e) const {
   std::string out;
   if (!e.in_file) {
@@ -1180,18 +1199,9 @@ Result<std::string> StoreImpl::ReadSnapshot(uint64_t version, const SnapshotEntr
     if (g.IsNotFound()) return Status::Corruption("snapshot " + std::to_string(version) + " is indexed but not stored");
     ROBOCSE_RETURN_IF_ERROR(FromRocks(g, "read snapshot " + std::to_string(version)));
   } else {
+    ROBOCSE_RETURN_IF_ERROR(CheckSnapshotFile(version, e));
     const std::string path = SnapshotPath(version, e.file_id);
-    uint64_t size = 0;
-    rocksdb::Status st = env_->GetFileSize(path, &size);
-    if (st.IsNotFound() || st.IsPathNotFound()) {
-      return Status::Corruption("snapshot " + std::to_string(version) + " is indexed but its file " + path +
-                                " is missing");
-    }
-    ROBOCSE_RETURN_IF_ERROR(FromRocks(st, "read snapshot file " + path));
-    if (size != e.bytes) {
-      return Status::Corruption("snapshot file " + path + " holds " + std::to_string(size) +
-                                " bytes; the index says " + std::to_string(e.bytes));
-    }
+    const uint64_t size = e.bytes;
     std::unique_ptr<rocksdb::SequentialFile> f;
     ROBOCSE_RETURN_IF_ERROR(FromRocks(env_->NewSequentialFile(path, &f, rocksdb::EnvOptions()), "open " + path));
     out.resize(size);
@@ -1348,6 +1358,9 @@ StoreStats StoreImpl::Stats() const {
     st.envs = envs_.size();
     st.sources = sources_.size();
     st.snapshots = snapshots_.size();
+    for (const auto& [v, e] : snapshots_) {
+      if (e.in_file) st.bytes_on_disk += e.bytes;  // the SST and WAL files are added below
+    }
     st.schema_version = schema_on_disk_;
     st.last_seq = last_seq_;
     st.trained_through_seq = trained_through_;
@@ -1377,13 +1390,7 @@ StoreStats StoreImpl::Stats() const {
   if (db_->GetSortedWalFiles(files).ok()) {
     for (const auto& f : files) wal += f->SizeFileBytes();
   }
-  st.bytes_on_disk = sst + wal;
-  {
-    std::shared_lock l(state_mu_);
-    for (const auto& [v, e] : snapshots_) {
-      if (e.in_file) st.bytes_on_disk += e.bytes;
-    }
-  }
+  st.bytes_on_disk += sst + wal;
   return st;
 }
 
@@ -1507,30 +1514,9 @@ Status StoreImpl::Verify() const {
     ROBOCSE_RETURN_IF_ERROR(FromRocks(it->status(), "verify: read dedup"));
   }
   // Every indexed snapshot has its file, of the indexed size (or, in a
-  // schema-1 store, its column-family entry of that size).
+  // schema-1 store, its column-family entry of that size, read whole).
   for (const auto& [version, e] : snapshots_) {
-    if (e.in_file) {
-      const std::string path = SnapshotPath(version, e.file_id);
-      uint64_t size = 0;
-      rocksdb::Status s = env_->GetFileSize(path, &size);
-      if (s.IsNotFound() || s.IsPathNotFound()) {
-        return Status::Corruption("snapshot " + std::to_string(version) + " has no file " + path);
-      }
-      ROBOCSE_RETURN_IF_ERROR(FromRocks(s, "verify: snapshot file " + path));
-      if (size != e.bytes) {
-        return Status::Corruption("snapshot file " + path + " holds " + std::to_string(size) +
-                                  " bytes; the index says " + std::to_string(e.bytes));
-      }
-      continue;
-    }
-    std::string v;
-    rocksdb::Status g = db_->Get(ro, snapshots_cf_, store::SnapshotKey(version), &v);
-    if (g.IsNotFound()) return Status::Corruption("snapshot " + std::to_string(version) + " is indexed but not stored");
-    ROBOCSE_RETURN_IF_ERROR(FromRocks(g, "verify: read snapshot " + std::to_string(version)));
-    if (v.size() != e.bytes) {
-      return Status::Corruption("snapshot " + std::to_string(version) + " holds " + std::to_string(v.size()) +
-                                " bytes; the index says " + std::to_string(e.bytes));
-    }
+    ROBOCSE_RETURN_IF_ERROR(e.in_file ? CheckSnapshotFile(version, e) : ReadSnapshot(version, e).status());
   }
   return Status::OK();
 }
