@@ -241,8 +241,13 @@ struct OnlineTrainerOptions {
 
   // Calibration of the published probabilities (robocse/eval.h
   // CalibrationSamples): at most this many fresh observations a second are
-  // scored before their first pass (a head, a tail and a relation query,
-  // and the triple against one corruption), the most recent 1,024 kept, and
+  // scored on a model that has not trained on them (a head, a tail and a
+  // relation query, and the triple against one corruption): by
+  // RunUntilCaughtUp on its model before their first pass; by the trainer
+  // thread on the newest snapshot it had published when their step began,
+  // once their batch is served (or a second later), so that a probe's two
+  // scans of the table are not in a fresh batch's way. The most recent
+  // 1,024 are kept, and
   // the temperatures and the score op's Platt map refitted from them every
   // 10 s once 64 have come in (by the trainer thread on a thread of its
   // own, below the trainer's priority: a fit costs up to 0.3 s of CPU, and

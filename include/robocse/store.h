@@ -226,6 +226,12 @@ class Store {
   virtual Vocabulary Entities() const = 0;
   virtual Vocabulary Relations() const = 0;
   virtual Vocabulary Envs() const = 0;
+  // Adds to *to the entity (relation) names of ids to->size() and up, so
+  // that a copy of a prefix of the vocabulary becomes a copy of all of it,
+  // consistent with last_seq() as above, without copying the names it
+  // holds. REQUIRES: *to holds the first to->size() names, by id.
+  virtual void ExtendEntities(Vocabulary* to) const = 0;
+  virtual void ExtendRelations(Vocabulary* to) const = 0;
   virtual Vocabulary Sources() const = 0;
   virtual size_t num_entities() const = 0;
   virtual size_t num_relations() const = 0;

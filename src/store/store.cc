@@ -122,6 +122,17 @@ class StoreImpl final : public Store {
     std::shared_lock l(state_mu_);
     return relations_;
   }
+  void ExtendEntities(Vocabulary* to) const override {
+    std::shared_lock l(state_mu_);
+    Extend(entities_, to);
+  }
+  void ExtendRelations(Vocabulary* to) const override {
+    std::shared_lock l(state_mu_);
+    Extend(relations_, to);
+  }
+  static void Extend(const Vocabulary& from, Vocabulary* to) {
+    for (size_t i = to->size(); i < from.size(); ++i) to->Add(from.Name(static_cast<uint32_t>(i)));
+  }
   Vocabulary Envs() const override {
     std::shared_lock l(state_mu_);
     return envs_;

@@ -203,9 +203,20 @@ OnlineTrainer::State::Mix OnlineTrainer::State::MixBatch(Clock::time_point start
       Seconds(last_probe, start) >=
           std::max(1.0 / opt.calibration_probes_per_second, last_probe_cost / kProbeShare)) {
     last_probe = start;
-    const auto probe_start = Clock::now();
-    Probe(*probe);
-    last_probe_cost = Seconds(probe_start, Clock::now());
+    const Model* served = last_published ? &last_published->model() : nullptr;
+    if (on_thread && !probe_deferred && served && probe->h < served->num_entities() &&
+        probe->t < served->num_entities() && probe->r < served->num_relations()) {
+      // The served snapshot has not trained on it either (its seq is past
+      // what that snapshot was trained through).
+      probe_deferred = true;
+      deferred_probe = *probe;
+      deferred_probe_on = last_published;
+      deferred_at = start;
+    } else if (!on_thread) {
+      const auto probe_start = Clock::now();
+      Probe(*probe, model);
+      last_probe_cost = Seconds(probe_start, Clock::now());
+    }
   }
   // Further passes owed to recent observations.
   if (!catch_up) {
@@ -385,7 +396,10 @@ Status OnlineTrainer::RunUntilCaughtUp(uint64_t max_steps) {
     if (thread_.joinable()) return Status::NotReady("the online trainer thread is running");
   }
   State& st = *state_;
-  st.refit_in_background = false;
+  st.on_thread = false;
+  st.probe_deferred = false;
+  st.deferred_probe_on.reset();
+  st.last_published.reset();
   ROBOCSE_RETURN_IF_ERROR(st.Prepare({}));
   uint64_t steps = 0;
   while (max_steps == 0 || steps < max_steps) {
@@ -405,7 +419,7 @@ void OnlineTrainer::ThreadMain() {
   State& st = *state_;
   // This thread and those it starts yield to the query workers.
   LowerThreadPriority(options_.nice);
-  st.refit_in_background = true;
+  st.on_thread = true;
   const double share = options_.cpu_share;
   // Pacing sleeps end only at Stop(); idle waits also at NoteAcknowledged().
   auto sleep_for = [this](double seconds) {
@@ -459,6 +473,7 @@ void OnlineTrainer::ThreadMain() {
     }
     s = st.MaybePublish(publish_, false);
     if (!s.ok()) st.RecordError(s);
+    st.MaybeRunDeferredProbe();
     if (worked) {
       throttle(busy);
     } else {

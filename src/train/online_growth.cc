@@ -7,7 +7,9 @@
 
 namespace robocse {
 
-double OnlineTrainer::State::MeanEntityNorm() const {
+double OnlineTrainer::State::MeanEntityNorm() {
+  const auto now = Clock::now();
+  if (on_thread && mean_norm_taken && Seconds(mean_norm_at, now) < kMeanNormSeconds) return mean_norm;
   double s = 0;
   size_t n = 0;
   for (size_t e = 0; e < model.num_entities(); ++e) {
@@ -16,7 +18,10 @@ double OnlineTrainer::State::MeanEntityNorm() const {
     s += std::sqrt(kernels::Dot(v, v, model.dim()));
     ++n;
   }
-  return n ? s / static_cast<double>(n) : 0.0;
+  mean_norm = n ? s / static_cast<double>(n) : 0.0;
+  mean_norm_at = now;
+  mean_norm_taken = true;
+  return mean_norm;
 }
 
 // Initialises the rows of the entities first seen in `xs` (see online.h).

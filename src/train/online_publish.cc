@@ -13,37 +13,51 @@
 
 namespace robocse {
 
-// Scores a fresh observation the model has not trained on yet: its head
-// and tail queries and its relation query as filtered questions, it and
-// one corruption of it.
-void OnlineTrainer::State::Probe(const Triple& x) {
-  const size_t ne = model.num_entities(), nr = model.num_relations();
+// Scores a fresh observation on a model that has not trained on it yet
+// (the trainer's, or a published snapshot's): its head and tail queries
+// and its relation query as filtered questions, it and one corruption of
+// it.
+void OnlineTrainer::State::Probe(const Triple& x, const Model& m) {
+  const size_t ne = m.num_entities(), nr = m.num_relations();
   probe_scores.resize(ne);
-  model.ScoreTails(x.h, x.r, probe_scores.data());
+  m.ScoreTails(x.h, x.r, probe_scores.data());
   auto q = FilteredQuestion(&probe_scores, x.t, [&](uint32_t e) { return store->IsKnown({x.h, x.r, e}); });
   if (q) calibration_samples.AddEntityQuery(&probe_scores, q->first, q->second);
   probe_scores.resize(ne);
-  model.ScoreHeads(x.r, x.t, probe_scores.data());
+  m.ScoreHeads(x.r, x.t, probe_scores.data());
   q = FilteredQuestion(&probe_scores, x.h, [&](uint32_t e) { return store->IsKnown({e, x.r, x.t}); });
   if (q) calibration_samples.AddEntityQuery(&probe_scores, q->first, q->second);
   probe_scores.resize(nr);
-  model.ScoreRelations(x.h, x.t, probe_scores.data());
+  m.ScoreRelations(x.h, x.t, probe_scores.data());
   q = FilteredQuestion(&probe_scores, x.r, [&](uint32_t r) { return store->IsKnown({x.h, r, x.t}); });
   if (q) calibration_samples.AddRelationQuery(&probe_scores, q->first, q->second);
-  calibration_samples.AddTriple(model.Score(x), true);
+  calibration_samples.AddTriple(m.Score(x), true);
   Triple neg = x;
   (rng.Next() & 1 ? neg.h : neg.t) = rng.Uniform(static_cast<uint32_t>(ne));
-  if (!store->IsKnown(neg)) calibration_samples.AddTriple(model.Score(neg), false);
+  if (!store->IsKnown(neg)) calibration_samples.AddTriple(m.Score(neg), false);
   ++probes;
+}
+
+void OnlineTrainer::State::MaybeRunDeferredProbe() {
+  if (!probe_deferred) return;
+  const auto now = Clock::now();
+  if ((!backlog.empty() || published_through < trained_through) &&
+      Seconds(deferred_at, now) < kMaxProbeDeferSeconds) {
+    return;
+  }
+  Probe(deferred_probe, deferred_probe_on->model());
+  last_probe_cost = Seconds(now, Clock::now());
+  probe_deferred = false;
+  deferred_probe_on.reset();
 }
 
 // Refits the calibration when enough new probes came in (at most every
 // kCalibrationRefitSeconds).
 void OnlineTrainer::State::MaybeRefitCalibration(bool wait) {
-  // Without refit_in_background (RunUntilCaughtUp) a fit left in flight by
+  // Without on_thread (RunUntilCaughtUp) a fit left in flight by
   // the trainer thread is waited for too: the result must not depend on
   // timing.
-  wait = wait || !refit_in_background;
+  wait = wait || !on_thread;
   if (calibration_fit.valid()) {
     if (!wait && calibration_fit.wait_for(std::chrono::seconds(0)) != std::future_status::ready) return;
     calibration = calibration_fit.get();
@@ -150,6 +164,7 @@ Status OnlineTrainer::State::MaybePublish(const PublishFn& publish, bool force) 
   changed = false;
   steps_since_publish = 0;
   next_version = *version + 1;
+  published_through = through;
   std::vector<double> lags;
   double oldest_unserved = 0;
   {
@@ -168,12 +183,17 @@ Status OnlineTrainer::State::MaybePublish(const PublishFn& publish, bool force) 
       lag_next = (lag_next + 1) % kLagWindow;
     }
   }
-  std::lock_guard<std::mutex> l(stats_mu);
-  ++stats.publishes;
-  stats.last_publish_seconds = Seconds(now, done);
-  stats.served_through_seq = through;
-  stats.served_version = *version;
-  stats.lag_seconds = oldest_unserved;
+  {
+    std::lock_guard<std::mutex> l(stats_mu);
+    ++stats.publishes;
+    stats.last_publish_seconds = Seconds(now, done);
+    stats.served_through_seq = through;
+    stats.served_version = *version;
+    stats.lag_seconds = oldest_unserved;
+  }
+  // For the deferred probes. What the previous one frees (it goes to the
+  // spare tables) is freed once this one is served.
+  if (on_thread) last_published = std::move(snap);
   return Status::OK();
 }
 

@@ -98,6 +98,8 @@ constexpr size_t kMaxAckMarks = 200000;
 // at most calibration_probes_per_second and at least 1 / kProbeShare x the
 // last probe's own time apart: they take at most this share of the trainer.
 constexpr double kProbeShare = 0.05;
+constexpr double kMaxProbeDeferSeconds = 1.0;
+constexpr double kMeanNormSeconds = 1.0;
 constexpr double kAdaGradMeanSeconds = 10.0;
 constexpr size_t kLagWindow = 4096;
 
@@ -179,17 +181,32 @@ struct OnlineTrainer::State {
   // their first pass.
   CalibrationSamples calibration_samples{kCalibrationWindow};
   Calibration calibration;
-  // The trainer thread refits on a thread of its own (a fit over the
-  // window costs up to a few hundred ms of CPU, which a fresh observation
-  // would otherwise wait for); RunUntilCaughtUp refits in line, so the
-  // experiments' snapshots do not depend on timing. At most one in flight.
-  bool refit_in_background = false;
+  // On the trainer thread (false in RunUntilCaughtUp, whose results must
+  // not depend on timing): the calibration is refitted on a thread of its
+  // own (a fit over the window costs up to a few hundred ms of CPU, which a
+  // fresh observation would otherwise wait for), at most one in flight;
+  // probes are deferred (below); the mean entity norm a new entity's row
+  // may be scaled to is reused for kMeanNormSeconds.
+  bool on_thread = false;
   std::future<Calibration> calibration_fit;
   size_t probes_at_fit = 0;
   uint64_t probes = 0;
   std::vector<float> probe_scores;
   Clock::time_point last_probe{}, last_fit{};
   double last_probe_cost = 0;  // seconds the last probe took
+  // The trainer thread defers a probe off the path of the batch it comes
+  // with: it scores the observation on the newest published snapshot
+  // (which has not trained on it) once that batch is served, or after
+  // kMaxProbeDeferSeconds. RunUntilCaughtUp probes in line, on the model.
+  std::shared_ptr<const Snapshot> last_published;
+  bool probe_deferred = false;
+  Triple deferred_probe{};
+  std::shared_ptr<const Snapshot> deferred_probe_on;
+  Clock::time_point deferred_at{};
+  Seq published_through = 0;
+  double mean_norm = 0;  // MeanEntityNorm's last result, on the trainer thread
+  Clock::time_point mean_norm_at{};
+  bool mean_norm_taken = false;
 
   // The AdaGrad tables' means a snapshot records (resume fills the
   // accumulators with them), taken at most every kAdaGradMeanSeconds:
@@ -263,15 +280,17 @@ struct OnlineTrainer::State {
   // the given ones, and grows the model to match.
   void CoverIds(EntityId max_entity, RelationId max_relation) {
     if (max_entity < entities.size() && max_relation < relations.size()) return;
-    // The store's vocabularies cover every id of its log up to last_seq().
-    Vocabulary e = store->Entities();
-    Vocabulary r = store->Relations();
-    for (size_t i = entities.size(); i < e.size(); ++i) entities.Add(e.Name(static_cast<uint32_t>(i)));
-    for (size_t i = relations.size(); i < r.size(); ++i) relations.Add(r.Name(static_cast<uint32_t>(i)));
+    // The store's vocabularies cover every id of its log up to last_seq();
+    // only the names past the mirror's are copied.
+    store->ExtendEntities(&entities);
+    store->ExtendRelations(&relations);
     GrowTo(entities.size(), relations.size());
   }
 
-  double MeanEntityNorm() const;
+  // The mean norm of the trained rows (on the trainer thread, at most
+  // kMeanNormSeconds old: a scan of the whole table per batch of new names
+  // would be in that batch's way).
+  double MeanEntityNorm();
 
   // Initialises the rows of the entities first seen in `xs` (see online.h).
   void InitNewEntities(const std::vector<Triple>& xs);
@@ -326,12 +345,15 @@ struct OnlineTrainer::State {
 
   // Scores a fresh observation the model has not trained on yet: its head
   // and tail queries, its relation query, it and one corruption of it.
-  void Probe(const Triple& x);
+  void Probe(const Triple& x, const Model& on);
+  // Runs a deferred probe once no trained observation waits to be served
+  // (or it has waited kMaxProbeDeferSeconds).
+  void MaybeRunDeferredProbe();
 
   // Refits the calibration when enough new probes came in (at most every
-  // kCalibrationRefitSeconds); in the background with refit_in_background,
+  // kCalibrationRefitSeconds); in the background with on_thread,
   // its result taken by the first call after it is ready (or, with `wait`
-  // or without refit_in_background, waited for, and the refit then made in
+  // or without on_thread, waited for, and the refit then made in
   // line).
   void MaybeRefitCalibration(bool wait);
 

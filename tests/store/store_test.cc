@@ -88,6 +88,20 @@ TEST_CASE("Store gives dense ids and seqs and keeps them across reopen") {
   CHECK(r3->first_seq == 5);
   CHECK(s->FindEntity("fork") == 5u);
   CHECK(s->Verify().ok());
+  {
+    // A prefix extended to the whole vocabulary, and an empty one.
+    Vocabulary e, r;
+    e.Add("mug");
+    e.Add("kitchen");
+    s->ExtendEntities(&e);
+    s->ExtendRelations(&r);
+    CHECK(e == s->Entities());
+    CHECK(e.size() == 6);
+    CHECK(e.Find("fork") == 5u);
+    CHECK(r.names() == std::vector<std::string>{"in", "on"});
+    s->ExtendEntities(&e);  // nothing new: unchanged
+    CHECK(e.size() == 6);
+  }
 
   std::vector<LoggedObservation> log;
   REQUIRE(s->ReadLog(1, 100, &log).ok());
