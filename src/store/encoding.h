@@ -4,6 +4,7 @@
 #pragma once
 
 #include <cstdint>
+#include <cstdio>
 #include <cstring>
 #include <optional>
 #include <string>
@@ -187,10 +188,9 @@ inline constexpr std::string_view kTempSuffix = ".tmp";
 // "v" + version in 20 decimal digits + "-" + file id in 16 hex digits +
 // ".snap": names sort by version; every write of a version has its own id.
 inline std::string SnapshotFileName(uint64_t version, uint64_t file_id) {
-  static const char* hex = "0123456789abcdef";
-  std::string digits = std::to_string(version);
-  std::string name = "v" + std::string(20 - digits.size(), '0') + digits + "-";
-  for (int shift = 60; shift >= 0; shift -= 4) name.push_back(hex[(file_id >> shift) & 0xF]);
+  char name[1 + 20 + 1 + 16 + 1];
+  std::snprintf(name, sizeof name, "v%020llu-%016llx", static_cast<unsigned long long>(version),
+                static_cast<unsigned long long>(file_id));
   return name + std::string(kSnapshotFileSuffix);
 }
 struct SnapshotFileId {
