@@ -4,8 +4,13 @@
 // is stored as codes c_e in [-127, 127] (kept offset by +128, as bytes)
 // with one scale s_e (v_e ~ s_e c_e), beside two error terms,
 // ||v_e - s_e c_e|| and ||v_e||: dim + 12 bytes a row (dim rounded up to
-// 8), against 4 dim. A query vector q is quantized the same way
-// (q ~ s_q c_q). The compact score s_q s_e <c_q, c_e> is then within
+// 4), against 4 dim. The codes are laid out in tiles of 16 rows: a tile
+// holds, for each group of 4 dimensions in turn, those 4 codes of each of
+// its 16 rows (64 bytes), so that one 64-byte load holds a group of 16 rows
+// and one multiply-add of it against 4 broadcast query codes adds to 16
+// rows' dot products at once, with no sum across a register. A query vector
+// q is quantized the same way (q ~ s_q c_q). The compact score
+// s_q s_e <c_q, c_e> is then within
 //   err_e = ||s_q c_q|| ||v_e - s_e c_e|| + ||q - s_q c_q|| ||v_e||
 //           + (float rounding of both scores, bounded through ||v_e||)
 // of the served float32 score <q, v_e> (Cauchy-Schwarz on the two
@@ -68,8 +73,15 @@ class CompactTable {
 
   size_t rows() const { return rows_; }
   uint32_t dim() const { return dim_; }
-  // Bytes per row: dim rounded up to a multiple of 8.
+  // Code bytes per row: dim rounded up to a multiple of 4.
   uint32_t stride() const { return stride_; }
+  // Rows in a tile, and a tile's bytes (16 x stride).
+  static constexpr size_t kTileRows = 16;
+  size_t tile_bytes() const { return kTileRows * stride_; }
+  // Rows the table is laid out for: rows() rounded up to 64 (the scan's
+  // block of four tiles). The rows past rows() have zero terms and codes
+  // of 0 (bytes of 128); their scores are never read.
+  static size_t PaddedRows(size_t n) { return (n + 63) / 64 * 64; }
   // Resident bytes: the codes and the per-row terms.
   size_t MemoryBytes() const { return BytesFor(rows_, dim_); }
   // What Build(rows, n, dim) takes.
@@ -81,12 +93,19 @@ class CompactTable {
     float residual = 0;   // ||v_e - s_e c_e||, rounded up; +inf for a non-finite row
     float norm = 0;       // ||v_e||, rounded up; +inf for a non-finite row
   };
-  // Row `row`'s codes plus 128, then the next row's (the scan reads 32
-  // bytes at a time past a row's end and multiplies what it reads there by
-  // zero).
-  const uint8_t* codes(size_t row) const { return codes_.get() + row * stride_; }
+  // Code i of row `row`, plus 128 (REQUIRES: i < stride(); codes past dim,
+  // and those of a non-finite row, are 128).
+  uint8_t code(size_t row, uint32_t i) const {
+    return codes_.get()[row / kTileRows * tile_bytes() + i / 4 * 64 + row % kTileRows * 4 + i % 4];
+  }
+  // The tile holding row `row` (a multiple of 16): 64-byte aligned, its
+  // groups of 64 bytes in turn.
+  const uint8_t* tile(size_t row) const { return codes_.get() + row / kTileRows * tile_bytes(); }
+  // Every code byte the scan reads: PaddedRows(rows()) rows, then 64 bytes.
+  const uint8_t* code_bytes() const { return codes_.get(); }
+  size_t code_byte_count() const { return PaddedRows(rows_) * stride_ + 64; }
   Row row(size_t i) const { return Row{scales_[i], residuals_[i], norms_[i]}; }
-  // The terms of every row, one array each (the scan reads them 8 rows at
+  // The terms of every row, one array each (the scan reads them a tile at
   // a time).
   const float* scales() const { return scales_.data(); }
   const float* residuals() const { return residuals_.data(); }
@@ -99,9 +118,9 @@ class CompactTable {
   size_t rows_ = 0;
   uint32_t dim_ = 0;
   uint32_t stride_ = 0;
-  std::unique_ptr<uint8_t[], Free> codes_;  // (rows_ + 8) x stride_ + 64 bytes, 64-byte aligned
+  std::unique_ptr<uint8_t[], Free> codes_;  // code_byte_count() bytes in tiles, 64-byte aligned
   size_t codes_capacity_ = 0;               // bytes allocated at codes_ (at least the above)
-  // rows_ + 8 entries each (the padding rows' terms are zero).
+  // PaddedRows(rows_) entries each (the padding rows' terms are zero).
   std::vector<float> scales_;
   std::vector<float> residuals_;
   std::vector<float> norms_;

@@ -19,12 +19,18 @@
 #include <immintrin.h>
 #define ROBOCSE_SCAN_VNNI 1
 #endif
+#if defined(ROBOCSE_SCAN_VNNI) && defined(__AVX512F__) && defined(__AVX512BW__)
+#define ROBOCSE_SCAN_VNNI512 1
+#endif
 
 namespace robocse {
 namespace {
 
-constexpr uint32_t kStrideAlign = 32;  // one 256-bit chunk of codes: the scan's step
-constexpr uint32_t kRowAlign = 8;      // a row's bytes are rounded up to this
+constexpr size_t kTile = CompactTable::kTileRows;
+// The scan's block: four tiles, the rows one pass of the kernel scores.
+constexpr size_t kBlock = 4 * kTile;
+// Queries the kernel scores together over a block.
+constexpr size_t kQueryGroup = 4;
 constexpr float kInf = std::numeric_limits<float>::infinity();
 // The unit roundoff of float.
 constexpr double kU = 0x1p-24;
@@ -35,47 +41,91 @@ float RoundUp(double x) {
   return static_cast<float>(x * (1.0 + 1e-6)) * (1.0f + 1e-6f);
 }
 
-// The compact scores of 8 rows e..e+7: scale * s_e * (sum_i q[i] (c_e[i] +
-// 128) - 128 code_sum): the rows' codes are offset by +128 to be unsigned,
-// the query's signed (zero past dim, so whatever a row's last load reads
-// beyond its end counts nothing).
-inline void Approx8(const int8_t* q, float scale, int32_t offset, const CompactTable& t, size_t e, uint32_t chunks,
-                    float* out) {
-  const size_t stride = t.stride();
-  const uint8_t* rows = t.codes(e);
-#ifdef ROBOCSE_SCAN_VNNI
-  // Eight named accumulators (an array of them makes GCC copy registers
-  // around every step).
-  __m256i a0 = _mm256_setzero_si256(), a1 = a0, a2 = a0, a3 = a0, a4 = a0, a5 = a0, a6 = a0, a7 = a0;
-  auto row = [&](int r, uint32_t c) {
-    return _mm256_loadu_si256(reinterpret_cast<const __m256i*>(rows + r * stride + 32 * c));
-  };
-  for (uint32_t c = 0; c < chunks; ++c) {
-    const __m256i qv = _mm256_load_si256(reinterpret_cast<const __m256i*>(q + 32 * c));
-    a0 = _mm256_dpbusd_epi32(a0, row(0, c), qv);
-    a1 = _mm256_dpbusd_epi32(a1, row(1, c), qv);
-    a2 = _mm256_dpbusd_epi32(a2, row(2, c), qv);
-    a3 = _mm256_dpbusd_epi32(a3, row(3, c), qv);
-    a4 = _mm256_dpbusd_epi32(a4, row(4, c), qv);
-    a5 = _mm256_dpbusd_epi32(a5, row(5, c), qv);
-    a6 = _mm256_dpbusd_epi32(a6, row(6, c), qv);
-    a7 = _mm256_dpbusd_epi32(a7, row(7, c), qv);
+// Group g (4 codes) of a query's codes, as one 32-bit word.
+inline int32_t QueryWord(const int8_t* codes, uint32_t g) {
+  int32_t w;
+  std::memcpy(&w, codes + 4 * size_t{g}, sizeof(w));
+  return w;
+}
+
+#ifdef ROBOCSE_SCAN_VNNI512
+// acc + the dot products of a's unsigned and b's signed bytes, 4 by 4. In
+// place: written with the intrinsic, GCC copies each of the kernel's
+// accumulators to another register and back around every step.
+inline __m512i Dpbusd(__m512i acc, __m512i a, __m512i b) {
+  asm("vpdpbusd %2, %1, %0" : "+v"(acc) : "v"(a), "v"(b));
+  return acc;
+}
+#endif
+
+// The compact scores of the 64 rows [e, e + 64) (four tiles) for the Q
+// queries of `codes` (their codes, zero past dim, so that the rows' codes
+// of 128 there count nothing), `scales` (s_q) and `offsets` (128 times the
+// sum of the query's codes, what the rows' +128 adds): out[q][i] =
+// (s_q s_e) (sum_i c_q,i (c_e,i + 128) - offset). above[4 q + r] gets a bit
+// for each row of tile r whose compact score is above taus[q] (only those
+// rows' lower bounds can be). With `prefetch`, the 64 rows from there are
+// fetched into the cache meanwhile.
+template <size_t Q>
+inline void Approx64(const CompactTable& t, size_t e, const int8_t* const* codes, const float* scales,
+                     const int32_t* offsets, const float* taus, float* const* out, uint32_t* above,
+                     const uint8_t* prefetch) {
+  const uint32_t groups = t.stride() / 4;
+  const size_t tile_bytes = t.tile_bytes();
+  const uint8_t* base = t.tile(e);
+#ifdef ROBOCSE_SCAN_VNNI512
+  // 4 x Q accumulators of 16 rows each: each 64-byte load of a tile's group
+  // is multiplied by Q broadcast query words.
+  __m512i acc[4][Q];
+#pragma GCC unroll 4
+  for (size_t r = 0; r < 4; ++r) {
+#pragma GCC unroll 4
+    for (size_t q = 0; q < Q; ++q) acc[r][q] = _mm512_setzero_si512();
   }
-  const __m256i t01 = _mm256_hadd_epi32(a0, a1), t23 = _mm256_hadd_epi32(a2, a3);
-  const __m256i t45 = _mm256_hadd_epi32(a4, a5), t67 = _mm256_hadd_epi32(a6, a7);
-  const __m256i u0 = _mm256_hadd_epi32(t01, t23), u1 = _mm256_hadd_epi32(t45, t67);
-  const __m256i dots =
-      _mm256_add_epi32(_mm256_permute2x128_si256(u0, u1, 0x20), _mm256_permute2x128_si256(u0, u1, 0x31));
-  const __m256 adj = _mm256_cvtepi32_ps(_mm256_sub_epi32(dots, _mm256_set1_epi32(offset)));
-  const __m256 scales = _mm256_mul_ps(_mm256_set1_ps(scale), _mm256_loadu_ps(t.scales() + e));
-  _mm256_storeu_ps(out, _mm256_mul_ps(scales, adj));
+  for (uint32_t g = 0; g < groups; ++g) {
+    const uint8_t* p = base + 64 * size_t{g};
+    if (prefetch != nullptr) {
+#pragma GCC unroll 4
+      for (size_t r = 0; r < 4; ++r) _mm_prefetch(reinterpret_cast<const char*>(prefetch + r * tile_bytes + 64 * size_t{g}), _MM_HINT_T0);
+    }
+    __m512i rows[4];
+#pragma GCC unroll 4
+    for (size_t r = 0; r < 4; ++r) rows[r] = _mm512_load_si512(p + r * tile_bytes);
+#pragma GCC unroll 4
+    for (size_t q = 0; q < Q; ++q) {
+      const __m512i w = _mm512_set1_epi32(QueryWord(codes[q], g));
+#pragma GCC unroll 4
+      for (size_t r = 0; r < 4; ++r) acc[r][q] = Dpbusd(acc[r][q], rows[r], w);
+    }
+  }
+#pragma GCC unroll 4
+  for (size_t r = 0; r < 4; ++r) {
+    const __m512 row_scales = _mm512_loadu_ps(t.scales() + e + r * kTile);
+#pragma GCC unroll 4
+    for (size_t q = 0; q < Q; ++q) {
+      const __m512 adj = _mm512_cvtepi32_ps(_mm512_sub_epi32(acc[r][q], _mm512_set1_epi32(offsets[q])));
+      const __m512 sc = _mm512_mul_ps(_mm512_set1_ps(scales[q]), row_scales);
+      const __m512 x = _mm512_mul_ps(sc, adj);
+      _mm512_storeu_ps(out[q] + e + r * kTile, x);
+      above[4 * q + r] = _mm512_cmp_ps_mask(x, _mm512_set1_ps(taus[q]), _CMP_GT_OQ);
+    }
+  }
 #else
-  const uint32_t n = chunks * kStrideAlign;
-  for (int r = 0; r < 8; ++r) {
-    const uint8_t* row = rows + r * stride;
-    int32_t acc = 0;
-    for (uint32_t i = 0; i < n; ++i) acc += static_cast<int32_t>(row[i]) * static_cast<int32_t>(q[i]);
-    out[r] = (scale * t.scales()[e + r]) * static_cast<float>(acc - offset);
+  (void)prefetch;
+  for (size_t q = 0; q < Q; ++q) {
+    for (size_t i = 0; i < kBlock; ++i) {
+      const uint8_t* lane = base + i / kTile * tile_bytes + i % kTile * 4;
+      int32_t acc = 0;
+      for (uint32_t g = 0; g < groups; ++g) {
+        for (uint32_t b = 0; b < 4; ++b) {
+          acc += static_cast<int32_t>(lane[64 * size_t{g} + b]) * static_cast<int32_t>(codes[q][4 * g + b]);
+        }
+      }
+      const float x = (scales[q] * t.scales()[e + i]) * static_cast<float>(acc - offsets[q]);
+      out[q][e + i] = x;
+      if (i % kTile == 0) above[4 * q + i / kTile] = 0;
+      if (x > taus[q]) above[4 * q + i / kTile] |= uint32_t{1} << (i % kTile);
+    }
   }
 #endif
 }
@@ -96,7 +146,7 @@ struct PreparedQuery {
   // way) for equally aligned buffers, so the re-scored floats are bit for
   // bit the full scan's.
   Eigen::VectorXf q;
-  int8_t* codes = nullptr;   // c_q, zero padded to a multiple of 32 bytes
+  int8_t* codes = nullptr;   // c_q, zero padded to a multiple of 64 bytes
   int32_t offset = 0;        // 128 * sum of c_q, what the rows' +128 adds
   float scale = 1;           // s_q
   float coef_residual = 0;   // multiplies a row's residual in err_e
@@ -151,35 +201,54 @@ inline float RowError(float coef_residual, float coef_norm, float residual, floa
   return e * (1.0f + 1e-6f) + std::numeric_limits<float>::min();
 }
 
-// The bounds of 8 rows from their compact scores x: lower (lo) and upper
-// (up) = x -+ err_e. A NaN bound (an infinite error of a non-finite row) is
-// no bound: the row's lower bound is -inf and its upper +inf, so it is always
-// a candidate and never sets tau. Returns whether a lower bound is above tau.
-inline bool Bounds8(float cr, float cn, const float* residuals, const float* norms, const float* x, float tau,
-                    float* lo, float* up) {
-#ifdef ROBOCSE_SCAN_VNNI
-  const __m256 v = _mm256_loadu_ps(x);
-  const __m256 absv = _mm256_andnot_ps(_mm256_set1_ps(-0.0f), v);
-  __m256 err = _mm256_fmadd_ps(_mm256_set1_ps(cr), _mm256_loadu_ps(residuals),
-                               _mm256_mul_ps(_mm256_set1_ps(cn), _mm256_loadu_ps(norms)));
-  err = _mm256_fmadd_ps(_mm256_set1_ps(5e-7f), absv, err);
-  err = _mm256_fmadd_ps(err, _mm256_set1_ps(1.0f + 1e-6f), _mm256_set1_ps(std::numeric_limits<float>::min()));
-  __m256 l = _mm256_sub_ps(v, err), h = _mm256_add_ps(v, err);
-  l = _mm256_blendv_ps(l, _mm256_set1_ps(-kInf), _mm256_cmp_ps(l, l, _CMP_UNORD_Q));
-  h = _mm256_blendv_ps(h, _mm256_set1_ps(kInf), _mm256_cmp_ps(h, h, _CMP_UNORD_Q));
-  _mm256_store_ps(lo, l);
-  _mm256_storeu_ps(up, h);
-  return _mm256_movemask_ps(_mm256_cmp_ps(l, _mm256_set1_ps(tau), _CMP_GT_OQ)) != 0;
+#ifdef ROBOCSE_SCAN_VNNI512
+// err_e of 16 rows (RowError's sum, the same way).
+inline __m512 Error16(float cr, float cn, const float* residuals, const float* norms, __m512 x) {
+  __m512 err = _mm512_fmadd_ps(_mm512_set1_ps(cr), _mm512_loadu_ps(residuals),
+                               _mm512_mul_ps(_mm512_set1_ps(cn), _mm512_loadu_ps(norms)));
+  err = _mm512_fmadd_ps(_mm512_set1_ps(5e-7f), _mm512_abs_ps(x), err);
+  return _mm512_fmadd_ps(err, _mm512_set1_ps(1.0f + 1e-6f), _mm512_set1_ps(std::numeric_limits<float>::min()));
+}
+#endif
+
+// The lower bounds lo = x - err_e of the 16 rows of a tile from their
+// compact scores x. A NaN bound (an infinite error of a non-finite row) is
+// no bound: the row's lower bound is -inf, so it never sets tau. Returns the
+// rows whose lower bound is above tau, one bit each.
+inline uint32_t Lower16(float cr, float cn, const float* residuals, const float* norms, const float* x, float tau,
+                        float* lo) {
+#ifdef ROBOCSE_SCAN_VNNI512
+  const __m512 v = _mm512_loadu_ps(x);
+  __m512 l = _mm512_sub_ps(v, Error16(cr, cn, residuals, norms, v));
+  l = _mm512_mask_blend_ps(_mm512_cmp_ps_mask(l, l, _CMP_UNORD_Q), l, _mm512_set1_ps(-kInf));
+  _mm512_storeu_ps(lo, l);
+  return _mm512_cmp_ps_mask(l, _mm512_set1_ps(tau), _CMP_GT_OQ);
 #else
-  bool any = false;
-  for (int r = 0; r < 8; ++r) {
-    const float err = RowError(cr, cn, residuals[r], norms[r], x[r]);
-    const float l = x[r] - err, h = x[r] + err;
+  uint32_t above = 0;
+  for (size_t r = 0; r < kTile; ++r) {
+    const float l = x[r] - RowError(cr, cn, residuals[r], norms[r], x[r]);
     lo[r] = std::isnan(l) ? -kInf : l;
-    up[r] = std::isnan(h) ? kInf : h;
-    any |= lo[r] > tau;
+    if (lo[r] > tau) above |= uint32_t{1} << r;
   }
-  return any;
+  return above;
+#endif
+}
+
+// The rows of a tile whose upper bound x + err_e is not below tau, one bit
+// each: every row that can be in the top k. A NaN bound is no bound: the
+// row is one of them.
+inline uint32_t Candidates16(float cr, float cn, const float* residuals, const float* norms, const float* x,
+                             float tau) {
+#ifdef ROBOCSE_SCAN_VNNI512
+  const __m512 v = _mm512_loadu_ps(x);
+  const __m512 h = _mm512_add_ps(v, Error16(cr, cn, residuals, norms, v));
+  return static_cast<uint16_t>(~_mm512_cmp_ps_mask(h, _mm512_set1_ps(tau), _CMP_LT_OQ));
+#else
+  uint32_t cand = 0;
+  for (size_t r = 0; r < kTile; ++r) {
+    if (!(x[r] + RowError(cr, cn, residuals[r], norms[r], x[r]) < tau)) cand |= uint32_t{1} << r;
+  }
+  return cand;
 #endif
 }
 
@@ -193,9 +262,16 @@ struct RowCode {
 // norm ||v - s_f c|| and its norm. Any code is sound, since the residual
 // is measured against the codes chosen; the sums are taken in double, far
 // inside RoundUp's margin in any order. A row with a value that is not
-// finite (or so large that its norm overflows) gets infinite terms.
-RowCode QuantizeRow(const float* v, uint32_t dim, uint8_t* c) {
+// finite (or so large that its norm overflows) gets infinite terms and
+// codes of 0. The codes are written to the row's lane of its tile: code j
+// at lane[64 (j / 4) + j % 4]; the lane's codes past dim are left as they
+// are.
+RowCode QuantizeRow(const float* v, uint32_t dim, uint8_t* lane) {
   constexpr RowCode kUnbounded{1.0f, kInf, kInf};
+  auto put = [lane](uint32_t j, uint8_t code) { lane[64 * size_t{j / 4} + j % 4] = code; };
+  auto zero = [&] {
+    for (uint32_t j = 0; j < dim; ++j) put(j, 128);
+  };
   uint32_t i = 0;
 #ifdef ROBOCSE_SCAN_VNNI
   __m256 vmax = _mm256_setzero_ps(), bad = _mm256_setzero_ps();
@@ -225,13 +301,16 @@ RowCode QuantizeRow(const float* v, uint32_t dim, uint8_t* c) {
     maxabs = std::max(maxabs, std::fabs(static_cast<double>(v[j])));
     norm2 += static_cast<double>(v[j]) * v[j];
   }
-  if (!finite || !std::isfinite(maxabs) || maxabs > 1e30) return kUnbounded;
+  if (!finite || !std::isfinite(maxabs) || maxabs > 1e30) {
+    zero();
+    return kUnbounded;
+  }
   const double s = maxabs > 0 ? maxabs / 127.0 : 1.0;
   const float sf = static_cast<float>(s);
   if (!(1.0 / s < 1e38)) {
     // So small (|v_i| below about 1e-36) that 1 / s would overflow float:
     // every code 0, the residual the row.
-    std::memset(c, 128, dim);
+    zero();
     return RowCode{sf, RoundUp(std::sqrt(norm2)), RoundUp(std::sqrt(norm2))};
   }
   const float inv = static_cast<float>(1.0 / s);
@@ -246,7 +325,12 @@ RowCode QuantizeRow(const float* v, uint32_t dim, uint8_t* c) {
     __m256 q = _mm256_round_ps(_mm256_mul_ps(x, vinv), _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
     q = _mm256_min_ps(_mm256_max_ps(q, _mm256_sub_ps(_mm256_setzero_ps(), lim)), lim);
     const __m256i qi = _mm256_add_epi32(_mm256_cvtps_epi32(q), _mm256_set1_epi32(128));
-    _mm_storel_epi64(reinterpret_cast<__m128i*>(c + i), _mm256_cvtepi32_epi8(qi));
+    // Codes i..i+7: groups i / 4 and i / 4 + 1 of the lane (i is a
+    // multiple of 8).
+    const uint64_t eight = static_cast<uint64_t>(_mm_cvtsi128_si64(_mm256_cvtepi32_epi8(qi)));
+    const uint32_t lo4 = static_cast<uint32_t>(eight), hi4 = static_cast<uint32_t>(eight >> 32);
+    std::memcpy(lane + 64 * size_t{i / 4}, &lo4, 4);
+    std::memcpy(lane + 64 * size_t{i / 4 + 1}, &hi4, 4);
     const __m256d xl = _mm256_cvtps_pd(_mm256_castps256_ps128(x)), xh = _mm256_cvtps_pd(_mm256_extractf128_ps(x, 1));
     const __m256d ql = _mm256_cvtps_pd(_mm256_castps256_ps128(q)), qh = _mm256_cvtps_pd(_mm256_extractf128_ps(q, 1));
     const __m256d dl = _mm256_fnmadd_pd(vsf, ql, xl), dh = _mm256_fnmadd_pd(vsf, qh, xh);
@@ -259,7 +343,7 @@ RowCode QuantizeRow(const float* v, uint32_t dim, uint8_t* c) {
 #endif
   for (uint32_t j = i; j < dim; ++j) {
     const double q = std::clamp(static_cast<double>(std::nearbyint(v[j] * inv)), -127.0, 127.0);
-    c[j] = static_cast<uint8_t>(static_cast<int>(q) + 128);
+    put(j, static_cast<uint8_t>(static_cast<int>(q) + 128));
     const double r = v[j] - static_cast<double>(sf) * q;
     residual2 += r * r;
   }
@@ -271,12 +355,10 @@ RowCode QuantizeRow(const float* v, uint32_t dim, uint8_t* c) {
 void CompactTable::Free::operator()(uint8_t* p) const { std::free(p); }
 
 namespace {
-uint32_t StrideFor(uint32_t dim) {
-  return std::max<uint32_t>(kRowAlign, (dim + kRowAlign - 1) / kRowAlign * kRowAlign);
-}
-// Eight rows of padding at the end so that the scan's 8-row kernel never
-// needs a separate tail, and 64 bytes for its last loads past a row's end.
-size_t CodeBytesFor(size_t n, uint32_t dim) { return (n + 8) * StrideFor(dim) + 64; }
+uint32_t StrideFor(uint32_t dim) { return std::max<uint32_t>(4, (dim + 3) / 4 * 4); }
+// The rows padded to whole blocks of four tiles, so that the scan's kernel
+// never needs a separate tail, and 64 bytes past them.
+size_t CodeBytesFor(size_t n, uint32_t dim) { return CompactTable::PaddedRows(n) * StrideFor(dim) + 64; }
 }  // namespace
 
 CompactTable CompactTable::Start(size_t n, uint32_t dim) { return Start(n, dim, CompactTable(), false); }
@@ -312,11 +394,17 @@ CompactTable CompactTable::Start(size_t n, uint32_t dim, CompactTable&& reuse, b
     PrepareForFill(mem, bytes);
   }
   reuse = CompactTable();
-  // Only what no row's codes cover: the padding rows and the bytes past the
-  // last. A row's bytes past dim are set by FillRows.
-  std::memset(mem + n * t.stride_, 128, bytes - n * t.stride_);
+  // Only what no row's codes cover: the padding rows (in the last partial
+  // tile, their lanes of each group; then whole tiles) and the bytes past
+  // the last. A row's codes past dim are set by FillRows.
+  const size_t whole = (n + kTile - 1) / kTile * kTile;
+  for (size_t e = n; e < whole; ++e) {
+    uint8_t* lane = mem + e / kTile * t.tile_bytes() + e % kTile * 4;
+    for (uint32_t g = 0; g < t.stride_ / 4; ++g) std::memset(lane + 64 * size_t{g}, 128, 4);
+  }
+  std::memset(mem + whole * t.stride_, 128, bytes - whole * t.stride_);
   for (std::vector<float>* terms : {&t.scales_, &t.residuals_, &t.norms_}) {
-    terms->resize(n + 8);
+    terms->resize(PaddedRows(n));
     std::fill(terms->begin() + static_cast<std::ptrdiff_t>(kept), terms->end(), 0.0f);
   }
   return t;
@@ -326,9 +414,11 @@ void CompactTable::FillRows(size_t first, size_t count, const float* rows) {
   uint8_t* mem = codes_.get();
   for (size_t i = 0; i < count; ++i) {
     const size_t e = first + i;
-    uint8_t* c = mem + e * stride_;
-    const RowCode rc = QuantizeRow(rows + i * dim_, dim_, c);
-    if (stride_ > dim_) std::memset(c + dim_, 128, stride_ - dim_);
+    // The row's lane in its tile: 4 codes in each group of 64 bytes.
+    uint8_t* lane = mem + e / kTile * tile_bytes() + e % kTile * 4;
+    const RowCode rc = QuantizeRow(rows + i * dim_, dim_, lane);
+    // The last group's codes past dim count nothing (the query's are 0).
+    for (uint32_t j = dim_; j < stride_; ++j) lane[64 * size_t{j / 4} + j % 4] = 128;
     scales_[e] = rc.scale;
     residuals_[e] = rc.residual;
     norms_[e] = rc.norm;
@@ -342,7 +432,7 @@ CompactTable CompactTable::Build(const float* rows, size_t n, uint32_t dim) {
 }
 
 size_t CompactTable::BytesFor(size_t n, uint32_t dim) {
-  return (n + 8) * (StrideFor(dim) + 3 * sizeof(float)) + 64;
+  return PaddedRows(n) * (StrideFor(dim) + 3 * sizeof(float)) + 64;
 }
 
 namespace {
@@ -371,38 +461,38 @@ inline float ExactScore(const Model& model, const EntityQuery& q, const float* q
   return model.ScoreHead(Triple{e, q.r, q.t});
 }
 
-// The answer once the scan has set the query's compact scores (approx),
-// upper bounds and tau, the k-th best lower bound among the rows kept.
+// The answer once the scan has set the query's compact scores (approx) and
+// tau, the k-th best lower bound among the rows kept.
 void Finish(const Model& model, const CompactTable& table, const EntityQuery& q, const PreparedQuery& p,
-            float tau, const float* upper, float* approx, EntityAnswer* out) {
+            float tau, float* approx, EntityAnswer* out) {
   const size_t n = table.rows();
   thread_local std::vector<float> cand_scores;
   thread_local std::vector<uint32_t> cands;
-  // Blocks of 16 rows whose upper bounds are all below tau are skipped
-  // whole (a plain maximum that vectorizes).
   // Grown only: resizing down and up again would zero the whole table's
   // worth each query.
-  if (cands.size() < n) cands.resize(n);
+  if (cands.size() < n + kTile) cands.resize(n + kTile);
   uint32_t* cand = cands.data();
-  const float* up = upper;
   size_t count = 0;
-  constexpr size_t kBlock = 16;
-  size_t e = 0;
-  for (; e + kBlock <= n; e += kBlock) {
-    float block_max = -kInf;
-    for (size_t j = e; j < e + kBlock; ++j) block_max = std::max(block_max, up[j]);
-    if (block_max < tau) continue;
-    for (size_t j = e; j < e + kBlock; ++j) {
-      cand[count] = static_cast<uint32_t>(j);
-      count += !(up[j] < tau);
-    }
-  }
-  for (; e < n; ++e) {
-    cand[count] = static_cast<uint32_t>(e);
-    count += !(up[e] < tau);
+  const float* residuals = table.residuals();
+  const float* norms = table.norms();
+  for (size_t e = 0; e < n; e += kTile) {
+    uint32_t bits = Candidates16(p.coef_residual, p.coef_norm, residuals + e, norms + e, approx + e, tau);
+    if (n - e < kTile) bits &= (uint32_t{1} << (n - e)) - 1;  // the padding rows past n
+    for (; bits != 0; bits &= bits - 1) cand[count++] = static_cast<uint32_t>(e + static_cast<size_t>(__builtin_ctz(bits)));
   }
   if (cand_scores.size() < count) cand_scores.resize(count);
+  // The candidates' float rows are scattered over a table far larger than
+  // the caches: each is fetched a few candidates ahead, so that the misses
+  // overlap.
+  constexpr size_t kAhead = 4;
+  const size_t row_bytes = size_t{model.dim()} * sizeof(float);
+  auto fetch = [&](size_t i) {
+    const char* row = reinterpret_cast<const char*>(model.entity(cand[i]));
+    for (size_t off = 0; off < row_bytes; off += 64) __builtin_prefetch(row + off, 0, 3);
+  };
+  for (size_t i = 0; i < std::min(kAhead, count); ++i) fetch(i);
   for (size_t i = 0; i < count; ++i) {
+    if (i + kAhead < count) fetch(i + kAhead);
     const float s = ExactScore(model, q, p.q.data(), cand[i]);
     cand_scores[i] = s;
     approx[cand[i]] = s;
@@ -433,10 +523,11 @@ void AnswerEntityQueries(const Model& model, const CompactTable& table, std::spa
   thread_local std::vector<size_t> which;
   which.clear();
   if (prepared.size() < queries.size()) prepared.resize(queries.size());
-  // Each query's codes: dim rounded up to the scan's 32-byte step.
-  const uint32_t qbytes = usable ? (dim + kStrideAlign - 1) / kStrideAlign * kStrideAlign : 0;
+  // Each query's codes: dim rounded up to 64 bytes (at least the table's
+  // stride, so a word of every group is there).
+  const uint32_t qbytes = usable ? (dim + 63) / 64 * 64 : 0;
   code_storage.resize(queries.size() * qbytes + 64);
-  // 32-byte alignment for the scan's aligned loads.
+  // 64-byte alignment.
   uint8_t* code_base = reinterpret_cast<uint8_t*>((reinterpret_cast<uintptr_t>(code_storage.data()) + 63) & ~uintptr_t{63});
   for (size_t i = 0; i < queries.size(); ++i) {
     const EntityQuery& q = queries[i];
@@ -478,20 +569,19 @@ void AnswerEntityQueries(const Model& model, const CompactTable& table, std::spa
   }
   if (which.empty()) return;
 
-  // One pass over the table for every compact query: blocks of rows small
-  // enough to stay in the first-level cache while each query passes over
-  // them. For each 8 rows: the compact scores, their bounds, and tau kept
-  // up to date (rows whose lower bound beats it enter the query's floor).
+  // One pass over the table for every compact query: blocks of four tiles,
+  // small enough to stay in the first-level cache while the queries pass
+  // over them, up to four queries at a time. For each tile and query: the
+  // compact scores, their bounds, and tau kept up to date (rows whose lower
+  // bound beats it enter the query's floor).
   const size_t m = which.size();
-  thread_local std::vector<float> approx_storage, upper_storage;
-  // Each query's scores padded to a multiple of 8 rows.
-  const size_t n_pad = (n + 7) / 8 * 8;
+  thread_local std::vector<float> approx_storage;
+  // Each query's scores padded to the table's padded rows.
+  const size_t n_pad = CompactTable::PaddedRows(n);
   approx_storage.resize(m * n_pad);
-  upper_storage.resize(m * n_pad);
-  // Named here, not through the thread_local names, so that a helper
-  // thread scanning part of the rows writes this thread's arrays.
+  // Named here, not through the thread_local name, so that a helper thread
+  // scanning part of the rows writes this thread's array.
   float* const approx = approx_storage.data();
-  float* const upper = upper_storage.data();
   std::vector<PreparedQuery>& prep = prepared;
   const std::vector<size_t>& which_q = which;
   for (size_t j = 0; j < m; ++j) {
@@ -499,49 +589,71 @@ void AnswerEntityQueries(const Model& model, const CompactTable& table, std::spa
     p.lead.heap.clear();
     p.lead.tau = -kInf;
   }
-  const uint32_t chunks = qbytes / kStrideAlign;
   const float* residuals = table.residuals();
   const float* norms = table.norms();
-  constexpr size_t kBlock = 64;
   // Several queries pass over each block in turn, which hides the table's
-  // stream from the hardware prefetcher: the first query fetches the rows
-  // ahead itself. (One query alone streams, which the hardware follows.)
+  // stream from the hardware prefetcher: the first group of queries fetches
+  // the rows two blocks ahead itself. (One query alone streams, which the
+  // hardware follows.)
   constexpr size_t kPrefetchRows = 2 * kBlock;
   const bool prefetch = m > 1;
   // Rows [from, to) (from a multiple of kBlock) for every compact query,
   // with each query's floor from floor_of(j).
-  auto scan = [&, approx, upper](size_t from, size_t to, auto floor_of) {
+  auto scan = [&, approx](size_t from, size_t to, auto floor_of) {
     for (size_t base = from; base < to; base += kBlock) {
-      const size_t end = std::min(to, base + kBlock);
-      for (size_t j = 0; j < m; ++j) {
-        PreparedQuery& p = prep[which_q[j]];
-        const EntityQuery& q = queries[which_q[j]];
-        FloorState& f = floor_of(j);
-        float* a = approx + j * n_pad;
-        float* up = upper + j * n_pad;
-        const float cr = p.coef_residual, cn = p.coef_norm;
-        // Rows past n are the table's zero padding; their scores land in
-        // the query's slack and are never read.
-        for (size_t e = base; e < end; e += 8) {
-          if (prefetch && j == 0 && e + kPrefetchRows + 8 <= to) {
-            // The rows two blocks ahead, while the first query passes.
-            const char* rows = reinterpret_cast<const char*>(table.codes(e + kPrefetchRows));
-            for (size_t off = 0; off < 8 * size_t{table.stride()}; off += 64) __builtin_prefetch(rows + off, 0, 3);
-          }
-          Approx8(p.codes, p.scale, p.offset, table, e, chunks, a + e);
-          alignas(32) float lo[8];
-          if (!Bounds8(cr, cn, residuals + e, norms + e, a + e, f.tau, lo, up + e)) continue;
-          for (int r = 0; r < 8; ++r) {
-            const size_t id = e + static_cast<size_t>(r);
-            if (!(lo[r] > f.tau) || id >= n) continue;
-            if (q.exclude && q.exclude(static_cast<uint32_t>(id))) continue;
-            f.heap.push_back(lo[r]);
-            std::push_heap(f.heap.begin(), f.heap.end(), std::greater<float>());
-            if (f.heap.size() > q.k) {
-              std::pop_heap(f.heap.begin(), f.heap.end(), std::greater<float>());
-              f.heap.pop_back();
+      const uint8_t* ahead =
+          prefetch && base + kPrefetchRows + kBlock <= to ? table.tile(base + kPrefetchRows) : nullptr;
+      for (size_t j0 = 0; j0 < m; j0 += kQueryGroup) {
+        const size_t qn = std::min(kQueryGroup, m - j0);
+        const int8_t* codes[kQueryGroup];
+        float scales[kQueryGroup], taus[kQueryGroup];
+        int32_t offsets[kQueryGroup];
+        float* outs[kQueryGroup];
+        for (size_t i = 0; i < qn; ++i) {
+          const PreparedQuery& p = prep[which_q[j0 + i]];
+          codes[i] = p.codes;
+          scales[i] = p.scale;
+          offsets[i] = p.offset;
+          taus[i] = floor_of(j0 + i).tau;
+          outs[i] = approx + (j0 + i) * n_pad;
+        }
+        // Rows past n are the table's padding; their scores land in the
+        // query's slack and are never read.
+        const uint8_t* pf = j0 == 0 ? ahead : nullptr;
+        uint32_t above[4 * kQueryGroup];
+        switch (qn) {
+          case 1: Approx64<1>(table, base, codes, scales, offsets, taus, outs, above, pf); break;
+          case 2: Approx64<2>(table, base, codes, scales, offsets, taus, outs, above, pf); break;
+          case 3: Approx64<3>(table, base, codes, scales, offsets, taus, outs, above, pf); break;
+          default: Approx64<4>(table, base, codes, scales, offsets, taus, outs, above, pf); break;
+        }
+        for (size_t i = 0; i < qn; ++i) {
+          const size_t j = j0 + i;
+          const PreparedQuery& p = prep[which_q[j]];
+          const EntityQuery& q = queries[which_q[j]];
+          FloorState& f = floor_of(j);
+          const float* a = outs[i];
+          for (size_t r = 0; r < 4; ++r) {
+            // A row's lower bound is below its compact score: only the
+            // tiles with a score above tau (as it was when the block began;
+            // it only rises) can have a row that enters the floor.
+            const size_t e = base + r * kTile;
+            if (above[4 * i + r] == 0 || e >= to) continue;
+            alignas(64) float lo[kTile];
+            for (uint32_t bits = Lower16(p.coef_residual, p.coef_norm, residuals + e, norms + e, a + e, f.tau, lo);
+                 bits != 0; bits &= bits - 1) {
+              const size_t row = static_cast<size_t>(__builtin_ctz(bits));
+              const size_t id = e + row;
+              if (!(lo[row] > f.tau) || id >= n) continue;
+              if (q.exclude && q.exclude(static_cast<uint32_t>(id))) continue;
+              f.heap.push_back(lo[row]);
+              std::push_heap(f.heap.begin(), f.heap.end(), std::greater<float>());
+              if (f.heap.size() > q.k) {
+                std::pop_heap(f.heap.begin(), f.heap.end(), std::greater<float>());
+                f.heap.pop_back();
+              }
+              if (f.heap.size() == q.k) f.tau = f.heap.front();
             }
-            if (f.heap.size() == q.k) f.tau = f.heap.front();
           }
         }
       }
@@ -593,7 +705,7 @@ void AnswerEntityQueries(const Model& model, const CompactTable& table, std::spa
   }
   for (size_t j = 0; j < m; ++j) {
     const size_t i = which_q[j];
-    Finish(model, table, queries[i], prep[i], prep[i].lead.tau, upper + j * n_pad, approx + j * n_pad, &out[i]);
+    Finish(model, table, queries[i], prep[i], prep[i].lead.tau, approx + j * n_pad, &out[i]);
   }
 }
 

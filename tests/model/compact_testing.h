@@ -10,14 +10,15 @@
 
 namespace robocse::testing {
 
-// Every byte the scan reads (the rows, the padding rows and the 64 bytes
-// past them) and every row's terms, padding rows included, are equal.
+// Every byte the scan reads (the rows' tiles, the padding rows and the 64
+// bytes past them) and every row's terms, padding rows included, are equal.
 inline void CheckSameCompactTable(const CompactTable& got, const CompactTable& want) {
   REQUIRE(got.rows() == want.rows());
   REQUIRE(got.stride() == want.stride());
-  CHECK(std::memcmp(got.codes(0), want.codes(0), (want.rows() + 8) * want.stride() + 64) == 0);
+  REQUIRE(got.code_byte_count() == want.code_byte_count());
+  CHECK(std::memcmp(got.code_bytes(), want.code_bytes(), want.code_byte_count()) == 0);
   size_t differing = 0;
-  for (size_t e = 0; e < want.rows() + 8; ++e) {
+  for (size_t e = 0; e < CompactTable::PaddedRows(want.rows()); ++e) {
     if (got.scales()[e] != want.scales()[e] || got.residuals()[e] != want.residuals()[e] ||
         got.norms()[e] != want.norms()[e]) {
       ++differing;

@@ -224,9 +224,10 @@ TEST_CASE("small tables and large k are scored whole; the compact table costs ab
           "[scan]") {
   Model m = MakeModel(ModelKind::kAnalogy, 200, 3000, 3, false, 1);
   const CompactTable table = CompactTable::Build(m);
-  // 200 code bytes and 12 bytes of terms per row (and 8 rows of padding).
+  // 200 code bytes and 12 bytes of terms per row (rows padded to 64).
   CHECK(table.stride() == 200);
-  CHECK(table.MemoryBytes() == (3000 + 8) * (200 + 12) + 64);
+  CHECK(CompactTable::PaddedRows(3000) == 3008);
+  CHECK(table.MemoryBytes() == 3008 * (200 + 12) + 64);
   EntityQuery q;
   q.h = 4;
   q.r = 2;
@@ -271,7 +272,7 @@ TEST_CASE("each compact row's residual and norm bound its real ones, for tiny, h
       }
       long double residual2 = 0, norm2 = 0;
       for (uint32_t i = 0; i < dim; ++i) {
-        const int code = static_cast<int>(t.codes(e)[i]) - 128;
+        const int code = static_cast<int>(t.code(e, i)) - 128;
         CHECK(code >= -127);
         CHECK(code <= 127);
         const long double r = static_cast<long double>(v[i]) - static_cast<long double>(row.scale) * code;
@@ -291,6 +292,7 @@ TEST_CASE("a compact table filled in blocks, in any order, equals one built whol
   for (const uint32_t dim : {6u, 34u, 200u}) {
     INFO("dim " << dim);
     Model m = MakeModel(ModelKind::kAnalogy, dim, 1000, 3, false, dim);
+    m.entity(500)[dim / 2] = std::numeric_limits<float>::quiet_NaN();  // its codes are 0 whatever was there
     const CompactTable whole = CompactTable::Build(m);
     CompactTable pieces = CompactTable::Start(m.num_entities(), dim);
     // Blocks of 37 rows, last block first.
@@ -301,6 +303,10 @@ TEST_CASE("a compact table filled in blocks, in any order, equals one built whol
       pieces.FillRows(*it, rows, m.entity(static_cast<EntityId>(*it)));
     }
     testing::CheckSameCompactTable(pieces, whole);
+    // The memory of a larger table reused with its first rows kept: 990
+    // rows end inside a tile, whose lanes past them are reset.
+    CompactTable shrunk = CompactTable::Start(990, dim, std::move(pieces), true);
+    testing::CheckSameCompactTable(shrunk, CompactTable::Build(m.entity_table(), 990, dim));
   }
 }
 

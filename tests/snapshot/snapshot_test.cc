@@ -548,7 +548,7 @@ TEST_CASE("a snapshot copied with its compact table answers as one built the pla
   const CompactTable& a = plain->compact();
   const CompactTable& b = copied->compact();
   REQUIRE(a.rows() == b.rows());
-  CHECK(std::memcmp(a.codes(0), b.codes(0), a.rows() * a.stride()) == 0);
+  CHECK(std::memcmp(a.code_bytes(), b.code_bytes(), a.code_byte_count()) == 0);
   for (size_t i = 0; i < a.rows(); ++i) REQUIRE(a.row(i).residual == b.row(i).residual);
   // The same answers, head and tail queries, on the compact path (3,000 rows).
   for (uint32_t h = 0; h < 50; ++h) {
