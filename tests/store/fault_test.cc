@@ -176,3 +176,62 @@ TEST_CASE("Store refuses a snapshot it cannot write to a full disk or sync, chan
     CHECK(s->Verify().ok());
   }
 }
+
+TEST_CASE("a failed index write after a good snapshot file latches the store, and the next open keeps what its index names") {
+  for (Fault fault : {Fault::kNoSpace, Fault::kSyncError}) {
+    INFO((fault == Fault::kNoSpace ? "disk full" : "sync error") << " on the write-ahead log only");
+    TempDir tmp("store_fault_index");
+    auto fs = std::make_shared<FaultFileSystem>(rocksdb::FileSystem::Default());
+    std::unique_ptr<rocksdb::Env> env = rocksdb::NewCompositeEnv(fs);
+    StoreOptions o;
+    o.env = env.get();
+    const std::string two(4096, 'y');
+    auto snapshot_files = [&] {
+      size_t n = 0;
+      for (const auto& e : std::filesystem::directory_iterator(tmp.db() + "/" + store::kSnapshotDir)) {
+        n += store::ParseSnapshotFileName(e.path().filename().string()).has_value();
+      }
+      return n;
+    };
+    {
+      auto opened = Store::Open(tmp.db(), o);
+      REQUIRE(opened.ok());
+      auto s = std::move(opened).value();
+      REQUIRE(s->Observe(NumberedBatch(0, 0)).ok());
+      REQUIRE(s->PutSnapshot(1, "one", 1).ok());
+      fs->Arm(fault, ".log");
+      const Status st = s->PutSnapshot(2, two, s->last_seq());
+      fs->Arm(Fault::kNone);
+      INFO(st.ToString());
+      CHECK(st.code() == StatusCode::kIOError);
+      CHECK(st.message().find("put snapshot") != std::string::npos);
+      CHECK(fs->failures() > 0);
+      // The file was written; the index the store serves from is as it was.
+      CHECK(snapshot_files() == 2);
+      CHECK(s->SnapshotVersions() == std::vector<uint64_t>{1});
+      CHECK(s->GetSnapshot(1).value() == "one");
+      CHECK(s->trained_through_seq() == 1);
+      // Latched, as a failed log write is: later writes are refused.
+      CHECK(s->Observe(NumberedBatch(0, 1)).status().code() == StatusCode::kIOError);
+      CHECK(s->PutSnapshot(3, "three", 1).code() == StatusCode::kIOError);
+    }
+    // Reopened on a healthy disk: version 2 is there only if its index
+    // write reached the log, and then whole; the folder holds exactly the
+    // files the index names.
+    auto reopened = Store::Open(tmp.db(), o);
+    INFO(reopened.status().ToString());
+    REQUIRE(reopened.ok());
+    auto s = std::move(reopened).value();
+    const std::vector<uint64_t> versions = s->SnapshotVersions();
+    CHECK((versions == std::vector<uint64_t>{1} || versions == std::vector<uint64_t>{1, 2}));
+    if (fault == Fault::kNoSpace) CHECK(versions == std::vector<uint64_t>{1});  // the append itself failed
+    CHECK(s->GetSnapshot(1).value() == "one");
+    if (versions.size() == 2) CHECK(s->GetSnapshot(2).value() == two);
+    CHECK(snapshot_files() == versions.size());
+    CHECK(s->Verify().ok());
+    // And it takes writes again.
+    REQUIRE(s->Observe(NumberedBatch(0, 2)).ok());
+    REQUIRE(s->PutSnapshot(3, "three", s->last_seq()).ok());
+    CHECK(s->GetSnapshot(3).value() == "three");
+  }
+}
