@@ -317,6 +317,11 @@ class Store {
   // indexed. (A store written before snapshot files keeps the bytes in a
   // column family; they are read from there until deleted or written again.)
   virtual Result<std::string> GetSnapshot(uint64_t version) const = 0;
+  // The size in bytes of snapshot `version`, without reading it: the
+  // indexed size, checked against its file's (Corruption when the file is
+  // missing or not of that size, as GetSnapshot would say); UnknownVersion
+  // when absent.
+  virtual Result<uint64_t> SnapshotSize(uint64_t version) const = 0;
   // The stored versions, ascending.
   virtual std::vector<uint64_t> SnapshotVersions() const = 0;
   // Removes snapshot `version` (the index entry synced, then its file);

@@ -204,6 +204,7 @@ class StoreImpl final : public Store {
 
   Status PutSnapshot(uint64_t version, std::string_view bytes, Seq trained_through) override;
   Result<std::string> GetSnapshot(uint64_t version) const override;
+  Result<uint64_t> SnapshotSize(uint64_t version) const override;
   std::vector<uint64_t> SnapshotVersions() const override {
     std::shared_lock l(state_mu_);
     std::vector<uint64_t> out;
@@ -1308,6 +1309,20 @@ Result<std::string> StoreImpl::GetSnapshot(uint64_t version) const {
     std::optional<SnapshotEntry> now = FindSnapshot(version);
     if (!now) return Status::UnknownVersion(unknown);
     if (now->in_file == e->in_file && now->file_id == e->file_id && now->bytes == e->bytes) return bytes;
+    e = now;
+  }
+}
+
+Result<uint64_t> StoreImpl::SnapshotSize(uint64_t version) const {
+  const std::string unknown = "no snapshot version " + std::to_string(version);
+  std::optional<SnapshotEntry> e = FindSnapshot(version);
+  for (;;) {
+    if (!e) return Status::UnknownVersion(unknown);
+    Status checked = e->in_file ? CheckSnapshotFile(version, *e) : Status::OK();
+    if (checked.ok()) return e->bytes;
+    // Deleted or replaced meanwhile: what the index names now.
+    std::optional<SnapshotEntry> now = FindSnapshot(version);
+    if (now && now->in_file == e->in_file && now->file_id == e->file_id && now->bytes == e->bytes) return checked;
     e = now;
   }
 }

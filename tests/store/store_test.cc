@@ -770,6 +770,9 @@ TEST_CASE("Store keeps each snapshot in a file of its own and removes what a cra
     CHECK(s->Stats().bytes_on_disk >= disk_before + big.size() - 5);
     REQUIRE(s->PutSnapshot(4, "four!", 1).ok());
     CHECK(s->GetSnapshot(4).value() == "four!");
+    // Its size without reading it.
+    CHECK(s->SnapshotSize(4).value() == 5);
+    CHECK(s->SnapshotSize(3).status().code() == StatusCode::kUnknownVersion);
   }
   // What a crash can leave: a temp file of a write under way, the file of
   // a version whose index entry was never written; and a file of another
@@ -800,11 +803,13 @@ TEST_CASE("Store keeps each snapshot in a file of its own and removes what a cra
     auto got = s->GetSnapshot(4);
     CHECK(got.status().code() == StatusCode::kCorruption);
     CHECK(got.status().message().find("holds 2 bytes; the index says 5") != std::string::npos);
+    CHECK(s->SnapshotSize(4).status().ToString() == got.status().ToString());
     CHECK(s->Verify().code() == StatusCode::kCorruption);
   }
   std::filesystem::remove(four);
   auto s = OpenOrDie(tmp.db());
   CHECK(s->GetSnapshot(4).status().message().find("is missing") != std::string::npos);
+  CHECK(s->SnapshotSize(4).status().message().find("is missing") != std::string::npos);
   CHECK(s->Verify().message().find("has no file") != std::string::npos);
   // Deleting it clears the index; the store is whole again.
   REQUIRE(s->DeleteSnapshot(4).ok());
@@ -830,6 +835,7 @@ TEST_CASE("Store opens a schema-1 store and reads, replaces and deletes the snap
     CHECK(s->Stats().schema_version == 1);
     CHECK(s->SnapshotVersions() == std::vector<uint64_t>{5, 6});
     CHECK(s->GetSnapshot(5).value() == old_bytes);
+    CHECK(s->SnapshotSize(5).value() == old_bytes.size());  // from the index of a schema-1 entry
     CHECK(s->Verify().ok());
     REQUIRE(s->DeleteSnapshot(5).ok());
     REQUIRE(s->PutSnapshot(6, "six, in a file", 1).ok());

@@ -1,5 +1,7 @@
 // `robocse inspect --db DIR [--json] [--verify]`: what a store holds -
 // counts, seqs, schema version, snapshots - read without changing it.
+// Exits 1 when --verify finds a fault or a snapshot's file is missing or
+// damaged.
 #include <cstdio>
 #include <memory>
 #include <nlohmann/json.hpp>
@@ -31,10 +33,20 @@ int RunInspect(const InspectOptions& o) {
   const robocse::StoreStats st = store->Stats();
   robocse::Status verified;
   if (o.verify) verified = store->Verify();
+  // Each snapshot's size from the index, checked against its file without
+  // reading it; one that cannot be read is named with its error.
   nlohmann::json snaps = nlohmann::json::array();
+  bool snapshots_ok = true;
   for (uint64_t v : store->SnapshotVersions()) {
-    auto bytes = store->GetSnapshot(v);
-    snaps.push_back({{"version", v}, {"bytes", bytes.ok() ? bytes->size() : 0}});
+    const robocse::Result<uint64_t> size = store->SnapshotSize(v);
+    nlohmann::json s = {{"version", v}};
+    if (size.ok()) {
+      s["bytes"] = *size;
+    } else {
+      s["error"] = size.status().ToString();
+      snapshots_ok = false;
+    }
+    snaps.push_back(std::move(s));
   }
   nlohmann::json envs = nlohmann::json::array();
   const robocse::Vocabulary env_names = store->Envs(), source_names = store->Sources();
@@ -75,12 +87,17 @@ int RunInspect(const InspectOptions& o) {
     std::printf("bytes on disk    %llu\n", static_cast<unsigned long long>(st.bytes_on_disk));
     std::printf("snapshots        %zu\n", snaps.size());
     for (const auto& s : snaps) {
-      std::printf("  version %-10llu %llu bytes\n", s["version"].get<unsigned long long>(),
-                  s["bytes"].get<unsigned long long>());
+      if (s.contains("error")) {
+        std::printf("  version %-10llu %s\n", s["version"].get<unsigned long long>(),
+                    s["error"].get<std::string>().c_str());
+      } else {
+        std::printf("  version %-10llu %llu bytes\n", s["version"].get<unsigned long long>(),
+                    s["bytes"].get<unsigned long long>());
+      }
     }
     if (o.verify) std::printf("verify           %s\n", verified.ok() ? "ok" : verified.ToString().c_str());
   }
-  return verified.ok() ? robocse::cli::kExitOk : robocse::cli::kExitFailure;
+  return verified.ok() && snapshots_ok ? robocse::cli::kExitOk : robocse::cli::kExitFailure;
 }
 
 robocse::cli::Command reg("inspect", "Show what a store holds: counts, seqs, schema version, snapshots",
