@@ -160,16 +160,21 @@ TEST_CASE("a batched answer equals the same query answered alone, bit for bit", 
     if (i % 4 == 1) q.exclude = [](uint32_t id) { return id % 2 == 0; };
     queries.push_back(q);
   }
-  std::vector<EntityAnswer> batch(queries.size());
-  AnswerEntityQueries(m, table, queries, batch);
-  for (size_t i = 0; i < queries.size(); ++i) {
-    std::vector<EntityAnswer> alone(1);
-    AnswerEntityQueries(m, table, std::span<const EntityQuery>(&queries[i], 1), alone);
-    INFO("query " << i << " batch " << Show(batch[i].top) << " alone " << Show(alone[0].top));
-    CHECK(batch[i].compact);
-    REQUIRE(SameBits(batch[i].top, alone[0].top));
-    REQUIRE(std::memcmp(&batch[i].log_normalizer, &alone[0].log_normalizer, sizeof(double)) == 0);
-    REQUIRE(batch[i].rescored == alone[0].rescored);
+  // Batches of every size the scan groups queries by (four at a time, and
+  // one, two or three left over).
+  for (const size_t size : {size_t{2}, size_t{3}, size_t{6}, queries.size()}) {
+    std::vector<EntityAnswer> batch(size);
+    AnswerEntityQueries(m, table, std::span<const EntityQuery>(queries.data(), size), batch);
+    for (size_t i = 0; i < size; ++i) {
+      std::vector<EntityAnswer> alone(1);
+      AnswerEntityQueries(m, table, std::span<const EntityQuery>(&queries[i], 1), alone);
+      INFO("batch of " << size << ", query " << i << " batch " << Show(batch[i].top) << " alone "
+                       << Show(alone[0].top));
+      CHECK(batch[i].compact);
+      REQUIRE(SameBits(batch[i].top, alone[0].top));
+      REQUIRE(std::memcmp(&batch[i].log_normalizer, &alone[0].log_normalizer, sizeof(double)) == 0);
+      REQUIRE(batch[i].rescored == alone[0].rescored);
+    }
   }
 }
 
