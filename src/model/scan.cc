@@ -86,7 +86,8 @@ inline void Approx64(const CompactTable& t, size_t e, const int8_t* const* codes
     const uint8_t* p = base + 64 * size_t{g};
     if (prefetch != nullptr) {
 #pragma GCC unroll 4
-      for (size_t r = 0; r < 4; ++r) _mm_prefetch(reinterpret_cast<const char*>(prefetch + r * tile_bytes + 64 * size_t{g}), _MM_HINT_T0);
+      for (size_t r = 0; r < 4; ++r)
+        _mm_prefetch(reinterpret_cast<const char*>(prefetch + r * tile_bytes + 64 * size_t{g}), _MM_HINT_T0);
     }
     __m512i rows[4];
 #pragma GCC unroll 4
@@ -207,7 +208,8 @@ inline __m512 Error16(float cr, float cn, const float* residuals, const float* n
   __m512 err = _mm512_fmadd_ps(_mm512_set1_ps(cr), _mm512_loadu_ps(residuals),
                                _mm512_mul_ps(_mm512_set1_ps(cn), _mm512_loadu_ps(norms)));
   err = _mm512_fmadd_ps(_mm512_set1_ps(5e-7f), _mm512_abs_ps(x), err);
-  return _mm512_fmadd_ps(err, _mm512_set1_ps(1.0f + 1e-6f), _mm512_set1_ps(std::numeric_limits<float>::min()));
+  return _mm512_fmadd_ps(err, _mm512_set1_ps(1.0f + 1e-6f),
+                         _mm512_set1_ps(std::numeric_limits<float>::min()));
 }
 #endif
 
@@ -215,8 +217,8 @@ inline __m512 Error16(float cr, float cn, const float* residuals, const float* n
 // compact scores x. A NaN bound (an infinite error of a non-finite row) is
 // no bound: the row's lower bound is -inf, so it never sets tau. Returns the
 // rows whose lower bound is above tau, one bit each.
-inline uint32_t Lower16(float cr, float cn, const float* residuals, const float* norms, const float* x, float tau,
-                        float* lo) {
+inline uint32_t Lower16(float cr, float cn, const float* residuals, const float* norms, const float* x,
+                        float tau, float* lo) {
 #ifdef ROBOCSE_SCAN_VNNI512
   const __m512 v = _mm512_loadu_ps(x);
   __m512 l = _mm512_sub_ps(v, Error16(cr, cn, residuals, norms, v));
@@ -478,7 +480,8 @@ void Finish(const Model& model, const CompactTable& table, const EntityQuery& q,
   for (size_t e = 0; e < n; e += kTile) {
     uint32_t bits = Candidates16(p.coef_residual, p.coef_norm, residuals + e, norms + e, approx + e, tau);
     if (n - e < kTile) bits &= (uint32_t{1} << (n - e)) - 1;  // the padding rows past n
-    for (; bits != 0; bits &= bits - 1) cand[count++] = static_cast<uint32_t>(e + static_cast<size_t>(__builtin_ctz(bits)));
+    for (; bits != 0; bits &= bits - 1)
+      cand[count++] = static_cast<uint32_t>(e + static_cast<size_t>(__builtin_ctz(bits)));
   }
   if (cand_scores.size() < count) cand_scores.resize(count);
   // The candidates' float rows are scattered over a table far larger than
@@ -622,10 +625,18 @@ void AnswerEntityQueries(const Model& model, const CompactTable& table, std::spa
         const uint8_t* pf = j0 == 0 ? ahead : nullptr;
         uint32_t above[4 * kQueryGroup];
         switch (qn) {
-          case 1: Approx64<1>(table, base, codes, scales, offsets, taus, outs, above, pf); break;
-          case 2: Approx64<2>(table, base, codes, scales, offsets, taus, outs, above, pf); break;
-          case 3: Approx64<3>(table, base, codes, scales, offsets, taus, outs, above, pf); break;
-          default: Approx64<4>(table, base, codes, scales, offsets, taus, outs, above, pf); break;
+          case 1:
+            Approx64<1>(table, base, codes, scales, offsets, taus, outs, above, pf);
+            break;
+          case 2:
+            Approx64<2>(table, base, codes, scales, offsets, taus, outs, above, pf);
+            break;
+          case 3:
+            Approx64<3>(table, base, codes, scales, offsets, taus, outs, above, pf);
+            break;
+          default:
+            Approx64<4>(table, base, codes, scales, offsets, taus, outs, above, pf);
+            break;
         }
         for (size_t i = 0; i < qn; ++i) {
           const size_t j = j0 + i;
@@ -640,7 +651,8 @@ void AnswerEntityQueries(const Model& model, const CompactTable& table, std::spa
             const size_t e = base + r * kTile;
             if (above[4 * i + r] == 0 || e >= to) continue;
             alignas(64) float lo[kTile];
-            for (uint32_t bits = Lower16(p.coef_residual, p.coef_norm, residuals + e, norms + e, a + e, f.tau, lo);
+            for (uint32_t bits =
+                     Lower16(p.coef_residual, p.coef_norm, residuals + e, norms + e, a + e, f.tau, lo);
                  bits != 0; bits &= bits - 1) {
               const size_t row = static_cast<size_t>(__builtin_ctz(bits));
               const size_t id = e + row;

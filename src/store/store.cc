@@ -1322,7 +1322,8 @@ Result<uint64_t> StoreImpl::SnapshotSize(uint64_t version) const {
     if (checked.ok()) return e->bytes;
     // Deleted or replaced meanwhile: what the index names now.
     std::optional<SnapshotEntry> now = FindSnapshot(version);
-    if (now && now->in_file == e->in_file && now->file_id == e->file_id && now->bytes == e->bytes) return checked;
+    if (now && now->in_file == e->in_file && now->file_id == e->file_id && now->bytes == e->bytes)
+      return checked;
     e = now;
   }
 }

@@ -177,7 +177,9 @@ TEST_CASE("Store refuses a snapshot it cannot write to a full disk or sync, chan
   }
 }
 
-TEST_CASE("a failed index write after a good snapshot file latches the store, and the next open keeps what its index names") {
+TEST_CASE(
+    "a failed index write after a good snapshot file latches the store, and the next open keeps what its "
+    "index names") {
   for (Fault fault : {Fault::kNoSpace, Fault::kSyncError}) {
     INFO((fault == Fault::kNoSpace ? "disk full" : "sync error") << " on the write-ahead log only");
     TempDir tmp("store_fault_index");
