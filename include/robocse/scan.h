@@ -93,11 +93,14 @@ class CompactTable {
     float residual = 0;   // ||v_e - s_e c_e||, rounded up; +inf for a non-finite row
     float norm = 0;       // ||v_e||, rounded up; +inf for a non-finite row
   };
+  // Where code i of row `row` sits among code_bytes(): in the row's tile,
+  // group i / 4, the row's 4 bytes of it, byte i % 4.
+  size_t code_offset(size_t row, uint32_t i) const {
+    return row / kTileRows * tile_bytes() + row % kTileRows * 4 + size_t{i / 4} * 64 + i % 4;
+  }
   // Code i of row `row`, plus 128 (REQUIRES: i < stride(); codes past dim,
   // and those of a non-finite row, are 128).
-  uint8_t code(size_t row, uint32_t i) const {
-    return codes_.get()[row / kTileRows * tile_bytes() + i / 4 * 64 + row % kTileRows * 4 + i % 4];
-  }
+  uint8_t code(size_t row, uint32_t i) const { return codes_.get()[code_offset(row, i)]; }
   // The tile holding row `row` (a multiple of 16): 64-byte aligned, its
   // groups of 64 bytes in turn.
   const uint8_t* tile(size_t row) const { return codes_.get() + row / kTileRows * tile_bytes(); }

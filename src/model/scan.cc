@@ -41,6 +41,14 @@ float RoundUp(double x) {
   return static_cast<float>(x * (1.0 + 1e-6)) * (1.0f + 1e-6f);
 }
 
+// Where code j of a row sits in the row's lane of its tile (the lane of row
+// e starts at CompactTable::code_offset(e, 0)): group j / 4, byte j % 4.
+constexpr size_t InLane(uint32_t j) { return 64 * size_t{j / 4} + j % 4; }
+// Sets codes [from, to) of a lane to `code`.
+inline void SetLane(uint8_t* lane, uint32_t from, uint32_t to, uint8_t code) {
+  for (uint32_t j = from; j < to; ++j) lane[InLane(j)] = code;
+}
+
 // Group g (4 codes) of a query's codes, as one 32-bit word.
 inline int32_t QueryWord(const int8_t* codes, uint32_t g) {
   int32_t w;
@@ -70,10 +78,10 @@ template <size_t Q>
 inline void Approx64(const CompactTable& t, size_t e, const int8_t* const* codes, const float* scales,
                      const int32_t* offsets, const float* taus, float* const* out, uint32_t* above,
                      const uint8_t* prefetch) {
+#ifdef ROBOCSE_SCAN_VNNI512
   const uint32_t groups = t.stride() / 4;
   const size_t tile_bytes = t.tile_bytes();
   const uint8_t* base = t.tile(e);
-#ifdef ROBOCSE_SCAN_VNNI512
   // 4 x Q accumulators of 16 rows each: each 64-byte load of a tile's group
   // is multiplied by Q broadcast query words.
   __m512i acc[4][Q];
@@ -115,12 +123,10 @@ inline void Approx64(const CompactTable& t, size_t e, const int8_t* const* codes
   (void)prefetch;
   for (size_t q = 0; q < Q; ++q) {
     for (size_t i = 0; i < kBlock; ++i) {
-      const uint8_t* lane = base + i / kTile * tile_bytes + i % kTile * 4;
+      const uint8_t* lane = t.code_bytes() + t.code_offset(e + i, 0);
       int32_t acc = 0;
-      for (uint32_t g = 0; g < groups; ++g) {
-        for (uint32_t b = 0; b < 4; ++b) {
-          acc += static_cast<int32_t>(lane[64 * size_t{g} + b]) * static_cast<int32_t>(codes[q][4 * g + b]);
-        }
+      for (uint32_t j = 0; j < t.stride(); ++j) {
+        acc += static_cast<int32_t>(lane[InLane(j)]) * static_cast<int32_t>(codes[q][j]);
       }
       const float x = (scales[q] * t.scales()[e + i]) * static_cast<float>(acc - offsets[q]);
       out[q][e + i] = x;
@@ -266,14 +272,10 @@ struct RowCode {
 // inside RoundUp's margin in any order. A row with a value that is not
 // finite (or so large that its norm overflows) gets infinite terms and
 // codes of 0. The codes are written to the row's lane of its tile: code j
-// at lane[64 (j / 4) + j % 4]; the lane's codes past dim are left as they
+// at lane[InLane(j)]; the lane's codes past dim are left as they
 // are.
 RowCode QuantizeRow(const float* v, uint32_t dim, uint8_t* lane) {
   constexpr RowCode kUnbounded{1.0f, kInf, kInf};
-  auto put = [lane](uint32_t j, uint8_t code) { lane[64 * size_t{j / 4} + j % 4] = code; };
-  auto zero = [&] {
-    for (uint32_t j = 0; j < dim; ++j) put(j, 128);
-  };
   uint32_t i = 0;
 #ifdef ROBOCSE_SCAN_VNNI
   __m256 vmax = _mm256_setzero_ps(), bad = _mm256_setzero_ps();
@@ -304,7 +306,7 @@ RowCode QuantizeRow(const float* v, uint32_t dim, uint8_t* lane) {
     norm2 += static_cast<double>(v[j]) * v[j];
   }
   if (!finite || !std::isfinite(maxabs) || maxabs > 1e30) {
-    zero();
+    SetLane(lane, 0, dim, 128);
     return kUnbounded;
   }
   const double s = maxabs > 0 ? maxabs / 127.0 : 1.0;
@@ -312,7 +314,7 @@ RowCode QuantizeRow(const float* v, uint32_t dim, uint8_t* lane) {
   if (!(1.0 / s < 1e38)) {
     // So small (|v_i| below about 1e-36) that 1 / s would overflow float:
     // every code 0, the residual the row.
-    zero();
+    SetLane(lane, 0, dim, 128);
     return RowCode{sf, RoundUp(std::sqrt(norm2)), RoundUp(std::sqrt(norm2))};
   }
   const float inv = static_cast<float>(1.0 / s);
@@ -331,8 +333,8 @@ RowCode QuantizeRow(const float* v, uint32_t dim, uint8_t* lane) {
     // multiple of 8).
     const uint64_t eight = static_cast<uint64_t>(_mm_cvtsi128_si64(_mm256_cvtepi32_epi8(qi)));
     const uint32_t lo4 = static_cast<uint32_t>(eight), hi4 = static_cast<uint32_t>(eight >> 32);
-    std::memcpy(lane + 64 * size_t{i / 4}, &lo4, 4);
-    std::memcpy(lane + 64 * size_t{i / 4 + 1}, &hi4, 4);
+    std::memcpy(lane + InLane(i), &lo4, 4);
+    std::memcpy(lane + InLane(i + 4), &hi4, 4);
     const __m256d xl = _mm256_cvtps_pd(_mm256_castps256_ps128(x)), xh = _mm256_cvtps_pd(_mm256_extractf128_ps(x, 1));
     const __m256d ql = _mm256_cvtps_pd(_mm256_castps256_ps128(q)), qh = _mm256_cvtps_pd(_mm256_extractf128_ps(q, 1));
     const __m256d dl = _mm256_fnmadd_pd(vsf, ql, xl), dh = _mm256_fnmadd_pd(vsf, qh, xh);
@@ -345,7 +347,7 @@ RowCode QuantizeRow(const float* v, uint32_t dim, uint8_t* lane) {
 #endif
   for (uint32_t j = i; j < dim; ++j) {
     const double q = std::clamp(static_cast<double>(std::nearbyint(v[j] * inv)), -127.0, 127.0);
-    put(j, static_cast<uint8_t>(static_cast<int>(q) + 128));
+    lane[InLane(j)] = static_cast<uint8_t>(static_cast<int>(q) + 128);
     const double r = v[j] - static_cast<double>(sf) * q;
     residual2 += r * r;
   }
@@ -400,10 +402,7 @@ CompactTable CompactTable::Start(size_t n, uint32_t dim, CompactTable&& reuse, b
   // tile, their lanes of each group; then whole tiles) and the bytes past
   // the last. A row's codes past dim are set by FillRows.
   const size_t whole = (n + kTile - 1) / kTile * kTile;
-  for (size_t e = n; e < whole; ++e) {
-    uint8_t* lane = mem + e / kTile * t.tile_bytes() + e % kTile * 4;
-    for (uint32_t g = 0; g < t.stride_ / 4; ++g) std::memset(lane + 64 * size_t{g}, 128, 4);
-  }
+  for (size_t e = n; e < whole; ++e) SetLane(mem + t.code_offset(e, 0), 0, t.stride_, 128);
   std::memset(mem + whole * t.stride_, 128, bytes - whole * t.stride_);
   for (std::vector<float>* terms : {&t.scales_, &t.residuals_, &t.norms_}) {
     terms->resize(PaddedRows(n));
@@ -416,11 +415,10 @@ void CompactTable::FillRows(size_t first, size_t count, const float* rows) {
   uint8_t* mem = codes_.get();
   for (size_t i = 0; i < count; ++i) {
     const size_t e = first + i;
-    // The row's lane in its tile: 4 codes in each group of 64 bytes.
-    uint8_t* lane = mem + e / kTile * tile_bytes() + e % kTile * 4;
+    uint8_t* lane = mem + code_offset(e, 0);
     const RowCode rc = QuantizeRow(rows + i * dim_, dim_, lane);
     // The last group's codes past dim count nothing (the query's are 0).
-    for (uint32_t j = dim_; j < stride_; ++j) lane[64 * size_t{j / 4} + j % 4] = 128;
+    SetLane(lane, dim_, stride_, 128);
     scales_[e] = rc.scale;
     residuals_[e] = rc.residual;
     norms_[e] = rc.norm;

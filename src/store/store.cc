@@ -247,6 +247,7 @@ class StoreImpl final : public Store {
     uint64_t bytes = 0;
     uint64_t file_id = 0;
     bool in_file = false;  // false: a schema-1 entry, the bytes in snapshots_cf_
+    friend bool operator==(const SnapshotEntry&, const SnapshotEntry&) = default;
   };
   std::string SnapshotPath(uint64_t version, uint64_t file_id) const {
     return snap_dir_ + "/" + store::SnapshotFileName(version, file_id);
@@ -256,6 +257,21 @@ class StoreImpl final : public Store {
     auto it = snapshots_.find(version);
     if (it == snapshots_.end()) return std::nullopt;
     return it->second;
+  }
+  // read(entry) on the index entry of `version`; when it fails because the
+  // entry was deleted or replaced meanwhile (its old file removed), again
+  // on what the index names now. UnknownVersion when there is none.
+  template <typename T, typename Read>
+  Result<T> OnIndexedSnapshot(uint64_t version, Read read) const {
+    std::optional<SnapshotEntry> e = FindSnapshot(version);
+    for (;;) {
+      if (!e) return Status::UnknownVersion("no snapshot version " + std::to_string(version));
+      Result<T> got = read(*e);
+      if (got.ok()) return got;
+      std::optional<SnapshotEntry> now = FindSnapshot(version);
+      if (now == e) return got;
+      e = now;
+    }
   }
   // Writes `bytes` to the file `path`, durably: a temp file synced, renamed
   // into place, the folder synced. On failure no file is left (as far as
@@ -1299,33 +1315,15 @@ Status StoreImpl::PutSnapshot(uint64_t version, std::string_view bytes, Seq trai
 }
 
 Result<std::string> StoreImpl::GetSnapshot(uint64_t version) const {
-  const std::string unknown = "no snapshot version " + std::to_string(version);
-  std::optional<SnapshotEntry> e = FindSnapshot(version);
-  if (!e) return Status::UnknownVersion(unknown);
-  for (;;) {
-    Result<std::string> bytes = ReadSnapshot(version, *e);
-    if (bytes.ok()) return bytes;
-    // Deleted or replaced meanwhile: what the index names now.
-    std::optional<SnapshotEntry> now = FindSnapshot(version);
-    if (!now) return Status::UnknownVersion(unknown);
-    if (now->in_file == e->in_file && now->file_id == e->file_id && now->bytes == e->bytes) return bytes;
-    e = now;
-  }
+  return OnIndexedSnapshot<std::string>(version,
+                                        [&](const SnapshotEntry& e) { return ReadSnapshot(version, e); });
 }
 
 Result<uint64_t> StoreImpl::SnapshotSize(uint64_t version) const {
-  const std::string unknown = "no snapshot version " + std::to_string(version);
-  std::optional<SnapshotEntry> e = FindSnapshot(version);
-  for (;;) {
-    if (!e) return Status::UnknownVersion(unknown);
-    Status checked = e->in_file ? CheckSnapshotFile(version, *e) : Status::OK();
-    if (checked.ok()) return e->bytes;
-    // Deleted or replaced meanwhile: what the index names now.
-    std::optional<SnapshotEntry> now = FindSnapshot(version);
-    if (now && now->in_file == e->in_file && now->file_id == e->file_id && now->bytes == e->bytes)
-      return checked;
-    e = now;
-  }
+  return OnIndexedSnapshot<uint64_t>(version, [&](const SnapshotEntry& e) -> Result<uint64_t> {
+    if (e.in_file) ROBOCSE_RETURN_IF_ERROR(CheckSnapshotFile(version, e));
+    return e.bytes;
+  });
 }
 
 Status StoreImpl::DeleteSnapshot(uint64_t version) {
