@@ -267,6 +267,15 @@ struct ServerOptions {
   // entities at d = 200).
   uint32_t query_threads = 0;
   uint64_t parallel_scan_work = uint64_t{1} << 23;
+  // When one thread scans at a time (query_threads 1, or automatic and
+  // queries below parallel_scan_work), the front end's thread answers each
+  // batch of queries itself instead of handing it to a worker: no thread
+  // wakes to take the batch or to take its replies back, and the front end
+  // sleeps less, since the queries that arrive during a scan wait in
+  // ZeroMQ's queues for the next batch. Other requests still go to the
+  // workers; a request that needs the front end (a ping, a small query)
+  // waits for the batch under way. Default: true.
+  bool front_scan = true;
   // Requests of at most this many bytes are decoded by the front end's
   // thread, which answers some itself, with no hand-off to a worker (two
   // thread wake-ups saved): those of at most inline_work multiply-adds
@@ -314,6 +323,8 @@ struct ServerCounters {
   uint64_t rejected_while_stopping = 0;
   // Queries answered in a batch of two or more (ServerOptions::max_batch).
   uint64_t batched_queries = 0;
+  // Queries answered by the front end's own thread in a batch (ServerOptions::front_scan).
+  uint64_t front_scanned_queries = 0;
 };
 
 // Number of StatusCode values (kOk .. kUnavailable), the size of the

@@ -453,6 +453,12 @@ int main(int argc, char** argv) {
                  "next batch")
       ->capture_default_str()
       ->check(CLI::Range(0, 256));
+  app.add_option(
+         "--front-scan", sv.front_scan,
+         "When one thread scans at a time (--query-threads 1, or automatic below 40,000 entities x 200 "
+         "dims), the front end's thread answers each batch of queries itself, with no hand-off to a "
+         "worker")
+      ->capture_default_str();
   scaled("--hwm", sv.send_hwm, [&sv](int hwm) { sv.send_hwm = sv.receive_hwm = hwm; },
          "ZMQ_SNDHWM and ZMQ_RCVHWM of every socket, in messages")
       ->check(CLI::NonNegativeNumber);

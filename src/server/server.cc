@@ -257,6 +257,7 @@ struct Server::Impl : public Handler {
   std::atomic<uint64_t> in_flight{0};
   std::atomic<uint64_t> rejected{0};
   std::atomic<uint64_t> batched_queries{0};
+  std::atomic<uint64_t> front_scanned_queries{0};
   std::array<OpCounters, protocol::kOpCount> ops;
   std::atomic<uint64_t> undecoded_requests{0};
   std::atomic<uint64_t> undecoded_errors{0};
@@ -390,20 +391,34 @@ void Server::Impl::FrontLoop() {
   };
   size_t scanning = 0;
   std::vector<zmq::message_t> frames;
+  // The front end answers a batch of queries itself when one thread scans
+  // at a time (ServerOptions::front_scan).
+  auto front_scans = [&](const Item& next) {
+    return options.front_scan && scanning == 0 && query_threads(next) == 1 && next.work &&
+           *next.work < options.parallel_scan_work;
+  };
+  // The next batch of waiting queries, up to max_batch.
+  auto take_queries = [&](std::vector<Item>* batch) {
+    const size_t take = std::min<size_t>(queries.size(), std::max<uint32_t>(options.max_batch, 1));
+    for (size_t i = 0; i < take; ++i) {
+      batch->push_back(std::move(queries.front()));
+      queries.pop_front();
+    }
+  };
+  std::vector<Item> front_batch;
   // Hands waiting requests to idle workers: any other op alone, queries
-  // together, up to max_batch a batch.
+  // together, up to max_batch a batch; then answers the queries the front
+  // end scans itself, every batch of them, so that none waits for the next
+  // poll.
   auto dispatch = [&] {
-    while (!idle.empty() && (!others.empty() || (!queries.empty() && scanning < query_threads(queries.front())))) {
+    while (!idle.empty() && (!others.empty() || (!queries.empty() && !front_scans(queries.front()) &&
+                                                 scanning < query_threads(queries.front())))) {
       auto batch = std::make_unique<Batch>();
       if (!others.empty()) {
         batch->items.push_back(std::move(others.front()));
         others.pop_front();
       } else {
-        const size_t take = std::min<size_t>(queries.size(), std::max<uint32_t>(options.max_batch, 1));
-        for (size_t i = 0; i < take; ++i) {
-          batch->items.push_back(std::move(queries.front()));
-          queries.pop_front();
-        }
+        take_queries(&batch->items);
         batch->queries = true;
         ++scanning;
       }
@@ -415,6 +430,14 @@ void Server::Impl::FrontLoop() {
       out[1] = zmq::message_t(&raw, sizeof(raw));
       idle.pop_back();
       (void)zmq::send_multipart(backend, out);
+    }
+    while (!queries.empty() && front_scans(queries.front())) {
+      front_batch.clear();
+      take_queries(&front_batch);
+      Handle(front_batch);
+      front_scanned_queries.fetch_add(front_batch.size(), std::memory_order_relaxed);
+      for (Item& item : front_batch) SendReply(item);
+      in_flight.fetch_sub(front_batch.size());
     }
   };
   try {
@@ -683,6 +706,7 @@ ServerCounters Server::counters() const {
   c.in_flight = impl_->in_flight.load();
   c.rejected_while_stopping = impl_->rejected.load();
   c.batched_queries = impl_->batched_queries.load();
+  c.front_scanned_queries = impl_->front_scanned_queries.load();
   return c;
 }
 

@@ -193,6 +193,10 @@ TEST_CASE("served top k equals a full float32 scan, and a batch answers each que
 TEST_CASE("queries from many clients at once are answered in batches with the bytes each gets alone") {
   ServerOptions o;
   o.workers = 2;
+  // Batches answered by the front end's thread (the default here: one
+  // thread scans at a time) and by the workers.
+  o.front_scan = GENERATE(true, false);
+  INFO("front_scan " << o.front_scan);
   Daemon d(o);
   std::mt19937_64 rng(31);
   auto snap = Fill(d.store(), rng);
@@ -222,6 +226,11 @@ TEST_CASE("queries from many clients at once are answered in batches with the by
   for (auto& t : threads) t.join();
   REQUIRE(together.size() == 400);
   CHECK(d.server().counters().batched_queries > 0);
+  if (o.front_scan) {
+    CHECK(d.server().counters().front_scanned_queries > 0);
+  } else {
+    CHECK(d.server().counters().front_scanned_queries == 0);
+  }
   RawClient alone(d.endpoint());
   for (int i = 0; i < 400; ++i) {
     protocol::Request req = Req(queries[i]);
