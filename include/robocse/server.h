@@ -276,6 +276,14 @@ struct ServerOptions {
   // workers; a request that needs the front end (a ping, a small query)
   // waits for the batch under way. Default: true.
   bool front_scan = true;
+  // Pins the front end's thread and ZeroMQ's I/O thread to this CPU (-1:
+  // not pinned). The two wake each other for every request; on one CPU a
+  // wake-up is a local switch, across CPUs it is an interrupt to another
+  // CPU, which virtual machines make costly. Workers, the trainer and the
+  // scan helper stay unpinned, and batches of queries go to the workers
+  // (front_scan is off), so the scans run beside the pinned pair. Start()
+  // refuses a CPU this process may not run on. Default: -1.
+  int serving_cpu = -1;
   // Requests of at most this many bytes are decoded by the front end's
   // thread, which answers some itself, with no hand-off to a worker (two
   // thread wake-ups saved): those of at most inline_work multiply-adds

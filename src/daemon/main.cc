@@ -314,6 +314,9 @@ int Run(const DaemonOptions& o) {
     }
   }
 
+  if (o.server.serving_cpu >= 0) {
+    spdlog::info("the front end and ZeroMQ's I/O thread run on CPU {}", o.server.serving_cpu);
+  }
   // The lines tests and scripts wait for; they name the bound endpoints.
   std::printf("robocsed listening on %s\n", (*server)->endpoint().c_str());
   if (metrics) std::printf("robocsed metrics on %s\n", metrics->url().c_str());
@@ -459,6 +462,13 @@ int main(int argc, char** argv) {
          "dims), the front end's thread answers each batch of queries itself, with no hand-off to a "
          "worker")
       ->capture_default_str();
+  app.add_option(
+         "--serving-cpu", sv.serving_cpu,
+         "Pin the front end's thread and ZeroMQ's I/O thread to this CPU, so that their wake-ups of "
+         "each other stay on one CPU; workers and the trainer stay unpinned, and batches of queries go "
+         "to the workers (-1: not pinned)")
+      ->capture_default_str()
+      ->check(CLI::Range(-1, 4095));
   scaled("--hwm", sv.send_hwm, [&sv](int hwm) { sv.send_hwm = sv.receive_hwm = hwm; },
          "ZMQ_SNDHWM and ZMQ_RCVHWM of every socket, in messages")
       ->check(CLI::NonNegativeNumber);

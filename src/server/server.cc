@@ -1,5 +1,7 @@
 #include "robocse/server.h"
 
+#include <pthread.h>
+#include <sched.h>
 #include <spdlog/spdlog.h>
 #include <sys/stat.h>
 
@@ -367,10 +369,36 @@ void Server::Impl::Reject(std::vector<zmq::message_t>& frames) {
 
 namespace {
 // Whether another message is ready to be read on `s`.
+// The CPUs this process may run on, as "CPUs 0-3" or "CPUs 0, 2".
+std::string AllowedCpus() {
+  cpu_set_t allowed;
+  CPU_ZERO(&allowed);
+  if (sched_getaffinity(0, sizeof(allowed), &allowed) != 0) return "its CPUs are unknown";
+  std::string out;
+  for (int c = 0; c < CPU_SETSIZE; ++c) {
+    if (!CPU_ISSET(c, &allowed)) continue;
+    int last = c;
+    while (last + 1 < CPU_SETSIZE && CPU_ISSET(last + 1, &allowed)) ++last;
+    out += (out.empty() ? "" : ", ") + std::to_string(c) + (last > c ? "-" + std::to_string(last) : "");
+    c = last;
+  }
+  return "CPUs " + out;
+}
+
 bool PendingInput(zmq::socket_t& s) { return (s.get(zmq::sockopt::events) & ZMQ_POLLIN) != 0; }
 }  // namespace
 
 void Server::Impl::FrontLoop() {
+  pthread_setname_np(pthread_self(), "rcse-front");
+  if (options.serving_cpu >= 0) {
+    cpu_set_t set;
+    CPU_ZERO(&set);
+    CPU_SET(options.serving_cpu, &set);
+    if (const int e = pthread_setaffinity_np(pthread_self(), sizeof(set), &set); e != 0) {
+      spdlog::warn("the front end stays unpinned: pthread_setaffinity_np(CPU {}): {}", options.serving_cpu,
+                   std::strerror(e));
+    }
+  }
   // Identities of idle workers, in the order they became idle. Requests wait in `queries`
   // and `others` while no worker is idle; past max_waiting they stay queued
   // in ZeroMQ instead (the front end stops reading), so a flood is bounded.
@@ -394,8 +422,8 @@ void Server::Impl::FrontLoop() {
   // The front end answers a batch of queries itself when one thread scans
   // at a time (ServerOptions::front_scan).
   auto front_scans = [&](const Item& next) {
-    return options.front_scan && scanning == 0 && query_threads(next) == 1 && next.work &&
-           *next.work < options.parallel_scan_work;
+    return options.front_scan && options.serving_cpu < 0 && scanning == 0 && query_threads(next) == 1 &&
+           next.work && *next.work < options.parallel_scan_work;
   };
   // The next batch of waiting queries, up to max_batch.
   auto take_queries = [&](std::vector<Item>* batch) {
@@ -659,6 +687,7 @@ void Server::Impl::ZapLoop() {
 }
 
 void Server::Impl::WorkerLoop(uint32_t index) {
+  pthread_setname_np(pthread_self(), ("rcse-worker-" + std::to_string(index)).substr(0, 15).c_str());
   try {
     zmq::socket_t sock(ctx, zmq::socket_type::dealer);
     SetCommon(sock, options);
@@ -795,8 +824,19 @@ Result<std::unique_ptr<Server>> Server::StartWithHandler(const ServerOptions& op
     }
     if (!zmq_has("curve")) return Status::InvalidArgument("this libzmq was built without CURVE support");
   }
+  if (options.serving_cpu >= 0) {
+    cpu_set_t allowed;
+    CPU_ZERO(&allowed);
+    if (options.serving_cpu >= CPU_SETSIZE || sched_getaffinity(0, sizeof(allowed), &allowed) != 0 ||
+        !CPU_ISSET(options.serving_cpu, &allowed)) {
+      return Status::InvalidArgument("serving CPU " + std::to_string(options.serving_cpu) +
+                                     " is not one this process may run on (" + AllowedCpus() + ")");
+    }
+  }
   auto impl = std::make_unique<Impl>();
   impl->options = options;
+  // Before the first socket, which starts the I/O thread.
+  if (options.serving_cpu >= 0) impl->ctx.set(zmq::ctxopt::thread_affinity_cpu_add, options.serving_cpu);
   if (options.curve) {
     impl->allowed_keys.insert(options.curve->allowed_keys.begin(), options.curve->allowed_keys.end());
     impl->admin_keys.insert(options.curve->admin_keys.begin(), options.curve->admin_keys.end());

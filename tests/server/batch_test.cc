@@ -1,7 +1,11 @@
 // Queries answered together (Handler::QueryBatch, the server's batches)
 // against the same queries answered alone and against a full float32 scan,
 // on a real store in a temp folder and a real server on loopback.
+#include <sched.h>
+
 #include <cstring>
+#include <filesystem>
+#include <fstream>
 #include <map>
 #include <random>
 #include <thread>
@@ -131,6 +135,36 @@ bool SameReply(const protocol::QueryReply& a, const protocol::QueryReply& b) {
   return true;
 }
 
+// The CPUs this process may run on.
+std::vector<int> AllowedCpuList() {
+  cpu_set_t set;
+  CPU_ZERO(&set);
+  REQUIRE(sched_getaffinity(0, sizeof(set), &set) == 0);
+  std::vector<int> cpus;
+  for (int c = 0; c < CPU_SETSIZE; ++c) {
+    if (CPU_ISSET(c, &set)) cpus.push_back(c);
+  }
+  REQUIRE(!cpus.empty());
+  return cpus;
+}
+
+// Each thread of this process: its name and the CPUs it may run on, as
+// /proc shows them ("0-1", "1").
+std::vector<std::pair<std::string, std::string>> Threads() {
+  std::vector<std::pair<std::string, std::string>> out;
+  for (const auto& task : std::filesystem::directory_iterator("/proc/self/task")) {
+    std::ifstream comm(task.path() / "comm");
+    std::ifstream status(task.path() / "status");
+    std::string name, line, cpus;
+    std::getline(comm, name);
+    while (std::getline(status, line)) {
+      if (line.rfind("Cpus_allowed_list:", 0) == 0) cpus = line.substr(line.find_first_not_of(" \t", 18));
+    }
+    out.emplace_back(name, cpus);
+  }
+  return out;
+}
+
 }  // namespace
 
 TEST_CASE("served top k equals a full float32 scan, and a batch answers each query as alone") {
@@ -194,9 +228,12 @@ TEST_CASE("queries from many clients at once are answered in batches with the by
   ServerOptions o;
   o.workers = 2;
   // Batches answered by the front end's thread (the default here: one
-  // thread scans at a time) and by the workers.
-  o.front_scan = GENERATE(true, false);
-  INFO("front_scan " << o.front_scan);
+  // thread scans at a time), by the workers, and by the workers beside a
+  // pinned front end.
+  const int mode = GENERATE(0, 1, 2);
+  o.front_scan = mode == 0;
+  if (mode == 2) o.serving_cpu = AllowedCpuList().back();
+  INFO("front_scan " << o.front_scan << ", serving_cpu " << o.serving_cpu);
   Daemon d(o);
   std::mt19937_64 rng(31);
   auto snap = Fill(d.store(), rng);
@@ -226,7 +263,7 @@ TEST_CASE("queries from many clients at once are answered in batches with the by
   for (auto& t : threads) t.join();
   REQUIRE(together.size() == 400);
   CHECK(d.server().counters().batched_queries > 0);
-  if (o.front_scan) {
+  if (mode == 0) {
     CHECK(d.server().counters().front_scanned_queries > 0);
   } else {
     CHECK(d.server().counters().front_scanned_queries == 0);
@@ -241,5 +278,69 @@ TEST_CASE("queries from many clients at once are answered in batches with the by
     INFO("query " << i);
     REQUIRE(Reply(*r).ok());
     REQUIRE(*r == together[std::to_string(i)]);
+  }
+}
+
+TEST_CASE("a serving CPU holds the front end and ZeroMQ's I/O thread, and an unusable one is refused") {
+  const std::vector<int> cpus = AllowedCpuList();
+  const int cpu = cpus.back();
+  auto pinned_to = [](const std::string& prefix, const std::string& cpu_list) {
+    size_t n = 0;
+    for (const auto& [name, list] : Threads()) n += name.rfind(prefix, 0) == 0 && list == cpu_list;
+    return n;
+  };
+  auto named = [](const std::string& prefix) {
+    size_t n = 0;
+    for (const auto& [name, list] : Threads()) n += name.rfind(prefix, 0) == 0;
+    return n;
+  };
+  {
+    ServerOptions o;
+    o.workers = 2;
+    o.serving_cpu = cpu;
+    Daemon d(o);
+    std::mt19937_64 rng(5);
+    REQUIRE(d.server().Publish(Fill(d.store(), rng)).ok());
+    RawClient client(d.endpoint());
+    protocol::Request req = Req(RandomQuery(rng));
+    client.Send(protocol::EncodeRequest(req));
+    auto r = client.Recv(10000);
+    REQUIRE(r);
+    CHECK(Reply(*r).ok());
+    // The front end names its thread at once; it is pinned by now, having
+    // answered.
+    REQUIRE(named("rcse-front") == 1);
+    CHECK(pinned_to("rcse-front", std::to_string(cpu)) == 1);
+    CHECK(pinned_to("ZMQbg/IO", std::to_string(cpu)) >= 1);
+    if (cpus.size() > 1) {
+      // The workers are not pinned.
+      CHECK(named("rcse-worker") == 2);
+      CHECK(pinned_to("rcse-worker", std::to_string(cpu)) == 0);
+    }
+  }
+  if (cpus.size() > 1) {
+    // Unpinned, nothing of the server's is held to one CPU.
+    Daemon d;
+    RawClient client(d.endpoint());
+    client.Send(protocol::EncodeRequest(Req(protocol::PingRequest{})));
+    REQUIRE(client.Recv(10000));
+    CHECK(named("rcse-front") == 1);
+    CHECK(pinned_to("rcse-front", std::to_string(cpu)) == 0);
+    CHECK(pinned_to("ZMQbg/IO", std::to_string(cpu)) == 0);
+  }
+  // A CPU outside this process's set, and one past any set, are refused
+  // before anything starts.
+  TempDir dir;
+  auto store = Store::Open(dir.path(), StoreOptions{});
+  REQUIRE(store.ok());
+  for (int bad : {cpus.back() + 1, CPU_SETSIZE}) {
+    ServerOptions o;
+    o.bind = "tcp://127.0.0.1:*";
+    o.serving_cpu = bad;
+    auto sv = Server::Start(o, store->get());
+    REQUIRE_FALSE(sv.ok());
+    CHECK(sv.status().code() == StatusCode::kInvalidArgument);
+    CHECK_THAT(sv.status().message(), Catch::Contains("serving CPU " + std::to_string(bad)) &&
+                                          Catch::Contains("is not one this process may run on (CPUs "));
   }
 }
