@@ -284,6 +284,13 @@ struct ServerOptions {
   // (front_scan is off), so the scans run beside the pinned pair. Start()
   // refuses a CPU this process may not run on. Default: -1.
   int serving_cpu = -1;
+  // When the front end has nothing left to do, it polls its sockets for
+  // this many microseconds before it sleeps (0: it sleeps at once). A
+  // request arriving meanwhile finds it running: no thread wakes, which
+  // saves a client that sends its next request soon after a reply the
+  // wake-up's latency, at the cost of the CPU spent polling (up to
+  // poll_us after each reply when requests come further apart). Default: 0.
+  uint32_t poll_us = 0;
   // Requests of at most this many bytes are decoded by the front end's
   // thread, which answers some itself, with no hand-off to a worker (two
   // thread wake-ups saved): those of at most inline_work multiply-adds

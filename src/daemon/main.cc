@@ -469,6 +469,12 @@ int main(int argc, char** argv) {
          "to the workers (-1: not pinned)")
       ->capture_default_str()
       ->check(CLI::Range(-1, 4095));
+  app.add_option("--poll-us", sv.poll_us,
+                 "When the front end has nothing left to do, it polls for this many microseconds before it "
+                 "sleeps, so that a request arriving soon after a reply wakes no thread; costs the CPU spent "
+                 "polling (0: it sleeps at once)")
+      ->capture_default_str()
+      ->check(CLI::Range(0, 10000));
   scaled("--hwm", sv.send_hwm, [&sv](int hwm) { sv.send_hwm = sv.receive_hwm = hwm; },
          "ZMQ_SNDHWM and ZMQ_RCVHWM of every socket, in messages")
       ->check(CLI::NonNegativeNumber);

@@ -385,6 +385,15 @@ std::string AllowedCpus() {
   return "CPUs " + out;
 }
 
+// A hint to the CPU that this thread is polling in a loop.
+inline void CpuRelax() {
+#if defined(__x86_64__) || defined(__i386__)
+  __builtin_ia32_pause();
+#elif defined(__aarch64__)
+  asm volatile("yield");
+#endif
+}
+
 bool PendingInput(zmq::socket_t& s) { return (s.get(zmq::sockopt::events) & ZMQ_POLLIN) != 0; }
 }  // namespace
 
@@ -480,7 +489,17 @@ void Server::Impl::FrontLoop() {
       }
       zmq::pollitem_t items[2] = {{backend.handle(), 0, ZMQ_POLLIN, 0}, {frontend.handle(), 0, ZMQ_POLLIN, 0}};
       const size_t n = (queries.size() + others.size() < max_waiting || is_stopping) ? 2 : 1;
-      zmq::poll(items, n, std::chrono::milliseconds(is_stopping ? 10 : 100));
+      // With poll_us, the front end polls before it sleeps: a request that
+      // arrives meanwhile finds it running, with no thread to wake.
+      bool ready = false;
+      if (options.poll_us > 0 && !is_stopping) {
+        const auto until = Clock::now() + std::chrono::microseconds(options.poll_us);
+        do {
+          ready = zmq::poll(items, n, std::chrono::milliseconds(0)) > 0;
+          if (!ready) CpuRelax();
+        } while (!ready && Clock::now() < until);
+      }
+      if (!ready) zmq::poll(items, n, std::chrono::milliseconds(is_stopping ? 10 : 100));
 
       if (items[0].revents & ZMQ_POLLIN) {
         // Every message a worker has sent: "R" when it starts, then its

@@ -3,6 +3,7 @@
 // on a real store in a temp folder and a real server on loopback.
 #include <sched.h>
 
+#include <chrono>
 #include <cstring>
 #include <filesystem>
 #include <fstream>
@@ -230,10 +231,12 @@ TEST_CASE("queries from many clients at once are answered in batches with the by
   // Batches answered by the front end's thread (the default here: one
   // thread scans at a time), by the workers, and by the workers beside a
   // pinned front end.
-  const int mode = GENERATE(0, 1, 2);
-  o.front_scan = mode == 0;
+  // Also with a front end that polls before it sleeps.
+  const int mode = GENERATE(0, 1, 2, 3);
+  o.front_scan = mode != 1;
   if (mode == 2) o.serving_cpu = AllowedCpuList().back();
-  INFO("front_scan " << o.front_scan << ", serving_cpu " << o.serving_cpu);
+  if (mode == 3) o.poll_us = 500;
+  INFO("front_scan " << o.front_scan << ", serving_cpu " << o.serving_cpu << ", poll_us " << o.poll_us);
   Daemon d(o);
   std::mt19937_64 rng(31);
   auto snap = Fill(d.store(), rng);
@@ -263,7 +266,7 @@ TEST_CASE("queries from many clients at once are answered in batches with the by
   for (auto& t : threads) t.join();
   REQUIRE(together.size() == 400);
   CHECK(d.server().counters().batched_queries > 0);
-  if (mode == 0) {
+  if (mode == 0 || mode == 3) {
     CHECK(d.server().counters().front_scanned_queries > 0);
   } else {
     CHECK(d.server().counters().front_scanned_queries == 0);
@@ -343,4 +346,24 @@ TEST_CASE("a serving CPU holds the front end and ZeroMQ's I/O thread, and an unu
     CHECK_THAT(sv.status().message(), Catch::Contains("serving CPU " + std::to_string(bad)) &&
                                           Catch::Contains("is not one this process may run on (CPUs "));
   }
+}
+
+TEST_CASE("a front end that polls before it sleeps answers each request as it arrives, not after its poll") {
+  ServerOptions o;
+  // A poll far longer than a reply takes: a request must be answered when
+  // it arrives during the poll, not when the poll ends.
+  o.poll_us = 50000;
+  Daemon d(o);
+  RawClient client(d.endpoint());
+  const auto start = std::chrono::steady_clock::now();
+  for (int i = 0; i < 40; ++i) {
+    protocol::Request req = Req(protocol::PingRequest{});
+    req.id = IdOf(i);
+    client.Send(protocol::EncodeRequest(req));
+    auto r = client.Recv(10000);
+    REQUIRE(r);
+    CHECK(Reply(*r).Str("id") == std::to_string(i));
+  }
+  // 40 polls run out would take 2 s.
+  CHECK(std::chrono::steady_clock::now() - start < std::chrono::seconds(1));
 }
