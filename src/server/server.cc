@@ -368,7 +368,6 @@ void Server::Impl::Reject(std::vector<zmq::message_t>& frames) {
 }
 
 namespace {
-// Whether another message is ready to be read on `s`.
 // The CPUs this process may run on, as "CPUs 0-3" or "CPUs 0, 2".
 std::string AllowedCpus() {
   cpu_set_t allowed;
@@ -394,6 +393,7 @@ inline void CpuRelax() {
 #endif
 }
 
+// Whether another message is ready to be read on `s`.
 bool PendingInput(zmq::socket_t& s) { return (s.get(zmq::sockopt::events) & ZMQ_POLLIN) != 0; }
 }  // namespace
 
