@@ -229,9 +229,8 @@ TEST_CASE("queries from many clients at once are answered in batches with the by
   ServerOptions o;
   o.workers = 2;
   // Batches answered by the front end's thread (the default here: one
-  // thread scans at a time), by the workers, and by the workers beside a
-  // pinned front end.
-  // Also with a front end that polls before it sleeps.
+  // thread scans at a time), by the workers, by the workers beside a
+  // pinned front end, and by a front end that polls before it sleeps.
   const int mode = GENERATE(0, 1, 2, 3);
   o.front_scan = mode != 1;
   if (mode == 2) o.serving_cpu = AllowedCpuList().back();
