@@ -4,6 +4,8 @@
 
 #include <chrono>
 #include <optional>
+#include <string>
+#include <vector>
 
 namespace robocse {
 
@@ -34,5 +36,16 @@ std::optional<std::chrono::microseconds> ThreadTimeSlice();
 // Lowering one's own priority is always permitted; a failure leaves the
 // thread as it was. 0 or less: nothing.
 void LowerThreadPriority(int increment);
+
+// The CPUs the calling thread may run on (sched_getaffinity: the
+// process's, unless the thread was pinned), ascending; empty where the
+// kernel does not say.
+std::vector<int> AllowedCpus();
+
+// `cpus` as a list of ranges: "0-3", "0, 2".
+std::string CpuListString(const std::vector<int>& cpus);
+
+// Holds the calling thread to `cpu`. 0 on success, else the error number.
+int PinThreadToCpu(int cpu);
 
 }  // namespace robocse

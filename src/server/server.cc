@@ -1,7 +1,6 @@
 #include "robocse/server.h"
 
 #include <pthread.h>
-#include <sched.h>
 #include <spdlog/spdlog.h>
 #include <sys/stat.h>
 
@@ -20,6 +19,8 @@
 #include <msgpack.hpp>
 #include <zmq.hpp>
 #include <zmq_addon.hpp>
+
+#include "robocse/thread_priority.h"
 
 namespace robocse {
 namespace {
@@ -368,22 +369,6 @@ void Server::Impl::Reject(std::vector<zmq::message_t>& frames) {
 }
 
 namespace {
-// The CPUs this process may run on, as "CPUs 0-3" or "CPUs 0, 2".
-std::string AllowedCpus() {
-  cpu_set_t allowed;
-  CPU_ZERO(&allowed);
-  if (sched_getaffinity(0, sizeof(allowed), &allowed) != 0) return "its CPUs are unknown";
-  std::string out;
-  for (int c = 0; c < CPU_SETSIZE; ++c) {
-    if (!CPU_ISSET(c, &allowed)) continue;
-    int last = c;
-    while (last + 1 < CPU_SETSIZE && CPU_ISSET(last + 1, &allowed)) ++last;
-    out += (out.empty() ? "" : ", ") + std::to_string(c) + (last > c ? "-" + std::to_string(last) : "");
-    c = last;
-  }
-  return "CPUs " + out;
-}
-
 // A hint to the CPU that this thread is polling in a loop.
 inline void CpuRelax() {
 #if defined(__x86_64__) || defined(__i386__)
@@ -400,10 +385,7 @@ bool PendingInput(zmq::socket_t& s) { return (s.get(zmq::sockopt::events) & ZMQ_
 void Server::Impl::FrontLoop() {
   pthread_setname_np(pthread_self(), "rcse-front");
   if (options.serving_cpu >= 0) {
-    cpu_set_t set;
-    CPU_ZERO(&set);
-    CPU_SET(options.serving_cpu, &set);
-    if (const int e = pthread_setaffinity_np(pthread_self(), sizeof(set), &set); e != 0) {
+    if (const int e = PinThreadToCpu(options.serving_cpu); e != 0) {
       spdlog::warn("the front end stays unpinned: pthread_setaffinity_np(CPU {}): {}", options.serving_cpu,
                    std::strerror(e));
     }
@@ -844,12 +826,11 @@ Result<std::unique_ptr<Server>> Server::StartWithHandler(const ServerOptions& op
     if (!zmq_has("curve")) return Status::InvalidArgument("this libzmq was built without CURVE support");
   }
   if (options.serving_cpu >= 0) {
-    cpu_set_t allowed;
-    CPU_ZERO(&allowed);
-    if (options.serving_cpu >= CPU_SETSIZE || sched_getaffinity(0, sizeof(allowed), &allowed) != 0 ||
-        !CPU_ISSET(options.serving_cpu, &allowed)) {
+    const std::vector<int> cpus = AllowedCpus();
+    if (std::find(cpus.begin(), cpus.end(), options.serving_cpu) == cpus.end()) {
       return Status::InvalidArgument("serving CPU " + std::to_string(options.serving_cpu) +
-                                     " is not one this process may run on (" + AllowedCpus() + ")");
+                                     " is not one this process may run on (CPUs " + CpuListString(cpus) +
+                                     ")");
     }
   }
   auto impl = std::make_unique<Impl>();

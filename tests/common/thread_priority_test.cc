@@ -1,14 +1,17 @@
 #include "robocse/thread_priority.h"
 
+#include <sched.h>
 #include <sys/resource.h>
 #include <sys/syscall.h>
 #include <unistd.h>
 
 #include <algorithm>
 #include <catch2/catch.hpp>
+#include <cerrno>
 #include <chrono>
 #include <optional>
 #include <thread>
+#include <vector>
 
 using namespace robocse;
 using std::chrono::microseconds;
@@ -62,4 +65,20 @@ TEST_CASE("A thread's time slice is inherited by the threads it starts and kept 
     CHECK(reset != microseconds{100});
     CHECK(OwnNice() == nice);
   }).join();
+}
+
+TEST_CASE("the CPUs this process may use, as ranges, and a thread pinned to one of them") {
+  CHECK(CpuListString({}).empty());
+  CHECK(CpuListString({3}) == "3");
+  CHECK(CpuListString({0, 1, 2, 5, 7, 8}) == "0-2, 5, 7-8");
+  const std::vector<int> cpus = AllowedCpus();
+  REQUIRE(!cpus.empty());
+  CHECK(std::is_sorted(cpus.begin(), cpus.end()));
+  std::thread([&] {
+    REQUIRE(PinThreadToCpu(cpus.back()) == 0);
+    CHECK(sched_getcpu() == cpus.back());
+  }).join();
+  CHECK(PinThreadToCpu(-1) == EINVAL);
+  // The pinned thread's affinity was its own.
+  CHECK(AllowedCpus() == cpus);
 }

@@ -12,6 +12,7 @@
 #include <thread>
 
 #include "robocse/server.h"
+#include "robocse/thread_priority.h"
 #include "server/test_util.h"
 
 using namespace robocse;
@@ -136,15 +137,9 @@ bool SameReply(const protocol::QueryReply& a, const protocol::QueryReply& b) {
   return true;
 }
 
-// The CPUs this process may run on.
+// The CPUs this process may run on (at least one).
 std::vector<int> AllowedCpuList() {
-  cpu_set_t set;
-  CPU_ZERO(&set);
-  REQUIRE(sched_getaffinity(0, sizeof(set), &set) == 0);
-  std::vector<int> cpus;
-  for (int c = 0; c < CPU_SETSIZE; ++c) {
-    if (CPU_ISSET(c, &set)) cpus.push_back(c);
-  }
+  std::vector<int> cpus = AllowedCpus();
   REQUIRE(!cpus.empty());
   return cpus;
 }
